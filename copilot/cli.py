@@ -1,0 +1,79 @@
+"""The ``copilot`` command line.
+
+Parsers are declared here; each subcommand's implementation is imported only when it runs, so
+``copilot bench ik`` does not pay for MuJoCo, torch or Textual.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any, Sequence
+
+from copilot.errors import CopilotError
+
+__all__ = ["main", "build_parser"]
+
+
+def _emit(result: dict[str, Any], as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(result))
+    else:
+        print(json.dumps(result, indent=2))
+
+
+def _bench_ik(args: argparse.Namespace) -> int:
+    from copilot.bench.ik import IKBenchConfig, run_ik_bench
+
+    cfg = IKBenchConfig(samples=args.samples, seed=args.seed)
+    _emit(run_ik_bench(args.urdf, args.ee, cfg), args.json)
+    return 0
+
+
+def _bench_mapping(args: argparse.Namespace) -> int:
+    from copilot.bench.mapping import MappingBenchConfig, run_mapping_bench
+
+    _emit(run_mapping_bench(MappingBenchConfig(ticks=args.ticks, seed=args.seed)), args.json)
+    return 0
+
+
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    bench = sub.add_parser("bench", help="benchmarks that print one JSON object")
+    bsub = bench.add_subparsers(dest="bench", required=True)
+
+    ik = bsub.add_parser("ik", help="IK success, accuracy and time on a URDF")
+    ik.add_argument("--urdf", required=True, help="URDF path, or relative to example-robot-data's robots/")
+    ik.add_argument("--ee", required=True, help="end-effector frame name")
+    ik.add_argument("--samples", type=int, default=2000)
+    ik.add_argument("--seed", type=int, default=0)
+    ik.add_argument("--json", action="store_true", help="print compact JSON on one line")
+    ik.set_defaults(func=_bench_ik)
+
+    mp = bsub.add_parser("mapping", help="one full mapping tick: reference leader and Panda")
+    mp.add_argument("--ticks", type=int, default=5000)
+    mp.add_argument("--seed", type=int, default=0)
+    mp.add_argument("--json", action="store_true")
+    mp.set_defaults(func=_bench_mapping)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full argument parser (also used by the tests)."""
+    parser = argparse.ArgumentParser(prog="copilot", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_bench(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``copilot`` console script; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except CopilotError as err:
+        print(f"copilot: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
