@@ -244,8 +244,15 @@ class OrientationMap:
         return self._alignment_t @ np.asarray(r_f, dtype=np.float64) @ self._offset_t
 
     def anchored(self, r_l: ArrayLike, r_f_current: ArrayLike) -> OrientationMap:
-        """A copy whose offset maps ``r_l`` (3, 3) onto ``r_f_current`` (3, 3), so takeover does not turn
-        the follower. Both must be rotations (MappingError otherwise)."""
+        """A copy whose offset maps ``r_l`` onto ``r_f_current``, so takeover does not turn the follower.
+
+        Args:
+            r_l: (3, 3) leader handle orientation at takeover, leader base frame.
+            r_f_current: (3, 3) follower end-effector orientation to keep, follower base frame.
+
+        Raises:
+            MappingError: when either is not a rotation.
+        """
         r_l = _rotation("OrientationMap.anchored r_l", r_l)
         r_f = _rotation("OrientationMap.anchored r_f_current", r_f_current)
         return replace(self, offset=(self.alignment @ r_l).T @ r_f)

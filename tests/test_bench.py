@@ -1,0 +1,51 @@
+"""The benchmark commands print the documented JSON (small sample counts; numbers come from runs)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from copilot.cli import main
+
+
+def _run(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict:
+    assert main(argv) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_bench_ik_json(capsys: pytest.CaptureFixture[str]) -> None:
+    out = _run(capsys, ["bench", "ik", "--urdf", "panda_description/urdf/panda.urdf", "--ee", "panda_hand",
+                        "--samples", "40", "--json"])
+    assert out["robot"] == "panda" and out["dof"] == 7 and out["samples"] == 40
+    for mode in ("tracking", "cold"):
+        assert set(out[mode]) == {"success_rate", "pos_err_mm_p99", "rot_err_deg_p99", "time_us_p50", "time_us_p99"}
+        assert 0.0 <= out[mode]["success_rate"] <= 1.0
+    assert out["tracking"]["success_rate"] >= 0.95
+
+
+def test_bench_ik_on_a_path_outside_example_robot_data(capsys: pytest.CaptureFixture[str]) -> None:
+    from copilot.kinematics import reference_leader_urdf
+
+    out = _run(capsys, ["bench", "ik", "--urdf", str(reference_leader_urdf()), "--ee", "handle", "--samples", "10", "--json"])
+    assert out["dof"] == 3
+
+
+def test_bench_ik_bad_frame_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "ik", "--urdf", "panda_description/urdf/panda.urdf", "--ee", "hand"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown frame 'hand'" in err and "panda_hand" in err
+
+
+def test_bench_mapping_json(capsys: pytest.CaptureFixture[str]) -> None:
+    out = _run(capsys, ["bench", "mapping", "--ticks", "300", "--json"])
+    assert {"tick_us_p50", "tick_us_p99", "roundtrip_mm_p99"} <= set(out)
+    assert out["roundtrip_mm_p99"] <= 0.1
+    assert out["follower_ik_unconverged"] == 0
+
+
+def test_console_script_runs() -> None:
+    proc = subprocess.run([sys.executable, "-m", "copilot.cli", "--help"], capture_output=True, text=True, check=True)
+    assert "bench" in proc.stdout
