@@ -38,6 +38,47 @@ def _bench_mapping(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from copilot.config import load_config
+    from sim.headless import run_headless, write_stats
+
+    if not args.sim:
+        raise CopilotError("copilot run needs --sim for now (hardware drivers come with their config)")
+    if not args.headless:
+        raise CopilotError("copilot run without --headless is the console: use `copilot tui`")
+    cfg = load_config(args.config)
+    session, stats = asyncio.run(run_headless(cfg, args.duration, log=lambda s: print(s, file=sys.stderr)))
+    if args.stats_json:
+        write_stats(stats, args.stats_json)
+    control = stats["loops"]["control"]
+    print(
+        f"control {control['hz']:.1f} Hz, p99 {control['period_ms_p99']:.3f} ms, {control['overruns']} overruns; "
+        f"tracking p99 {stats['tracking_err_mm_p99']:.2f} mm; {len(stats['switches'])} switches, "
+        f"{len(stats['holds'])} holds",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def _bench_loop(args: argparse.Namespace) -> int:
+    from sim.bench_loop import run_loop_bench
+
+    _emit(run_loop_bench(duration_s=args.duration), args.json)
+    return 0
+
+
+def _add_run(sub: argparse._SubParsersAction) -> None:
+    run = sub.add_parser("run", help="run the controller (headless, on the simulated devices)")
+    run.add_argument("--sim", action="store_true", help="simulated leader and MuJoCo follower")
+    run.add_argument("--headless", action="store_true", help="no console: run the scenario and exit")
+    run.add_argument("--duration", type=float, default=10.0, help="run length [s]")
+    run.add_argument("--stats-json", default=None, help="write the run statistics to this file")
+    run.add_argument("--config", default=None, help="TOML configuration (default: the simulated setup)")
+    run.set_defaults(func=_run)
+
+
 def _add_bench(sub: argparse._SubParsersAction) -> None:
     bench = sub.add_parser("bench", help="benchmarks that print one JSON object")
     bsub = bench.add_subparsers(dest="bench", required=True)
@@ -56,11 +97,17 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     mp.add_argument("--json", action="store_true")
     mp.set_defaults(func=_bench_mapping)
 
+    lp = bsub.add_parser("loop", help="the 1 kHz control loop on the simulated devices")
+    lp.add_argument("--duration", type=float, default=10.0)
+    lp.add_argument("--json", action="store_true")
+    lp.set_defaults(func=_bench_loop)
+
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser (also used by the tests)."""
     parser = argparse.ArgumentParser(prog="copilot", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
+    _add_run(sub)
     _add_bench(sub)
     return parser
 

@@ -18,15 +18,13 @@ import os
 import struct
 import sys
 import threading
-import time
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from copilot.messages import LoopStats, now_ns
 
-__all__ = ["PeriodicTimer", "LoopMeter", "timerfd_available"]
+__all__ = ["PeriodicTimer", "LoopMeter", "Ring", "timerfd_available"]
 
 _CLOCK_MONOTONIC = 1
 _TFD_NONBLOCK = 0o4000
@@ -76,18 +74,27 @@ class PeriodicTimer:
 
     Args:
         period_s: period [s].
-        start_ns: monotonic time of tick 0 [ns]; default: one period from now.
+        start_ns: monotonic time of tick 0 [ns]; default: the next multiple of the period (plus
+            ``phase`` periods) at least one period from now.
+        phase: offset of the default start on the grid of multiples of the period, in periods
+            [0, 1). Loops that share the interpreter (a control loop and a physics thread) are put
+            on different phases so that their ticks do not wake at the same instant and queue for
+            the GIL behind each other.
 
     ``wait()`` blocks a thread until the next tick; ``await tick()`` does the same on an asyncio
     loop without blocking it. Both return the number of periods that elapsed since the previous
     return: 1 on time, more when ticks were missed (overruns).
     """
 
-    def __init__(self, period_s: float, start_ns: int | None = None) -> None:
+    def __init__(self, period_s: float, start_ns: int | None = None, phase: float = 0.0) -> None:
         if not (period_s > 0.0 and math.isfinite(period_s)):
             raise ValueError(f"period must be a finite number of seconds > 0, got {period_s}")
-        self.period_ns = int(round(period_s * 1e9))
-        self.start_ns = start_ns if start_ns is not None else now_ns() + self.period_ns
+        if not 0.0 <= phase < 1.0:
+            raise ValueError(f"phase must be in [0, 1), got {phase}")
+        self.period_ns = p = int(round(period_s * 1e9))
+        if start_ns is None:
+            start_ns = ((now_ns() + p) // p + 1) * p + int(phase * p)
+        self.start_ns = start_ns
         self._next_ns = self.start_ns  # fallback path only
         self._fd = -1
         self._closed = False
@@ -188,6 +195,31 @@ class PeriodicTimer:
         self.close()
 
 
+class Ring:
+    """A fixed-size ring of numeric samples (no per-sample allocation at 1 kHz)."""
+
+    def __init__(self, size: int, dtype: type = np.int64) -> None:
+        self._buf = np.zeros(max(1, size), dtype=dtype)
+        self._n = 0
+
+    def append(self, v: int) -> None:
+        self._buf[self._n % self._buf.size] = v
+        self._n += 1
+
+    def values(self, last: int | None = None) -> np.ndarray:
+        """The stored samples (the ``last`` most recent only, when given), in no particular order."""
+        n = min(self._n, self._buf.size)
+        if last is None or last >= n:
+            return self._buf[:n].copy()
+        end = self._n % self._buf.size
+        if end >= last:
+            return self._buf[end - last : end].copy()
+        return np.concatenate((self._buf[n - (last - end) : n], self._buf[:end]))
+
+    def __len__(self) -> int:
+        return min(self._n, self._buf.size)
+
+
 @dataclass
 class LoopMeter:
     """Measures a loop's periods, work times and overruns over a sliding window.
@@ -200,11 +232,11 @@ class LoopMeter:
 
     name: str
     target_hz: float
-    window: int = 5000
+    window: int = 20_000
 
     def __post_init__(self) -> None:
-        self._periods: deque[int] = deque(maxlen=self.window)
-        self._work: deque[int] = deque(maxlen=self.window)
+        self._periods = Ring(self.window)
+        self._work = Ring(self.window)
         self._last_ns: int | None = None
         self.first_ns: int | None = None
         self.overruns = 0
@@ -224,14 +256,18 @@ class LoopMeter:
         """Record how long the tick's own work took [ns]."""
         self._work.append(duration_ns)
 
-    def periods_ms(self) -> np.ndarray:
-        """The recorded periods [ms]."""
-        return np.fromiter(self._periods, dtype=np.float64, count=len(self._periods)) * 1e-6
+    def periods_ms(self, last: int | None = None) -> np.ndarray:
+        """The recorded periods [ms] (the ``last`` most recent only, when given)."""
+        return self._periods.values(last) * 1e-6
 
-    def stats(self) -> LoopStats:
-        """The loop's statistics over the window."""
-        p = self.periods_ms()
-        w = np.fromiter(self._work, dtype=np.float64, count=len(self._work)) * 1e-6
+    def stats(self, last: int | None = None) -> LoopStats:
+        """The loop's statistics over the window, or over its ``last`` most recent ticks.
+
+        Live publishing asks for a short recent window: percentiles over a long history cost
+        milliseconds, which a loop sharing the event loop would feel as jitter.
+        """
+        p = self.periods_ms(last)
+        w = self._work.values(last) * 1e-6
         if p.size:
             p50, p99, pmax = (float(v) for v in np.percentile(p, [50, 99, 100]))
             hz = 1e3 / float(p.mean())
@@ -256,10 +292,3 @@ class LoopMeter:
         if self.first_ns is None or self._last_ns is None or self._last_ns == self.first_ns:
             return 0.0
         return (self.ticks - 1) / ((self._last_ns - self.first_ns) * 1e-9)
-
-
-def sleep_until_ns(deadline_ns: int) -> None:
-    """Block the calling thread until ``deadline_ns`` (monotonic) without a drift-prone sleep loop."""
-    delay = (deadline_ns - time.monotonic_ns()) * 1e-9
-    if delay > 0:
-        threading.Event().wait(delay)

@@ -1,0 +1,139 @@
+"""The policy interface and the runner that serves the policy channel.
+
+A policy maps an observation of the follower (and, for learned policies, camera images) to joint
+targets. The runner queries it at ``policy_hz``; a policy whose ``act`` blocks (torch inference)
+declares ``blocking = True`` and is called in a worker thread, never on the event loop. Policies are
+chosen by name through a lazy registry, so the core never imports torch.
+"""
+
+from __future__ import annotations
+
+import abc
+import asyncio
+import importlib
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from copilot.errors import ConfigError
+from copilot.messages import FollowerCommand, FollowerState, Source, now_ns, vec
+
+__all__ = ["Observation", "PolicyOutput", "Policy", "POLICIES", "make_policy", "PolicyRunner"]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class Observation:
+    """What a policy sees.
+
+    Attributes:
+        t_ns: time of the follower sample [ns].
+        q: (n,) follower joint positions [rad].
+        dq: (n,) follower joint velocities [rad/s].
+        gripper: gripper state, 0 open .. 1 closed [-].
+        images: camera name -> (H, W, 3) uint8 image, when cameras are attached.
+        extra: (k,) task state for state-only policies in simulation (object poses), or empty.
+    """
+
+    t_ns: int
+    q: FloatArray
+    dq: FloatArray
+    gripper: float = 0.0
+    images: dict[str, NDArray[np.uint8]] = field(default_factory=dict)
+    extra: FloatArray = field(default_factory=lambda: vec(np.zeros(0)))
+
+    @staticmethod
+    def of(state: FollowerState) -> "Observation":
+        """The observation of a follower state alone."""
+        return Observation(state.t_ns, state.q, state.dq, state.gripper)
+
+
+@dataclass(frozen=True, slots=True)
+class PolicyOutput:
+    """A policy's action.
+
+    Attributes:
+        q: (n,) follower joint targets [rad].
+        gripper: gripper command, 0 open .. 1 closed [-].
+    """
+
+    q: FloatArray
+    gripper: float
+
+
+class Policy(abc.ABC):
+    """A follower policy.
+
+    Attributes:
+        name: short label ("replay", "act").
+        version: identifies the weights in use (changes on a hot swap).
+        blocking: True when ``act`` may take long (inference): the runner then calls it in a thread.
+    """
+
+    name: str = "policy"
+    version: str = "0"
+    blocking: bool = False
+
+    @abc.abstractmethod
+    def act(self, obs: Observation) -> PolicyOutput:
+        """The action for this observation."""
+
+    def reset(self, obs: Observation) -> None:
+        """Called when the policy takes control (the arbiter switches to POLICY)."""
+
+    def observe(self, cmd: FollowerCommand) -> None:
+        """Sees every command forwarded to the follower (a replay policy records human segments)."""
+
+
+# name -> (module, class); imported only when chosen.
+POLICIES: dict[str, tuple[str, str]] = {
+    "replay": ("policy.replay", "ReplayPolicy"),
+    "act": ("policy.runner", "ActPolicy"),
+}
+
+
+def make_policy(kind: str, **kwargs: Any) -> Policy:
+    """Build a policy by registry name."""
+    if kind not in POLICIES:
+        raise ConfigError(f"unknown policy {kind!r}; known: {', '.join(POLICIES)}")
+    module, cls = POLICIES[kind]
+    factory: Callable[..., Policy] = getattr(importlib.import_module(module), cls)
+    return factory(**kwargs)
+
+
+class PolicyRunner:
+    """Serves the policy channel: queries the policy and publishes its command.
+
+    Args:
+        policy: the policy in use (``swap`` replaces it between two queries).
+        publish: called with each FollowerCommand(source=POLICY).
+    """
+
+    def __init__(self, policy: Policy, publish: Callable[[FollowerCommand], None]) -> None:
+        self.policy = policy
+        self._publish = publish
+        self.queries = 0
+        self.errors = 0
+        self.last_error = ""
+
+    def swap(self, policy: Policy) -> None:
+        """Use ``policy`` from the next query on (the control loop never waits for this)."""
+        self.policy = policy
+
+    async def query(self, state: FollowerState) -> FollowerCommand | None:
+        """Run the policy once on ``state``; returns the published command (None on failure)."""
+        obs = Observation.of(state)
+        policy = self.policy
+        try:
+            out = await asyncio.to_thread(policy.act, obs) if policy.blocking else policy.act(obs)
+        except Exception as err:  # a failing policy must not take the controller down
+            self.errors += 1
+            self.last_error = f"{type(err).__name__}: {err}"
+            return None
+        self.queries += 1
+        cmd = FollowerCommand(now_ns(), vec(out.q), float(out.gripper), Source.POLICY)
+        self._publish(cmd)
+        return cmd
