@@ -14,7 +14,9 @@ from dataclasses import dataclass, field, fields
 from typing import AsyncIterator, Generic, TypeVar
 
 from copilot.messages import (
+    CameraFrame,
     Fault,
+    FinetuneStatus,
     FollowerCommand,
     FollowerState,
     Hold,
@@ -24,6 +26,7 @@ from copilot.messages import (
     MapState,
     ModeChange,
     OperatorCommand,
+    RecorderStatus,
 )
 
 __all__ = ["Topic", "Subscription", "Bus"]
@@ -170,6 +173,9 @@ class Bus:
     holds: Topic[Hold] = _topic("holds")  # type: ignore[assignment]
     loop_stats: Topic[LoopStats] = _topic("loop_stats")  # type: ignore[assignment]
     map_state: Topic[MapState] = _topic("map_state")  # type: ignore[assignment]
+    camera: Topic[CameraFrame] = _topic("camera")  # type: ignore[assignment]
+    recorder: Topic[RecorderStatus] = _topic("recorder")  # type: ignore[assignment]
+    finetune: Topic[FinetuneStatus] = _topic("finetune")  # type: ignore[assignment]
 
     def topics(self) -> dict[str, Topic[object]]:
         """Every topic by name (for a recorder that subscribes to all of them)."""

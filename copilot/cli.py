@@ -7,6 +7,7 @@ Parsers are declared here; each subcommand's implementation is imported only whe
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from typing import Any, Sequence
@@ -79,7 +80,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     run.set_defaults(func=_run)
 
 
-def _add_bench(sub: argparse._SubParsersAction) -> None:
+def _add_bench(sub: argparse._SubParsersAction) -> argparse._SubParsersAction:
     bench = sub.add_parser("bench", help="benchmarks that print one JSON object")
     bsub = bench.add_subparsers(dest="bench", required=True)
 
@@ -101,6 +102,13 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     lp.add_argument("--duration", type=float, default=10.0)
     lp.add_argument("--json", action="store_true")
     lp.set_defaults(func=_bench_loop)
+    return bsub
+
+
+# Packages that add subcommands: each module defines ``register(sub, bench)`` that adds parsers to
+# the top-level subparsers and to the ``bench`` subparsers. Registering must stay cheap: the
+# implementation of a command is imported only when it runs.
+EXTENSIONS: tuple[str, ...] = ("drivers.cli", "copilot.recording.cli", "policy.cli", "tui.cli", "sim.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -108,7 +116,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="copilot", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _add_run(sub)
-    _add_bench(sub)
+    bench = _add_bench(sub)
+    for name in EXTENSIONS:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as err:
+            if err.name is None or not (name == err.name or name.startswith(err.name + ".")):
+                raise  # a real import error inside an existing package must surface
+            continue  # that package adds no commands (yet)
+        module.register(sub, bench)
     return parser
 
 

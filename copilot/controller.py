@@ -23,11 +23,14 @@ import asyncio
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Awaitable, Callable
 
 import numpy as np
 from numpy.typing import NDArray
 
 from copilot.bus import Bus
+from copilot.clock import MONOTONIC, Clock, SimClock
+from copilot.errors import CopilotError
 from copilot.config import CopilotConfig
 from copilot.devices import Follower, Leader
 from copilot.geometry import Pose, readonly
@@ -46,7 +49,6 @@ from copilot.messages import (
     OperatorAction,
     OperatorCommand,
     Source,
-    now_ns,
     vec,
 )
 from copilot.pipeline import KinematicPipeline
@@ -151,6 +153,7 @@ class Controller:
         policy: the policy behind the policy channel.
         bus: the state bus (a new one by default).
         stats_window: ticks kept for the loop statistics' percentiles (a headless run keeps all).
+        clock: the time source (a SimClock for lockstep runs, shared with the simulated devices).
     """
 
     def __init__(
@@ -164,17 +167,19 @@ class Controller:
         policy: Policy,
         bus: Bus | None = None,
         stats_window: int = 20_000,
+        clock: Clock = MONOTONIC,
     ) -> None:
+        self.clock = clock
         self.cfg = cfg
         self.bus = bus or Bus()
         self.leader, self.follower = leader, follower
         self.pipeline = KinematicPipeline(leader_model, follower_model, build_mapping(cfg, leader_model, follower_model))
         self._mirror_model = follower_model.copy()  # FK for metrics without disturbing the IK buffers
-        self.runner = PolicyRunner(policy, self.bus.policy_command.publish)
+        self.runner = PolicyRunner(policy, self.bus.policy_command.publish, clock)
         self.metrics = Metrics()
         self.mode = Mode.HOLD
-        self._mode_since_ns = now_ns()
-        self._start_ns = now_ns()
+        self._mode_since_ns = self.clock.now_ns()
+        self._start_ns = self.clock.now_ns()
         self._dt = 1.0 / cfg.loops.control_hz
         fl = follower_model.limits
         self._lo, self._hi = fl.lower, fl.upper
@@ -215,17 +220,17 @@ class Controller:
 
     def t_s(self, t_ns: int | None = None) -> float:
         """Seconds since the controller was built."""
-        return ((t_ns if t_ns is not None else now_ns()) - self._start_ns) * 1e-9
+        return ((t_ns if t_ns is not None else self.clock.now_ns()) - self._start_ns) * 1e-9
 
     def send(self, action: OperatorAction, value: float | None = None, origin: str = "operator") -> None:
         """Queue an operator command (applied at the start of the next control tick)."""
-        self.bus.operator.publish(OperatorCommand(now_ns(), action, value, origin))
+        self.bus.operator.publish(OperatorCommand(self.clock.now_ns(), action, value, origin))
 
     async def run(self, duration_s: float | None = None) -> None:
         """Connect the devices and run every loop until ``stop()`` or ``duration_s`` elapses."""
         await self.leader.connect()
         await self.follower.connect()
-        self._start_ns = now_ns()
+        self._start_ns = self.clock.now_ns()
         self._seed_from_follower(await self.follower.read())
         self._publish_map()
         self._publish_mode(Mode.HOLD, Mode.HOLD, "start-up")
@@ -249,6 +254,41 @@ class Controller:
             await asyncio.gather(*tasks, return_exceptions=True)
             await self.shutdown()
 
+    async def run_lockstep(
+        self, duration_s: float, advance: Callable[[float], Awaitable[None]] | None = None
+    ) -> None:
+        """Run in simulated time: each tick first advances the simulation by one period.
+
+        The clock must be a :class:`~copilot.clock.SimClock` shared with the simulated devices;
+        ``advance(dt)`` steps their physics. No timers: the run is as fast as the machine allows
+        and exactly reproducible. The policy is queried every ``control_hz / policy_hz`` ticks.
+        """
+        clock = self.clock
+        if not isinstance(clock, SimClock):
+            raise CopilotError("run_lockstep needs the controller built with a SimClock")
+        await self.leader.connect()
+        await self.follower.connect()
+        self._start_ns = clock.now_ns()
+        self._seed_from_follower(await self.follower.read())
+        self._publish_map()
+        self._publish_mode(Mode.HOLD, Mode.HOLD, "start-up")
+        every = max(1, int(round(self.cfg.loops.control_hz / self.cfg.loops.policy_hz)))
+        try:
+            for k in range(int(round(duration_s / self._dt))):
+                if self.stopping.is_set():
+                    break
+                if advance is not None:
+                    await advance(self._dt)
+                clock.advance(self._dt)
+                t = clock.now_ns()
+                self.meters["control"].tick(t)
+                await self.tick(t)
+                if k % every == 0 and self._last_follower is not None:
+                    self.meters["policy"].tick(t)
+                    await self.runner.query(self._last_follower)
+        finally:
+            await self.shutdown()
+
     def stop(self) -> None:
         """End ``run`` (after putting the follower in HOLD)."""
         self.stopping.set()
@@ -256,9 +296,9 @@ class Controller:
     async def shutdown(self) -> None:
         """Safe stop: HOLD, then close both devices."""
         if self.mode is not Mode.HOLD:
-            self._enter_hold(now_ns(), "shutdown")
+            self._enter_hold(self.clock.now_ns(), "shutdown")
         try:
-            await self.follower.command(FollowerCommand(now_ns(), self._held, self._last_gripper, Source.HOLD))
+            await self.follower.command(FollowerCommand(self.clock.now_ns(), self._held, self._last_gripper, Source.HOLD))
         except Exception:  # the device may already be gone; closing still matters
             pass
         await self.leader.close()
@@ -270,17 +310,17 @@ class Controller:
         with PeriodicTimer(self._dt) as timer:
             while not self.stopping.is_set():
                 elapsed = await timer.tick()
-                t0 = now_ns()
+                t0 = self.clock.now_ns()
                 meter.tick(t0, elapsed)
                 await self.tick(t0)
-                meter.work(now_ns() - t0)
+                meter.work(self.clock.now_ns() - t0)
 
     async def _policy_loop(self) -> None:
         meter = self.meters["policy"]
         with PeriodicTimer(1.0 / self.cfg.loops.policy_hz) as timer:
             while not self.stopping.is_set():
                 elapsed = await timer.tick()
-                meter.tick(now_ns(), elapsed)
+                meter.tick(self.clock.now_ns(), elapsed)
                 state = self._last_follower
                 if state is not None and state.fault is None:
                     cmd = await self.runner.query(state)
@@ -298,7 +338,7 @@ class Controller:
     # ------------------------------------------------------------------ the tick
     async def tick(self, t_ns: int | None = None) -> FollowerCommand:
         """One control tick: pull samples, decide, forward. Returns the forwarded command."""
-        t = now_ns() if t_ns is None else t_ns
+        t = self.clock.now_ns() if t_ns is None else t_ns
         ls = await self.leader.read()
         fs = await self.follower.read()
         if ls is not self._last_leader:
@@ -570,14 +610,14 @@ class Controller:
         self.bus.faults.publish(Fault(t, source, reason))
 
     def _publish_mode(self, previous: Mode, mode: Mode, reason: str) -> None:
-        self.bus.mode.publish(ModeChange(now_ns(), previous, mode, reason))
+        self.bus.mode.publish(ModeChange(self.clock.now_ns(), previous, mode, reason))
 
     def _publish_map(self) -> None:
         p = self.mapping.position
-        self.bus.map_state.publish(MapState(now_ns(), p.alpha, p.c_t, p.drift))
+        self.bus.map_state.publish(MapState(self.clock.now_ns(), p.alpha, p.c_t, p.drift))
 
     def _measure(self, t: int, ls: LeaderState, fs: FollowerState) -> None:
-        self.metrics.latency_ns.append(now_ns() - ls.t_ns)
+        self.metrics.latency_ns.append(self.clock.now_ns() - ls.t_ns)
         target = self._teleop_target
         if target is None or not _finite(fs.q):
             return

@@ -17,9 +17,9 @@ from types import TracebackType
 from typing import Generic, TypeVar
 
 from copilot.errors import DeviceError
-from copilot.messages import FollowerCommand, FollowerState, LeaderCommand, LeaderState
+from copilot.messages import CameraFrame, FollowerCommand, FollowerState, LeaderCommand, LeaderState
 
-__all__ = ["Device", "Leader", "Follower", "DeviceInfo"]
+__all__ = ["Device", "Leader", "Follower", "Camera", "DeviceInfo"]
 
 StateT = TypeVar("StateT")
 CommandT = TypeVar("CommandT")
@@ -114,3 +114,20 @@ class Follower(Device[FollowerState, FollowerCommand]):
 
     name = "follower"
     joint_names: tuple[str, ...] = ()
+
+
+class Camera(Device[CameraFrame, None]):
+    """A camera: ``read`` returns the latest frame (captured or rendered in its own thread or process).
+
+    Attributes:
+        width, height: image size [px].
+        fps: capture rate [Hz].
+    """
+
+    name = "camera"
+    width: int = 0
+    height: int = 0
+    fps: float = 30.0
+
+    async def _command(self, cmd: None) -> None:
+        raise NotImplementedError(f"{self.name}: a camera takes no commands")

@@ -30,6 +30,9 @@ __all__ = [
     "Hold",
     "LoopStats",
     "MapState",
+    "CameraFrame",
+    "RecorderStatus",
+    "FinetuneStatus",
     "now_ns",
     "vec",
 ]
@@ -272,3 +275,72 @@ class MapState:
     alpha: float
     c_t: FloatArray
     drift: float
+
+
+@dataclass(frozen=True, slots=True)
+class CameraFrame:
+    """One image from a camera.
+
+    Attributes:
+        t_ns: time the frame arrived (was rendered) [ns].
+        camera: the camera's name ("agentview", "wrist", ...).
+        image: (H, W, 3) uint8 RGB image, read-only.
+        seq: frame counter of that camera.
+    """
+
+    t_ns: int
+    camera: str
+    image: NDArray[np.uint8]
+    seq: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class RecorderStatus:
+    """The recorder's state, published when it changes and about once a second.
+
+    Attributes:
+        t_ns: time [ns].
+        recording: whether a demo or clip file is open.
+        kind: "demo" or "clip" while recording, else "".
+        demos: demos closed this session.
+        clips: clips closed this session.
+        clips_since_finetune: clips closed since the last fine-tune started.
+        queue_depth: steps waiting for the writer thread.
+        dropped: steps dropped because the writer's queue was full (never silent).
+        error: the last recording error ("" when healthy).
+    """
+
+    t_ns: int
+    recording: bool
+    kind: str = ""
+    demos: int = 0
+    clips: int = 0
+    clips_since_finetune: int = 0
+    queue_depth: int = 0
+    dropped: int = 0
+    error: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class FinetuneStatus:
+    """Progress of a live fine-tune.
+
+    Attributes:
+        t_ns: time [ns].
+        state: "idle", "running", "done" or "failed".
+        step: optimiser steps done.
+        total: optimiser steps planned.
+        loss: latest training loss.
+        eta_s: estimated time left [s].
+        message: the last result or the reason of a failure.
+        policy_version: the version of the policy serving the policy channel.
+    """
+
+    t_ns: int
+    state: str
+    step: int = 0
+    total: int = 0
+    loss: float = float("nan")
+    eta_s: float = float("nan")
+    message: str = ""
+    policy_version: str = ""

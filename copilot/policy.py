@@ -18,7 +18,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from copilot.errors import ConfigError
-from copilot.messages import FollowerCommand, FollowerState, Source, now_ns, vec
+from copilot.clock import MONOTONIC, Clock
+from copilot.messages import FollowerCommand, FollowerState, Source, vec
 
 __all__ = ["Observation", "PolicyOutput", "Policy", "POLICIES", "make_policy", "PolicyRunner"]
 
@@ -112,7 +113,8 @@ class PolicyRunner:
         publish: called with each FollowerCommand(source=POLICY).
     """
 
-    def __init__(self, policy: Policy, publish: Callable[[FollowerCommand], None]) -> None:
+    def __init__(self, policy: Policy, publish: Callable[[FollowerCommand], None], clock: Clock = MONOTONIC) -> None:
+        self.clock = clock
         self.policy = policy
         self._publish = publish
         self.queries = 0
@@ -134,6 +136,6 @@ class PolicyRunner:
             self.last_error = f"{type(err).__name__}: {err}"
             return None
         self.queries += 1
-        cmd = FollowerCommand(now_ns(), vec(out.q), float(out.gripper), Source.POLICY)
+        cmd = FollowerCommand(self.clock.now_ns(), vec(out.q), float(out.gripper), Source.POLICY)
         self._publish(cmd)
         return cmd

@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 
+from copilot.clock import MONOTONIC, Clock
 from copilot.config import CopilotConfig
 from copilot.kinematics import RobotModel
 from sim.leader import OperatorModel, ScriptedHand, SimLeader
@@ -13,20 +14,25 @@ from sim.leader import OperatorModel, ScriptedHand, SimLeader
 __all__ = ["sim_leader", "mujoco_follower", "kinematic_follower"]
 
 
-def sim_leader(cfg: CopilotConfig, model: RobotModel, *, operator: OperatorModel | None = None, **_: Any) -> SimLeader:
+def sim_leader(
+    cfg: CopilotConfig, model: RobotModel, *, operator: OperatorModel | None = None, clock: Clock = MONOTONIC, **_: Any
+) -> SimLeader:
     """The kinematic reference leader moved by ``operator`` (a scripted hand by default)."""
-    return SimLeader(model, operator or ScriptedHand(), np.asarray(cfg.leader.home, dtype=np.float64))
+    return SimLeader(model, operator or ScriptedHand(), np.asarray(cfg.leader.home, dtype=np.float64), clock=clock)
 
 
-def mujoco_follower(cfg: CopilotConfig, model: RobotModel, *, realtime: bool = True, **_: Any) -> Any:
+def mujoco_follower(
+    cfg: CopilotConfig, model: RobotModel, *, realtime: bool = True, clock: Clock = MONOTONIC, **_: Any
+) -> Any:
     """The MuJoCo follower built from the follower's URDF."""
     from sim.mujoco_follower import MujocoFollower
 
-    return MujocoFollower(model, q0=np.asarray(cfg.follower.home, dtype=np.float64), realtime=realtime)
+    q0 = np.asarray(cfg.follower.home, dtype=np.float64)
+    return MujocoFollower(model, q0=q0, realtime=realtime, clock=clock)
 
 
-def kinematic_follower(cfg: CopilotConfig, model: RobotModel, **_: Any) -> Any:
+def kinematic_follower(cfg: CopilotConfig, model: RobotModel, *, clock: Clock = MONOTONIC, **_: Any) -> Any:
     """A physics-free follower whose joints track commands with a first-order lag."""
     from sim.kinematic_follower import KinematicFollower
 
-    return KinematicFollower(model, np.asarray(cfg.follower.home, dtype=np.float64))
+    return KinematicFollower(model, np.asarray(cfg.follower.home, dtype=np.float64), clock=clock)

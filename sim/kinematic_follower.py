@@ -11,10 +11,11 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
+from copilot.clock import MONOTONIC, Clock
 from copilot.devices import Follower
 from copilot.errors import DeviceError
 from copilot.kinematics import RobotModel
-from copilot.messages import FollowerCommand, FollowerState, now_ns, vec
+from copilot.messages import FollowerCommand, FollowerState, vec
 
 __all__ = ["KinematicFollower"]
 
@@ -26,12 +27,14 @@ class KinematicFollower(Follower):
         model: the follower's kinematic model (joint order and limits).
         q0: initial joint positions [rad].
         tau_s: first-order time constant [s].
+        clock: the time source.
     """
 
     name = "kinematic-follower"
 
-    def __init__(self, model: RobotModel, q0: ArrayLike, tau_s: float = 0.01) -> None:
+    def __init__(self, model: RobotModel, q0: ArrayLike, tau_s: float = 0.01, clock: Clock = MONOTONIC) -> None:
         super().__init__()
+        self.clock = clock
         self.model = model
         self.dof = model.dof
         self.joint_names = model.joint_names
@@ -53,7 +56,7 @@ class KinematicFollower(Follower):
         return {"commands": self.commands}
 
     async def _connect(self) -> None:
-        self._t_ns = now_ns()
+        self._t_ns = self.clock.now_ns()
 
     async def _close(self) -> None:
         pass
@@ -61,7 +64,7 @@ class KinematicFollower(Follower):
     async def _read(self) -> FollowerState:
         if self.frozen and self._state is not None:
             return self._state
-        t = now_ns()
+        t = self.clock.now_ns()
         dt = max(0.0, (t - self._t_ns) * 1e-9)
         a = 1.0 - math.exp(-dt / self.tau_s) if dt > 0 else 0.0
         q_new = self._q + a * (self._target - self._q)

@@ -19,10 +19,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from copilot.clock import MONOTONIC, Clock
 from copilot.devices import Leader
 from copilot.errors import DeviceError
 from copilot.kinematics import IKOptions, RobotModel
-from copilot.messages import LeaderCommand, LeaderState, now_ns, vec
+from copilot.messages import LeaderCommand, LeaderState, vec
 
 __all__ = ["HandSample", "OperatorModel", "ScriptedHand", "SimLeader", "SimLeaderConfig"]
 
@@ -128,6 +129,7 @@ class SimLeader(Leader):
         operator: the hand model.
         q0: initial joint angles [rad].
         config: dynamics parameters.
+        clock: the time source (a SimClock in lockstep runs).
     """
 
     name = "sim-leader"
@@ -138,8 +140,10 @@ class SimLeader(Leader):
         operator: OperatorModel,
         q0: ArrayLike,
         config: SimLeaderConfig | None = None,
+        clock: Clock = MONOTONIC,
     ) -> None:
         super().__init__()
+        self.clock = clock
         self.model = model.copy()
         self.operator = operator
         self.dof = model.dof
@@ -167,7 +171,7 @@ class SimLeader(Leader):
 
     # Device interface --------------------------------------------------------
     async def _connect(self) -> None:
-        self._t0_ns = self._t_ns = now_ns()
+        self._t0_ns = self._t_ns = self.clock.now_ns()
         self._publish(self._t_ns, self.operator.sample(0.0, self.model.fk(self._q).position))
 
     async def _close(self) -> None:
@@ -176,7 +180,7 @@ class SimLeader(Leader):
     async def _read(self) -> LeaderState:
         if self._frozen and self._state is not None:
             return self._state
-        t = now_ns()
+        t = self.clock.now_ns()
         hand = self._advance(t)
         return self._publish(t, hand)
 

@@ -34,7 +34,8 @@ from copilot.devices import Follower
 from copilot.errors import ConfigError, DeviceError
 from copilot.geometry import Pose
 from copilot.kinematics import RobotModel
-from copilot.messages import FollowerCommand, FollowerState, now_ns, vec
+from copilot.clock import MONOTONIC, Clock
+from copilot.messages import FollowerCommand, FollowerState, vec
 from copilot.timing import PeriodicTimer
 from sim.mujoco_scene import SceneConfig, SceneLayout, build_follower_scene, scene_layout
 
@@ -94,8 +95,10 @@ class MujocoFollower(Follower):
         scene: SceneConfig | None = None,
         q0: ArrayLike | None = None,
         realtime: bool = True,
+        clock: Clock = MONOTONIC,
     ) -> None:
         super().__init__()
+        self.clock = clock
         self.robot = robot
         self.scene = scene or SceneConfig()
         self.dof = robot.dof
@@ -252,7 +255,7 @@ class MujocoFollower(Follower):
             if math.isfinite(float(qa.sum())):
                 prev = self._target
                 g = prev.gripper if gripper is None and prev is not None else float(gripper or 0.0)
-                self._target = self._make_target(qa, g, now_ns(), None)
+                self._target = self._make_target(qa, g, self.clock.now_ns(), None)
             self._publish()
         state = self._state
         assert state is not None
@@ -303,7 +306,7 @@ class MujocoFollower(Follower):
         with self._lock:
             data.qpos[layout.qpos_adr] = q0
             data.qpos[layout.gripper_qpos_adr] = layout.gripper_open
-            self._target = self._make_target(q0, 0.0, now_ns(), None)
+            self._target = self._make_target(q0, 0.0, self.clock.now_ns(), None)
             self._apply_target(self._target)
             mujoco.mj_forward(model, data)
             self._publish()
@@ -377,7 +380,7 @@ class MujocoFollower(Follower):
             self._fault = f"{self.name}: simulation diverged: non-finite joint state"
         self._sim_time = float(data.time)
         self._state = FollowerState(
-            t_ns=now_ns(), q=vec(q), dq=vec(dq), gripper=self._gripper_state(tgt.gripper),
+            t_ns=self.clock.now_ns(), q=vec(q), dq=vec(dq), gripper=self._gripper_state(tgt.gripper),
             ee_force=None, fault=self._fault,
         )
 
