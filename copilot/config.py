@@ -17,7 +17,7 @@ from typing import Any, get_args, get_origin, get_type_hints
 
 import numpy as np
 
-from copilot.errors import ConfigError, CopilotError
+from copilot.errors import ConfigError
 from copilot.geometry import is_rotation
 
 __all__ = [
@@ -308,7 +308,4 @@ def load_config(path: str | Path | None) -> CopilotConfig:
         raise ConfigError(f"{p}: no such config file") from err
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{p}: not valid TOML: {err}") from err
-    try:
-        return config_from_dict(data, str(p))
-    except CopilotError:
-        raise
+    return config_from_dict(data, str(p))

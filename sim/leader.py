@@ -22,6 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 from copilot.clock import MONOTONIC, Clock
 from copilot.devices import Leader
 from copilot.errors import DeviceError
+from copilot.geometry import readonly
 from copilot.kinematics import IKOptions, RobotModel
 from copilot.messages import LeaderCommand, LeaderState, vec
 
@@ -225,5 +226,5 @@ class SimLeader(Leader):
     def _publish(self, t: int, hand: HandSample) -> LeaderState:
         self._seq += 1
         q = np.full(self.dof, np.nan) if self._nan else self._q
-        self._state = LeaderState(t, vec(q), vec(self._dq), vec(hand.rotation).reshape(3, 3), hand.gripper, hand.buttons, self._seq)
+        self._state = LeaderState(t, vec(q), vec(self._dq), readonly(hand.rotation), hand.gripper, hand.buttons, self._seq)
         return self._state

@@ -1,18 +1,19 @@
 """The controller on simulated devices: modes, bumpless switches, safety, the watchdog, NaN, faults.
 
-These tests drive ``Controller.tick`` directly (one call per tick, with real device time), so they
-check behaviour, not timing; the timing figures come from ``copilot bench loop``.
+These tests drive ``Controller.tick`` directly on a simulated clock shared with the devices (one
+call per 1 ms of simulated time), so they check behaviour deterministically whatever the machine's
+load; the timing figures come from ``copilot bench loop``.
 """
 
 from __future__ import annotations
 
 import asyncio
-import time
 from typing import Awaitable, Callable
 
 import numpy as np
 import pytest
 
+from copilot.clock import SimClock
 from copilot.config import CopilotConfig, MapConfig, SafetyConfig
 from copilot.controller import Controller
 from copilot.kinematics import RobotModel
@@ -36,14 +37,15 @@ def make(cfg: CopilotConfig | None = None, policy: Policy | None = None) -> tupl
     cfg = cfg or CopilotConfig()
     lm: RobotModel = robot("leader")
     fm: RobotModel = robot("panda")
-    # 0.1 m/s at the hand (0.2 m/s at the follower with alpha 2): test ticks are 1-2 ms apart, so
-    # ordinary motion stays well under the 1 mm per tick that counts as a jump.
-    hand = ScriptedHand(speed=0.1)
-    leader = SimLeader(lm, hand, np.asarray(cfg.leader.home))
-    follower = KinematicFollower(fm, cfg.follower.home, tau_s=0.005)
+    # 0.2 m/s at the hand, 0.4 m/s at the follower with alpha 2: 0.4 mm per 1 ms tick of ordinary
+    # motion, under the 1 mm per tick that counts as a jump.
+    hand = ScriptedHand(speed=0.2)
+    clock = SimClock()
+    leader = SimLeader(lm, hand, np.asarray(cfg.leader.home), clock=clock)
+    follower = KinematicFollower(fm, cfg.follower.home, tau_s=0.005, clock=clock)
     c = Controller(
         cfg, leader=leader, follower=follower, leader_model=lm, follower_model=fm,
-        policy=policy or make_policy("replay"),
+        policy=policy or make_policy("replay"), clock=clock,
     )
     return c, leader, follower, hand
 
@@ -55,15 +57,15 @@ async def start(c: Controller) -> None:
 
 
 async def ticks(c: Controller, n: int, each: Callable[[], Awaitable[None]] | None = None) -> list:
-    """Run n ticks about 1 ms apart, querying the policy every 10 ticks; returns forwarded commands."""
+    """Run n ticks 1 ms of simulated time apart, querying the policy every 10 ticks."""
     out = []
     for k in range(n):
+        c.clock.advance(TICK_S)
         if k % 10 == 0 and c._last_follower is not None:
             await c.runner.query(c._last_follower)
         out.append(await c.tick())
         if each is not None:
             await each()
-        await asyncio.sleep(TICK_S)
     return out
 
 
@@ -169,12 +171,12 @@ def test_watchdog_holds_on_stale_leader_and_only_operator_resumes() -> None:
         c.send(OperatorAction.RESUME)
         await ticks(c, 50)
         leader.freeze()
-        t_frozen = time.monotonic()
+        t_frozen = c.clock.now_ns()
         while c.mode is not Mode.HOLD:
             await ticks(c, 1)
-            assert time.monotonic() - t_frozen < 0.5
-        latency = time.monotonic() - t_frozen
-        assert 0.045 <= latency <= 0.2  # watchdog 50 ms
+            assert c.clock.now_ns() - t_frozen < 5e8
+        latency_ms = (c.clock.now_ns() - t_frozen) * 1e-6
+        assert 50.0 <= latency_ms <= 52.0  # watchdog 50 ms, checked every 1 ms tick
         assert "leader data stale" in c.bus.holds.latest().reason
         c.send(OperatorAction.RESUME)  # refused: still stale
         await ticks(c, 3)
