@@ -7,6 +7,7 @@ Parsers are declared here; each subcommand's implementation is imported only whe
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import json
 import sys
@@ -50,7 +51,19 @@ def _run(args: argparse.Namespace) -> int:
     if not args.headless:
         raise CopilotError("copilot run without --headless is the console: use `copilot tui`")
     cfg = load_config(args.config)
-    session, stats = asyncio.run(run_headless(cfg, args.duration, log=lambda s: print(s, file=sys.stderr)))
+    if args.leader:
+        cfg = dataclasses.replace(cfg, leader=dataclasses.replace(cfg.leader, driver=args.leader))
+    leader_options = None
+    if args.leader_faults:
+        if cfg.leader.driver != "emulated":
+            raise CopilotError("--leader-faults injects faults into the emulated device: add --leader emulated")
+        leader_options = {"faults": args.leader_faults}
+    session, stats = asyncio.run(
+        run_headless(
+            cfg, args.duration, log=lambda s: print(s, file=sys.stderr), record=args.record,
+            leader_options=leader_options,
+        )
+    )
     if args.stats_json:
         write_stats(stats, args.stats_json)
     control = stats["loops"]["control"]
@@ -60,6 +73,17 @@ def _run(args: argparse.Namespace) -> int:
         f"{len(stats['holds'])} holds",
         file=sys.stderr,
     )
+    link = stats.get("leader", {})
+    if link.get("frames_ok"):
+        print(
+            f"leader link: {link['frames_ok']} frames ok, {link['frames_bad_crc']} bad CRC, "
+            f"{link['bytes_skipped']} bytes skipped, {link['seq_gaps']} sequence gaps, {link['reconnects']} reconnects",
+            file=sys.stderr,
+        )
+    if "recording" in stats:
+        r = stats["recording"]
+        print(f"recorded {r['demos']} demos, {r['clips']} clips, {r['steps']} steps, {r['dropped']} dropped "
+              f"under {r['dir']}" + (f"; error: {r['error']}" if r["error"] else ""), file=sys.stderr)
     return 0
 
 
@@ -77,6 +101,15 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--duration", type=float, default=10.0, help="run length [s]")
     run.add_argument("--stats-json", default=None, help="write the run statistics to this file")
     run.add_argument("--config", default=None, help="TOML configuration (default: the simulated setup)")
+    run.add_argument("--record", default=None, metavar="DIR", help="record demos and takeover clips under DIR")
+    run.add_argument(
+        "--leader", default=None, metavar="DRIVER",
+        help="leader driver, overriding the config (sim, emulated: the real serial driver on the firmware emulator)",
+    )
+    run.add_argument(
+        "--leader-faults", default=None, metavar="PROFILE",
+        help="faults of the emulated leader: noisy (bit flips, garbage) or disconnect (port away at 5 s for 2 s)",
+    )
     run.set_defaults(func=_run)
 
 
@@ -108,7 +141,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> argparse._SubParsersAction:
 # Packages that add subcommands: each module defines ``register(sub, bench)`` that adds parsers to
 # the top-level subparsers and to the ``bench`` subparsers. Registering must stay cheap: the
 # implementation of a command is imported only when it runs.
-EXTENSIONS: tuple[str, ...] = ("drivers.cli", "copilot.recording.cli", "policy.cli", "tui.cli", "sim.cli")
+EXTENSIONS: tuple[str, ...] = ("drivers.cli", "drivers.can_cli", "copilot.recording.cli", "policy.cli", "tui.cli", "sim.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -8,12 +8,13 @@ reference leader driving a Panda in MuJoCo), so ``copilot run --sim`` needs no f
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, get_args, get_origin, get_type_hints
+from typing import Any, Mapping, get_args, get_origin, get_type_hints
 
 import numpy as np
 
@@ -23,11 +24,16 @@ from copilot.geometry import is_rotation
 __all__ = [
     "LeaderConfig",
     "FollowerConfig",
+    "FrankaConfig",
     "MapConfig",
     "LoopConfig",
     "SafetyConfig",
     "GainsConfig",
     "PolicyConfig",
+    "TuiKeys",
+    "TuiConfig",
+    "CameraConfig",
+    "RecordingConfig",
     "CopilotConfig",
     "load_config",
     "config_from_dict",
@@ -66,17 +72,273 @@ class LeaderConfig:
         urdf: the leader's URDF; empty means the reference leader shipped with copilot.
         ee_frame: the handle frame.
         home: (n,) joint angles of the comfortable middle pose [rad]; c_l defaults to its FK.
+
+        The fields below serve the device drivers ("serial", "emulated"); per-joint tuples have one
+        value per motorised joint, in URDF chain order.
+        port: serial port path or pyserial URL of the device ("serial"; "emulated" makes its own).
+        baudrate: serial line rate [baud]; the 1 kHz state stream needs >= 1 Mbaud.
+        calibration: the calibration file ``copilot calibrate leader`` writes (JSON); required by
+            "serial"; "emulated" records one against its emulator when empty.
+        reference_pose: (n,) joint angles at the device's reference (docking) pose, where the
+            calibration records the encoder zeros [rad]; empty means ``home``.
+        counts_per_rev: (n,) encoder counts per motor revolution [-].
+        gear_ratio: (n,) motor revolutions per joint revolution [-].
+        joint_signs: (n,) +1 or -1: whether increasing counts mean increasing URDF joint angle.
+        friction_coulomb: (n,) Coulomb friction compensated in TELEOP [N m].
+        friction_viscous: (n,) viscous friction compensated in TELEOP [N m s/rad].
+        friction_smoothing: joint speed over which the Coulomb term ramps in (tanh), so that it
+            does not chatter at rest [rad/s].
+        torque_limits: (n,) largest torque sent to each motor [N m]; safety.
+        velocity_window: encoder samples spanned by the joint velocity estimate [-].
+        connect_timeout_s: how long ``connect`` waits for the device's answer to HELLO [s].
+        reconnect_interval_s: pause between attempts to reopen a port that went away [s].
+        use_magnetometer: correct yaw from the magnetometer when the device has one and the
+            calibration recorded a reference field.
+        imu_gyro_noise: gyro white-noise density [rad/s/sqrt(Hz)].
+        imu_gyro_bias_walk: gyro bias random walk [rad/s/sqrt(s)].
+        imu_gyro_bias_init: prior standard deviation of the gyro bias [rad/s].
+        imu_accel_noise: standard deviation of the gravity measurement [m/s^2].
+        imu_accel_gate: skip the gravity correction when | |accel| - g | exceeds this [m/s^2].
+        imu_mag_noise: magnetometer noise, one sample [uT].
+        imu_update_hz: rate of the orientation filter's corrections [Hz].
+        imu_rest_gyro: rate below which the handle counts as still [rad/s].
+        imu_rest_s: stillness needed before the gyro bias is re-estimated at rest [s].
+
+        The "can" driver (motors on a CAN bus in MIT mode, the IMU on its own link) also uses
+        gear_ratio, joint_signs, friction_*, torque_limits and reference_pose, and:
+        can_interface: python-can interface (socketcan, slcan, gs_usb, pcan, virtual, ...).
+        can_channel: the interface's channel ("can0", a serial port, a virtual channel name).
+        can_bitrate: CAN bit rate [bit/s] (socketcan takes it from ``ip link`` instead).
+        can_motor_ids: (n,) each joint's motor CAN id; required by "can".
+        can_motors: the motor model of every joint (one name) or of each joint (n names).
+        can_offsets: (n,) joint angle at each motor's zero [rad]; empty: the motors were zeroed
+            (set-zero) at the reference pose, so the offsets are ``reference_pose`` (or ``home``).
+        can_host_id: the arbitration id the motors reply on (their master id) [-].
+        can_id_bits: low bits of a reply's first byte that hold the motor id (8; Damiao: 4) [-].
     """
 
     driver: str = "sim"
     urdf: str = ""
     ee_frame: str = "handle"
     home: tuple[float, ...] = (0.0, 0.3, -0.5)
+    port: str = ""
+    baudrate: int = 2_000_000
+    calibration: str = ""
+    reference_pose: tuple[float, ...] = ()
+    counts_per_rev: tuple[int, ...] = (16384, 16384, 16384)
+    gear_ratio: tuple[float, ...] = (1.0, 1.0, 1.0)
+    joint_signs: tuple[int, ...] = (1, 1, 1)
+    friction_coulomb: tuple[float, ...] = (0.02, 0.02, 0.015)
+    friction_viscous: tuple[float, ...] = (0.01, 0.01, 0.01)
+    friction_smoothing: float = 0.05
+    torque_limits: tuple[float, ...] = (2.0, 2.0, 1.5)
+    velocity_window: int = 8
+    connect_timeout_s: float = 2.0
+    reconnect_interval_s: float = 0.1
+    use_magnetometer: bool = True
+    imu_gyro_noise: float = 2.5e-4
+    imu_gyro_bias_walk: float = 1e-5
+    imu_gyro_bias_init: float = 0.02
+    imu_accel_noise: float = 0.3
+    imu_accel_gate: float = 2.0
+    imu_mag_noise: float = 1.0
+    imu_update_hz: float = 100.0
+    imu_rest_gyro: float = 0.01
+    imu_rest_s: float = 0.25
+    can_interface: str = "socketcan"
+    can_channel: str = "can0"
+    can_bitrate: int = 1_000_000
+    can_motor_ids: tuple[int, ...] = ()
+    can_motors: tuple[str, ...] = ("DM4310",)
+    can_offsets: tuple[float, ...] = ()
+    can_host_id: int = 0
+    can_id_bits: int = 8
 
     def __post_init__(self) -> None:
         if not self.driver:
             raise ConfigError("driver: must not be empty")
         _vector("home", self.home)
+        self._check_device()
+        self._check_can()
+
+    def _check_can(self) -> None:
+        """The "can" driver's fields (the motor models are checked by the driver, which knows them)."""
+        for name in ("can_interface", "can_channel"):
+            if not (isinstance(getattr(self, name), str) and getattr(self, name)):
+                raise ConfigError(f"{name}: must be a non-empty string, got {getattr(self, name)!r}")
+        if not (isinstance(self.can_bitrate, int) and not isinstance(self.can_bitrate, bool) and self.can_bitrate > 0):
+            raise ConfigError(f"can_bitrate: must be a positive integer [bit/s], got {self.can_bitrate!r}")
+        if not (isinstance(self.can_id_bits, int) and 1 <= self.can_id_bits <= 8):
+            raise ConfigError(f"can_id_bits: must be an integer in 1..8, got {self.can_id_bits!r}")
+        if not (isinstance(self.can_host_id, int) and 0 <= self.can_host_id <= 0x7FF):
+            raise ConfigError(f"can_host_id: must be an 11-bit CAN id (0..2047), got {self.can_host_id!r}")
+        ids = self.can_motor_ids
+        if not all(isinstance(i, int) and not isinstance(i, bool) and 1 <= i < (1 << self.can_id_bits) for i in ids):
+            raise ConfigError(f"can_motor_ids: must be integers in 1..{(1 << self.can_id_bits) - 1}, got {ids!r}")
+        if len(set(ids)) != len(ids) or self.can_host_id in ids:
+            raise ConfigError(f"can_motor_ids: must be unique and differ from can_host_id {self.can_host_id}, got {ids!r}")
+        if self.driver == "can" and len(ids) != self.joints:
+            raise ConfigError(f"can_motor_ids: driver 'can' needs one motor id per joint ({self.joints}), got {ids!r}")
+        if not (self.can_motors and all(isinstance(m, str) and m for m in self.can_motors)):
+            raise ConfigError(f"can_motors: must be one or more motor model names, got {self.can_motors!r}")
+        if len(self.can_motors) not in (1, self.joints):
+            raise ConfigError(f"can_motors: one name for all joints or one per joint ({self.joints}), got {self.can_motors!r}")
+        if self.can_offsets:
+            _vector("can_offsets", self.can_offsets, self.joints)
+
+    def _check_device(self) -> None:
+        """The driver fields: types, ranges, and one value per joint in every per-joint tuple."""
+        if not (isinstance(self.baudrate, int) and self.baudrate >= 1_000_000):
+            raise ConfigError(f"baudrate: must be an integer >= 1000000 (the 1 kHz state stream needs it), got {self.baudrate!r}")
+        if self.reference_pose:
+            _vector("reference_pose", self.reference_pose)
+        for name in ("gear_ratio", "torque_limits"):
+            _vector(name, getattr(self, name))
+            if any(v <= 0 for v in getattr(self, name)):
+                raise ConfigError(f"{name}: every value must be > 0, got {getattr(self, name)!r}")
+        for name in ("friction_coulomb", "friction_viscous"):
+            _vector(name, getattr(self, name))
+            if any(v < 0 for v in getattr(self, name)):
+                raise ConfigError(f"{name}: every value must be >= 0, got {getattr(self, name)!r}")
+        if not all(isinstance(c, int) and not isinstance(c, bool) and c > 0 for c in self.counts_per_rev):
+            raise ConfigError(f"counts_per_rev: must be positive integers, got {self.counts_per_rev!r}")
+        if not all(s in (-1, 1) and not isinstance(s, bool) for s in self.joint_signs):
+            raise ConfigError(f"joint_signs: each must be +1 or -1, got {self.joint_signs!r}")
+        per_joint = ("counts_per_rev", "gear_ratio", "joint_signs", "friction_coulomb", "friction_viscous", "torque_limits")
+        if self.reference_pose:
+            per_joint += ("reference_pose",)
+        sizes = {name: len(getattr(self, name)) for name in per_joint}
+        if len(set(sizes.values())) != 1 or 0 in sizes.values():
+            listing = ", ".join(f"{k} has {v}" for k, v in sizes.items())
+            raise ConfigError(f"per-joint settings must all have one value per joint: {listing}")
+        if not (isinstance(self.velocity_window, int) and self.velocity_window >= 1):
+            raise ConfigError(f"velocity_window: must be an integer >= 1, got {self.velocity_window!r}")
+        if not isinstance(self.use_magnetometer, bool):
+            raise ConfigError(f"use_magnetometer: must be true or false, got {self.use_magnetometer!r}")
+        _positive("friction_smoothing", self.friction_smoothing)
+        _positive("connect_timeout_s", self.connect_timeout_s)
+        _positive("reconnect_interval_s", self.reconnect_interval_s)
+        for name in ("imu_gyro_noise", "imu_gyro_bias_init", "imu_accel_noise", "imu_accel_gate", "imu_mag_noise",
+                     "imu_update_hz", "imu_rest_gyro"):
+            _positive(name, getattr(self, name))
+        _nonneg("imu_gyro_bias_walk", self.imu_gyro_bias_walk)
+        _nonneg("imu_rest_s", self.imu_rest_s)
+
+    @property
+    def joints(self) -> int:
+        """Number of motorised joints the per-joint driver settings describe."""
+        return len(self.counts_per_rev)
+
+
+@dataclass(frozen=True, kw_only=True)
+class FrankaConfig:
+    """A Franka arm (Panda, FR3) through libfranka's FCI: the ``[follower.franka]`` table.
+
+    Attributes:
+        ip: the robot's FCI address on the Control's network (e.g. "172.16.0.2"); required when
+            ``follower.driver = "franka"``.
+        control_mode: "position": joint positions streamed to the robot's internal joint impedance
+            controller (stiffness ``joint_impedance``); "impedance": joint torques from the driver's
+            joint impedance law (``kp``, ``kd``, Coriolis compensated; the robot compensates gravity).
+        realtime: libfranka refuses to run without a real-time kernel; False only for a first test.
+        lower_torque_thresholds: (7,) joint torques above which contact is flagged [N m].
+        upper_torque_thresholds: (7,) joint torques above which the collision reflex stops the arm [N m].
+        lower_force_thresholds: (6,) end-effector wrench contact thresholds [N, N, N, N m, N m, N m].
+        upper_force_thresholds: (6,) end-effector wrench reflex thresholds [N, N, N, N m, N m, N m].
+        joint_impedance: (7,) stiffness of the robot's internal controller in position mode [N m/rad].
+        kp: (7,) stiffness of the driver's impedance law [N m/rad].
+        kd: (7,) damping of the driver's impedance law [N m s/rad].
+        max_velocity: (7,) speed limit of the driver's 1 kHz reference [rad/s].
+        max_acceleration: (7,) acceleration limit of that reference [rad/s^2].
+        max_jerk: (7,) jerk limit of that reference [rad/s^3]; the robot aborts a motion whose
+            commands jump (velocity or acceleration discontinuities).
+        max_torque_rate: torque change limit of the impedance law [N m/s] (the robot allows 1000).
+        joint_margin: distance every command keeps from the URDF joint limits [rad].
+        force_deadband: external force magnitude reported as zero (the estimate's offset) [N].
+        wrench_sign: -1 or 1; libfranka reports the wrench the robot exerts on its environment, and
+            -1 turns it into the force acting on the hand (check it at the first power-on).
+        gripper: a Franka Hand is attached and driven by the gripper command.
+        gripper_homing: home the hand on connect (its fingers move to calibrate).
+        gripper_speed: finger speed of moves and grasps [m/s].
+        grasp_force: force of a grasp [N].
+        grasp_threshold: a gripper command at or above this grasps instead of moving [-].
+        gripper_deadband: change of the gripper command that starts a new move [-].
+        auto_recovery: recover automatically after a reflex (the fault is still reported, so the
+            controller holds until the operator resumes).
+        max_recoveries: recoveries allowed within ``recovery_window_s``; one more is a permanent
+            fault that only a reconnect clears.
+        recovery_window_s: the window of ``max_recoveries`` [s].
+        fault_latch_s: how long a recovered fault stays on the state, so the controller sees it [s].
+    """
+
+    ip: str = ""
+    control_mode: str = "position"
+    realtime: bool = True
+    lower_torque_thresholds: tuple[float, ...] = (20.0, 20.0, 18.0, 18.0, 16.0, 14.0, 12.0)
+    upper_torque_thresholds: tuple[float, ...] = (40.0, 40.0, 36.0, 36.0, 32.0, 28.0, 24.0)
+    lower_force_thresholds: tuple[float, ...] = (20.0, 20.0, 20.0, 25.0, 25.0, 25.0)
+    upper_force_thresholds: tuple[float, ...] = (40.0, 40.0, 40.0, 50.0, 50.0, 50.0)
+    joint_impedance: tuple[float, ...] = (3000.0, 3000.0, 3000.0, 2500.0, 2500.0, 2000.0, 2000.0)
+    kp: tuple[float, ...] = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)
+    kd: tuple[float, ...] = (50.0, 50.0, 50.0, 20.0, 20.0, 20.0, 10.0)
+    max_velocity: tuple[float, ...] = (2.0, 2.0, 2.0, 2.0, 2.5, 2.5, 2.5)
+    max_acceleration: tuple[float, ...] = (10.0, 5.0, 6.5, 8.0, 10.0, 13.0, 13.0)
+    max_jerk: tuple[float, ...] = (5000.0, 2500.0, 3300.0, 4100.0, 5000.0, 6600.0, 6600.0)
+    max_torque_rate: float = 800.0
+    joint_margin: float = 0.01
+    force_deadband: float = 1.0
+    wrench_sign: int = -1
+    gripper: bool = True
+    gripper_homing: bool = False
+    gripper_speed: float = 0.1
+    grasp_force: float = 40.0
+    grasp_threshold: float = 0.9
+    gripper_deadband: float = 0.05
+    auto_recovery: bool = True
+    max_recoveries: int = 3
+    recovery_window_s: float = 60.0
+    fault_latch_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.ip, str):
+            raise ConfigError(f"ip: must be a string (the robot's FCI address), got {self.ip!r}")
+        if self.control_mode not in ("position", "impedance"):
+            raise ConfigError(f"control_mode: must be one of position, impedance; got {self.control_mode!r}")
+        for name in ("realtime", "gripper", "gripper_homing", "auto_recovery"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{name}: must be true or false, got {getattr(self, name)!r}")
+        for name, n in (
+            ("lower_torque_thresholds", 7), ("upper_torque_thresholds", 7), ("lower_force_thresholds", 6),
+            ("upper_force_thresholds", 6), ("joint_impedance", 7), ("kp", 7), ("kd", 7), ("max_velocity", 7),
+            ("max_acceleration", 7), ("max_jerk", 7),
+        ):
+            value = getattr(self, name)
+            _vector(name, value, n)
+            if name != "kd" and min(value) <= 0:
+                raise ConfigError(f"{name}: every value must be > 0, got {value!r}")
+            if name == "kd" and min(value) < 0:
+                raise ConfigError(f"{name}: every value must be >= 0, got {value!r}")
+        for kind in ("torque", "force"):
+            lo, hi = getattr(self, f"lower_{kind}_thresholds"), getattr(self, f"upper_{kind}_thresholds")
+            if any(h < low for low, h in zip(lo, hi)):
+                raise ConfigError(f"upper_{kind}_thresholds: must not be below lower_{kind}_thresholds {lo}, got {hi}")
+        _positive("max_torque_rate", self.max_torque_rate)
+        if self.max_torque_rate > 1000.0:
+            raise ConfigError(f"max_torque_rate: the robot allows at most 1000 N m/s, got {self.max_torque_rate!r}")
+        _nonneg("joint_margin", self.joint_margin)
+        _nonneg("force_deadband", self.force_deadband)
+        if self.wrench_sign not in (-1, 1) or isinstance(self.wrench_sign, bool):
+            raise ConfigError(f"wrench_sign: must be -1 or 1, got {self.wrench_sign!r}")
+        _positive("gripper_speed", self.gripper_speed)
+        _positive("grasp_force", self.grasp_force)
+        if not 0.0 < self.grasp_threshold <= 1.0:
+            raise ConfigError(f"grasp_threshold: must be in (0, 1], got {self.grasp_threshold!r}")
+        if not 0.0 <= self.gripper_deadband < 1.0:
+            raise ConfigError(f"gripper_deadband: must be in [0, 1), got {self.gripper_deadband!r}")
+        if not (isinstance(self.max_recoveries, int) and self.max_recoveries >= 0):
+            raise ConfigError(f"max_recoveries: must be an integer >= 0, got {self.max_recoveries!r}")
+        _positive("recovery_window_s", self.recovery_window_s)
+        _nonneg("fault_latch_s", self.fault_latch_s)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -89,6 +351,9 @@ class FollowerConfig:
         ee_frame: end-effector frame.
         gripper_joints: joints expected outside the arm chain (checked against the URDF when set).
         home: (n,) joint angles of the start pose [rad]; c_t defaults to its FK.
+        franka: the Franka driver's settings (a ``[follower.franka]`` table).
+        can: the CAN arm's bus and joint map (a ``[follower.can]`` table), validated by
+            ``drivers.can_arm.CanArmConfig`` when the "can" driver is built; None otherwise.
     """
 
     driver: str = "mujoco"
@@ -96,11 +361,25 @@ class FollowerConfig:
     ee_frame: str = "panda_hand"
     gripper_joints: tuple[str, ...] = ()
     home: tuple[float, ...] = PANDA_READY
+    franka: FrankaConfig = field(default_factory=FrankaConfig)
+    can: Mapping[str, Any] | None = None
 
     def __post_init__(self) -> None:
         if not self.driver or not self.urdf or not self.ee_frame:
             raise ConfigError("driver, urdf and ee_frame must not be empty")
         _vector("home", self.home)
+        if self.can is not None:
+            if not isinstance(self.can, Mapping):
+                raise ConfigError(f"can: must be a table [follower.can], got {self.can!r}")
+            object.__setattr__(self, "can", copy.deepcopy(dict(self.can)))  # not aliased to the parsed TOML
+        if self.driver == "can" and self.can is None:
+            raise ConfigError("can: driver 'can' needs a [follower.can] table (bus and joint map)")
+        if isinstance(self.franka, dict):  # a [follower.franka] table from TOML
+            object.__setattr__(self, "franka", _section(FrankaConfig, self.franka, "franka."))
+        elif not isinstance(self.franka, FrankaConfig):
+            raise ConfigError(f"franka: must be a table [follower.franka], got {self.franka!r}")
+        if self.driver == "franka" and not self.franka.ip:
+            raise ConfigError("franka.ip: required when driver = 'franka' (the robot's FCI address, e.g. 172.16.0.2)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -227,16 +506,220 @@ class PolicyConfig:
     Attributes:
         kind: "replay" (plays back the last teleop segment) or "act" (a checkpoint).
         checkpoint: the checkpoint file for "act".
+        ensemble: how "act" turns action chunks into actions: "temporal" (temporal ensembling,
+            the model runs every data step) or "queue" (a chunk's actions are played in order).
+        ensemble_m: temporal ensembling decay, w_i = exp(-m * i) with w_0 the oldest prediction [-].
+        execute_steps: "queue" mode: steps played from a chunk before the next inference (0: all).
+        threads: torch threads for inference (the control loop needs the other cores).
+        inference: where "act" runs its model: "process" (an inference process of its own, which
+            keeps the GIL free for the control loop) or "thread" (the runner's worker thread).
+        finetune_k: clips since the last fine-tune that start the next one (0: only on the
+            operator's command).
+        finetune_steps: optimiser steps of a live fine-tune.
+        finetune_data: directories of the base demos and the clips (empty: the recording task's
+            directory).
+        finetune_dir: where fine-tuned checkpoints go (empty: next to ``checkpoint``).
+        finetune_max_regression: a fine-tuned policy is swapped in only if its validation loss is
+            at most (1 + this) times the running policy's on the same episodes [-].
+        intervention_weighting: clip samples get a fixed share of each batch (Sirius's weighting).
+        intervention_share: that share, in (0, 1) [-].
     """
 
     kind: str = "replay"
     checkpoint: str = ""
+    ensemble: str = "temporal"
+    ensemble_m: float = 0.01
+    execute_steps: int = 0
+    threads: int = 1
+    inference: str = "process"
+    finetune_k: int = 10
+    finetune_steps: int = 2000
+    finetune_data: tuple[str, ...] = ()
+    finetune_dir: str = ""
+    finetune_max_regression: float = 0.1
+    intervention_weighting: bool = True
+    intervention_share: float = 0.5
 
     def __post_init__(self) -> None:
         if self.kind not in ("replay", "act"):
             raise ConfigError(f"kind: must be one of replay, act; got {self.kind!r}")
         if self.kind == "act" and not self.checkpoint:
             raise ConfigError("checkpoint: required when kind = 'act'")
+        if self.ensemble not in ("temporal", "queue"):
+            raise ConfigError(f"ensemble: must be one of temporal, queue; got {self.ensemble!r}")
+        if self.inference not in ("process", "thread"):
+            raise ConfigError(f"inference: must be one of process, thread; got {self.inference!r}")
+        _nonneg("ensemble_m", self.ensemble_m)
+        _nonneg("finetune_max_regression", self.finetune_max_regression)
+        _count("execute_steps", self.execute_steps, 0, 100_000)
+        _count("threads", self.threads, 1, 256)
+        _count("finetune_k", self.finetune_k, 0, 100_000)
+        _count("finetune_steps", self.finetune_steps, 1, 10_000_000)
+        if not (isinstance(self.finetune_data, tuple) and all(isinstance(d, str) and d for d in self.finetune_data)):
+            raise ConfigError(f"finetune_data: must be a list of directory paths, got {self.finetune_data!r}")
+        if not isinstance(self.intervention_weighting, bool):
+            raise ConfigError(f"intervention_weighting: must be true or false, got {self.intervention_weighting!r}")
+        share = self.intervention_share
+        if not (isinstance(share, (int, float)) and 0.0 < share < 1.0):
+            raise ConfigError(f"intervention_share: must be in (0, 1), got {share!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TuiKeys:
+    """The console's key bindings, in Textual's key names; a comma separates alternatives.
+
+    Attributes:
+        toggle: take over / hand back.
+        alpha_up: multiply alpha by ``map.alpha_step``.
+        alpha_down: divide alpha by ``map.alpha_step``.
+        presets: one key per entry of ``map.presets``, in order (the extra keys are unused).
+        record: start / stop a demo recording.
+        finetune: trigger a fine-tune.
+        hold: the stop (HOLD).
+        resume: leave HOLD into TELEOP.
+        quit: quit safely (asks first while a recording is open).
+    """
+
+    toggle: str = "space"
+    alpha_up: str = "plus"
+    alpha_down: str = "minus"
+    presets: tuple[str, ...] = ("1", "2", "3", "4", "5", "6", "7", "8", "9")
+    record: str = "r"
+    finetune: str = "f"
+    hold: str = "h,escape"
+    resume: str = "g"
+    quit: str = "q"
+
+    def __post_init__(self) -> None:
+        seen: dict[str, str] = {}
+        for action, spec in self.bindings():
+            keys = [k.strip() for k in spec.split(",")] if isinstance(spec, str) else []
+            if not keys or not all(keys):
+                raise ConfigError(f"{action}: must name at least one key, got {spec!r}")
+            for key in keys:
+                if key in seen:
+                    raise ConfigError(f"{action}: key {key!r} is already bound to {seen[key]}")
+                seen[key] = action
+
+    def bindings(self) -> tuple[tuple[str, str], ...]:
+        """(action, keys) for every binding; presets appear as ``preset_1``, ``preset_2``, ..."""
+        fixed = tuple((f.name, getattr(self, f.name)) for f in dataclasses.fields(self) if f.name != "presets")
+        return fixed + tuple((f"preset_{i + 1}", k) for i, k in enumerate(self.presets))
+
+
+@dataclass(frozen=True, kw_only=True)
+class TuiConfig:
+    """The operator's console (``copilot tui``).
+
+    Attributes:
+        refresh_hz: how often the screen's figures are refreshed [Hz]. Each refresh shares the
+            event loop with the control loop and a frame of the terminal can outlast the gap
+            between two control ticks, so the default sits just above the 10 Hz an operator needs.
+        log_lines: events kept in the console's log.
+        keys: the key bindings (a ``[tui.keys]`` table; keys not given keep their defaults).
+    """
+
+    refresh_hz: float = 10.5
+    log_lines: int = 200
+    keys: TuiKeys = field(default_factory=TuiKeys)
+
+    def __post_init__(self) -> None:
+        _positive("refresh_hz", self.refresh_hz)
+        if self.refresh_hz > 60.0:
+            raise ConfigError(f"refresh_hz: must be at most 60 (the terminal's frame rate), got {self.refresh_hz!r}")
+        if not (isinstance(self.log_lines, int) and self.log_lines >= 10):
+            raise ConfigError(f"log_lines: must be an integer >= 10, got {self.log_lines!r}")
+        if isinstance(self.keys, dict):  # a [tui.keys] table from TOML
+            object.__setattr__(self, "keys", _section(TuiKeys, self.keys, "keys."))
+        elif not isinstance(self.keys, TuiKeys):
+            raise ConfigError(f"keys: must be a table of action = key, got {self.keys!r}")
+
+
+def _count(name: str, value: int, lo: int, hi: int) -> None:
+    if not (isinstance(value, int) and not isinstance(value, bool) and lo <= value <= hi):
+        raise ConfigError(f"{name}: must be an integer in [{lo}, {hi}], got {value!r}")
+
+
+def _plain_name(name: str, value: str) -> None:
+    # These names become directory and HDF5 dataset names: no separators, nothing hidden.
+    if not (isinstance(value, str) and value and value.strip() == value and not value.startswith(".")
+            and not any(c in value for c in '/\\:*?"<>|')):
+        raise ConfigError(f"{name}: must be a plain name (no '/', '\\', ':' or leading '.'), got {value!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CameraConfig:
+    """One camera recorded with every step (a ``[[recording.cameras]]`` table).
+
+    Attributes:
+        name: the camera's name: ``images/<name>`` in the files ("agentview", "wrist", ...).
+        source: where frames come from: ``pattern`` (a generated moving pattern), ``mujoco:<camera>``
+            (a render camera of the simulation), ``opencv:<index or path>``, or a bare device index
+            or video path (OpenCV).
+        width: image width [px].
+        height: image height [px].
+        fps: capture rate [Hz].
+    """
+
+    name: str = ""
+    source: str = "pattern"
+    width: int = 320
+    height: int = 240
+    fps: float = 30.0
+
+    def __post_init__(self) -> None:
+        _plain_name("name", self.name)
+        if not (isinstance(self.source, str) and self.source.strip()):
+            raise ConfigError(f"source: must name a camera source (pattern, mujoco:<camera>, opencv:<index|path>), got {self.source!r}")
+        _count("width", self.width, 8, 8192)
+        _count("height", self.height, 8, 8192)
+        _positive("fps", self.fps)
+        if self.fps > 1000:
+            raise ConfigError(f"fps: must be at most 1000, got {self.fps!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RecordingConfig:
+    """Recording demonstrations and takeover clips (``docs/dataset.md``).
+
+    Attributes:
+        dir: root directory; files go to ``<dir>/<task>/demos`` and ``<dir>/<task>/clips``.
+        task: the task's name (a directory name).
+        rate_hz: steps recorded per second, each sampling the latest bus values [Hz].
+        pre_steps: steps before a takeover kept at the start of its clip (0: none).
+        queue_size: steps the writer thread may fall behind before steps are dropped (and counted).
+        cameras: the cameras recorded with every step (none: state only).
+    """
+
+    dir: str = "runs/recordings"
+    task: str = "default"
+    rate_hz: float = 30.0
+    pre_steps: int = 15
+    queue_size: int = 256
+    cameras: tuple[CameraConfig, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.dir, str) and self.dir.strip()):
+            raise ConfigError(f"dir: must be a directory path, got {self.dir!r}")
+        _plain_name("task", self.task)
+        _positive("rate_hz", self.rate_hz)
+        if self.rate_hz > 1000:
+            raise ConfigError(f"rate_hz: must be at most 1000 (the control rate), got {self.rate_hz!r}")
+        _count("pre_steps", self.pre_steps, 0, 100_000)
+        _count("queue_size", self.queue_size, 1, 1_000_000)
+        if not isinstance(self.cameras, tuple):
+            raise ConfigError(f"cameras: must be a list of [[recording.cameras]] tables, got {self.cameras!r}")
+        cams = tuple(
+            _section(CameraConfig, c, f"cameras[{i}].") if isinstance(c, dict) else c for i, c in enumerate(self.cameras)
+        )
+        for i, c in enumerate(cams):
+            if not isinstance(c, CameraConfig):
+                raise ConfigError(f"cameras[{i}]: must be a table with name, source, width, height, fps; got {c!r}")
+        names = [c.name for c in cams]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ConfigError(f"cameras: names must be unique, {dup[0]!r} appears {names.count(dup[0])} times")
+        object.__setattr__(self, "cameras", cams)  # TOML tables -> CameraConfig
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -250,6 +733,8 @@ class CopilotConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     gains: GainsConfig = field(default_factory=GainsConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
+    tui: TuiConfig = field(default_factory=TuiConfig)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
 
 
 def _convert(value: Any, hint: Any, key: str) -> Any:

@@ -17,6 +17,14 @@ __all__ = [
     "DeviceError",
     "ConnectionLost",
     "DeviceTimeout",
+    "DriverUnavailable",
+    "DatasetError",
+    "SchemaVersionError",
+    "RecordingError",
+    "CheckpointError",
+    "PolicyError",
+    "ProtocolError",
+    "CalibrationError",
 ]
 
 
@@ -65,3 +73,35 @@ class ConnectionLost(DeviceError, ConnectionError):
 
 class DeviceTimeout(DeviceError, TimeoutError):
     """A device did not answer in time."""
+
+
+class DriverUnavailable(DeviceError, ImportError):
+    """A driver's optional dependency is not installed; the message names the extra to install."""
+
+
+class ProtocolError(DeviceError, ValueError):
+    """Bytes from or for a device do not form a valid frame (bad CRC, wrong length, wrong version)."""
+
+
+class CalibrationError(ConfigError):
+    """A device calibration is missing, malformed, or was recorded for another device or joint count."""
+
+
+class DatasetError(CopilotError, ValueError):
+    """A recorded dataset is missing, malformed or of a newer schema; the message names the file."""
+
+
+class CheckpointError(CopilotError, ValueError):
+    """A policy checkpoint cannot be read or does not fit (truncated file, wrong shapes, other model)."""
+
+
+class PolicyError(CopilotError, RuntimeError):
+    """A policy cannot act on what it was given (a missing camera, an observation of the wrong size)."""
+
+
+class RecordingError(CopilotError, OSError):
+    """A recording could not be written (unwritable directory, full disk, a failed write)."""
+
+
+class SchemaVersionError(DatasetError):
+    """A file was written with a newer schema version than this copilot reads."""

@@ -76,6 +76,10 @@ class OperatorAction(enum.Enum):
     HOLD = "hold"  # the stop
     RESUME = "resume"  # leave HOLD, into TELEOP
     RECENTRE = "recentre"  # reset the drift of c_t (moves the target; only in HOLD)
+    RECORD_START = "record_start"  # open a demonstration file (the recorder acts; the controller ignores it)
+    RECORD_STOP = "record_stop"  # close the open demonstration
+    RECORD_TOGGLE = "record_toggle"  # start or stop a demonstration, whichever applies
+    FINETUNE = "finetune"  # fine-tune the policy on the demos plus the clips now (policy/finetune.py)
 
 
 @dataclass(frozen=True, slots=True)
@@ -301,7 +305,7 @@ class RecorderStatus:
     Attributes:
         t_ns: time [ns].
         recording: whether a demo or clip file is open.
-        kind: "demo" or "clip" while recording, else "".
+        kind: "demo", "clip" or "demo+clip" (both open) while recording, else "".
         demos: demos closed this session.
         clips: clips closed this session.
         clips_since_finetune: clips closed since the last fine-tune started.

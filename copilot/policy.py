@@ -21,7 +21,7 @@ from copilot.errors import ConfigError
 from copilot.clock import MONOTONIC, Clock
 from copilot.messages import FollowerCommand, FollowerState, Source, vec
 
-__all__ = ["Observation", "PolicyOutput", "Policy", "POLICIES", "make_policy", "PolicyRunner"]
+__all__ = ["Observation", "PolicyOutput", "Policy", "POLICIES", "make_policy", "policy_from_config", "PolicyRunner"]
 
 FloatArray = NDArray[np.float64]
 
@@ -103,6 +103,20 @@ def make_policy(kind: str, **kwargs: Any) -> Policy:
     module, cls = POLICIES[kind]
     factory: Callable[..., Policy] = getattr(importlib.import_module(module), cls)
     return factory(**kwargs)
+
+
+def policy_from_config(cfg: Any) -> Policy:
+    """Build the policy a ``[policy]`` section names, with all of that section's settings.
+
+    A policy class with a ``from_config`` classmethod reads the section itself (ACT: checkpoint,
+    ensembling, inference process); others are built with no arguments.
+    """
+    if cfg.kind not in POLICIES:
+        raise ConfigError(f"unknown policy {cfg.kind!r}; known: {', '.join(POLICIES)}")
+    module, cls = POLICIES[cfg.kind]
+    klass = getattr(importlib.import_module(module), cls)
+    from_config = getattr(klass, "from_config", None)
+    return from_config(cfg) if from_config is not None else klass()
 
 
 class PolicyRunner:

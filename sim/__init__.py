@@ -10,6 +10,7 @@ import importlib
 from typing import Any
 
 __all__ = [
+    "MujocoCamera",
     "MujocoFollower",
     "SceneConfig",
     "SceneLayout",
@@ -20,6 +21,7 @@ __all__ = [
 
 # name -> module that defines it
 _LAZY = {
+    "MujocoCamera": "sim.mujoco_camera",
     "MujocoFollower": "sim.mujoco_follower",
     "SceneConfig": "sim.mujoco_scene",
     "SceneLayout": "sim.mujoco_scene",

@@ -20,11 +20,11 @@ from copilot.config import CopilotConfig
 from copilot.controller import Controller
 from copilot.kinematics import RobotModel, reference_leader_urdf
 from copilot.messages import OperatorAction
-from copilot.policy import make_policy
+from copilot.policy import policy_from_config
 from copilot.registry import make_follower, make_leader
 from sim.leader import ScriptedHand
 
-__all__ = ["Session", "build_session", "scenario_steps", "run_headless", "run_stats"]
+__all__ = ["Session", "SessionRecording", "build_session", "scenario_steps", "run_headless", "run_stats"]
 
 
 @dataclass
@@ -35,15 +35,23 @@ class Session:
     hand: ScriptedHand
 
 
-def build_session(cfg: CopilotConfig, *, hand: ScriptedHand | None = None, stats_window: int = 20_000) -> Session:
-    """Models, devices, policy and controller for ``cfg`` (simulated leader and follower)."""
+def build_session(
+    cfg: CopilotConfig,
+    *,
+    hand: ScriptedHand | None = None,
+    stats_window: int = 20_000,
+    leader_options: dict[str, Any] | None = None,
+) -> Session:
+    """Models, devices, policy and controller for ``cfg`` (simulated leader and follower).
+
+    ``leader_options`` go to the leader's factory (the emulated leader takes ``faults``).
+    """
     leader_model = RobotModel(cfg.leader.urdf or reference_leader_urdf(), cfg.leader.ee_frame)
     follower_model = RobotModel(cfg.follower.urdf, cfg.follower.ee_frame)
     hand = hand or ScriptedHand(speed=0.2)
-    leader = make_leader(cfg, leader_model, operator=hand)
+    leader = make_leader(cfg, leader_model, operator=hand, **(leader_options or {}))
     follower = make_follower(cfg, follower_model)
-    kwargs = {"checkpoint": cfg.policy.checkpoint} if cfg.policy.kind == "act" else {}
-    policy = make_policy(cfg.policy.kind, **kwargs)
+    policy = policy_from_config(cfg.policy)
     controller = Controller(
         cfg,
         leader=leader,
@@ -59,8 +67,12 @@ def build_session(cfg: CopilotConfig, *, hand: ScriptedHand | None = None, stats
 Step = tuple[float, str, Callable[[Session], None]]
 
 
-def scenario_steps(duration_s: float) -> list[Step]:
-    """The scripted run, with times scaled to ``duration_s`` (designed for 10 s)."""
+def scenario_steps(duration_s: float, *, record: bool = False) -> list[Step]:
+    """The scripted run, with times scaled to ``duration_s`` (designed for 10 s).
+
+    With ``record``, a demo is recorded from the first resume to the hand-back (the takeover's
+    clip is the recorder's own doing).
+    """
     k = duration_s / 10.0
 
     def op(action: OperatorAction, value: float | None = None) -> Callable[[Session], None]:
@@ -73,7 +85,7 @@ def scenario_steps(duration_s: float) -> list[Step]:
 
         return f
 
-    return [
+    steps = [
         (0.05 * k, "resume into TELEOP", op(OperatorAction.RESUME)),
         (2.5 * k, "alpha 2.0 -> 0.5 in mid-motion", op(OperatorAction.SET_ALPHA, 0.5)),
         (4.0 * k, "hand back to POLICY", hand(False, OperatorAction.HAND_BACK)),
@@ -81,15 +93,27 @@ def scenario_steps(duration_s: float) -> list[Step]:
         (7.5 * k, "stop (HOLD)", op(OperatorAction.HOLD)),
         (8.5 * k, "resume", op(OperatorAction.RESUME)),
     ]
+    if record:
+        steps.insert(1, (0.05 * k, "start recording a demo", op(OperatorAction.RECORD_START)))
+        steps.insert(4, (4.0 * k, "stop the demo", op(OperatorAction.RECORD_STOP)))
+    return steps
 
 
 async def _play(session: Session, steps: list[Step], log: Callable[[str], None]) -> None:
     loop = asyncio.get_running_loop()
+    # The scenario's clock starts with the controller's first tick, as the run's duration does:
+    # connecting the devices can take a while on a loaded machine.
+    meter = session.controller.meters["control"]
+    while meter.ticks == 0 and not session.controller.stopping.is_set():
+        await asyncio.sleep(0.005)
     t0 = loop.time()
     for t, label, action in steps:
         await asyncio.sleep(max(0.0, t0 + t - loop.time()))
         log(f"[{t:6.2f} s] {label}")
         action(session)
+
+
+LEADER_LINK_COUNTERS = ("frames_ok", "frames_bad_crc", "bytes_skipped", "seq_gaps", "reconnects")
 
 
 def _pct(values: np.ndarray, q: float, scale: float) -> float:
@@ -139,6 +163,8 @@ def run_stats(controller: Controller) -> dict[str, Any]:
         "holds": [{"reason": r, "t_s": round(t, 3)} for r, t in m.holds],
         "faults": [{"source": s, "reason": r, "t_s": round(t, 3)} for s, r, t in m.faults],
         "devices": {"leader": controller.leader.counters, "follower": controller.follower.counters},
+        # The leader link's health in one fixed layout (zeros for a leader without a link).
+        "leader": {k: int(controller.leader.counters.get(k, 0)) for k in LEADER_LINK_COUNTERS},
         "policy": {"name": controller.runner.policy.name, "queries": controller.runner.queries, "errors": controller.runner.errors},
     }
 
@@ -150,16 +176,27 @@ async def run_headless(
     scenario: bool = True,
     log: Callable[[str], None] = print,
     extra: Callable[[Session], Awaitable[None]] | None = None,
+    record: str | Path | None = None,
+    leader_options: dict[str, Any] | None = None,
 ) -> tuple[Session, dict[str, Any]]:
-    """Run the controller for ``duration_s`` (with the scenario) and return its statistics."""
+    """Run the controller for ``duration_s`` (with the scenario) and return its statistics.
+
+    With ``record`` (a directory), demos and takeover clips are recorded there (``cfg.recording``
+    gives the rest) and the statistics gain ``"recording"``. ``leader_options`` go to the leader's
+    factory (``{"faults": "noisy"}`` for the emulated leader).
+    """
     window = int(cfg.loops.control_hz * (duration_s + 5))
-    session = build_session(cfg, stats_window=window)
+    session = build_session(cfg, stats_window=window, leader_options=leader_options)
     tasks = []
+    recording = SessionRecording(session, cfg, record, log) if record is not None else None
+    if recording is not None:
+        tasks += recording.tasks()
     # The collector's pauses are the largest source of missed ticks; freeze what set-up allocated.
     gc.collect()
     gc.freeze()
     if scenario:
-        tasks.append(asyncio.create_task(_play(session, scenario_steps(duration_s), log)))
+        steps = scenario_steps(duration_s, record=recording is not None)
+        tasks.append(asyncio.create_task(_play(session, steps, log)))
     else:
         session.controller.send(OperatorAction.RESUME, origin="headless")
     if extra is not None:
@@ -171,7 +208,76 @@ async def run_headless(
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
         gc.unfreeze()
-    return session, run_stats(session.controller)
+    stats = run_stats(session.controller)
+    if recording is not None:
+        stats["recording"] = recording.stats()
+    return session, stats
+
+
+class SessionRecording:
+    """The recorder and its cameras for a session (``copilot run --record DIR``; the console can
+    use it too): ``tasks()`` starts them next to the controller, ``stats()`` reports.
+
+    Without cameras in ``cfg.recording``, the simulation's agent and wrist views are recorded:
+    MuJoCo render cameras where ``sim.mujoco_camera`` exists, generated patterns otherwise.
+    """
+
+    def __init__(self, session: Session, cfg: CopilotConfig, root: str | Path, log: Callable[[str], None]) -> None:
+        import importlib.util
+
+        from copilot.config import CameraConfig
+        from copilot.recording.recorder import CameraFeed, Recorder, make_camera
+
+        c = session.controller
+        cams = cfg.recording.cameras
+        if not cams:
+            source = "mujoco" if importlib.util.find_spec("sim.mujoco_camera") is not None else "pattern"
+            cams = tuple(CameraConfig(name=n, source=f"{source}:{n}" if source == "mujoco" else source)
+                         for n in ("agentview", "wrist"))
+        self.cameras = cams
+        self._follower = c.follower
+        self._stopping = c.stopping
+        self.feed = CameraFeed(c.bus, [make_camera(cam, follower=c.follower) for cam in cams])
+        self.recorder = Recorder(c.bus, cfg.recording, follower_model=c.pipeline.follower,
+                                 leader_model=c.pipeline.leader, cameras=self.feed.specs, root=root, sim=True)
+        log(f"recording to {self.recorder.root} (cameras: {', '.join(f'{k.name}={k.source}' for k in cams)})")
+
+    def tasks(self) -> list[asyncio.Task[None]]:
+        return [asyncio.create_task(self._feed()), asyncio.create_task(self.recorder.run())]
+
+    async def _feed(self) -> None:
+        follower = self._follower
+        while not follower.connected:  # render cameras need the follower's scene
+            await asyncio.sleep(0.01)
+        feed = asyncio.create_task(self.feed.run())
+        stopping = asyncio.create_task(self._stopping.wait())
+        try:
+            # Close the cameras as soon as the controller stops, before it closes the follower
+            # whose scene they render.
+            await asyncio.wait({feed, stopping}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for t in (feed, stopping):
+                t.cancel()
+            await asyncio.gather(feed, stopping, return_exceptions=True)
+
+    def stats(self) -> dict[str, Any]:
+        r = self.recorder
+        k = r.counters
+        return {
+            "dir": str(r.root),
+            "demos": k.demos,
+            "clips": k.clips,
+            "steps": k.steps,
+            "missed": k.missed,
+            "dropped": k.dropped,
+            "missing_frames": k.missing_frames,
+            "discarded": k.discarded,
+            "queue_peak": r.writer.peak_depth,
+            "error": r.error,
+            "cameras": [{"name": cam.name, "source": cam.source} for cam in self.cameras],
+            "camera_faults": dict(self.feed.failed),
+            "files": [str(f) for f in k.files],
+        }
 
 
 def write_stats(stats: dict[str, Any], path: str | Path) -> None:

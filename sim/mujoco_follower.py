@@ -1,22 +1,23 @@
 """The simulated follower: any arm from its URDF, in MuJoCo, behind the :class:`Follower` interface.
 
-In realtime mode a physics thread steps the simulation at ``1 / timestep`` on absolute deadlines
-(:class:`copilot.timing.PeriodicTimer`), catches up missed steps (at most ``MAX_CATCHUP`` per wake)
-so that simulated time tracks wall time, and publishes an immutable :class:`FollowerState` after
-every wake. ``read`` and ``command`` only swap references, so the event loop never waits on the
-physics. With ``realtime=False`` there is no thread: :meth:`MujocoFollower.step` advances the
-physics on the caller's thread, for fast experiments and tests.
+In realtime mode the physics runs in a process of its own (:mod:`sim.physics_server`), stepping at
+``1 / timestep`` on absolute deadlines with bounded catch-up, so that its Python bookkeeping never
+competes with the control loop for the GIL. ``read`` copies the latest state snapshot out of
+shared memory and ``command`` writes the latest command into it: a few microseconds each, without
+locks or system calls, so the event loop never waits on the physics. Requests that need an answer
+(``set_state``, ``ee_pose``, ``physics_stats``) are pipe round trips with timeouts; call their
+``*_async`` forms from async code. If the physics process dies, ``read`` returns a state whose
+``fault`` says so and the controller holds.
 
-The servos are MuJoCo position actuators (stiffness and damping from :class:`SceneConfig`); gravity
-is compensated, as a real arm's controller does. The velocity of the command stream (successive
-commands' ``t_ns``) is fed forward, as a joint position interface does: with pure damping a moving
-target lags by ``kv / kp`` times its velocity.
+With ``realtime=False`` there is no process and no thread: :meth:`MujocoFollower.step` advances the
+physics on the caller's thread (lockstep runs, fast experiments, tests), and :attr:`data` is the
+live ``MjData``.
 
-A diverging simulation (NaN in the state, or any MuJoCo warning) is reported in the state's
-``fault`` and stops the stepping; the controller then holds. The fault stays until reconnect.
+Both modes run the same :class:`sim.mujoco_physics.FollowerPhysics`: position servos, gravity
+compensation, velocity feed-forward of the command stream, and a fault (NaN, any MuJoCo warning)
+that stops the stepping until reconnect.
 
-Thread safety: the physics thread (or, without it, ``step``) is the only writer of ``data`` while
-stepping; every other method that touches ``data`` takes the same lock.
+Cameras on this follower's scene: :class:`sim.mujoco_camera.MujocoCamera`.
 """
 
 from __future__ import annotations
@@ -24,50 +25,29 @@ from __future__ import annotations
 import asyncio
 import math
 import threading
-from dataclasses import dataclass
+from multiprocessing.process import BaseProcess
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from copilot.clock import MONOTONIC, Clock
 from copilot.devices import Follower
 from copilot.errors import ConfigError, DeviceError
 from copilot.geometry import Pose
 from copilot.kinematics import RobotModel
-from copilot.clock import MONOTONIC, Clock
 from copilot.messages import FollowerCommand, FollowerState, vec
-from copilot.timing import PeriodicTimer
-from sim.mujoco_scene import SceneConfig, SceneLayout, build_follower_scene, scene_layout
+from sim.mujoco_physics import MAX_CATCHUP, FollowerPhysics
+from sim.mujoco_scene import SceneConfig, SceneLayout
+from sim.physics_server import PhysicsClient, ServerSpec
+
+if TYPE_CHECKING:
+    from sim.mujoco_camera import RenderProcess
 
 __all__ = ["MujocoFollower", "MAX_CATCHUP"]
 
 FloatArray = NDArray[np.float64]
-
-MAX_CATCHUP = 10  # most physics steps run in one wake of the realtime thread
-_JOIN_TIMEOUT_S = 2.0
-
-
-@dataclass(frozen=True, slots=True)
-class _Target:
-    """What the servos are driven to, prepared once per command (swapped in atomically).
-
-    Attributes:
-        ctrl: (n,) arm servo targets with the velocity lead [rad].
-        ctrl_hold: (n,) arm servo targets without it [rad].
-        lead_until: simulated time after which the lead expires [s].
-        gripper_ctrl: (g,) gripper servo targets [rad or m].
-        gripper: the gripper command, 0 open .. 1 closed [-].
-        q: (n,) the commanded joint positions [rad].
-        t_ns: the command's time stamp [ns].
-    """
-
-    ctrl: FloatArray
-    ctrl_hold: FloatArray
-    lead_until: float
-    gripper_ctrl: FloatArray
-    gripper: float
-    q: FloatArray
-    t_ns: int
 
 
 class MujocoFollower(Follower):
@@ -75,15 +55,21 @@ class MujocoFollower(Follower):
 
     Args:
         robot: the follower's kinematic model (URDF, joints, limits, end-effector frame).
-        scene: how the world and servos are built; default :class:`SceneConfig()`.
+        scene: how the world and servos are built; default :class:`SceneConfig()`. In realtime
+            mode it is pickled into the physics process (``extend`` must be a module-level object).
         q0: (n,) initial joint positions [rad]; default: the middle of the joint limits, moved to
             the nearest sampled configuration that does not touch the table if it does.
-        realtime: run a physics thread at wall-clock rate; False: advance with :meth:`step`.
+        realtime: step in a physics process at wall-clock rate; False: advance with :meth:`step`.
+        clock: the time source of state stamps in non-realtime mode (a SimClock in lockstep
+            runs). Realtime states are stamped by the physics process with ``time.monotonic_ns``.
 
     Raises:
-        ConfigError: ``q0`` does not hold ``robot.dof`` finite values.
+        ConfigError: ``q0`` does not hold ``robot.dof`` finite values, or a simulated clock was
+            given with ``realtime=True``.
 
-    Constructing builds nothing; :meth:`connect` builds the model on a worker thread.
+    Constructing builds nothing; :meth:`connect` builds the model (on a worker thread, or in the
+    physics process). A script that uses ``realtime=True`` must guard its entry point with
+    ``if __name__ == "__main__":`` (the physics process is started with "spawn").
     """
 
     name = "mujoco_follower"
@@ -98,6 +84,11 @@ class MujocoFollower(Follower):
         clock: Clock = MONOTONIC,
     ) -> None:
         super().__init__()
+        if realtime and getattr(clock, "simulated", False):
+            raise ConfigError(
+                f"{self.name}: realtime=True steps at wall-clock rate and stamps states with the monotonic "
+                "clock; a simulated clock needs realtime=False"
+            )
         self.clock = clock
         self.robot = robot
         self.scene = scene or SceneConfig()
@@ -105,85 +96,106 @@ class MujocoFollower(Follower):
         self.joint_names = robot.joint_names
         self.realtime = realtime
         self._q0 = None if q0 is None else self._check_q(q0, "q0")
-        self._lock = threading.Lock()
-        self._model: mujoco.MjModel | None = None
-        self._data: mujoco.MjData | None = None
-        self._scratch: mujoco.MjData | None = None
-        self._layout: SceneLayout | None = None
-        self._state: FollowerState | None = None
-        self._target: _Target | None = None
-        self._fault: str | None = None
-        self._sim_time = 0.0
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
-        self._steps = 0
-        self._overruns = 0
-        self._dropped = 0
-        self._warnings_seen = 0
-        self._warning_counts = np.zeros(0, dtype=np.int64)
+        self._physics: FollowerPhysics | None = None  # realtime=False
+        self._client: PhysicsClient | None = None  # realtime=True
+        self._state: FollowerState | None = None  # realtime=False: the latest published state
+        self._render: RenderProcess | None = None
+        self._render_lock = threading.Lock()
 
     # ------------------------------------------------------------------ public properties
     @property
     def model(self) -> mujoco.MjModel:
-        """The compiled scene (read only)."""
-        if self._model is None:
-            raise DeviceError(f"{self.name}: no model before connect()")
-        return self._model
+        """The compiled scene (read only; in realtime mode a copy of the physics process's)."""
+        if self._physics is not None:
+            return self._physics.model
+        if self._client is not None and self._client.model is not None:
+            return self._client.model
+        raise DeviceError(f"{self.name}: no model before connect()")
 
     @property
     def data(self) -> mujoco.MjData:
-        """The simulation state (read only; take care, the physics thread writes it)."""
-        if self._data is None:
+        """The simulation state (``realtime=False`` only; read it between steps)."""
+        if self.realtime:
+            raise DeviceError(
+                f"{self.name}: with realtime=True the simulation state lives in the physics process; "
+                "use read(), ee_pose(), set_state() or qpos()"
+            )
+        if self._physics is None:
             raise DeviceError(f"{self.name}: no data before connect()")
-        return self._data
+        return self._physics.data
 
     @property
     def layout(self) -> SceneLayout:
         """Where the arm's joints and servos live in :attr:`model`."""
-        if self._layout is None:
-            raise DeviceError(f"{self.name}: no layout before connect()")
-        return self._layout
+        if self._physics is not None:
+            return self._physics.layout
+        if self._client is not None and self._client.layout is not None:
+            return self._client.layout
+        raise DeviceError(f"{self.name}: no layout before connect()")
 
     @property
     def sim_time(self) -> float:
         """Simulated time since connect [s], as of the latest published state."""
-        return self._sim_time
+        if self._physics is not None:
+            return self._physics.sim_time
+        if self._client is not None:
+            return self._client.sim_time
+        return 0.0
 
     @property
     def counters(self) -> dict[str, int]:
         """steps: physics steps run; overruns: timer periods missed; dropped_steps: missed steps
-        not caught up (beyond ``MAX_CATCHUP`` per wake); faults: 1 once the simulation diverged."""
-        return {
-            "steps": self._steps,
-            "overruns": self._overruns,
-            "dropped_steps": self._dropped,
-            "faults": int(self._fault is not None),
-        }
+        not caught up (beyond ``MAX_CATCHUP`` per wake); faults: 1 once the simulation diverged
+        or the physics process died. The last known values once closed."""
+        if self._physics is not None:
+            return self._physics.counters()
+        if self._client is not None:
+            return self._client.counters
+        return {"steps": 0, "overruns": 0, "dropped_steps": 0, "faults": 0}
 
     @property
-    def thread(self) -> threading.Thread | None:
-        """The physics thread (realtime mode, while connected)."""
-        return self._thread
+    def process(self) -> BaseProcess | None:
+        """The physics process (a ``multiprocessing`` process; realtime mode, once connected)."""
+        return None if self._client is None else self._client.process
 
     # ------------------------------------------------------------------------ Follower API
     async def _connect(self) -> None:
-        await asyncio.to_thread(self._build)
         if self.realtime:
-            self._stop.clear()
-            self._thread = threading.Thread(target=self._run, name=f"{self.name}-physics", daemon=True)
-            self._thread.start()
+            spec = ServerSpec(
+                name=self.name, urdf=str(self.robot.urdf_path), ee_frame=self.robot.ee_frame,
+                joint_names=tuple(self.joint_names), posture=tuple(float(v) for v in self.robot.posture),
+                scene=self.scene, q0=None if self._q0 is None else tuple(float(v) for v in self._q0),
+            )
+            client = PhysicsClient(spec)
+            await asyncio.to_thread(client.start)
+            self._client = client
+        else:
+            self._physics = await asyncio.to_thread(
+                FollowerPhysics, self.robot, self.scene, self._q0, self.clock.now_ns(), self.name
+            )
+            self._publish()
 
     async def _close(self) -> None:
-        thread, self._thread = self._thread, None
-        self._stop.set()
-        if thread is not None:
-            await asyncio.to_thread(thread.join, _JOIN_TIMEOUT_S)
-            if thread.is_alive():
-                raise DeviceError(f"{self.name}: physics thread did not stop within {_JOIN_TIMEOUT_S} s")
+        render, self._render = self._render, None
+        errors: list[BaseException] = []
+        if render is not None:
+            try:
+                await asyncio.to_thread(render.close)
+            except DeviceError as err:
+                errors.append(err)
+        if self._client is not None:
+            try:
+                await asyncio.to_thread(self._client.close)
+            except DeviceError as err:
+                errors.append(err)
+        if errors:
+            raise errors[0]
 
     async def _read(self) -> FollowerState:
+        if self._client is not None:
+            return self._client.read()
         state = self._state
-        assert state is not None  # published by _build before connect returns
+        assert state is not None  # published by _connect
         return state
 
     async def _command(self, cmd: FollowerCommand) -> None:
@@ -194,7 +206,12 @@ class MujocoFollower(Follower):
             )
         if not (math.isfinite(float(q.sum())) and math.isfinite(cmd.gripper)):
             raise DeviceError(f"{self.name}: command is not finite: q={q}, gripper={cmd.gripper}")
-        self._target = self._make_target(q, cmd.gripper, cmd.t_ns, self._target)
+        if self._client is not None:
+            self._client.command(q, float(cmd.gripper), int(cmd.t_ns))
+        else:
+            physics = self._physics
+            assert physics is not None
+            physics.command(q, cmd.gripper, cmd.t_ns)
 
     # ------------------------------------------------------------------ non-realtime stepping
     def step(self, n: int = 1) -> FollowerState:
@@ -203,9 +220,10 @@ class MujocoFollower(Follower):
         Returns:
             the state published after the last step (it carries ``fault`` if the run diverged).
         """
-        self._require_stepping()
-        with self._lock:
-            self._step_locked(int(n))
+        physics = self._require_stepping()
+        with physics.lock:
+            physics.step(int(n))
+            self._publish()
         state = self._state
         assert state is not None
         return state
@@ -215,51 +233,106 @@ class MujocoFollower(Follower):
         self._require_stepping()
         return await asyncio.to_thread(self.step, max(0, round(seconds / self.scene.timestep)))
 
-    def _require_stepping(self) -> None:
-        if not self._connected or self._data is None:
-            raise DeviceError(f"{self.name}: step() before connect()")
+    def _require_stepping(self) -> FollowerPhysics:
         if self.realtime:
-            raise DeviceError(f"{self.name}: step() is for realtime=False; the physics thread steps this one")
+            raise DeviceError(f"{self.name}: step() is for realtime=False; the physics process steps this one")
+        if not self._connected or self._physics is None:
+            raise DeviceError(f"{self.name}: step() before connect()")
+        return self._physics
 
     # ------------------------------------------------------------------- inspection, resets
     def ee_pose(self) -> Pose:
-        """End-effector pose in the robot base frame from MuJoCo's kinematics at the current state."""
-        model, scratch, layout = self.model, self._scratch, self.layout
-        assert scratch is not None
-        b = layout.ee_body_id
-        with self._lock:
-            # On a private MjData: the kinematics must not write into the physics thread's data
-            # (whose xpos lags its qpos by one step after mj_step anyway).
-            scratch.qpos[:] = self.data.qpos
-            mujoco.mj_kinematics(model, scratch)
-            return Pose.of(scratch.xpos[b].copy(), scratch.xmat[b].reshape(3, 3).copy())
+        """End-effector pose in the robot base frame from MuJoCo's kinematics at the current state.
+
+        Realtime mode: a blocking round trip to the physics process (use :meth:`ee_pose_async`
+        from async code).
+        """
+        if self._client is not None and self._connected:
+            return self._client.ee_pose()
+        physics = self._physics
+        if physics is None or not self._connected:
+            raise DeviceError(f"{self.name}: ee_pose() before connect()")
+        with physics.lock:
+            return physics.ee_pose()
+
+    async def ee_pose_async(self) -> Pose:
+        """:meth:`ee_pose`, off the event loop where it would block."""
+        if self.realtime:
+            return await asyncio.to_thread(self.ee_pose)
+        return self.ee_pose()
 
     def set_state(self, q: ArrayLike, gripper: float | None = None) -> FollowerState:
         """Teleport the arm to ``q`` [rad] at rest and hold it there (for tests and resets).
 
         The servo targets become ``q`` (and ``gripper``, 0 open .. 1 closed, when given). Values are
-        not checked for finiteness, so a test can inject a divergence.
+        not checked for finiteness, so a test can inject a divergence. Realtime mode: a blocking
+        round trip to the physics process (use :meth:`set_state_async` from async code).
         """
-        if not self._connected or self._data is None:
+        if not self._connected:
             raise DeviceError(f"{self.name}: set_state() before connect()")
         qa = np.asarray(q, dtype=np.float64)
         if qa.shape != (self.dof,):
             raise DeviceError(f"{self.name}: set_state() got {qa.size} joint values, expected {self.dof}")
-        model, data, layout = self.model, self._data, self.layout
-        with self._lock:
-            data.qpos[layout.qpos_adr] = qa
-            data.qvel[:] = 0.0
-            if gripper is not None:
-                data.qpos[layout.gripper_qpos_adr] = self._gripper_ctrl(gripper)
-            mujoco.mj_forward(model, data)
-            if math.isfinite(float(qa.sum())):
-                prev = self._target
-                g = prev.gripper if gripper is None and prev is not None else float(gripper or 0.0)
-                self._target = self._make_target(qa, g, self.clock.now_ns(), None)
+        if self._client is not None:
+            return self._client.set_state(qa, gripper)
+        physics = self._physics
+        assert physics is not None
+        with physics.lock:
+            physics.set_state(qa, gripper, self.clock.now_ns())
             self._publish()
         state = self._state
         assert state is not None
         return state
+
+    async def set_state_async(self, q: ArrayLike, gripper: float | None = None) -> FollowerState:
+        """:meth:`set_state`, off the event loop where it would block."""
+        if self.realtime:
+            return await asyncio.to_thread(self.set_state, q, gripper)
+        return self.set_state(q, gripper)
+
+    def physics_stats(self) -> dict[str, float]:
+        """The physics process's own loop figures (realtime mode; blocking round trip): rate
+        since start [Hz], period p50/p99/max [ms], overruns, ticks, work p99 [ms], counters."""
+        if self._client is None or not self._connected:
+            raise DeviceError(f"{self.name}: physics_stats() needs a connected realtime follower")
+        return self._client.stats()
+
+    def qpos(self) -> tuple[int, float, FloatArray]:
+        """(t_ns [ns], sim time [s], (nq,) qpos of the whole model) as of the latest step.
+
+        The whole model's configuration, objects included, for renderers and task checks; realtime
+        mode reads it from the state block (no round trip).
+        """
+        if not self._connected:
+            raise DeviceError(f"{self.name}: qpos() before connect()")
+        if self._client is not None:
+            return self._client.qpos()
+        physics, state = self._physics, self._state
+        assert physics is not None and state is not None
+        with physics.lock:
+            return state.t_ns, physics.sim_time, physics.data.qpos.copy()
+
+    # --------------------------------------------------------------------------- cameras
+    def render_process(self) -> "RenderProcess":
+        """The process that renders this follower's cameras (realtime mode), started on first use
+        and closed with the follower. Blocking (a process start): call it off the event loop.
+
+        Raises:
+            DeviceError: not a connected realtime follower, or no OpenGL backend works.
+        """
+        from sim.mujoco_camera import RenderProcess
+
+        with self._render_lock:
+            client = self._client
+            if client is None or not self._connected or client.model is None:
+                raise DeviceError(f"{self.name}: cameras render in a process only for a connected realtime follower")
+            if self._render is None or not self._render.alive:
+                if self._render is not None:
+                    self._render.close()
+                render = RenderProcess(self.name, client.model, *client.state_source())
+                render.start()
+                self._render = render
+            return self._render
 
     # ----------------------------------------------------------------------------- internals
     def _check_q(self, q: ArrayLike, what: str) -> FloatArray:
@@ -268,154 +341,12 @@ class MujocoFollower(Follower):
             raise ConfigError(f"{self.name}: {what} must be {self.dof} finite joint values [rad], got {a}")
         return a
 
-    def _gripper_ctrl(self, g: float) -> FloatArray:
-        layout = self.layout
-        g = min(1.0, max(0.0, float(g)))
-        return layout.gripper_open + g * (layout.gripper_closed - layout.gripper_open)
-
-    def _make_target(self, q: FloatArray, gripper: float, t_ns: int, prev: _Target | None) -> _Target:
-        layout, cfg = self.layout, self.scene
-        q = self.robot.limits.clip(q)
-        lead = np.zeros(self.dof)
-        lead_until = -math.inf
-        if cfg.velocity_feedforward and prev is not None:
-            dt = (t_ns - prev.t_ns) * 1e-9
-            # Only a live stream is differentiated: a gap (a HOLD, a restart) gives no velocity.
-            if 0.0 < dt <= cfg.feedforward_timeout:
-                vmax = np.where(np.isfinite(self.robot.limits.velocity), self.robot.limits.velocity, np.inf)
-                dq = np.clip((q - prev.q) / dt, -vmax, vmax)
-                lead = dq * (layout.servo_kv / layout.servo_kp)
-                lead_until = self._sim_time + cfg.feedforward_timeout
-        g = min(1.0, max(0.0, float(gripper)))
-        return _Target(
-            ctrl=q + lead, ctrl_hold=q, lead_until=lead_until, gripper_ctrl=self._gripper_ctrl(g),
-            gripper=g, q=q, t_ns=int(t_ns),
-        )
-
-    def _build(self) -> None:
-        """Build the scene and set the initial state (runs on a worker thread)."""
-        model = build_follower_scene(self.robot, self.scene)
-        layout = scene_layout(model, self.robot)
-        data = mujoco.MjData(model)
-        self._model, self._data, self._scratch, self._layout = model, data, mujoco.MjData(model), layout
-        self._fault, self._steps, self._overruns, self._dropped = None, 0, 0, 0
-        self._warnings_seen = 0
-        self._warning_counts = np.zeros(len(data.warning), dtype=np.int64)
-        q0 = self._q0 if self._q0 is not None else self._default_q0()
-        q0 = self.robot.limits.clip(q0)
-        with self._lock:
-            data.qpos[layout.qpos_adr] = q0
-            data.qpos[layout.gripper_qpos_adr] = layout.gripper_open
-            self._target = self._make_target(q0, 0.0, self.clock.now_ns(), None)
-            self._apply_target(self._target)
-            mujoco.mj_forward(model, data)
-            self._publish()
-
-    def _default_q0(self) -> FloatArray:
-        """The middle of the limits, or the nearest of some samples around it that touches nothing.
-
-        An arm's mid-range pose can reach into the table (a UR5 at zero lies flat on it); starting
-        in penetration would throw the arm. Samples are drawn with a fixed seed.
-        """
-        model, probe, layout = self.model, self._scratch, self.layout
-        assert probe is not None
-        posture = np.asarray(self.robot.posture, dtype=np.float64)
-        rng = np.random.default_rng(0)
-        candidates = [posture] + [
-            self.robot.limits.clip(posture + rng.uniform(-r, r, self.dof))
-            for r in (0.1, 0.2, 0.4, 0.8) for _ in range(25)
-        ]
-        for q in candidates:
-            probe.qpos[:] = model.qpos0
-            probe.qpos[layout.qpos_adr] = q
-            probe.qpos[layout.gripper_qpos_adr] = layout.gripper_open
-            mujoco.mj_forward(model, probe)
-            if not any(probe.contact.dist[: probe.ncon] < 0.0):
-                return q
-        return posture
-
-    def _apply_target(self, tgt: _Target) -> None:
-        data, layout = self._data, self._layout
-        assert data is not None and layout is not None
-        data.ctrl[layout.actuator_id] = tgt.ctrl if data.time < tgt.lead_until else tgt.ctrl_hold
-        data.ctrl[layout.gripper_actuator_id] = tgt.gripper_ctrl
-
-    def _step_locked(self, n: int) -> None:
-        """Run up to ``n`` steps (lock held); stop at the first sign of divergence."""
-        model, data = self._model, self._data
-        assert model is not None and data is not None
-        if self._fault is not None:
-            return
-        for _ in range(n):
-            tgt = self._target
-            assert tgt is not None
-            self._apply_target(tgt)
-            mujoco.mj_step(model, data)
-            self._steps += 1
-            if self._check_warnings():
-                break
-        self._publish()
-
-    def _check_warnings(self) -> bool:
-        """Record a fault when MuJoCo raised a new warning (it resets a diverged state itself)."""
-        data = self._data
-        assert data is not None
-        counts = data.warning.number
-        if int(counts.sum()) == self._warnings_seen:
-            return False
-        self._warnings_seen = int(counts.sum())
-        kind = int(np.argmax(counts > self._warning_counts))
-        self._warning_counts = counts.copy()
-        text = mujoco.mju_warningText(kind, int(data.warning.lastinfo[kind]))
-        self._fault = f"{self.name}: simulation diverged: {mujoco.mjtWarning(kind).name}: {text}"
-        return True
-
     def _publish(self) -> None:
-        """Swap in a new immutable state snapshot (lock held)."""
-        data, layout, tgt = self._data, self._layout, self._target
-        assert data is not None and layout is not None and tgt is not None
-        q = data.qpos[layout.qpos_adr]
-        dq = data.qvel[layout.dof_adr]
-        if self._fault is None and not math.isfinite(float(q.sum() + dq.sum())):
-            self._fault = f"{self.name}: simulation diverged: non-finite joint state"
-        self._sim_time = float(data.time)
+        """Swap in a new immutable state snapshot (non-realtime; lock held or single-threaded)."""
+        physics = self._physics
+        assert physics is not None
+        physics.check_finite()
         self._state = FollowerState(
-            t_ns=self.clock.now_ns(), q=vec(q), dq=vec(dq), gripper=self._gripper_state(tgt.gripper),
-            ee_force=None, fault=self._fault,
+            t_ns=self.clock.now_ns(), q=vec(physics.q), dq=vec(physics.dq), gripper=physics.gripper_state(),
+            ee_force=None, fault=physics.fault,
         )
-
-    def _gripper_state(self, command: float) -> float:
-        """Mean normalised opening of the gripper joints (0 open .. 1 closed); the command echo
-        for an arm without gripper joints."""
-        data, layout = self._data, self._layout
-        assert data is not None and layout is not None
-        if layout.gripper_qpos_adr.size == 0:
-            return command
-        span = layout.gripper_closed - layout.gripper_open
-        frac = (data.qpos[layout.gripper_qpos_adr] - layout.gripper_open) / np.where(span != 0.0, span, 1.0)
-        g = float(np.mean(frac))
-        return min(1.0, max(0.0, g)) if math.isfinite(g) else command
-
-    def _run(self) -> None:
-        """The physics thread: step on absolute deadlines, catch up missed steps (bounded)."""
-        # Half a period off the control loop's grid: the two threads then never wake together
-        # and queue for the GIL behind each other.
-        timer = PeriodicTimer(self.scene.timestep, phase=0.5)
-        try:
-            while not self._stop.is_set():
-                elapsed = timer.wait()
-                if self._stop.is_set():
-                    break
-                self._overruns += elapsed - 1
-                n = min(elapsed, MAX_CATCHUP)
-                self._dropped += elapsed - n
-                with self._lock:
-                    self._step_locked(n)
-                if self._fault is not None:
-                    break  # the state carries the fault; the controller will HOLD
-        except Exception as err:  # noqa: BLE001 - a dying thread must leave a fault, not silence
-            self._fault = f"{self.name}: physics thread failed: {err!r}"
-            with self._lock:
-                self._publish()
-        finally:
-            timer.close()

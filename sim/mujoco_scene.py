@@ -19,6 +19,7 @@ import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import mujoco
 import numpy as np
@@ -103,6 +104,13 @@ class SceneConfig:
         wrist_camera_pos: (3,) wrist camera position in the end-effector frame [m]; it looks along
             the frame's +z axis.
         image_size: (width, height) of the offscreen buffer for rendering [px].
+        shadow_size: side of the shadow map [px] (MuJoCo's default is 4096). Rendered on a CPU
+            (Mesa llvmpipe) a 4096 map costs ~60 ms per frame, a 1024 one ~10 ms; 0: no shadows.
+        offscreen_samples: multisampling of offscreen images (MuJoCo's default is 4); each
+            sample is paid in full on a CPU, and policies learn from unsmoothed images anyway.
+        extend: called with the finished spec before it is compiled, to add a task's objects
+            around the follower (``sim.tasks``); None: the bare scene. It must be picklable
+            (a module-level object) where the scene is built in another process.
     """
 
     timestep: float = 0.001
@@ -128,6 +136,9 @@ class SceneConfig:
     camera_fovy: float = 60.0
     wrist_camera_pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
     image_size: tuple[int, int] = (640, 480)
+    shadow_size: int = 1024
+    offscreen_samples: int = 0
+    extend: Callable[[mujoco.MjSpec], None] | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.timestep) and 0.0 < self.timestep <= 0.01):
@@ -159,6 +170,12 @@ class SceneConfig:
             raise ConfigError(f"SceneConfig.wrist_camera_pos must be 3 finite numbers [m], got {self.wrist_camera_pos}")
         if len(self.image_size) != 2 or not all(isinstance(v, int) and v > 0 for v in self.image_size):
             raise ConfigError(f"SceneConfig.image_size must be (width, height) > 0 [px], got {self.image_size}")
+        for name in ("shadow_size", "offscreen_samples"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 0):
+                raise ConfigError(f"SceneConfig.{name} must be an integer >= 0, got {v!r}")
+        if self.extend is not None and not callable(self.extend):
+            raise ConfigError(f"SceneConfig.extend must be callable (it edits the MjSpec), got {self.extend!r}")
 
 
 # --------------------------------------------------------------------------- URDF preparation
@@ -407,6 +424,8 @@ def build_follower_spec(robot: RobotModel, cfg: SceneConfig | None = None) -> mu
     spec.option.timestep = cfg.timestep
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.visual.global_.offwidth, spec.visual.global_.offheight = cfg.image_size
+    spec.visual.quality.shadowsize = cfg.shadow_size
+    spec.visual.quality.offsamples = cfg.offscreen_samples
     robot_aff = ENV_COLLISION_BIT | (ROBOT_COLLISION_BIT if cfg.self_collision else 0)
     for body in spec.bodies:
         if body.name != "world":
@@ -421,6 +440,8 @@ def build_follower_spec(robot: RobotModel, cfg: SceneConfig | None = None) -> mu
     ee = spec.body(_ee_body_name(ET.fromstring(text), robot.ee_frame))
     # Rotated half a turn about x: the camera's viewing axis (-z) is the ee frame's +z.
     ee.add_camera(name="wrist", pos=list(cfg.wrist_camera_pos), quat=[0.0, 1.0, 0.0, 0.0], fovy=cfg.camera_fovy)
+    if cfg.extend is not None:
+        cfg.extend(spec)
     return spec
 
 

@@ -100,5 +100,5 @@ def test_unknown_driver_lists_known(tmp_path: Path) -> None:
     from copilot.registry import make_leader
 
     cfg = load_config(write(tmp_path, "[leader]\ndriver = \"telepathy\"\n"))
-    with pytest.raises(ConfigError, match="unknown leader driver 'telepathy'; known: sim"):
+    with pytest.raises(ConfigError, match=r"unknown leader driver .telepathy.; known: .*sim"):
         make_leader(cfg, RobotModel(reference_leader_urdf(), "handle"))

@@ -69,6 +69,7 @@ def test_scene_compiles_and_steps_without_warnings(arm: str) -> None:
     assert not data.warning.number.any(), data.warning.number
     assert np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel))
     assert model.opt.timestep == pytest.approx(0.001)
+    assert (model.vis.quality.shadowsize, model.vis.quality.offsamples) == (1024, 0)  # affordable on a CPU
     assert model.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     assert np.all(model.body_gravcomp[1:] == 1.0)
     assert model.nu == bot.dof + len(bot.gripper_joints)
@@ -113,7 +114,8 @@ def test_mesh_paths_resolve_and_dae_visuals_are_dropped(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("field", "value"),
     [("timestep", 0.0), ("kp", -1.0), ("kv", float("nan")), ("table_height", 0.0), ("table_size", (1.0,)),
-     ("damping_ratio", -0.5), ("image_size", (0, 480))],
+     ("damping_ratio", -0.5), ("image_size", (0, 480)), ("shadow_size", -1),
+     ("offscreen_samples", 1.5)],
 )
 def test_scene_config_rejects_bad_values(field: str, value: object) -> None:
     with pytest.raises(ConfigError, match=field):
@@ -259,8 +261,8 @@ def test_realtime_contract() -> None:
     async def scenario() -> None:
         async with follower:
             assert follower.connected
-            thread = follower.thread
-            assert thread is not None and thread.is_alive()
+            process = follower.process
+            assert process is not None and process.is_alive()
             first = await follower.read()
             t0, loop = follower.sim_time, asyncio.get_running_loop()
             w0 = loop.time()
@@ -274,7 +276,9 @@ def test_realtime_contract() -> None:
             with pytest.raises(DeviceError, match=f"expected {bot.dof}"):
                 await follower.command(_cmd(np.zeros(bot.dof - 1), 0.0))
             with pytest.raises(DeviceError):
-                follower.step()  # the thread owns the stepping
+                follower.step()  # the physics process owns the stepping
+            with pytest.raises(DeviceError, match="physics process"):
+                follower.data  # noqa: B018  (the state lives in the other process)
             target = np.asarray(bot.posture) + 0.1
             await follower.command(_cmd(target, 0.0))
             await asyncio.sleep(0.4)
@@ -283,37 +287,75 @@ def test_realtime_contract() -> None:
             np.testing.assert_allclose(state.q, target, atol=5e-3)
             assert follower.counters["steps"] > 0
         assert not follower.connected
-        assert not thread.is_alive()
+        assert not process.is_alive() and process.exitcode == 0
         with pytest.raises(DeviceError):
             await follower.read()
 
     _run(scenario)
 
 
-def test_state_is_immutable_snapshot(sim: MujocoFollower) -> None:
-    state = sim.set_state(sim.robot.posture)
+@pytest.fixture(scope="module", params=[False, True], ids=["in-process", "realtime"])
+def panda(request: pytest.FixtureRequest) -> Iterator[MujocoFollower]:
+    """A connected panda follower in each mode, for the contract tests that hold in both."""
+    follower = MujocoFollower(robot("panda"), scene=SERVO_SCENE, realtime=request.param)
+    _run(follower.connect)
+    yield follower
+    _run(follower.close)
+
+
+def test_set_state_and_ee_pose_match_fk_in_both_modes(panda: MujocoFollower, rng: np.random.Generator) -> None:
+    bot = panda.robot
+    for _ in range(3):
+        q = bot.random_q(rng)
+        state = _run(lambda q=q: panda.set_state_async(q))  # type: ignore[misc]
+        # Realtime, the arm has held at q for a step or two before the state is read.
+        np.testing.assert_allclose(state.q, q, atol=1e-12 if not panda.realtime else 1e-4)  # type: ignore[union-attr]
+        pose, ref = _run(panda.ee_pose_async), bot.fk(q)
+        np.testing.assert_allclose(pose.position, ref.position, atol=1e-6 if not panda.realtime else 1e-4)  # type: ignore[union-attr]
+    with pytest.raises(DeviceError, match=f"expected {bot.dof}"):
+        panda.set_state(np.zeros(bot.dof + 1))
+    with pytest.raises(DeviceError, match="not finite"):
+        _run(lambda: panda.command(_cmd(np.full(bot.dof, np.nan), 0.0)))
+    assert panda.layout.qpos_adr.shape == (bot.dof,)
+    assert panda.model.nu == bot.dof + len(bot.gripper_joints)
+
+
+def test_state_is_immutable_snapshot(panda: MujocoFollower) -> None:
+    state = panda.set_state(np.asarray(panda.robot.posture) + 0.05)
+    then = state.q.copy()
     with pytest.raises(ValueError):
         state.q[0] = 1.0
-    sim.step(10)
-    assert state.q[0] == sim.robot.posture[0]
+    with pytest.raises(ValueError):
+        state.dq[0] = 1.0
+    _run(lambda: panda.command(_cmd(panda.robot.posture, 0.0)))  # moves the arm
+    if panda.realtime:
+        _run(lambda: asyncio.sleep(0.05))
+    else:
+        panda.step(50)
+    later = _run(panda.read)
+    assert float(np.abs(later.q - then).max()) > 1e-3  # type: ignore[union-attr]
+    np.testing.assert_array_equal(state.q, then)  # the snapshot did not move with the arm
 
 
 # ----------------------------------------------------------------------------------- faults
-def test_nan_state_gives_fault_and_stops_the_thread() -> None:
+def test_nan_state_gives_fault_and_stops_the_stepping() -> None:
     bot = robot("panda")
     follower = MujocoFollower(bot, realtime=True)
 
     async def scenario() -> None:
         async with follower:
             await asyncio.sleep(0.02)
-            follower.set_state(np.full(bot.dof, np.nan))
-            thread = follower.thread
-            assert thread is not None
-            await asyncio.to_thread(thread.join, 1.0)
-            assert not thread.is_alive()  # stopped stepping, did not raise
+            state = await follower.set_state_async(np.full(bot.dof, np.nan))
+            assert state.fault is not None and "diverged" in state.fault
+            steps = follower.counters["steps"]
+            await asyncio.sleep(0.05)
+            assert follower.counters["steps"] == steps  # stopped stepping
+            assert follower.counters["faults"] == 1
             state = await follower.read()
             assert state.fault is not None and "diverged" in state.fault
-            assert follower.counters["faults"] == 1
+            process = follower.process
+            assert process is not None and process.is_alive()  # it stopped stepping, did not die
+        assert process.exitcode == 0
 
     _run(scenario)
 

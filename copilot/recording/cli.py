@@ -1,0 +1,295 @@
+"""``copilot dataset info|verify|export`` and ``copilot bench record``.
+
+``register`` only declares parsers (it runs on every ``copilot`` invocation); each command imports
+what it needs when it runs.
+
+``bench record`` runs the controller on the simulated devices (as ``bench loop`` does) and
+alternates segments without and with the recorder active (two generated cameras and the state, at
+30 Hz, into a demo file), so both figures come from one run on one machine under the same load:
+``period_ms_p99_without``, ``period_ms_p99_with`` and ``frames_dropped``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+__all__ = ["register", "run_record_bench"]
+
+_SETTLE_S = 0.5  # after each switch of segment: connects, thread starts (not measured) [s]
+
+
+def _emit(result: dict[str, Any], as_json: bool) -> None:
+    print(json.dumps(result) if as_json else json.dumps(result, indent=2))
+
+
+# ------------------------------------------------------------------------------------- dataset
+
+
+def _info(args: argparse.Namespace) -> int:
+    from copilot.recording.dataset import info
+
+    result = info(args.path)
+    if args.json:
+        _emit(result, True)
+        return 0
+    share = result["share"]
+    cams = ", ".join(f"{k} {v['height']}x{v['width']}" for k, v in result["cameras"].items()) or "none"
+    hist = ", ".join(f"{a}: {n}" for a, n in result["alpha_histogram"].items()) or "none"
+    print(f"{result['path']}: {result['demos']} demos, {result['clips']} clips, {result['steps']} steps, "
+          f"{result['duration_s']:.1f} s")
+    print(f"  tasks: {', '.join(result['tasks'])}; cameras: {cams}")
+    print(f"  alpha histogram (steps): {hist}")
+    print(f"  source: human {share['human']:.1%}, policy {share['policy']:.1%}, hold {share['hold']:.1%}; "
+          f"intervention steps {result['intervention_steps']}, pre-intervention {result['pre_intervention_steps']}")
+    for p in result["incomplete"]:
+        print(f"  incomplete (never closed, ignored): {p}")
+    return 0
+
+
+def _verify(args: argparse.Namespace) -> int:
+    from copilot.recording.dataset import verify
+
+    files, problems, incomplete = verify(args.path)
+    bad = {p.path for p in problems}
+    for f in files:
+        if f not in bad:
+            print(f"ok    {f}")
+    for p in problems:
+        print(f"FAIL  {p}")
+    for p in incomplete:
+        print(f"skip  {p}: incomplete (never closed: a crash, or still being written)")
+    print(f"{len(files) - len(bad)} ok, {len(bad)} with problems, {len(incomplete)} incomplete", file=sys.stderr)
+    return 1 if problems else 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from copilot.recording.dataset import export_act, export_robomimic
+
+    if args.format == "robomimic":
+        result = export_robomimic(args.path, args.out, valid_fraction=args.valid_fraction, seed=args.seed,
+                                  next_obs=args.next_obs)
+    else:
+        result = export_act(args.path, args.out)
+    _emit(result, args.json)
+    return 0
+
+
+def _add_dataset(sub: argparse._SubParsersAction) -> None:
+    ds = sub.add_parser("dataset", help="inspect, check and export recorded demos and clips")
+    dsub = ds.add_subparsers(dest="dataset", required=True)
+
+    p = dsub.add_parser("info", help="demos, clips, steps, duration, cameras, alpha histogram, shares")
+    p.add_argument("path", help="an episode file or a directory of them")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_info)
+
+    p = dsub.add_parser("verify", help="check every file against the schema; exit 1 on any problem")
+    p.add_argument("path")
+    p.set_defaults(func=_verify)
+
+    p = dsub.add_parser("export", help="write the episodes in robomimic's or ACT's layout")
+    p.add_argument("path")
+    p.add_argument("--format", required=True, choices=("robomimic", "act"))
+    p.add_argument("out", help="robomimic: the output .hdf5 file; act: the output directory")
+    p.add_argument("--valid-fraction", type=float, default=0.1, help="robomimic: share of demos in mask/valid")
+    p.add_argument("--seed", type=int, default=0, help="robomimic: seed of the train/valid split")
+    p.add_argument("--next-obs", action="store_true", help="robomimic: also write next_obs/<key>")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_export)
+
+
+# --------------------------------------------------------------------------------------- bench
+
+
+def run_record_bench(
+    duration_s: float = 60.0,
+    *,
+    cycles: int | None = None,
+    cameras: int = 2,
+    width: int = 320,
+    height: int = 240,
+    fps: float = 30.0,
+    rate_hz: float = 30.0,
+    noise: int = 8,
+    out_dir: str | Path | None = None,
+) -> dict[str, Any]:
+    """The control loop's period without and with the recorder, alternating in one run.
+
+    Args:
+        duration_s: total measured time, split into ``2 * cycles`` equal segments [s].
+        cycles: how many (without, with) pairs; default one per 20 s, so that a change of the
+            machine's load during the run falls on both sides alike.
+        cameras, width, height, fps: the generated cameras [px], [Hz].
+        rate_hz: recording rate [Hz].
+        noise: pixel noise of the generated images (what makes deflating cost) [0..255].
+        out_dir: where the demo files go (default: a temporary directory, deleted afterwards).
+    """
+    import asyncio
+
+    from copilot.config import CopilotConfig, RecordingConfig
+    from copilot.errors import ConfigError
+    from sim.headless import run_headless
+
+    if cycles is None:
+        cycles = max(1, round(duration_s / 20.0))
+    if not (duration_s > 0 and cycles >= 1 and cameras >= 0):
+        raise ConfigError(f"bench record: need duration > 0, cycles >= 1, cameras >= 0 (got {duration_s}, {cycles}, {cameras})")
+    segment = duration_s / (2 * cycles)
+    if segment <= 2 * _SETTLE_S:
+        raise ConfigError(f"bench record: segments of {segment:.2f} s are too short; give a longer --duration")
+    tmp = None if out_dir is not None else tempfile.mkdtemp(prefix="copilot-bench-record-")
+    root = Path(out_dir if out_dir is not None else tmp)  # type: ignore[arg-type]
+    rec_cfg = RecordingConfig(dir=str(root), task="bench", rate_hz=rate_hz, pre_steps=0)
+    result: dict[str, Any] = {}
+    cam_args = dict(n=cameras, width=width, height=height, fps=fps, noise=noise)
+
+    async def orchestrate(session: Any) -> None:
+        try:
+            result.update(await _segments(session, rec_cfg, cam_args, segment, cycles))
+        finally:
+            session.controller.stop()  # the run lasts as long as the segments do
+
+    # The time limit only guards against a hang: set-ups and closes between segments take time too.
+    limit = 2.0 * duration_s + 4 * cycles * _SETTLE_S + 60.0
+    try:
+        asyncio.run(run_headless(CopilotConfig(), limit, scenario=False, log=lambda s: None, extra=orchestrate))
+        if not result:
+            raise ConfigError("bench record: the run ended before its segments did")
+        result.update(_read_back(root / "bench"))
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+    result.update({"duration_s": duration_s, "cycles": cycles, "cameras": cameras, "width": width,
+                   "height": height, "fps": fps, "rate_hz": rate_hz})
+    return result
+
+
+async def _segments(session: Any, rec_cfg: Any, cam: dict[str, Any], segment: float, cycles: int) -> dict[str, Any]:
+    import asyncio
+    import time
+
+    import numpy as np
+
+    from copilot.messages import OperatorAction
+    from copilot.recording.recorder import CameraFeed, Recorder
+    from drivers.camera import PatternCamera
+
+    controller = session.controller
+    meter = controller.meters["control"]
+    periods: dict[str, list[np.ndarray]] = {"without": [], "with": []}
+    totals = {"steps": 0, "missed": 0, "dropped": 0, "missing": 0, "peak": 0, "files": 0, "errors": []}
+
+    cpu = {"without": [0.0, 0.0], "with": [0.0, 0.0]}  # process CPU time, wall time [s]
+
+    async def measure(kind: str, seconds: float) -> None:
+        start, c0, w0 = meter.ticks, time.process_time(), time.monotonic()
+        await asyncio.sleep(seconds)
+        periods[kind].append(meter.periods_ms(last=meter.ticks - start))
+        cpu[kind][0] += time.process_time() - c0
+        cpu[kind][1] += time.monotonic() - w0
+
+    await asyncio.sleep(1.0)  # the controller's start-up and the resume
+    for _ in range(cycles):
+        await asyncio.sleep(_SETTLE_S)
+        await measure("without", segment - _SETTLE_S)
+        cams = [PatternCamera(f"cam{i}", width=cam["width"], height=cam["height"], fps=cam["fps"], noise=cam["noise"])
+                for i in range(cam["n"])]
+        feed = CameraFeed(controller.bus, cams)
+        rec = Recorder(controller.bus, rec_cfg, follower_model=controller.pipeline.follower,
+                       leader_model=controller.pipeline.leader, cameras=feed.specs, sim=True)
+        tasks = [asyncio.create_task(feed.run()), asyncio.create_task(rec.run())]
+        await asyncio.sleep(_SETTLE_S)
+        controller.send(OperatorAction.RECORD_START, origin="bench")
+        await measure("with", segment - _SETTLE_S)
+        controller.send(OperatorAction.RECORD_STOP, origin="bench")
+        await asyncio.sleep(0.1)
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        c = rec.counters
+        totals["steps"] += c.steps
+        totals["missed"] += c.missed
+        totals["dropped"] += c.dropped
+        totals["missing"] += c.missing_frames
+        totals["peak"] = max(totals["peak"], rec.writer.peak_depth)
+        totals["files"] += len(c.files)
+        if rec.error:
+            totals["errors"].append(rec.error)
+    out: dict[str, Any] = {}
+    for kind, parts in periods.items():
+        p = np.concatenate(parts) if parts else np.zeros(0)
+        out[f"period_ms_p99_{kind}"] = round(float(np.percentile(p, 99)), 4) if p.size else 0.0
+        out[f"period_ms_p50_{kind}"] = round(float(np.percentile(p, 50)), 4) if p.size else 0.0
+        out[f"period_ms_max_{kind}"] = round(float(p.max()), 4) if p.size else 0.0
+        out[f"ticks_{kind}"] = int(p.size)
+        # The process's CPU use: what the recorder costs, whatever else the machine is doing.
+        out[f"cpu_percent_{kind}"] = round(100.0 * cpu[kind][0] / cpu[kind][1], 1) if cpu[kind][1] else 0.0
+    base = out["period_ms_p99_without"]
+    out["p99_increase_pct"] = round(100.0 * (out["period_ms_p99_with"] / base - 1.0), 2) if base else 0.0
+    out["steps_recorded"] = totals["steps"]
+    out["steps_missed"] = totals["missed"]  # recording ticks the event loop was too late for
+    out["steps_dropped"] = totals["dropped"]
+    out["missing_frames"] = totals["missing"]
+    out["frames_dropped"] = totals["dropped"] * cam["n"] + totals["missing"]
+    out["queue_peak"] = totals["peak"]
+    out["files"] = totals["files"]
+    out["errors"] = totals["errors"]
+    return out
+
+
+def _read_back(root: Path) -> dict[str, Any]:
+    """What the files say: frames stored, bytes, and camera frames the 30 Hz sampling skipped or repeated."""
+    import h5py
+    import numpy as np
+
+    frames = skipped = repeated = 0
+    size = 0
+    for f in sorted(root.rglob("*.hdf5")):
+        size += f.stat().st_size
+        with h5py.File(f, "r") as h:
+            for key, ds in h["frame_seq"].items() if "frame_seq" in h else ():
+                seq = np.asarray(ds)
+                seq = seq[seq >= 0]
+                frames += int(seq.size)
+                if seq.size > 1:
+                    d = np.diff(seq)
+                    repeated += int(np.count_nonzero(d == 0))
+                    skipped += int(np.sum(np.maximum(d - 1, 0)))
+    return {"frames_recorded": frames, "camera_frames_skipped": skipped, "camera_frames_repeated": repeated,
+            "bytes_written": size}
+
+
+def _bench_record(args: argparse.Namespace) -> int:
+    result = run_record_bench(args.duration, cycles=args.cycles, cameras=args.cameras, width=args.width,
+                              height=args.height, fps=args.fps, rate_hz=args.rate, noise=args.noise,
+                              out_dir=args.dir)
+    _emit(result, args.json)
+    return 0
+
+
+def _add_bench(bench: argparse._SubParsersAction) -> None:
+    p = bench.add_parser("record", help="control-loop period p99 without and with the recorder, in one run")
+    p.add_argument("--duration", type=float, default=60.0,
+                   help="measured time, all segments together [s]; half of it records (1200: the 10 min soak)")
+    p.add_argument("--cycles", type=int, default=None, help="(without, with) segment pairs (default: one per 20 s)")
+    p.add_argument("--cameras", type=int, default=2)
+    p.add_argument("--width", type=int, default=320)
+    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--rate", type=float, default=30.0, help="recording rate [Hz]")
+    p.add_argument("--noise", type=int, default=8, help="pixel noise of the generated images [0..255]")
+    p.add_argument("--dir", default=None, help="keep the demo files here (default: a temporary directory)")
+    p.add_argument("--json", action="store_true", help="print compact JSON on one line")
+    p.set_defaults(func=_bench_record)
+
+
+def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
+    """Add ``dataset`` to the top-level commands and ``record`` to ``bench``."""
+    _add_dataset(sub)
+    _add_bench(bench)

@@ -1,0 +1,508 @@
+"""Reading recorded datasets: ``copilot dataset info``, ``verify`` and ``export``.
+
+A dataset is a file or a directory searched recursively for ``*.hdf5`` episodes (the recorder's
+layout is ``<dir>/<task>/{demos,clips}/``). Files still named ``*.hdf5.tmp`` were never closed (a
+crash, or a recording in progress): they are listed as incomplete and never read as episodes.
+
+Exports:
+
+- **robomimic** (one file): ``data/demo_N/{obs/<key>, actions, rewards, dones}``, ``num_samples``
+  on each demo, ``total`` and ``env_args`` on ``data``, ``mask/train`` and ``mask/valid``, and the
+  intervention labels per step in ``data/demo_N/intv_labels``. See ``docs/dataset.md``.
+- **ACT** (a directory): ``episode_N.hdf5`` with ``/observations/qpos``, ``/observations/qvel``,
+  ``/observations/images/<cam>``, ``/action`` and the ``sim`` attribute, as ACT's loader reads them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import h5py
+import numpy as np
+from numpy.typing import NDArray
+
+from copilot.errors import DatasetError
+from copilot.recording.schema import (
+    EXTENSION,
+    FILE_ATTRS,
+    FRAME_SEQ_GROUP,
+    IMAGE_GROUP,
+    KINDS,
+    MODE_CODES,
+    OPTIONAL_ATTRS,
+    SOURCE_CODES,
+    STAMP_GROUP,
+    STEP_DATASETS,
+    TMP_SUFFIX,
+    check_version,
+)
+from copilot.messages import Source
+
+__all__ = [
+    "Problem",
+    "find_episodes",
+    "info",
+    "verify",
+    "verify_file",
+    "export_robomimic",
+    "export_act",
+    "ROBOMIMIC_OBS",
+]
+
+_HUMAN, _POLICY, _HOLD = SOURCE_CODES[Source.HUMAN], SOURCE_CODES[Source.POLICY], SOURCE_CODES[Source.HOLD]
+# robomimic observation key <- copilot dataset (the robosuite-style names robomimic configs use).
+ROBOMIMIC_OBS = {
+    "robot0_joint_pos": "obs/q",
+    "robot0_joint_vel": "obs/dq",
+    "robot0_gripper_qpos": "obs/gripper",
+    "robot0_eef_pos": "obs/ee_pos",
+    "robot0_eef_quat": "obs/ee_quat",  # reordered to (x, y, z, w), robosuite's order
+    "leader_handle_pos": "leader/handle_pos",
+    "map_alpha": "map/alpha",
+}
+INTV_INTERVENTION, INTV_ROBOT, INTV_PRE = 1, 0, -1  # robomimic intv_labels values
+
+
+@dataclass(frozen=True, slots=True)
+class Problem:
+    """One thing wrong with one file.
+
+    Attributes:
+        path: the file.
+        message: what is wrong.
+    """
+
+    path: Path
+    message: str
+
+    def __str__(self) -> str:
+        return f"{self.path}: {self.message}"
+
+
+def find_episodes(path: str | Path) -> tuple[list[Path], list[Path]]:
+    """(episodes, incomplete): the ``*.hdf5`` files under ``path`` (or ``path`` itself), sorted,
+    and the ``*.hdf5.tmp`` files that were never closed.
+
+    Raises:
+        DatasetError: ``path`` does not exist.
+    """
+    p = Path(path)
+    if p.is_file():
+        return ([], [p]) if p.name.endswith(EXTENSION + TMP_SUFFIX) else ([p], [])
+    if not p.is_dir():
+        raise DatasetError(f"{p}: no such file or directory")
+    episodes = sorted(f for f in p.rglob("*" + EXTENSION) if f.is_file())
+    incomplete = sorted(f for f in p.rglob("*" + EXTENSION + TMP_SUFFIX) if f.is_file())
+    return episodes, incomplete
+
+
+def _open(path: Path) -> h5py.File:
+    try:
+        h = h5py.File(path, "r")
+    except OSError as err:
+        raise DatasetError(f"{path}: not a readable HDF5 file ({err})") from err
+    try:
+        check_version(h.attrs, path)
+    except DatasetError:
+        h.close()
+        raise
+    return h
+
+
+def _attr_str(h: h5py.File, key: str) -> str:
+    v = h.attrs.get(key, "")
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
+def _cameras(h: h5py.File) -> list[str]:
+    try:
+        names = json.loads(_attr_str(h, "cameras") or "[]")
+    except json.JSONDecodeError:
+        names = []
+    return [str(n) for n in names]
+
+
+# ---------------------------------------------------------------------------------------- info
+
+
+def info(path: str | Path) -> dict[str, Any]:
+    """Summary of a dataset: demos, clips, steps, duration, cameras, alpha histogram, shares.
+
+    Raises:
+        DatasetError: ``path`` is missing, holds no episode, or a file is not readable (the
+            message names it); :class:`~copilot.errors.SchemaVersionError` for a newer schema.
+    """
+    episodes, incomplete = find_episodes(path)
+    if not episodes:
+        raise DatasetError(f"{path}: no *{EXTENSION} episodes (incomplete: {len(incomplete)})")
+    kinds: Counter[str] = Counter()
+    sources: Counter[int] = Counter()
+    alphas: Counter[float] = Counter()
+    cameras: dict[str, list[int]] = {}
+    tasks: set[str] = set()
+    steps = intervention = pre = 0
+    duration = 0.0
+    for f in episodes:
+        with _open(f) as h:
+            kinds[_attr_str(h, "kind")] += 1
+            tasks.add(_attr_str(h, "task"))
+            t = np.asarray(h["time_ns"])
+            n = int(t.size)
+            steps += n
+            rate = float(h.attrs.get("rate_hz", 0.0)) or 1.0
+            duration += ((int(t[-1]) - int(t[0])) * 1e-9 + 1.0 / rate) if n else 0.0
+            sources.update(np.asarray(h["source"]).tolist())
+            intervention += int(np.count_nonzero(h["intervention"]))
+            pre += int(np.count_nonzero(h["pre_intervention"])) if "pre_intervention" in h else 0
+            a = np.asarray(h["map/alpha"])
+            alphas.update(float(f"{v:.3g}") for v in a[np.isfinite(a)])
+            for cam in _cameras(h):
+                key = f"{IMAGE_GROUP}/{cam}"
+                if key in h:
+                    cameras[cam] = list(h[key].shape[1:3])
+    total = max(1, steps)
+    return {
+        "path": str(path),
+        "files": len(episodes),
+        "demos": kinds.get("demo", 0),
+        "clips": kinds.get("clip", 0),
+        "tasks": sorted(tasks),
+        "steps": steps,
+        "duration_s": round(duration, 3),
+        "cameras": {k: {"height": v[0], "width": v[1]} for k, v in sorted(cameras.items())},
+        "alpha_histogram": {f"{k:g}": alphas[k] for k in sorted(alphas)},
+        "share": {
+            "human": round(sources.get(_HUMAN, 0) / total, 4),
+            "policy": round(sources.get(_POLICY, 0) / total, 4),
+            "hold": round(sources.get(_HOLD, 0) / total, 4),
+        },
+        "intervention_steps": intervention,
+        "pre_intervention_steps": pre,
+        "incomplete": [str(p) for p in incomplete],
+    }
+
+
+# -------------------------------------------------------------------------------------- verify
+
+
+def verify(path: str | Path) -> tuple[list[Path], list[Problem], list[Path]]:
+    """(files checked, problems, incomplete files) for a file or a directory.
+
+    A directory without any episode is a problem; incomplete ``.tmp`` files are reported but are
+    not problems (a crash loses the open file by design, and nothing else).
+    """
+    episodes, incomplete = find_episodes(path)
+    problems: list[Problem] = []
+    if not episodes:
+        problems.append(Problem(Path(path), f"no *{EXTENSION} episodes found"))
+    for f in episodes:
+        problems += [Problem(f, m) for m in verify_file(f)]
+    return episodes, problems, incomplete
+
+
+def verify_file(path: str | Path) -> list[str]:
+    """Everything wrong with one episode file against the schema (an empty list when it is whole)."""
+    p = Path(path)
+    try:
+        h = _open(p)
+    except DatasetError as err:
+        return [str(err).removeprefix(f"{p}: ")]
+    with h:
+        try:
+            return list(_check(h))
+        except (OSError, KeyError, ValueError, RuntimeError) as err:  # a corrupt chunk, a broken link
+            return [f"unreadable: {type(err).__name__}: {err}"]
+
+
+def _check(h: h5py.File) -> Iterator[str]:
+    yield from _check_attrs(h)
+    lengths: dict[str, int] = {}
+    n = m = None
+    complete = True
+    for spec in STEP_DATASETS:
+        if spec.name not in h:
+            if spec.required:
+                complete = False
+                yield f"dataset {spec.name!r} missing"
+            continue
+        ds = h[spec.name]
+        if ds.dtype != np.dtype(spec.dtype):
+            yield f"{spec.name}: dtype {ds.dtype}, expected {spec.dtype}"
+        if ds.ndim != 1 + len(spec.trailing):
+            yield f"{spec.name}: shape {ds.shape}, expected (N{''.join(f', {d}' for d in spec.trailing)})"
+            continue
+        for dim, want in zip(ds.shape[1:], spec.trailing):
+            if want == "n":
+                n = dim if n is None else n
+                want = n
+            elif want == "m":
+                m = dim if m is None else m
+                want = m
+            if dim != want:
+                yield f"{spec.name}: shape {ds.shape}, expected trailing {spec.trailing} (n={n}, m={m})"
+        lengths[spec.name] = ds.shape[0]
+        np.asarray(ds)  # reading every chunk checks its checksum
+    cams = _cameras(h)
+    for cam in cams:
+        yield from _check_images(h, cam, lengths)
+    for group in (STAMP_GROUP, FRAME_SEQ_GROUP):
+        if group in h:
+            for key, ds in h[group].items():
+                lengths[f"{group}/{key}"] = ds.shape[0]
+                np.asarray(ds)
+    if len(set(lengths.values())) > 1:
+        yield f"datasets differ in length: {dict(sorted(lengths.items()))}"
+        return
+    if complete and lengths:  # the value checks need every required dataset
+        yield from _check_values(h, n, cams)
+
+
+def _check_attrs(h: h5py.File) -> Iterator[str]:
+    for key, typ in FILE_ATTRS.items():
+        if key not in h.attrs:
+            yield f"attribute {key!r} missing"
+            continue
+        v = h.attrs[key]
+        if typ is str and not isinstance(v, (str, bytes)):
+            yield f"attribute {key!r} must be a string, got {v!r}"
+        elif typ in (int, float) and not np.issubdtype(np.asarray(v).dtype, np.number):
+            yield f"attribute {key!r} must be a number, got {v!r}"
+    if _attr_str(h, "kind") not in KINDS:
+        yield f"kind must be one of {', '.join(KINDS)}, got {_attr_str(h, 'kind')!r}"
+    for key in ("follower_joint_names", "cameras"):
+        try:
+            if not isinstance(json.loads(_attr_str(h, key) or "null"), list):
+                yield f"attribute {key!r} must be a JSON list"
+        except json.JSONDecodeError:
+            yield f"attribute {key!r} is not valid JSON"
+    if "complete" in h.attrs and not bool(h.attrs["complete"]):
+        yield "complete = False: the file was never closed (a recovered .tmp?)"
+    for key in OPTIONAL_ATTRS:
+        if key in h.attrs and OPTIONAL_ATTRS[key] is int and not np.issubdtype(np.asarray(h.attrs[key]).dtype, np.integer):
+            yield f"attribute {key!r} must be an integer"
+
+
+def _check_images(h: h5py.File, cam: str, lengths: dict[str, int]) -> Iterator[str]:
+    key = f"{IMAGE_GROUP}/{cam}"
+    if key not in h:
+        yield f"camera {cam!r} listed in 'cameras' but {key!r} missing"
+        return
+    ds = h[key]
+    if ds.dtype != np.uint8 or ds.ndim != 4 or ds.shape[3] != 3:
+        yield f"{key}: must be (N, H, W, 3) uint8, got {ds.shape} {ds.dtype}"
+        return
+    if ds.chunks is None or ds.compression is None:
+        yield f"{key}: must be chunked and compressed (chunks={ds.chunks}, compression={ds.compression})"
+    lengths[key] = ds.shape[0]
+    for i in range(ds.shape[0]):
+        ds[i]  # decompressing each frame checks its zlib checksum
+
+
+def _check_values(h: h5py.File, n: int | None, cams: list[str]) -> Iterator[str]:
+    t = np.asarray(h["time_ns"])
+    if t.size and np.any(np.diff(t) <= 0):
+        yield f"time_ns is not strictly increasing (first at step {int(np.argmax(np.diff(t) <= 0)) + 1})"
+    for name, codes in (("mode", MODE_CODES.values()), ("source", SOURCE_CODES.values())):
+        bad = ~np.isin(np.asarray(h[name]), list(codes))
+        if bad.any():
+            yield f"{name}: code {int(np.asarray(h[name])[bad][0])} at step {int(np.argmax(bad))} is not one of {sorted(codes)}"
+    for name in ("action/q", "action/gripper", "obs/q", "obs/gripper"):
+        bad = ~np.isfinite(np.asarray(h[name])).reshape(t.size, -1).all(axis=1)
+        if bad.any():
+            yield f"{name}: NaN or inf at step {int(np.argmax(bad))}"
+    intervention = np.asarray(h["intervention"]).astype(bool)
+    source = np.asarray(h["source"])
+    if np.any(intervention & (source != _HUMAN)):
+        yield "intervention is True at a step whose source is not human"
+    if "pre_intervention" in h:
+        pre = np.asarray(h["pre_intervention"]).astype(bool)
+        k = int(np.count_nonzero(pre))
+        if k and (not pre[:k].all() or _attr_str(h, "kind") != "clip"):
+            yield "pre_intervention steps must be the first steps of a clip"
+        if k > int(h.attrs.get("pre_steps", 0)):
+            yield f"{k} pre_intervention steps, more than pre_steps = {int(h.attrs.get('pre_steps', 0))}"
+    if "steps" in h.attrs and int(h.attrs["steps"]) != t.size:
+        yield f"attribute steps = {int(h.attrs['steps'])} but the datasets hold {t.size} steps"
+    try:
+        joints = json.loads(_attr_str(h, "follower_joint_names") or "[]")
+    except json.JSONDecodeError:
+        joints = []
+    if n is not None and joints and len(joints) != n:
+        yield f"{len(joints)} follower_joint_names for {n} joints"
+
+
+# ------------------------------------------------------------------------------------- exports
+
+
+def _episodes_for_export(path: str | Path) -> list[Path]:
+    """The episodes under ``path``, checked first: an export never carries a broken file."""
+    files, problems, _ = verify(path)
+    if problems:
+        raise DatasetError("cannot export, the dataset has problems:\n  " + "\n  ".join(map(str, problems)))
+    # Demos first, then clips, each in name order: the base data before the corrections.
+    return sorted(files, key=lambda f: (0 if f.parent.name == "demos" else 1, str(f)))
+
+
+def _read(h: h5py.File, key: str) -> NDArray[Any]:
+    return np.asarray(h[key])
+
+
+def _actions(h: h5py.File) -> NDArray[np.float64]:
+    return np.concatenate([_read(h, "action/q"), _read(h, "action/gripper")[:, None]], axis=1)
+
+
+def _intv_labels(h: h5py.File) -> NDArray[np.int8]:
+    labels = np.where(_read(h, "intervention").astype(bool), INTV_INTERVENTION, INTV_ROBOT).astype(np.int8)
+    if "pre_intervention" in h:
+        labels[_read(h, "pre_intervention").astype(bool)] = INTV_PRE
+    return labels
+
+
+def _copy_images(src: h5py.Dataset, dst_group: h5py.Group, name: str) -> None:
+    """Copy an image dataset chunk by chunk, still compressed (no decode, no re-encode)."""
+    dst = dst_group.create_dataset(
+        name, shape=src.shape, dtype=src.dtype, chunks=src.chunks, compression=src.compression,
+        compression_opts=src.compression_opts,
+    )
+    for i in range(src.shape[0]):
+        mask, data = src.id.read_direct_chunk((i, 0, 0, 0))
+        dst.id.write_direct_chunk((i, 0, 0, 0), data, mask)
+
+
+def _split(names: Sequence[str], valid_fraction: float, seed: int) -> tuple[list[str], list[str]]:
+    if not 0.0 <= valid_fraction < 1.0:
+        raise DatasetError(f"valid fraction must be in [0, 1), got {valid_fraction}")
+    order = list(np.random.default_rng(seed).permutation(len(names)))
+    n_valid = int(math.floor(valid_fraction * len(names)))
+    if valid_fraction > 0 and len(names) >= 2:
+        n_valid = max(1, n_valid)
+    valid = sorted((names[i] for i in order[:n_valid]), key=names.index)
+    train = [n for n in names if n not in valid]
+    return train, valid
+
+
+def export_robomimic(
+    path: str | Path, out: str | Path, *, valid_fraction: float = 0.1, seed: int = 0, next_obs: bool = False
+) -> dict[str, Any]:
+    """Write the episodes under ``path`` as one robomimic HDF5 file at ``out``.
+
+    Args:
+        path: a file or a directory of episodes.
+        out: the robomimic file to write (replaced).
+        valid_fraction: share of demos in ``mask/valid`` (at least one when there are two or more).
+        seed: the split's seed.
+        next_obs: also write ``next_obs/<key>`` (observations one step later, the last repeated).
+
+    Returns:
+        {"demos", "total", "train", "valid", "out"}.
+    """
+    files = _episodes_for_export(path)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + TMP_SUFFIX)
+    names: list[str] = []
+    total = 0
+    env_meta: dict[str, Any] = {}
+    with h5py.File(tmp, "w") as dst:
+        data = dst.create_group("data")
+        for i, f in enumerate(files):
+            with _open(f) as src:
+                name = f"demo_{i}"
+                total += _robomimic_demo(src, data.create_group(name), f, next_obs)
+                names.append(name)
+                env_meta = env_meta or _env_args(src)
+        data.attrs["total"] = total
+        data.attrs["env_args"] = json.dumps(env_meta)
+        train, valid = _split(names, valid_fraction, seed)
+        dst.create_dataset("mask/train", data=np.array(train, dtype="S"))
+        dst.create_dataset("mask/valid", data=np.array(valid, dtype="S"))
+    tmp.replace(out)
+    return {"out": str(out), "demos": len(names), "total": total, "train": len(train), "valid": len(valid)}
+
+
+def _env_args(src: h5py.File) -> dict[str, Any]:
+    """robomimic's env metadata: no simulator of robomimic's can replay these, so type is 0."""
+    return {
+        "env_name": f"copilot/{_attr_str(src, 'task')}",
+        "type": 0,
+        "env_kwargs": {
+            "follower_robot": _attr_str(src, "follower_robot"),
+            "leader_robot": _attr_str(src, "leader_robot"),
+            "follower_joint_names": json.loads(_attr_str(src, "follower_joint_names") or "[]"),
+            "rate_hz": float(src.attrs.get("rate_hz", 0.0)),
+            "cameras": _cameras(src),
+            "action": "follower joint position targets [rad] then gripper 0 open .. 1 closed",
+            "eef_quat": "x, y, z, w",
+        },
+    }
+
+
+def _robomimic_demo(src: h5py.File, demo: h5py.Group, f: Path, next_obs: bool) -> int:
+    n = int(src["time_ns"].shape[0])
+    obs = demo.create_group("obs")
+    for key, name in ROBOMIMIC_OBS.items():
+        a = _read(src, name)
+        if name.endswith("quat"):
+            a = a[:, [1, 2, 3, 0]]
+        obs.create_dataset(key, data=a.reshape(n, -1))
+    for cam in _cameras(src):
+        _copy_images(src[f"{IMAGE_GROUP}/{cam}"], obs, f"{cam}_image")
+    if next_obs:
+        nxt = demo.create_group("next_obs")
+        shift = np.minimum(np.arange(n) + 1, n - 1)
+        for key in obs:
+            nxt.create_dataset(key, data=np.asarray(obs[key])[shift], chunks=obs[key].chunks,
+                               compression=obs[key].compression)
+    actions = _actions(src)
+    demo.create_dataset("actions", data=actions)
+    demo.create_dataset("rewards", data=np.zeros(n))
+    dones = np.zeros(n, dtype=np.int64)
+    dones[-1] = 1
+    demo.create_dataset("dones", data=dones)
+    demo.create_dataset("intv_labels", data=_intv_labels(src))
+    policy = np.concatenate([_read(src, "policy/q"), _read(src, "policy/gripper")[:, None]], axis=1)
+    demo.create_dataset("policy_actions", data=policy)
+    demo.attrs.update({"num_samples": n, "source_file": str(f), "kind": _attr_str(src, "kind")})
+    return n
+
+
+def export_act(path: str | Path, out_dir: str | Path) -> dict[str, Any]:
+    """Write each episode under ``path`` as ACT's ``episode_N.hdf5`` in ``out_dir``.
+
+    ``qpos`` and ``action`` are the follower joints then the gripper (ACT's layout); ``qvel``
+    likewise, the gripper's rate by finite differences.
+
+    Returns:
+        {"out", "episodes", "cameras"}.
+    """
+    files = _episodes_for_export(path)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cameras: list[str] = []
+    for i, f in enumerate(files):
+        target = out / f"episode_{i}.hdf5"
+        tmp = target.with_name(target.name + TMP_SUFFIX)
+        with _open(f) as src, h5py.File(tmp, "w") as dst:
+            cameras = _cameras(src)
+            n = int(src["time_ns"].shape[0])
+            rate = float(src.attrs.get("rate_hz", 30.0))
+            g = _read(src, "obs/gripper")
+            dg = np.gradient(g) * rate if n > 1 else np.zeros(n)
+            dst.attrs["sim"] = bool(src.attrs.get("sim", False))
+            dst.attrs["source_file"] = str(f)
+            dst.attrs["kind"] = _attr_str(src, "kind")
+            obs = dst.create_group("observations")
+            obs.create_dataset("qpos", data=np.concatenate([_read(src, "obs/q"), g[:, None]], axis=1))
+            obs.create_dataset("qvel", data=np.concatenate([_read(src, "obs/dq"), dg[:, None]], axis=1))
+            images = obs.create_group("images")
+            for cam in cameras:
+                _copy_images(src[f"{IMAGE_GROUP}/{cam}"], images, cam)
+            dst.create_dataset("action", data=_actions(src))
+            dst.create_dataset("intervention", data=_intv_labels(src))
+        tmp.replace(target)
+    return {"out": str(out), "episodes": len(files), "cameras": cameras}

@@ -1,0 +1,120 @@
+"""Factories of the leader device drivers, referenced by name from ``copilot.registry``.
+
+``serial``: the real device on ``[leader] port`` with the calibration the config names.
+``emulated``: the same driver against the firmware emulator on a pseudo-terminal, in this process,
+so that ``copilot run --sim --headless --leader emulated`` runs the real serial stack in simulation.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+from typing import Any
+
+from copilot.config import CopilotConfig, LeaderConfig
+from copilot.devices import Leader
+from copilot.kinematics import RobotModel
+from copilot.messages import LeaderCommand, LeaderState
+from drivers.calibration import Calibration, load_calibration, record_calibration
+from drivers.emulator import EmulatorConfig, LeaderEmulator, fault_profile
+from drivers.serial_leader import SerialLeader
+from sim.leader import OperatorModel, ScriptedHand
+
+__all__ = ["serial_leader", "emulated_leader", "EmulatedLeader"]
+
+
+def serial_leader(cfg: CopilotConfig, model: RobotModel, *, port: str | None = None, **_: Any) -> SerialLeader:
+    """The leader on ``cfg.leader.port`` (or ``port``).
+
+    Raises:
+        CalibrationError: no calibration configured, no such file, or one for another joint count.
+        ConfigError: no port.
+    """
+    cal = load_calibration(cfg.leader.calibration, joints=model.dof)
+    return SerialLeader(model, cfg.leader, cal, port=port)
+
+
+class EmulatedLeader(Leader):
+    """The serial driver on an emulated device: the emulator starts in ``connect``, stops in ``close``.
+
+    Args:
+        model: the leader's model.
+        config: the ``[leader]`` section (the emulator is built to match it).
+        emulator: the emulated device (not started).
+        calibration: the device's calibration; None records one against the emulator at connect,
+            while it sits in its cradle, exactly as ``copilot calibrate leader`` does.
+
+    Attributes:
+        driver: the :class:`SerialLeader` once connected.
+    """
+
+    name = "emulated-leader"
+
+    def __init__(
+        self, model: RobotModel, config: LeaderConfig, emulator: LeaderEmulator, calibration: Calibration | None = None
+    ) -> None:
+        super().__init__()
+        self.model = model
+        self.dof = model.dof
+        self.cfg = config
+        self.emulator = emulator
+        self.calibration = calibration
+        self.driver: SerialLeader | None = None
+
+    async def _connect(self) -> None:
+        port = self.emulator.start()
+        try:
+            if self.calibration is None:
+                self.calibration = await asyncio.to_thread(record_calibration, self.cfg, port=port, duration_s=0.5)
+            self.driver = SerialLeader(self.model, self.cfg, self.calibration, port=port)
+            await self.driver.connect()
+        except BaseException:
+            self.emulator.stop()
+            raise
+
+    async def _close(self) -> None:
+        try:
+            if self.driver is not None:
+                await self.driver.close()
+        finally:
+            self.emulator.stop()
+
+    async def _read(self) -> LeaderState:
+        assert self.driver is not None
+        return await self.driver.read()
+
+    async def _command(self, cmd: LeaderCommand) -> None:
+        assert self.driver is not None
+        await self.driver.command(cmd)
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """The driver's counters (what a real device would show)."""
+        return self.driver.counters if self.driver is not None else {}
+
+
+def emulated_leader(
+    cfg: CopilotConfig,
+    model: RobotModel,
+    *,
+    operator: OperatorModel | None = None,
+    faults: str | None = None,
+    calibration: Calibration | None = None,
+    link: str | os.PathLike[str] | None = None,
+    seed: int = 0,
+    **_: Any,
+) -> EmulatedLeader:
+    """The serial leader on an emulated device moved by ``operator`` (a scripted hand by default).
+
+    Args:
+        faults: a fault profile name ("none", "noisy", "disconnect").
+        calibration: skip recording one at connect (the emulator with the same seed is the same device).
+        link: the emulated port's path (default: a temporary one).
+        seed: the emulator's random seed.
+    """
+    lc = cfg.leader
+    if lc.calibration and calibration is None:
+        calibration = load_calibration(lc.calibration, joints=model.dof)
+    emu_cfg = EmulatorConfig.for_leader(lc, faults=fault_profile(faults), seed=seed)
+    emulator = LeaderEmulator(model, operator or ScriptedHand(), emu_cfg, link=link)
+    return EmulatedLeader(model, lc, emulator, calibration)

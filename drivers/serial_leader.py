@@ -1,0 +1,616 @@
+"""The leader on a serial port (USB CDC or a UART): the host side of ``docs/leader-protocol.md``.
+
+A reader thread owns the port's input: it blocks in the port's read (with a timeout, off the event
+loop), stamps the bytes when they arrive, decodes frames, runs every IMU sample through the
+orientation filter and publishes the newest :class:`~copilot.messages.LeaderState` by replacing one
+reference, which :meth:`SerialLeader.read` returns. Commands are encoded and written from the
+caller's thread by a non-blocking write at the control rate; they are the device's heartbeat.
+
+Faults never reach the control loop as exceptions. Bad bytes are counted and skipped by the
+decoder. A port that disappears makes the state stale (the controller's watchdog then holds the
+follower), the thread reopens the port every ``reconnect_interval_s`` and resumes after a new
+handshake, and a device that reports fault bits stops updating the state likewise.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import random
+import select
+import threading
+import time
+from dataclasses import dataclass
+from functools import partial
+from typing import Any, Callable
+
+import numpy as np
+
+from copilot.config import LeaderConfig
+from copilot.devices import Leader
+from copilot.errors import ConfigError, ConnectionLost, CopilotError, DeviceError, DeviceTimeout, ProtocolError
+from copilot.kinematics import RobotModel
+from copilot.messages import LeaderCommand, LeaderState
+from drivers.calibration import Calibration, EncoderMap, check_calibration
+from drivers.imu import ImuNoise, OrientationEKF, yaw_of
+from drivers.protocol import (
+    PROTOCOL_MINOR,
+    PROTOCOL_VERSION,
+    CommandFrame,
+    CommandMode,
+    FaultBits,
+    Feature,
+    Frame,
+    Hello,
+    Info,
+    StateFrame,
+    Status,
+    StreamDecoder,
+    encode_command,
+    encode_frame,
+)
+
+__all__ = ["Link", "PortReader", "open_link", "serial_port", "SerialLeader", "imu_noise_of"]
+
+# Port read timeout [s]: how long the reader blocks when nothing arrives (bounds how fast it stops).
+_READ_TIMEOUT_S = 0.05
+_HELLO_EVERY_S = 0.1
+_STALL_S = 0.25  # no state frame for this long on an open port: ask for the stream again
+_PORT_ERRORS = (OSError, TypeError, ValueError, AttributeError)  # SerialException is an OSError
+_IMU_OK, _MAG_OK = int(Status.IMU_OK), int(Status.MAG_OK)  # plain ints: IntFlag arithmetic is slow
+
+
+def serial_port(url: str, baudrate: int, timeout_s: float = _READ_TIMEOUT_S) -> Any:
+    """Open ``url`` with pyserial (a device path or any pyserial URL) for this protocol.
+
+    Raises:
+        ConnectionLost: the port cannot be opened (the message names it and says why).
+    """
+    import serial  # imported here: copilot's core never needs pyserial
+
+    try:
+        # write_timeout=0: writes never block the caller (a full buffer drops the command instead).
+        return serial.serial_for_url(url, baudrate=baudrate, timeout=timeout_s, write_timeout=0)
+    except (serial.SerialException, OSError, ValueError) as err:
+        raise ConnectionLost(f"{url}: cannot open the leader's port: {err}") from err
+
+
+class PortReader:
+    """Whatever has arrived on a pyserial-like port; blocks up to the port's timeout when nothing has.
+
+    On pyserial's POSIX ports it reads the file descriptor directly: pyserial's own ``read`` makes
+    two selects, two reads and an ioctl per frame, this one select and one read. Other ports (an
+    in-memory test port, ``loop://``) go through pyserial's API.
+    """
+
+    def __init__(self, port: Any) -> None:
+        self.port = port
+        self._fd_path = type(port).__module__ == "serial.serialposix"
+
+    def read(self) -> bytes:
+        """The bytes that arrived (empty after the timeout or a ``cancel_read``).
+
+        Raises:
+            OSError: the port failed (pyserial's SerialException), e.g. the device was unplugged.
+        """
+        return self._read_fd() if self._fd_path else self._read_port()
+
+    def _read_port(self) -> bytes:
+        port = self.port
+        data = port.read(port.in_waiting or 1)
+        if data:
+            rest = port.in_waiting
+            if rest:
+                data += port.read(rest)
+        return data
+
+    def _read_fd(self) -> bytes:
+        port = self.port
+        fd, abort = port.fd, port.pipe_abort_read_r
+        if fd is None:
+            raise ConnectionLost("port closed")
+        ready, _, _ = select.select([fd, abort], [], [], port.timeout)
+        if abort in ready:
+            os.read(abort, 1000)  # cancel_read(): the driver is stopping
+            return b""
+        if not ready:
+            return b""
+        data = os.read(fd, 65536)
+        if not data:  # readable but empty: the other end hung up (as pyserial reports it)
+            raise ConnectionLost("device reports readiness to read but returned no data (disconnected?)")
+        return data
+
+
+@dataclass
+class Link:
+    """An open port after a successful handshake.
+
+    Attributes:
+        port: the pyserial port object.
+        info: the device's answer to HELLO.
+        decoder: the stream decoder of this port's input.
+        frames: frames that arrived during the handshake after INFO (state frames, in order).
+        arrived_ns: when those frames arrived [ns, monotonic].
+    """
+
+    port: Any
+    info: Info
+    decoder: StreamDecoder
+    frames: list[Frame]
+    arrived_ns: int
+
+    def __post_init__(self) -> None:
+        self._reader = PortReader(self.port)
+
+    def read_frames(self) -> list[Frame]:
+        """Frames completed by the next read (blocks up to the port's timeout)."""
+        return self.read()[0]
+
+    def read(self) -> tuple[list[Frame], int]:
+        """(frames, arrival time [ns]) of the next read; blocks up to the port's timeout.
+
+        Raises:
+            OSError: the port failed (pyserial's SerialException), e.g. the device was unplugged.
+        """
+        data = self._reader.read()
+        t = time.monotonic_ns()
+        return (self.decoder.feed(data), t) if data else ([], t)
+
+    def write(self, data: bytes) -> bool:
+        """Write without blocking; False when the port took less than all of it."""
+        n = self.port.write(data)
+        return n is None or n == len(data)
+
+    def close(self) -> None:
+        """Close the port; never raises."""
+        try:
+            self.port.close()
+        except Exception:  # closing a port that already went away may fail; it is gone either way
+            pass
+
+
+def open_link(
+    url: str,
+    baudrate: int,
+    *,
+    timeout_s: float = 2.0,
+    opener: Callable[[], Any] | None = None,
+    decoder: StreamDecoder | None = None,
+) -> Link:
+    """Open the port, say HELLO, and wait for INFO and the first state frame.
+
+    Args:
+        url: the port (device path or pyserial URL); used when ``opener`` is None, and in messages.
+        baudrate: line rate [baud].
+        timeout_s: how long to wait for the device [s].
+        opener: returns an open pyserial-like port (tests inject an in-memory or loop transport).
+        decoder: the decoder to use (a driver keeps one across reconnects so its counters add up).
+
+    Raises:
+        ConnectionLost: the port cannot be opened.
+        DeviceTimeout: no INFO and state frame within ``timeout_s``.
+        ProtocolError: the device speaks another protocol major version.
+    """
+    port = opener() if opener is not None else serial_port(url, baudrate)
+    dec = decoder if decoder is not None else StreamDecoder()
+    dec.restart()
+    try:
+        return _handshake(port, url, dec, timeout_s)
+    except BaseException:
+        try:
+            port.close()
+        except Exception:  # the original error matters more than a failed close
+            pass
+        raise
+
+
+def _handshake(port: Any, url: str, dec: StreamDecoder, timeout_s: float) -> Link:
+    try:
+        port.reset_input_buffer()  # bytes queued before we opened are from no session of ours
+    except _PORT_ERRORS:
+        pass
+    reader = PortReader(port)
+    nonce = random.getrandbits(32)
+    hello = encode_frame(Hello(nonce=nonce))
+    deadline = time.monotonic() + timeout_s
+    next_hello = 0.0
+    info: Info | None = None
+    frames: list[Frame] = []
+    while True:
+        now = time.monotonic()
+        if now > deadline:
+            what = "no state frame after INFO" if info is not None else "no answer to HELLO"
+            raise DeviceTimeout(f"{url}: {what} within {timeout_s:.1f} s (is it the leader, and powered?)")
+        if info is None and now >= next_hello:
+            port.write(hello)
+            next_hello = now + _HELLO_EVERY_S
+        try:
+            data = reader.read()
+        except _PORT_ERRORS as err:
+            raise ConnectionLost(f"{url}: the port failed during the handshake: {err}") from err
+        t = time.monotonic_ns()
+        for f in dec.feed(data) if data else ():
+            if isinstance(f, Info) and f.nonce == nonce:
+                _check_version(f, url)
+                info = f
+            elif isinstance(f, StateFrame) and info is not None:
+                frames.append(f)
+        if info is not None and frames:
+            return Link(port, info, dec, frames, t)
+
+
+def _check_version(info: Info, url: str) -> None:
+    if info.version != PROTOCOL_VERSION:
+        raise ProtocolError(
+            f"{url}: the device speaks leader protocol v{info.version}.{info.minor}, this host speaks "
+            f"v{PROTOCOL_VERSION}.{PROTOCOL_MINOR}: update the firmware or copilot so that the major versions match"
+        )
+
+
+def imu_noise_of(cfg: LeaderConfig) -> ImuNoise:
+    """The orientation filter's noise model from the leader config."""
+    return ImuNoise(
+        gyro_noise=cfg.imu_gyro_noise,
+        gyro_bias_walk=cfg.imu_gyro_bias_walk,
+        gyro_bias_init=cfg.imu_gyro_bias_init,
+        accel_noise=cfg.imu_accel_noise,
+        accel_gate=cfg.imu_accel_gate,
+        mag_noise=cfg.imu_mag_noise,
+        update_hz=cfg.imu_update_hz,
+        rest_gyro=cfg.imu_rest_gyro,
+        rest_s=cfg.imu_rest_s,
+    )
+
+
+class _Velocity:
+    """Joint velocity over a sliding window of encoder samples (quantisation noise / window)."""
+
+    def __init__(self, n: int, window: int) -> None:
+        self._t = np.zeros(window + 1, dtype=np.int64)
+        self._c = np.zeros((window + 1, n))
+        self._k = 0
+
+    def reset(self) -> None:
+        self._k = 0
+
+    def push(self, t_us: int, counts: tuple[int, ...]) -> None:
+        i = self._k % self._t.size
+        self._t[i] = t_us
+        self._c[i] = counts
+        self._k += 1
+
+    def counts_per_s(self) -> np.ndarray:
+        """(n,) count rate over the window [counts/s] (zero until two samples)."""
+        k, size = self._k, self._t.size
+        if k < 2:
+            return np.zeros(self._c.shape[1])
+        new, old = (k - 1) % size, (k - min(k, size)) % size
+        dt = (int(self._t[new]) - int(self._t[old])) * 1e-6
+        return (self._c[new] - self._c[old]) / dt if dt > 0 else np.zeros(self._c.shape[1])
+
+
+class SerialLeader(Leader):
+    """The leader device behind a serial port.
+
+    Args:
+        model: the leader's kinematic model (its dof must match the device and the calibration).
+        config: the ``[leader]`` section (port, baudrate, encoders, friction, limits, IMU noise).
+        calibration: the device's calibration (see :mod:`drivers.calibration`).
+        port: overrides ``config.port``.
+        opener: returns an open pyserial-like port; default opens ``port`` with pyserial. Called in
+            ``connect`` and on every reconnect, never in ``__init__``.
+        probe: called in the reader thread for each published sample with
+            ``(seq, device t_us, arrival ns, published ns)`` (benchmarks measure latency with it).
+
+    Raises:
+        ConfigError: no port, or per-joint settings that do not match the model.
+        CalibrationError: the calibration is for another joint count.
+    """
+
+    name = "serial-leader"
+
+    def __init__(
+        self,
+        model: RobotModel,
+        config: LeaderConfig,
+        calibration: Calibration,
+        *,
+        port: str | None = None,
+        opener: Callable[[], Any] | None = None,
+        probe: Callable[[int, int, int, int], None] | None = None,
+    ) -> None:
+        super().__init__()
+        self.dof = model.dof
+        if config.joints != model.dof:
+            raise ConfigError(
+                f"[leader] per-joint settings describe {config.joints} joints, the leader URDF has {model.dof}"
+            )
+        check_calibration(calibration, joints=model.dof, source="leader calibration")
+        self.url = port or config.port
+        if not self.url and opener is None:
+            raise ConfigError("[leader] port: required for the serial leader (a device path or pyserial URL)")
+        self.cfg = config
+        self.calibration = calibration
+        self._opener = opener or partial(serial_port, self.url, config.baudrate)
+        self._probe = probe
+        self._enc = EncoderMap.of(config, calibration)
+        self._rad_per_count = self._enc.sign * self._enc.scale
+        self._limits = np.asarray(config.torque_limits, dtype=np.float64)
+        self._fc = np.asarray(config.friction_coulomb, dtype=np.float64)
+        self._fv = np.asarray(config.friction_viscous, dtype=np.float64)
+        self._theta_zero = self._enc.scale * self._enc.zero  # device angle at the reference pose [rad]
+        self._cmd_buf = np.zeros((5, model.dof))  # wire order: tau_ff, q_target, kp, kd, tau_max
+        self._cmd_buf[4] = self._limits
+        mag_ref = calibration.mag_reference if config.use_magnetometer else None
+        self.ekf = OrientationEKF(
+            imu_noise_of(config), alignment=calibration.imu_alignment, mag_reference=mag_ref, gyro_bias=calibration.gyro_bias
+        )
+        self._velocity = _Velocity(self.dof, config.velocity_window)
+        self._decoder = StreamDecoder()
+        self._lock = threading.Lock()  # guards self._link against the reader swapping it mid-write
+        self._link: Link | None = None
+        self._stop = threading.Event()
+        self._ready = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._state: LeaderState | None = None
+        self._prev_t_us: int | None = None
+        self._last_frame_ns = 0
+        self._last_hello_ns = 0
+        self._seq = 0
+        self._cpu_clock: int | None = None
+        self._reader_cpu_final = 0.0  # the reader's CPU time once it has ended [s]
+        self.info: Info | None = None
+        self.last_error = ""
+        self.device_fault = ""
+        self.link_lost_ns: list[int] = []
+        self.link_back_ns: list[int] = []
+        self._n = {
+            "reconnects": 0, "link_losses": 0, "commands_sent": 0, "commands_dropped": 0, "commands_invalid": 0,
+            "device_fault_frames": 0, "imu_invalid_frames": 0, "stream_restarts": 0, "reader_errors": 0,
+        }
+        self._command_cpu_ns = 0
+
+    # ------------------------------------------------------------------ Leader
+    async def _connect(self) -> None:
+        link = await asyncio.to_thread(self._open_checked, self.cfg.connect_timeout_s)
+        self._stop.clear()
+        self._ready.clear()
+        self._install(link)
+        self._thread = threading.Thread(target=self._run, name=f"{self.name}-reader", daemon=True)
+        self._thread.start()
+        if not await asyncio.to_thread(self._ready.wait, self.cfg.connect_timeout_s):
+            await self._shutdown_reader()
+            raise DeviceTimeout(
+                f"{self.url}: no complete leader state within {self.cfg.connect_timeout_s:.1f} s "
+                f"(last problem: {self.device_fault or self.last_error or 'none'})"
+            )
+
+    async def _close(self) -> None:
+        self._send(self._off_frame())  # torques off before letting go of the port
+        await self._shutdown_reader()
+
+    async def _read(self) -> LeaderState:
+        state = self._state
+        assert state is not None  # connect() returns only once a state exists
+        return state
+
+    async def _command(self, cmd: LeaderCommand) -> None:
+        t0 = time.thread_time_ns()
+        if cmd.q_target.shape != (self.dof,):
+            raise DeviceError(f"{self.name}: command has {cmd.q_target.shape[0]} joints, expected {self.dof}")
+        self._send(self._command_frame(cmd))
+        self._command_cpu_ns += time.thread_time_ns() - t0
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """Decoder counters (frames_ok, frames_bad_crc, bytes_skipped, seq_gaps, ...) and link counters."""
+        return {**self._decoder.stats.as_dict(), **self._n}
+
+    @property
+    def link_up(self) -> bool:
+        """Whether the port is open and the device answered the handshake."""
+        return self._link is not None
+
+    def cpu_seconds(self) -> dict[str, float]:
+        """CPU time the driver used: its reader thread, and the command path on the caller's thread [s]."""
+        reader = 0.0
+        if self._cpu_clock is not None:
+            try:
+                reader = time.clock_gettime(self._cpu_clock)
+            except OSError:  # the thread has ended
+                reader = self._reader_cpu_final
+        return {"reader": reader, "command": self._command_cpu_ns * 1e-9}
+
+    # ------------------------------------------------------------------ torque output
+    def friction(self, dq: np.ndarray) -> np.ndarray:
+        """(n,) Coulomb + viscous friction torque at joint velocity ``dq`` [N m]."""
+        return self._fc * np.tanh(dq / self.cfg.friction_smoothing) + self._fv * dq
+
+    def _command_frame(self, cmd: LeaderCommand) -> bytes:
+        """tau_ff (+ friction in TELEOP), clamped; PD target and torques in device coordinates."""
+        tau = cmd.tau_ff
+        state = self._state
+        if cmd.friction_comp and state is not None:
+            tau = tau + self.friction(state.dq)
+        buf, enc, lim = self._cmd_buf, self._enc, self._limits
+        np.clip(tau, -lim, lim, out=buf[0])
+        buf[0] *= enc.sign  # the device applies torque towards increasing counts
+        np.subtract(cmd.q_target, enc.reference, out=buf[1])
+        buf[1] *= enc.sign
+        buf[1] += self._theta_zero
+        np.maximum(cmd.kp, 0.0, out=buf[2])
+        np.maximum(cmd.kd, 0.0, out=buf[3])
+        self._seq += 1
+        try:
+            return encode_command(self._seq, CommandMode.TELEOP if cmd.friction_comp else CommandMode.MIRROR, buf.ravel().tolist())
+        except ProtocolError:  # NaN or inf somewhere in the command: torques off, and count it
+            self._n["commands_invalid"] += 1
+            return self._off_frame()
+
+    def _off_frame(self) -> bytes:
+        self._seq += 1
+        z = (0.0,) * self.dof
+        return encode_frame(CommandFrame(seq=self._seq, mode=CommandMode.OFF, tau_ff=z, q_target=z, kp=z, kd=z, tau_max=z))
+
+    def _send(self, data: bytes) -> None:
+        with self._lock:
+            link = self._link
+            if link is None:
+                self._n["commands_dropped"] += 1
+                return
+            try:
+                ok = link.write(data)
+            except _PORT_ERRORS:
+                ok = False  # the reader finds out and reconnects; the control loop must not
+        self._n["commands_sent" if ok else "commands_dropped"] += 1
+
+    # ------------------------------------------------------------------ link management
+    def _open_checked(self, timeout_s: float) -> Link:
+        link = open_link(self.url, self.cfg.baudrate, timeout_s=timeout_s, opener=self._opener, decoder=self._decoder)
+        try:
+            self._check_info(link.info)
+        except BaseException:
+            link.close()
+            raise
+        return link
+
+    def _check_info(self, info: Info) -> None:
+        if info.joints != self.dof:
+            raise ProtocolError(f"{self.url}: the device has {info.joints} joints, the leader URDF has {self.dof}")
+        check_calibration(self.calibration, device_id=info.device_id, source="leader calibration")
+
+    def _install(self, link: Link) -> None:
+        """Make ``link`` current: fresh filter and velocity state, then its handshake frames."""
+        yaw = yaw_of(self.ekf.handle_rotation()) if self.ekf.initialized else None
+        self.ekf.reset(yaw_hint=yaw)
+        self._velocity.reset()
+        self._prev_t_us = None
+        self.info = link.info
+        with self._lock:
+            self._link = link
+        self._last_frame_ns = link.arrived_ns
+        self._ingest(link.frames, link.arrived_ns)
+
+    def _link_down(self, err: BaseException) -> None:
+        with self._lock:
+            link, self._link = self._link, None
+        if link is not None:
+            link.close()
+            self._n["link_losses"] += 1
+            self.link_lost_ns.append(time.monotonic_ns())
+        self.last_error = f"{type(err).__name__}: {err}"
+
+    def _try_reconnect(self) -> None:
+        try:
+            link = self._open_checked(min(0.5, self.cfg.connect_timeout_s))
+        except (CopilotError, *_PORT_ERRORS) as err:
+            self.last_error = f"{type(err).__name__}: {err}"
+            return
+        self._install(link)
+        self._n["reconnects"] += 1
+        self.link_back_ns.append(time.monotonic_ns())
+
+    async def _shutdown_reader(self) -> None:
+        self._stop.set()
+        link = self._link
+        if link is not None and hasattr(link.port, "cancel_read"):
+            try:
+                link.port.cancel_read()  # wake a blocked read now rather than at its timeout
+            except _PORT_ERRORS:
+                pass
+        if self._thread is not None:
+            await asyncio.to_thread(self._thread.join, 2.0)
+            self._thread = None
+        with self._lock:
+            link, self._link = self._link, None
+        if link is not None:
+            link.close()
+
+    # ------------------------------------------------------------------ reader thread
+    def _run(self) -> None:
+        try:
+            self._cpu_clock = time.pthread_getcpuclockid(threading.get_ident())
+        except (AttributeError, OSError):
+            self._cpu_clock = None
+        try:
+            while not self._stop.is_set():
+                self._run_once()
+        finally:
+            self._reader_cpu_final = time.thread_time()
+            self._cpu_clock = None
+
+    def _run_once(self) -> None:
+        link = self._link
+        if link is None:
+            if not self._stop.wait(self.cfg.reconnect_interval_s):
+                self._try_reconnect()
+            return
+        try:
+            frames, t = link.read()
+        except _PORT_ERRORS as err:
+            if not self._stop.is_set():
+                self._link_down(err)
+            return
+        try:
+            self._ingest(frames, t)
+            self._keep_streaming(link, t)
+        except Exception as err:  # a bug in decoding must not kill the thread: count it, keep reading
+            self._n["reader_errors"] += 1
+            self.last_error = f"{type(err).__name__}: {err}"
+
+    def _keep_streaming(self, link: Link, t: int) -> None:
+        # A device that restarted without the port going away stops streaming until it hears HELLO.
+        if t - self._last_frame_ns > _STALL_S * 1e9 and t - self._last_hello_ns > _STALL_S * 1e9:
+            self._last_hello_ns = t
+            self._n["stream_restarts"] += 1
+            with self._lock:
+                if self._link is link:
+                    try:
+                        link.write(encode_frame(Hello(nonce=random.getrandbits(32))))
+                    except _PORT_ERRORS:
+                        pass
+
+    def _ingest(self, frames: list[Frame], t: int) -> None:
+        last: StateFrame | None = None
+        for f in frames:
+            if type(f) is StateFrame:
+                if self._sample(f):
+                    last = f
+        if last is not None:
+            self._last_frame_ns = t
+            self._publish(last, t)
+
+    def _sample(self, f: StateFrame) -> bool:
+        """Feed one state frame to the filter and the velocity window; False for a faulted frame."""
+        if f.faults:
+            self._n["device_fault_frames"] += 1
+            self.device_fault = f"device fault bits {FaultBits(f.faults)!r}"
+            return False
+        prev, self._prev_t_us = self._prev_t_us, f.t_us
+        dt = (f.t_us - prev) * 1e-6 if prev is not None else 0.0
+        if f.status & _IMU_OK:
+            mag = f.mag if (f.status & _MAG_OK and self.ekf.mag_reference is not None) else None
+            self.ekf.step(f.gyro, f.accel, dt, mag)
+        else:
+            self._n["imu_invalid_frames"] += 1
+        self._velocity.push(f.t_us, f.counts)
+        return True
+
+    def _publish(self, f: StateFrame, t: int) -> None:
+        if not self.ekf.initialized:
+            return  # no orientation yet: a state without one would be a guess
+        q = self._enc.angles(f.counts)
+        dq = self._rad_per_count * self._velocity.counts_per_s()
+        rot = self.ekf.handle_rotation()
+        for a in (q, dq, rot):
+            a.setflags(write=False)  # fresh arrays: freezing them is the read-only copy
+        self._state = LeaderState(t, q, dq, rot, float(f.gripper), int(f.buttons), int(f.seq))
+        self.device_fault = ""
+        self._ready.set()
+        if self._probe is not None:
+            self._probe(f.seq, f.t_us, t, time.monotonic_ns())
+
+    @property
+    def has_magnetometer(self) -> bool:
+        """Whether the connected device reported a magnetometer."""
+        return bool(self.info is not None and self.info.features & Feature.MAGNETOMETER)

@@ -1,0 +1,240 @@
+"""``copilot train``, ``copilot finetune`` and ``copilot bench policy``.
+
+Registering the parsers imports nothing heavy; torch is imported when a command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+__all__ = ["register", "run_policy_bench"]
+
+BENCH_CAMERA = "agentview"
+BENCH_IMAGE_HW = (96, 128)
+
+
+def _train_settings(args: argparse.Namespace, **defaults: Any) -> Any:
+    from policy.train import TrainConfig
+
+    fields = {
+        "steps": args.steps, "batch_size": args.batch_size, "lr": args.lr, "kl_weight": args.kl_weight,
+        "seed": args.seed, "val_fraction": args.val_fraction, "threads": args.threads,
+        "checkpoint_every": args.checkpoint_every, "device": args.device,
+        "intervention_weighting": not args.no_intervention_weighting, "intervention_share": args.intervention_share,
+    }
+    return TrainConfig(**{**defaults, **{k: v for k, v in fields.items() if v is not None}})
+
+
+def _report(result: Any, as_json: bool) -> None:
+    if int(os.environ.get("RANK", "0")) != 0:
+        return  # one report per torchrun job
+    figures = {
+        "checkpoint": str(result.path), "steps": result.steps, "first_loss": result.first_loss,
+        "train_loss": result.train_loss, "val_loss": result.val_loss, "val_loss_before": result.val_loss_before,
+        "seconds": round(result.seconds, 2), "samples_per_s": round(result.samples_per_s, 1),
+        "world_size": result.world_size, "demos": result.demos, "clips": result.clips,
+    }
+    print(json.dumps(figures) if as_json else json.dumps(figures, indent=2))
+
+
+def _train(args: argparse.Namespace) -> int:
+    from policy.train import train
+
+    sizes = {k: getattr(args, k) for k in ("chunk", "d_model", "heads", "ff_dim", "enc_layers", "dec_layers", "cvae_layers", "latent_dim", "dropout") if getattr(args, k) is not None}
+    if args.cameras:
+        sizes["cameras"] = tuple(args.cameras)
+    if args.image_hw:
+        sizes["image_hw"] = tuple(args.image_hw)
+    if args.backbone_weights:
+        sizes["backbone_weights"] = args.backbone_weights
+    cfg = _train_settings(args)
+    result = train(args.data, args.out, cfg=cfg, sizes=sizes, resume=args.resume, progress=not args.no_progress)
+    _report(result, args.json)
+    return 0
+
+
+def _finetune(args: argparse.Namespace) -> int:
+    from policy.train import finetune
+
+    cfg = _train_settings(args, steps=2000, val_every=250, keep_best=not args.last)
+    result = finetune(args.policy, args.data, args.out, cfg=cfg, progress=not args.no_progress)
+    _report(result, args.json)
+    return 0
+
+
+def _bench_policy(args: argparse.Namespace) -> int:
+    result = run_policy_bench(train_steps=args.train_steps, infer_queries=args.queries, loop_s=args.loop_duration)
+    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+    return 0
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", nargs="+", required=True, metavar="DIR", help="directories (searched recursively) of schema-v1 .hdf5 episodes")
+    p.add_argument("--out", required=True, metavar="CKPT", help="checkpoint to write (.safetensors)")
+    p.add_argument("--steps", type=int, default=None, help="optimiser steps in all")
+    p.add_argument("--batch-size", type=int, default=None, help="samples per step and process")
+    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--kl-weight", type=float, default=None)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--val-fraction", type=float, default=None, help="share of episodes held out, per kind")
+    p.add_argument("--intervention-share", type=float, default=None, help="share of each batch drawn from clips (default 0.5)")
+    p.add_argument("--no-intervention-weighting", action="store_true", help="draw samples uniformly")
+    p.add_argument("--threads", type=int, default=None, help="torch threads per process (default: cores / processes)")
+    p.add_argument("--checkpoint-every", type=int, default=None, help="also write the checkpoint every N steps")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the result as one line of JSON")
+
+
+def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
+    """Add ``train``, ``finetune`` and ``bench policy`` to the ``copilot`` parser."""
+    tr = sub.add_parser("train", help="train an ACT policy from scratch on recorded demos")
+    _common(tr)
+    tr.add_argument("--resume", default=None, metavar="CKPT", help="continue this checkpoint's run up to --steps")
+    tr.add_argument("--cameras", nargs="*", default=None, help="camera names (none: the state-only policy)")
+    tr.add_argument("--image-hw", nargs=2, type=int, default=None, metavar=("H", "W"))
+    tr.add_argument("--backbone-weights", default=None, help="torchvision-format ResNet-18 state dict to start from")
+    for name in ("chunk", "d_model", "heads", "ff_dim", "enc_layers", "dec_layers", "cvae_layers", "latent_dim"):
+        tr.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=None)
+    tr.add_argument("--dropout", type=float, default=None)
+    tr.set_defaults(func=_train)
+
+    ft = sub.add_parser("finetune", help="fine-tune a policy on the base demos plus the clips")
+    ft.add_argument("--policy", required=True, metavar="CKPT", help="the policy to start from")
+    _common(ft)
+    ft.add_argument("--last", action="store_true", help="write the last weights, not those of the best validation")
+    ft.set_defaults(func=_finetune)
+
+    bp = bench.add_parser("policy", help="ACT inference latency, parameters and training throughput")
+    bp.add_argument("--train-steps", type=int, default=20, help="steps timed for samples_per_s")
+    bp.add_argument("--queries", type=int, default=300, help="inferences timed per configuration")
+    bp.add_argument("--loop-duration", type=float, default=0.0, help="also run the 1 kHz loop this long with replay and with ACT [s]")
+    bp.add_argument("--json", action="store_true")
+    bp.set_defaults(func=_bench_policy)
+
+
+# ------------------------------------------------------------------------------------ bench
+def _pct(values: list[float], q: float) -> float:
+    import numpy as np
+
+    return round(float(np.percentile(values, q)), 3)
+
+
+def _time_inference(ckpt: Path, queries: int, inference: str = "process") -> dict[str, float]:
+    """Latency of ``ActPolicy.act`` with a new data step (so a new inference) at every call [ms]."""
+    import numpy as np
+
+    from copilot.policy import Observation
+    from policy.runner import ActPolicy
+
+    policy = ActPolicy(ckpt, threads=1, inference=inference)
+    cfg = policy.info.config
+    images = {c: np.zeros((*cfg.image_hw, 3), np.uint8) for c in cfg.cameras}
+    dt_ns = int(1e9 / policy.info.rate_hz)
+    q = policy.info.state_mean[: cfg.joints].astype(np.float64)
+    times = []
+    for i in range(queries + 10):
+        obs = Observation(i * dt_ns, q, np.zeros_like(q), 0.0, images, np.zeros(cfg.extra_dim))
+        t0 = time.perf_counter()
+        policy.act(obs)
+        if i >= 10:  # the first calls allocate
+            times.append((time.perf_counter() - t0) * 1e3)
+    assert policy.inferences == queries + 10
+    policy.close()
+    return {"infer_ms_p50": _pct(times, 50), "infer_ms_p99": _pct(times, 99)}
+
+
+def _loop_compare(checkpoints: dict[str, Path], seconds: float) -> dict[str, Any]:
+    """The 1 kHz control loop (headless, TELEOP, policy queried at policy_hz) with each policy."""
+    import asyncio
+    from dataclasses import replace
+
+    import numpy as np
+
+    from copilot.config import CopilotConfig, PolicyConfig
+    from copilot.messages import CameraFrame
+    from sim.headless import Session, run_headless
+
+    frame = np.zeros((*BENCH_IMAGE_HW, 3), np.uint8)
+    frame.setflags(write=False)
+
+    async def feed(session: Session) -> None:
+        # A camera at 30 Hz and the task state, as a simulated scene would provide them.
+        bus = session.controller.bus
+        policy = session.controller.runner.policy
+        if hasattr(policy, "attach"):
+            policy.attach(bus, extra=lambda: np.zeros(policy.info.config.extra_dim))
+        seq = 0
+        while True:
+            bus.camera.publish(CameraFrame(time.monotonic_ns(), BENCH_CAMERA, frame, seq))
+            seq += 1
+            await asyncio.sleep(1 / 30)
+
+    runs = {"replay": CopilotConfig()} | {
+        f"act_{k}": replace(CopilotConfig(), policy=PolicyConfig(kind="act", checkpoint=str(p))) for k, p in checkpoints.items()
+    }
+    out: dict[str, Any] = {"duration_s": seconds}
+    for name, cfg in runs.items():
+        session, stats = asyncio.run(run_headless(cfg, seconds, scenario=False, log=lambda s: None, extra=feed))
+        close = getattr(session.controller.runner.policy, "close", None)
+        if close is not None:
+            close()
+        c = stats["loops"]["control"]
+        out[name] = {
+            "period_ms_p50": c["period_ms_p50"], "period_ms_p99": c["period_ms_p99"], "overruns": c["overruns"],
+            "policy_queries": stats["policy"]["queries"], "policy_errors": stats["policy"]["errors"],
+        }
+    base = out["replay"]["period_ms_p99"]
+    for name in runs:
+        if name != "replay":
+            out[name]["p99_vs_replay"] = round(out[name]["period_ms_p99"] / base, 3) if base else float("nan")
+    return out
+
+
+def run_policy_bench(train_steps: int = 20, infer_queries: int = 300, loop_s: float = 0.0) -> dict[str, Any]:
+    """Parameters, inference latency and training throughput of the state-only and one-camera ACT.
+
+    Each configuration trains ``train_steps`` steps on a synthetic data set of the same schema
+    (7 joints at the Panda's ready pose, 3 object-state values, one 96x128 camera for "image"),
+    which gives ``samples_per_s``; inference is then timed through ``ActPolicy.act`` with one
+    torch thread, as the controller runs it. With ``loop_s`` > 0 the 1 kHz loop also runs
+    headless with the replay policy and with each ACT policy, for the period p99 comparison.
+    """
+    import torch
+
+    from copilot.config import PANDA_READY
+    from policy.act import count
+    from policy.checkpoint import load_checkpoint
+    from policy.data import write_synthetic_dataset
+    from policy.train import TrainConfig, train
+
+    result: dict[str, Any] = {"torch": torch.__version__, "cpu_cores": os.cpu_count()}
+    checkpoints: dict[str, Path] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for key, cams, batch in (("state", (), 64), ("image", (BENCH_CAMERA,), 16)):
+            data = Path(tmp) / key
+            write_synthetic_dataset(data, demos=3, clips=1, steps=60, cameras=cams, image_hw=BENCH_IMAGE_HW, home=PANDA_READY)
+            ckpt = Path(tmp) / f"{key}.safetensors"
+            cfg = TrainConfig(steps=train_steps, batch_size=batch, val_fraction=0.0, log_every=max(1, train_steps // 2))
+            r = train([data], ckpt, cfg=cfg, sizes={"cameras": cams, "image_hw": BENCH_IMAGE_HW})
+            threads = torch.get_num_threads()
+            model = load_checkpoint(ckpt).build_model()
+            result[key] = {
+                "params": count(model),
+                **_time_inference(ckpt, infer_queries),
+                "samples_per_s": round(r.samples_per_s, 1),
+                "train_batch_size": batch,
+                "train_threads": threads,
+            }
+            checkpoints[key] = ckpt
+        result["samples_per_s"] = result["state"]["samples_per_s"]
+        if loop_s > 0:
+            result["loop"] = _loop_compare(checkpoints, loop_s)
+    return result

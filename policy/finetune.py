@@ -1,0 +1,273 @@
+"""Live fine-tuning (Algorithm 1): fine-tune on D0 plus the clips while the policy keeps serving.
+
+A :class:`Finetuner` watches the bus. The operator's ``OperatorAction.FINETUNE`` command, or the
+recorder reporting ``clips_since_finetune >= K``, starts a fine-tune of the policy in use on the
+base demos plus the clips, in a separate process (multiprocessing ``spawn``: a fresh interpreter,
+one torch thread, lowered priority, so the control loop and the inference keep their cores). Its
+progress (step, loss, ETA) is published as :class:`~copilot.messages.FinetuneStatus` on
+``bus.finetune``. When it finishes, the new checkpoint must pass a validation check: its validation
+loss on the held-out episodes may be at most ``1 + max_regression`` times the running policy's on
+the same episodes, and it must load, run and fit the running policy (``ActPolicy.swap_weights``).
+It then takes over at the next chunk boundary. Nothing here runs on the event loop but polling: the
+control loop never waits. A failed fine-tune (no data, a crash, a regression, a bad checkpoint)
+leaves the running policy as it is and says why in a ``failed`` status.
+
+The recorder resets its ``clips_since_finetune`` when a fine-tune starts running, so after a failed
+fine-tune the automatic trigger waits for K new clips rather than retrying on the same data.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import multiprocessing as mp
+import os
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from queue import Empty
+from typing import Any
+
+from copilot.bus import Bus
+from copilot.clock import MONOTONIC, Clock
+from copilot.config import CopilotConfig
+from copilot.errors import ConfigError, CopilotError
+from copilot.messages import FinetuneStatus, OperatorAction, OperatorCommand, RecorderStatus
+
+__all__ = ["FinetuneSettings", "Finetuner"]
+
+POLL_S = 0.2  # how often the supervisor looks at the worker's queue [s]
+TAKEOVER_WAIT_S = 5.0  # how long "done" waits for the policy to start using the new weights [s]
+
+
+@dataclass(frozen=True, kw_only=True)
+class FinetuneSettings:
+    """What a live fine-tune does.
+
+    Attributes:
+        data: directories of the base demos and the clips (searched recursively).
+        out_dir: where fine-tuned checkpoints are written.
+        k: clips since the last fine-tune that start the next one (0: only the operator's command).
+        steps: optimiser steps.
+        batch_size: samples per step.
+        intervention_weighting: clip samples get ``intervention_share`` of every batch.
+        intervention_share: that share (0, 1) [-].
+        max_regression: largest allowed rise of the validation loss over the running policy's [-].
+        threads: torch threads of the fine-tune process.
+        nice: niceness added to the fine-tune process (the control loop comes first).
+        seed: training seed.
+    """
+
+    data: tuple[str, ...]
+    out_dir: str
+    k: int = 10
+    steps: int = 2000
+    batch_size: int = 64
+    intervention_weighting: bool = True
+    intervention_share: float = 0.5
+    max_regression: float = 0.1
+    threads: int = 1
+    nice: int = 10
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.data or not all(isinstance(d, str) and d for d in self.data):
+            raise ConfigError(f"data: must list at least one directory, got {self.data!r}")
+        if not self.out_dir:
+            raise ConfigError("out_dir: must not be empty")
+        for name, lo in (("k", 0), ("steps", 1), ("batch_size", 1), ("threads", 1), ("nice", 0), ("seed", 0)):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= lo):
+                raise ConfigError(f"{name}: must be an integer >= {lo}, got {v!r}")
+        if not (math.isfinite(self.max_regression) and self.max_regression >= 0):
+            raise ConfigError(f"max_regression: must be a finite number >= 0, got {self.max_regression!r}")
+        if not 0.0 < self.intervention_share < 1.0:
+            raise ConfigError(f"intervention_share: must be in (0, 1), got {self.intervention_share!r}")
+
+    @staticmethod
+    def from_config(cfg: CopilotConfig) -> "FinetuneSettings":
+        """From ``[policy]`` (and ``[recording]`` for the default data directory)."""
+        p = cfg.policy
+        data = p.finetune_data or (str(Path(cfg.recording.dir) / cfg.recording.task),)
+        out = p.finetune_dir or str(Path(p.checkpoint).parent if p.checkpoint else Path(cfg.recording.dir) / "policies")
+        return FinetuneSettings(
+            data=data, out_dir=out, k=p.finetune_k, steps=p.finetune_steps, intervention_weighting=p.intervention_weighting,
+            intervention_share=p.intervention_share, max_regression=p.finetune_max_regression,
+        )
+
+
+def _worker(job: dict[str, Any], queue: Any) -> None:
+    """The fine-tune process: train, reporting progress and the result through ``queue``."""
+    try:
+        os.nice(job["nice"])
+    except OSError:
+        pass  # not allowed here: run at the normal priority
+    os.environ.pop("WORLD_SIZE", None)  # never join a process group the controller might be in
+    from policy.train import TrainConfig, finetune
+
+    def progress(p: Any) -> None:
+        queue.put(("progress", p.step, p.total, p.loss, p.eta_s))
+
+    try:
+        r = finetune(job["policy"], job["data"], job["out"], cfg=TrainConfig(**job["train"]), on_progress=progress)
+        queue.put(("done", str(r.path), r.val_loss, r.val_loss_before, r.train_loss, r.seconds))
+    except CopilotError as err:
+        queue.put(("failed", str(err)))
+    except Exception as err:  # a crash of the trainer must reach the operator, not vanish
+        queue.put(("failed", f"{type(err).__name__}: {err}"))
+
+
+class Finetuner:
+    """Starts, watches and deploys live fine-tunes of an ``ActPolicy``.
+
+    Args:
+        bus: the controller's bus (operator commands and recorder status in, progress out).
+        policy: the policy serving the policy channel (anything with ``swap_weights``, ``info``
+            and ``version``: an ``ActPolicy``).
+        settings: what to train on, how long, and the validation check.
+        clock: the time source for the status stamps.
+    """
+
+    def __init__(self, bus: Bus, policy: Any, settings: FinetuneSettings, clock: Clock = MONOTONIC) -> None:
+        self.bus, self.policy, self.settings, self.clock = bus, policy, settings, clock
+        self.running = False
+        self.count = 0  # fine-tunes started
+        self.history: deque[FinetuneStatus] = deque(maxlen=1000)  # the statuses published, latest last
+        self._task: asyncio.Task[None] | None = None
+
+    # ------------------------------------------------------------------ watching the bus
+    async def run(self) -> None:
+        """Watch the operator and recorder topics until cancelled."""
+        ops = self.bus.operator.subscribe(maxsize=256)
+        rec = self.bus.recorder.subscribe(maxsize=256)
+        self._publish("idle", message="waiting for a trigger")
+        try:
+            await asyncio.gather(self._watch_operator(ops), self._watch_recorder(rec))
+        finally:
+            ops.close()
+            rec.close()
+            if self._task is not None:
+                self._task.cancel()
+
+    async def _watch_operator(self, sub: Any) -> None:
+        async for cmd in sub:
+            if isinstance(cmd, OperatorCommand) and cmd.action is OperatorAction.FINETUNE:
+                self.trigger(f"operator ({cmd.origin})")
+
+    async def _watch_recorder(self, sub: Any) -> None:
+        async for st in sub:
+            k = self.settings.k
+            if isinstance(st, RecorderStatus) and k and st.clips_since_finetune >= k and not self.running:
+                self.trigger(f"{st.clips_since_finetune} clips since the last fine-tune (K = {k})")
+
+    # ------------------------------------------------------------------ one fine-tune
+    def trigger(self, reason: str) -> bool:
+        """Start a fine-tune now (on the event loop's thread); False when one is already running."""
+        if self.running:
+            self._publish("running", message=f"already fine-tuning; ignored: {reason}")
+            return False
+        if not hasattr(self.policy, "swap_weights"):
+            self._publish("failed", message=f"the policy {getattr(self.policy, 'name', '?')!r} cannot be fine-tuned (needs act)")
+            return False
+        self.running = True
+        self.count += 1
+        self._task = asyncio.get_running_loop().create_task(self._finetune(reason))
+        return True
+
+    async def wait(self) -> FinetuneStatus:
+        """Wait for the fine-tune in progress (if any) and return the last status."""
+        if self._task is not None:
+            await asyncio.shield(self._task)
+        return self.history[-1]
+
+    async def _finetune(self, reason: str) -> None:
+        s = self.settings
+        base = self.policy.info.path
+        out = Path(s.out_dir) / f"finetune_{time.strftime('%Y%m%d-%H%M%S')}_{self.count}.safetensors"
+        train = {
+            "steps": s.steps, "batch_size": s.batch_size, "intervention_weighting": s.intervention_weighting,
+            "intervention_share": s.intervention_share, "threads": s.threads, "seed": s.seed,
+            "val_every": max(1, s.steps // 8), "keep_best": True,
+            "log_every": max(1, min(50, s.steps // 20)), "device": "cpu",
+        }
+        job = {"policy": base, "data": list(s.data), "out": str(out), "train": train, "nice": s.nice}
+        self._publish("running", total=s.steps, message=f"started: {reason}")
+        try:
+            result = await self._supervise(job)
+            if result is not None:
+                await self._deploy(result)
+        except asyncio.CancelledError:
+            self._publish("failed", message="cancelled")
+            raise
+        except Exception as err:  # whatever went wrong, the old policy keeps running
+            self._publish("failed", message=f"{type(err).__name__}: {err}")
+        finally:
+            self.running = False
+
+    async def _supervise(self, job: dict[str, Any]) -> tuple | None:
+        """Run the worker process, relaying its progress; its final message, or None on failure."""
+        ctx = mp.get_context("spawn")
+        queue = ctx.Queue()
+        proc = ctx.Process(target=_worker, args=(job, queue), name="copilot-finetune", daemon=True)
+        await asyncio.to_thread(proc.start)  # spawning writes the job to a pipe: keep it off the loop
+        last: FinetuneStatus | None = None
+        try:
+            while True:
+                msg = self._poll(queue)
+                if msg is None:
+                    if proc.exitcode is not None:
+                        msg = self._poll(queue) or ("failed", f"the fine-tune process exited with code {proc.exitcode}")
+                    else:
+                        await asyncio.sleep(POLL_S)
+                        continue
+                if msg[0] == "progress":
+                    _, step, total, loss, eta = msg
+                    last = self._publish("running", step=step, total=total, loss=loss, eta_s=eta, message="training")
+                    continue
+                if msg[0] == "failed":
+                    step = last.step if last else 0
+                    self._publish("failed", step=step, total=job["train"]["steps"], message=f"fine-tune failed: {msg[1]}")
+                    return None
+                return msg
+        finally:
+            if proc.is_alive():
+                proc.terminate()
+            await asyncio.to_thread(proc.join, 5.0)
+
+    @staticmethod
+    def _poll(queue: Any) -> tuple | None:
+        try:
+            return queue.get_nowait()
+        except Empty:
+            return None
+
+    async def _deploy(self, result: tuple) -> None:
+        """The validation check, then the hot swap (in a worker thread: loading takes a while)."""
+        _, path, val, before, train_loss, seconds = result
+        s = self.settings
+        total = s.steps
+        if math.isfinite(val) and math.isfinite(before) and val > (1.0 + s.max_regression) * before:
+            self._publish(
+                "failed", step=total, total=total, loss=train_loss,
+                message=f"validation loss {val:.4f} is worse than the running policy's {before:.4f} (limit +{s.max_regression:.0%}); kept the old policy",
+            )
+            return
+        try:
+            version = await asyncio.to_thread(self.policy.swap_weights, path)
+        except CopilotError as err:
+            self._publish("failed", step=total, total=total, loss=train_loss, message=f"new checkpoint rejected: {err}")
+            return
+        deadline = time.monotonic() + TAKEOVER_WAIT_S
+        while self.policy.version != version and time.monotonic() < deadline:
+            await asyncio.sleep(0.02)  # the policy takes it at its next chunk boundary
+        took = "in use" if self.policy.version == version else "staged (takes over at the next chunk boundary)"
+        val_txt = f"val {val:.4f} (was {before:.4f})" if math.isfinite(val) else "no held-out episodes"
+        self._publish("done", step=total, total=total, loss=train_loss, eta_s=0.0,
+                      message=f"{Path(path).name} {took}; {val_txt}; {seconds:.0f} s")
+
+    def _publish(self, state: str, **fields: Any) -> FinetuneStatus:
+        st = FinetuneStatus(self.clock.now_ns(), state, policy_version=str(getattr(self.policy, "version", "")), **fields)
+        self.history.append(st)
+        self.bus.finetune.publish(st)
+        return st

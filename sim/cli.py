@@ -1,0 +1,98 @@
+"""``copilot experiment``: the paper's human-in-the-loop experiment and its alpha study, in MuJoCo.
+
+    copilot experiment --task can --warmup 20 --added 20 --rollouts 50 --seed 0 --out runs/can
+    copilot experiment alpha --out runs/alpha
+
+Registering is cheap: :mod:`sim.experiment` (MuJoCo, torch) is imported only when a command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+
+__all__ = ["register"]
+
+
+def _sizes(args: argparse.Namespace) -> tuple[tuple[str, object], ...]:
+    out = []
+    for name in ("chunk", "d_model", "ff_dim", "enc_layers", "dec_layers", "cvae_layers", "latent_dim", "heads"):
+        v = getattr(args, name)
+        if v is not None:
+            out.append((name, v))
+    return tuple(out)
+
+
+def _experiment(args: argparse.Namespace) -> int:
+    import os
+
+    if args.obs == "image":
+        # Offscreen rendering in this process: MuJoCo picks its GL backend when first imported.
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    from copilot.errors import ConfigError
+    from sim.experiment import (
+        AlphaConfig,
+        ExperimentConfig,
+        RigConfig,
+        TrainSettings,
+        run_alpha_study,
+        run_experiment,
+    )
+
+    rig = RigConfig(control_hz=args.control_hz, record_hz=args.record_hz,
+                    policy_hz=max(args.record_hz, min(50.0, args.control_hz)),
+                    stage_limits_s=tuple(args.stage_limits) if args.stage_limits else None)
+    echo = lambda s: print(s)  # noqa: E731 - the tables go to stdout, the progress to stderr
+    if args.study == "alpha":
+        cfg = AlphaConfig(trials=args.trials, seed=args.seed, rig=rig, out=args.out or "runs/alpha")
+        run_alpha_study(cfg, progress=not args.quiet, echo=echo)
+        print(f"wrote {cfg.out}/alpha.json and {cfg.out}/alpha.png", file=sys.stderr)
+        return 0
+    if args.task is None:
+        raise ConfigError("copilot experiment needs --task (one of can, square, cubes, hanoi) or the 'alpha' study")
+    train = TrainSettings(steps=args.train_steps, finetune_steps=args.finetune_steps, batch_size=args.batch_size,
+                          sizes=_sizes(args))
+    cfg = ExperimentConfig(
+        task=args.task, warmup=args.warmup, added=args.added, rollouts=args.rollouts, seed=args.seed, obs=args.obs,
+        finetune_every=args.finetune_every, workers=args.workers, leader=args.leader, rig=rig, train=train,
+        out=args.out or f"runs/experiment-{args.task}-{args.seed}",
+    )
+    if args.obs == "image" and args.image_size is not None:
+        cfg = replace(cfg, rig=replace(cfg.rig, image_size=tuple(args.image_size)))
+    run_experiment(cfg, progress=not args.quiet, echo=echo)
+    print(f"wrote {cfg.out}/results.json", file=sys.stderr)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
+    """Add ``experiment`` to the ``copilot`` parser."""
+    ex = sub.add_parser("experiment", help="the paper's experiment in simulation (or: experiment alpha)",
+                        description=__doc__.splitlines()[0])
+    ex.add_argument("study", nargs="?", choices=["alpha"], help="run the alpha study instead of the protocol")
+    ex.add_argument("--task", choices=["can", "square", "cubes", "hanoi"], default=None)
+    ex.add_argument("--warmup", type=int, default=20, help="demonstrations of the base policy")
+    ex.add_argument("--added", type=int, default=20, help="trajectories each method adds")
+    ex.add_argument("--rollouts", type=int, default=50, help="evaluation rollouts per policy")
+    ex.add_argument("--seed", type=int, default=0)
+    ex.add_argument("--obs", choices=["state", "image"], default="state", help="what the policy sees")
+    ex.add_argument("--out", default=None, help="output directory (results.json, data, checkpoints)")
+    ex.add_argument("--finetune-every", type=int, default=0, metavar="K",
+                    help="Algorithm 1's K: fine-tune after every K clips (0: once, after all of them)")
+    ex.add_argument("--workers", type=int, default=2, help="processes for training and evaluation")
+    ex.add_argument("--leader", choices=["sim", "emulated"], default="sim",
+                    help="what the demonstrations go through: the simulated leader in lockstep time, or the "
+                         "serial driver on the firmware emulator in real time")
+    ex.add_argument("--train-steps", type=int, default=2000, help="optimiser steps of a from-scratch training")
+    ex.add_argument("--finetune-steps", type=int, default=1000, help="optimiser steps of a fine-tune")
+    ex.add_argument("--batch-size", type=int, default=64)
+    for name in ("chunk", "d_model", "ff_dim", "enc_layers", "dec_layers", "cvae_layers", "latent_dim", "heads"):
+        ex.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=None, help="ACT size")
+    ex.add_argument("--image-size", nargs=2, type=int, default=None, metavar=("W", "H"), help="recorded image size [px]")
+    ex.add_argument("--control-hz", type=float, default=250.0, help="simulated control rate [Hz]")
+    ex.add_argument("--record-hz", type=float, default=25.0, help="recording (and chunk) rate [Hz]")
+    ex.add_argument("--stage-limits", nargs=2, type=float, default=None, metavar=("S1", "S2"),
+                    help="time a policy gets for stage 1 and for stage 2 in an evaluation [s] (default: the task's)")
+    ex.add_argument("--trials", type=int, default=5, help="alpha study: trials per alpha")
+    ex.add_argument("--quiet", action="store_true", help="no progress bar")
+    ex.set_defaults(func=_experiment)

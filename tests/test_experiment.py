@@ -1,0 +1,344 @@
+"""The scripted operator, its gating, the evaluation protocol and tiny runs of ``copilot experiment``."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from copilot.cli import main
+from copilot.clock import SimClock
+from copilot.errors import ConfigError
+from copilot.messages import FollowerCommand, OperatorAction
+from copilot.policy import Observation, Policy, PolicyOutput
+from copilot.recording.dataset import verify
+from sim.experiment import (
+    ExperimentConfig,
+    Rig,
+    RigConfig,
+    alignment_phase,
+    collect_demo,
+    episode_seed,
+    format_tables,
+    run_rollout,
+)
+from sim.mujoco_follower import MujocoFollower
+from sim.mujoco_scene import SceneConfig
+from sim.operator import Gate, GateConfig, ScriptedOperator, path_distance
+from sim.tasks import make_task
+from tests.conftest import robot
+
+# A coarser control rate keeps the tests fast; the physics still steps at 1 kHz.
+FAST = RigConfig(control_hz=125.0, policy_hz=25.0, record_hz=25.0, stage_limits_s=(2.0, 2.0))
+TINY = ["--d-model", "16", "--ff-dim", "32", "--enc-layers", "1", "--dec-layers", "1", "--cvae-layers", "1",
+        "--heads", "2", "--latent-dim", "4", "--chunk", "5", "--batch-size", "8"]
+
+
+@pytest.fixture(scope="module")
+def rigs() -> dict[str, Rig]:
+    return {}
+
+
+def rig_for(rigs: dict[str, Rig], task: str) -> Rig:
+    if task not in rigs:
+        rigs[task] = Rig(task, FAST)
+    return rigs[task]
+
+
+# ------------------------------------------------------------------------- the operator
+@pytest.mark.parametrize("task", ["can", "square", "cubes", "hanoi"])
+def test_scripted_operator_solves_the_task_through_the_leader(task: str, rigs: dict[str, Rig], tmp_path: Path) -> None:
+    rig = rig_for(rigs, task)
+    r = collect_demo(rig, episode_seed(0, "demo", 0), tmp_path)
+    assert r.done and r.stage1 and r.operator_s == r.sim_s
+    assert r.sim_s < make_task(task).demo_limit_s
+    (path,) = r.files
+    files, problems, incomplete = verify(tmp_path)
+    assert [str(f) for f in files] == [path] and not problems and not incomplete
+    with h5py.File(path) as h:
+        n = int(h.attrs["steps"])
+        assert h.attrs["kind"] == "demo" and h.attrs["task"] == task
+        assert h["obs/extra"].shape == (n, len(make_task(task).extra_names))
+        assert np.all(np.isfinite(h["obs/extra"][:]))
+        alphas = set(np.round(h["map/alpha"][:], 3))
+        source = h["source"][:]
+        grip = h["action/gripper"][:]
+    # The operator pressed the alpha key both ways and drove the follower itself; it closed the gripper.
+    assert {2.0, 0.5} <= alphas
+    assert (source == 0).mean() > 0.95
+    assert grip.max() > 0.9 and grip[0] < 0.1
+
+
+def test_demo_is_reproducible_from_its_seed(rigs: dict[str, Rig]) -> None:
+    rig = rig_for(rigs, "can")
+    a = collect_demo(rig, episode_seed(5, "demo", 1))
+    b = collect_demo(rig, episode_seed(5, "demo", 1))
+    assert (a.done, a.sim_s) == (b.done, b.sim_s)
+
+
+def test_seeds_differ_by_stream_and_index() -> None:
+    seeds = {episode_seed(s, k, i) for s in (0, 1) for k in ("demo", "copilot", "eval") for i in range(5)}
+    assert len(seeds) == 30
+
+
+# ---------------------------------------------------------------------------- the gating
+class HoldPolicy(Policy):
+    """Holds the pose and the grip it was handed: a policy that has learnt nothing."""
+
+    name = "hold"
+
+    def __init__(self) -> None:
+        self._q: np.ndarray | None = None
+        self._grip = 0.0
+
+    def reset(self, obs: Observation) -> None:
+        self._q = np.array(obs.q)
+
+    def observe(self, cmd: FollowerCommand) -> None:
+        self._grip = cmd.gripper
+
+    def act(self, obs: Observation) -> PolicyOutput:
+        return PolicyOutput(self._q if self._q is not None else np.array(obs.q), self._grip)
+
+
+def _gated_scene() -> tuple[object, MujocoFollower, ScriptedOperator, Gate, list, dict]:
+    task = make_task("can")
+    f = MujocoFollower(robot("panda"), scene=SceneConfig(extend=task), realtime=False, clock=SimClock(start_ns=0))
+    asyncio.run(f.connect())
+    task.attach(f.model, f.layout)
+    task.reset(f.data, np.random.default_rng(0))
+    sent: list = []
+    grip = {"cmd": 0.0}
+    op = ScriptedOperator(task, f.data, lambda a, v: sent.append((a, v)), alignment=np.eye(3),
+                          gripper_cmd=lambda: grip["cmd"], alpha=2.0)
+    gate = Gate(op, lambda a, v: sent.append((a, v)), GateConfig(grace_s=0.0))
+    return task, f, op, gate, sent, grip
+
+
+def _look(gate: Gate, t0: float, t1: float, dt: float = 0.02) -> str | None:
+    t = t0
+    while t < t1:
+        reason = gate.update(t)
+        if reason is not None:
+            return reason
+        t += dt
+    return None
+
+
+def test_gate_takes_over_when_the_policy_strays_from_the_plan() -> None:
+    task, f, op, gate, sent, _ = _gated_scene()
+    gate.start(0.0)
+    assert _look(gate, 0.0, 0.5) is None  # at the start pose: on the path to the can
+    from sim.experiment import Rig as _Rig
+
+    far = _Rig("can", RigConfig(start_tcp=(0.3, -0.35, 0.12))).start_q  # far to the other side
+    f.set_state(far, 0.0)
+    reason = _look(gate, 0.5, 1.5)
+    assert reason is not None and reason.startswith("stray")
+    assert sent[-1] == (OperatorAction.TAKE_OVER, None) and op.driving
+    assert gate.takeovers[0].phase == "grasp:can"
+
+
+def test_gate_takes_over_when_the_gripper_closes_away_from_the_grasp() -> None:
+    task, f, op, gate, sent, grip = _gated_scene()
+    gate.start(0.0)
+    can = task.pos(f.data, "can")
+    from sim.experiment import Rig as _Rig
+
+    # Hovering 2.5 cm beside the can, at the grasp height.
+    q = _Rig("can", RigConfig(start_tcp=(can[0] + 0.025, can[1], 0.06))).start_q
+    f.set_state(q, 0.0)
+    assert _look(gate, 0.0, 0.4) is None
+    grip["cmd"] = 1.0  # the policy starts to close the fingers
+    reason = _look(gate, 0.4, 0.9)
+    assert reason is not None and reason.startswith("about to fail: closing")
+
+
+def test_gate_takes_over_a_stalled_policy_and_hands_back_after_the_phase(rigs: dict[str, Rig], tmp_path: Path) -> None:
+    rig = rig_for(rigs, "can")
+    # A policy that only holds still: the operator must do every phase.
+    r = run_rollout(rig, HoldPolicy(), episode_seed(0, "copilot", 0), mode="copilot", root=tmp_path)
+    assert r.done
+    # One takeover per phase: the grasp (handed back once the can is up), then the placement.
+    assert [t.phase for t in r.takeovers] == ["grasp:can", "place:can"]
+    assert all(t.reason.startswith("stall") for t in r.takeovers)
+    assert r.takeovers[0].t_back_s is not None and r.takeovers[1].t_back_s is None
+    assert 0 < r.operator_s < r.sim_s
+    assert len(r.files) == len(r.takeovers)  # one clip per takeover
+    files, problems, _ = verify(tmp_path)
+    assert len(files) == len(r.files) and not problems
+    with h5py.File(r.files[0]) as h:
+        assert h.attrs["kind"] == "clip"
+        inter, pre = h["intervention"][:], h["pre_intervention"][:]
+        assert inter.any() and pre[: int(h.attrs["pre_steps"])].all() and not inter[pre].any()
+        assert h["obs/extra"].shape[0] == len(inter)
+
+
+def test_evaluation_resets_a_failed_stage_one_and_still_scores_stage_two(rigs: dict[str, Rig]) -> None:
+    rig = rig_for(rigs, "can")
+    r = run_rollout(rig, HoldPolicy(), episode_seed(0, "eval", 0), mode="eval")
+    assert (r.stage1, r.stage2, r.total) == (False, False, False)
+    (reset,) = r.takeovers
+    assert reset.reason.startswith("stage 1 failed") and reset.t_back_s is not None
+    t1, t2 = FAST.stage_limits_s
+    # Stage 2 got its whole time after the reset.
+    assert r.sim_s == pytest.approx(reset.t_back_s + t2, abs=0.1)
+    assert reset.t_s == pytest.approx(t1, abs=0.1)
+
+
+def test_path_distance() -> None:
+    a, b, c = np.zeros(3), np.array([1.0, 0.0, 0.0]), np.array([1.0, 1.0, 0.0])
+    assert path_distance(np.array([0.5, 0.2, 0.0]), [a, b, c]) == pytest.approx(0.2)
+    assert path_distance(np.array([2.0, 0.5, 0.0]), [a, b, c]) == pytest.approx(1.0)
+    assert path_distance(np.array([0.0, 0.0, 3.0]), [a]) == pytest.approx(3.0)
+
+
+# --------------------------------------------------------------------------- configuration
+def test_configuration_fails_fast() -> None:
+    with pytest.raises(ConfigError, match="whole physics steps"):
+        RigConfig(control_hz=300.0)
+    with pytest.raises(ConfigError, match="known"):
+        ExperimentConfig(task="stack")
+    with pytest.raises(ConfigError, match="obs"):
+        ExperimentConfig(task="can", obs="depth")
+    assert ExperimentConfig(task="can", obs="image").rig.cameras == ("agentview", "wrist")
+
+
+def test_alignment_phase_starts_at_the_first_velocity_zero_crossing() -> None:
+    t = np.linspace(0.0, 4.0, 401)
+    # A damped approach from 0.15 m that overshoots: the velocity first changes sign at the
+    # overshoot's peak, where tan(4 t) = -2.5 / 4.
+    y = 0.15 * np.exp(-2.5 * t) * np.cos(4.0 * t)
+    peak = (math.pi - math.atan2(2.5, 4.0)) / 4.0
+    k = alignment_phase(t, y)
+    assert t[k] == pytest.approx(peak, abs=0.03)
+    # A 9 Hz tremor of a millimetre does not make a crossing of its own.
+    shaky = y + 0.001 * np.sin(2 * math.pi * 9.0 * t)
+    assert t[alignment_phase(t, shaky)] == pytest.approx(peak, abs=0.06)
+    assert alignment_phase(t, np.zeros_like(t)) == len(t)
+
+
+def test_tables_have_the_papers_layout() -> None:
+    res = {"task": "can", "rollouts": 50, "warmup": 20, "added": 20,
+           "base_warmup": {"stage1": 60.0, "stage2": 86.0, "total": 52.0},
+           "base_full": {"stage1": 86.0, "stage2": 74.0, "total": 64.0},
+           "copilot": {"stage1": 84.0, "stage2": 80.0, "total": 72.0},
+           "collection_s": {"base_full": 501.7, "copilot": 189.8}}
+    text = format_tables(res)
+    assert "20 (warmup)" in text and "Num of Traj" in text and "Proposed Total" in text
+    rows = [ln for ln in text.splitlines() if "│" in ln]
+    assert any("60" in r and "86" in r and "52" in r and "--" in r for r in rows)
+    assert any(" 40 " in r and "64" in r and "72" in r for r in rows)
+    assert any("501.7" in r and "189.8" in r for r in rows)
+
+
+# ------------------------------------------------------------------------- the commands
+def test_tiny_experiment_runs_the_whole_protocol(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    argv = ["experiment", "--task", "can", "--warmup", "2", "--added", "1", "--rollouts", "2", "--seed", "3",
+            "--out", str(out), "--workers", "1", "--train-steps", "4", "--finetune-steps", "2",
+            "--control-hz", "125", "--stage-limits", "2", "2", "--quiet", *TINY]
+    assert main(argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["task"] == "can" and res["rollouts"] == 2
+    for key in ("base_warmup", "base_full", "copilot"):
+        assert set(res[key]) == {"stage1", "stage2", "total"}
+        assert all(0.0 <= v <= 100.0 and (v * 2 / 100) == round(v * 2 / 100) for v in res[key].values())
+        assert res[key]["total"] <= min(res[key]["stage1"], res[key]["stage2"])
+    cs = res["collection_s"]
+    assert set(cs) == {"base_full", "copilot"} and cs["base_full"] > 0 and cs["copilot"] > 0
+    d = res["details"]
+    assert d["copilot_trajectories_with_interventions"] == 1 and d["clips"] >= 1 and d["finetunes"] == 1
+    assert len(d["eval_seeds"]) == 2
+    for name in ("base.pt", "base_full.pt", "copilot.pt"):
+        assert (out / "checkpoints" / name).stat().st_size > 0
+    demos = sorted((out / "data" / "warmup").rglob("*.hdf5")) + sorted((out / "data" / "added").rglob("*.hdf5"))
+    clips = sorted((out / "data" / "clips").rglob("*.hdf5"))
+    assert len(demos) == 3 and len(clips) == d["clips"]
+    files, problems, incomplete = verify(out / "data")
+    assert len(files) == 3 + len(clips) and not problems and not incomplete
+    episodes = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    evals = [e for e in episodes if e["kind"] == "eval"]
+    assert len(evals) == 6 and {e["policy"] for e in evals} == {"base_warmup", "base_full", "copilot"}
+    # Every policy met the same scenes.
+    by_policy = {p: sorted(e["seed"] for e in evals if e["policy"] == p) for p in ("base_warmup", "copilot")}
+    assert by_policy["base_warmup"] == by_policy["copilot"] == sorted(d["eval_seeds"])
+    added = sum(e["operator_s"] for e in episodes if e["kind"] == "demo" and e.get("index", 0) >= 2 and e["done"])
+    assert cs["base_full"] == pytest.approx(added, abs=0.1)
+    text = capsys.readouterr().out
+    assert "2 (warmup)" in text and "Data collection time" in text
+
+
+def test_alpha_study_command(tmp_path: Path) -> None:
+    out = tmp_path / "alpha"
+    assert main(["experiment", "alpha", "--out", str(out), "--trials", "1", "--control-hz", "125", "--quiet"]) == 0
+    res = json.loads((out / "alpha.json").read_text())
+    coarse, fine = res["per_alpha"]["2.0"], res["per_alpha"]["0.5"]
+    for s in (coarse, fine):
+        assert s["lateral_rms_mm"] is not None and math.isfinite(s["lateral_rms_mm"]) and s["forward_rms_mm"] >= 0
+    # The mechanism of the paper's Fig. 5: the same hand is less precise at alpha 2.0 than at 0.5.
+    assert coarse["lateral_rms_mm"] > fine["lateral_rms_mm"]
+    png = (out / "alpha.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+def test_experiment_without_a_task_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["experiment", "--quiet"]) == 2
+    assert "--task" in capsys.readouterr().err
+
+
+def test_demo_through_the_emulated_serial_leader_in_real_time(tmp_path: Path) -> None:
+    # The same operator on the firmware emulator, through the serial driver, with the follower's
+    # physics in its own process: the path of a person's demonstration.
+    rig = Rig("can", RigConfig())
+    r = collect_demo(rig, episode_seed(0, "demo", 0), tmp_path, leader="emulated")
+    assert r.done and r.sim_s < make_task("can").demo_limit_s
+    (path,) = r.files
+    files, problems, _ = verify(tmp_path)
+    assert len(files) == 1 and not problems
+    with h5py.File(path) as h:
+        assert h["obs/extra"].shape == (int(h.attrs["steps"]), len(make_task("can").extra_names))
+        assert {2.0, 0.5} <= set(np.round(h["map/alpha"][:], 3))
+
+
+_CAMERA_EPISODE = """
+import asyncio, sys
+from pathlib import Path
+import h5py, numpy as np
+from copilot.messages import OperatorAction
+from sim.experiment import Rig, RigConfig, _Episode
+
+async def main(root):
+    rig = Rig("can", RigConfig(control_hz=125.0, policy_hz=25.0, cameras=("agentview", "wrist"), image_size=(64, 48)))
+    ep = _Episode(rig, 1, policy=None, root=root)
+    await ep.setup()
+    ep.recorder.start_demo()
+    await ep.run(1.0)
+    return await ep.finish()
+
+(path,) = asyncio.run(main(Path(sys.argv[1])))
+with h5py.File(path) as h:
+    for cam in ("agentview", "wrist"):
+        im = h["images/" + cam][:]
+        assert im.shape == (25, 48, 64, 3), im.shape
+        assert im.std() > 5 and im[:, :, :, 0].mean() != im[:, :, :, 2].mean()  # a scene, not a blank
+        assert int(h["images/" + cam].attrs["missing_frames"]) == 0
+print("ok")
+"""
+
+
+def test_episode_records_both_cameras_for_image_policies(tmp_path: Path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    # MuJoCo picks its GL backend when first imported: a fresh interpreter with EGL.
+    env = os.environ | {"MUJOCO_GL": "egl"}
+    r = subprocess.run([sys.executable, "-c", _CAMERA_EPISODE, str(tmp_path)], env=env, capture_output=True, text=True,
+                       timeout=300, cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-2000:]

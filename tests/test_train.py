@@ -1,0 +1,143 @@
+"""Training and fine-tuning: overfitting, intervention weighting, resume, the CLI, and DDP on gloo."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from copilot.cli import main
+from copilot.errors import CheckpointError, ConfigError, DatasetError
+from policy.checkpoint import load_checkpoint
+from policy.data import ChunkDataset, load_episodes, write_synthetic_dataset
+from policy.train import TrainConfig, _Sampler, finetune, train
+
+TINY = dict(d_model=32, heads=2, ff_dim=64, enc_layers=1, dec_layers=1, cvae_layers=1, latent_dim=4, chunk=5, dropout=0.0)
+TINY_ARGS = ["--d-model", "32", "--heads", "2", "--ff-dim", "64", "--enc-layers", "1", "--dec-layers", "1",
+             "--cvae-layers", "1", "--latent-dim", "4", "--chunk", "5"]
+
+
+def fast(**over: object) -> TrainConfig:
+    base = dict(steps=30, batch_size=16, val_every=0, log_every=5, threads=1, kl_weight=1.0)
+    return TrainConfig(**{**base, **over})
+
+
+def test_overfits_a_tiny_dataset(tmp_path: Path) -> None:
+    write_synthetic_dataset(tmp_path / "d", demos=1, clips=0, steps=40, joints=3, extra_dim=2)
+    cfg = fast(steps=250, batch_size=32, lr=1e-3, kl_weight=0.1, val_fraction=0.0, log_every=10)
+    r = train([tmp_path / "d"], tmp_path / "p.safetensors", cfg=cfg, sizes=TINY)
+    first, last = np.mean(r.losses[:10]), np.mean(r.losses[-10:])
+    assert last * 10 <= first, f"loss fell only from {first:.4f} to {last:.4f}"
+    assert r.steps == 250 and r.demos == 1 and r.clips == 0 and r.samples_per_s > 0
+
+
+def test_intervention_weighting_gives_clips_their_share_of_each_batch(tmp_path: Path) -> None:
+    write_synthetic_dataset(tmp_path, demos=8, clips=1, steps=40, clip_steps=10)
+    ds = ChunkDataset(load_episodes([tmp_path]), chunk=5)
+    share = len(ds.clip_indices) / len(ds)
+    assert share < 0.05  # few clip samples next to the demos
+    weighted = _Sampler(ds, fast(batch_size=40, intervention_share=0.25), seed=1)
+    for _ in range(5):
+        b = ds.batch(weighted.draw())
+        assert int(b.clip.sum()) == 10  # exactly 25 % of every batch
+    uniform = _Sampler(ds, fast(batch_size=40, intervention_weighting=False), seed=1)
+    drawn = torch.cat([ds.batch(uniform.draw()).clip for _ in range(50)])
+    assert float(drawn.float().mean()) == pytest.approx(share, abs=0.03)
+
+
+def test_resume_continues_exactly(tmp_path: Path) -> None:
+    write_synthetic_dataset(tmp_path / "d", demos=3, clips=1, steps=30, joints=2, extra_dim=1)
+    sizes = {**TINY, "dropout": 0.1}  # dropout draws random numbers: the generators' states must resume too
+    straight = train([tmp_path / "d"], tmp_path / "straight.safetensors", cfg=fast(steps=24), sizes=sizes)
+    half = train([tmp_path / "d"], tmp_path / "half.safetensors", cfg=fast(steps=12), sizes=sizes)
+    resumed = train([tmp_path / "d"], tmp_path / "half.safetensors", cfg=fast(steps=24), resume=tmp_path / "half.safetensors")
+    assert half.losses == straight.losses[:12] and resumed.losses == straight.losses[12:]
+    a, b = load_checkpoint(tmp_path / "straight.safetensors"), load_checkpoint(tmp_path / "half.safetensors")
+    assert b.step == 24 and all(torch.equal(a.model_state[k], b.model_state[k]) for k in a.model_state)
+    with pytest.raises(ConfigError, match="at step 24"):
+        train([tmp_path / "d"], tmp_path / "x.safetensors", cfg=fast(steps=20), resume=tmp_path / "straight.safetensors")
+    write_synthetic_dataset(tmp_path / "d", demos=0, clips=1, steps=30, joints=2, extra_dim=1, seed=9, task="other")
+    with pytest.raises(CheckpointError, match="data fingerprint differs"):
+        train([tmp_path / "d"], tmp_path / "x.safetensors", cfg=fast(steps=30), resume=tmp_path / "half.safetensors")
+
+
+def test_finetune_starts_from_the_policy_and_keeps_its_normalisation(tmp_path: Path) -> None:
+    write_synthetic_dataset(tmp_path / "d0", demos=4, clips=0, steps=30, joints=3, extra_dim=1)
+    base = train([tmp_path / "d0"], tmp_path / "base.safetensors", cfg=fast(steps=40), sizes=TINY)
+    write_synthetic_dataset(tmp_path / "c", demos=0, clips=4, steps=30, joints=3, extra_dim=1, seed=5)
+    r = finetune(tmp_path / "base.safetensors", [tmp_path / "d0", tmp_path / "c"], tmp_path / "ft.safetensors", cfg=fast(steps=20))
+    b, f = load_checkpoint(base.path), load_checkpoint(r.path)
+    assert np.array_equal(b.normalizer.state_mean, f.normalizer.state_mean)
+    assert f.meta["kind"] == "finetune" and f.meta["parent"] == b.version and f.data_fingerprint != b.data_fingerprint
+    assert r.clips >= 1 and np.isfinite(r.val_loss_before) and np.isfinite(r.val_loss)
+    # On the base data alone it starts where the base training ended, not from scratch.
+    again = finetune(tmp_path / "base.safetensors", [tmp_path / "d0"], tmp_path / "again.safetensors", cfg=fast(steps=5))
+    assert again.first_loss < 0.5 * base.first_loss
+    write_synthetic_dataset(tmp_path / "six", demos=2, clips=0, steps=10, joints=6, extra_dim=1)
+    with pytest.raises(DatasetError, match="the data has 6 joints"):
+        finetune(tmp_path / "base.safetensors", [tmp_path / "six"], tmp_path / "x.safetensors", cfg=fast(steps=5))
+
+
+def test_cli_train_and_finetune(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    write_synthetic_dataset(tmp_path / "d", demos=3, clips=2, steps=20, joints=2, extra_dim=0)
+    out = tmp_path / "p.safetensors"
+    args = ["train", "--data", str(tmp_path / "d"), "--out", str(out), "--steps", "6", "--batch-size", "8",
+            "--threads", "1", "--no-progress", "--json", *TINY_ARGS]
+    assert main(args) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["steps"] == 6 and result["samples_per_s"] > 0 and load_checkpoint(out).config.d_model == 32
+    ft = tmp_path / "ft.safetensors"
+    assert main(["finetune", "--policy", str(out), "--data", str(tmp_path / "d"), "--out", str(ft), "--steps", "4",
+                 "--batch-size", "8", "--threads", "1", "--intervention-share", "0.3", "--no-progress", "--json"]) == 0
+    assert load_checkpoint(ft).meta["train"]["intervention_share"] == 0.3
+    capsys.readouterr()
+    assert main(["train", "--data", str(tmp_path / "none"), "--out", str(out), "--no-progress"]) == 2
+    assert "no such file or directory" in capsys.readouterr().err
+
+
+def test_progress_bar_and_callback_report_loss_and_throughput(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    write_synthetic_dataset(tmp_path / "d", demos=2, clips=0, steps=20, joints=2, extra_dim=0)
+    seen = []
+    train([tmp_path / "d"], tmp_path / "p.safetensors", cfg=fast(steps=10), sizes=TINY, progress=True, on_progress=seen.append)
+    assert [p.step for p in seen] == [5, 10] and all(p.samples_per_s > 0 and np.isfinite(p.loss) for p in seen)
+    assert seen[-1].eta_s == 0.0
+    err = capsys.readouterr().err
+    assert "samples/s" in err and "loss" in err
+
+
+def test_ddp_with_two_gloo_processes(tmp_path: Path) -> None:
+    write_synthetic_dataset(tmp_path / "d", demos=3, clips=1, steps=20, joints=2, extra_dim=0)
+    out = tmp_path / "ddp.safetensors"
+    env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "copilot.cli",
+           "train", "--data", str(tmp_path / "d"), "--out", str(out), "--steps", "8", "--batch-size", "4",
+           "--threads", "1", "--no-progress", "--json", *TINY_ARGS]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
+    assert len(lines) == 1  # rank 0 reports, once
+    result = json.loads(lines[0])
+    assert result["world_size"] == 2 and result["steps"] == 8
+    ck = load_checkpoint(out)
+    assert ck.meta["world_size"] == 2 and ck.step == 8
+    assert not list(tmp_path.glob(".*.tmp"))  # one writer, atomic rename
+
+
+def test_keep_best_writes_the_weights_of_the_best_intervention_weighted_validation(tmp_path: Path) -> None:
+    from policy.data import split_episodes
+    from policy.train import evaluate
+
+    write_synthetic_dataset(tmp_path / "d", demos=6, clips=6, steps=20, joints=2, extra_dim=1)
+    cfg = fast(steps=40, val_every=5, keep_best=True, intervention_share=0.7, lr=3e-3)
+    r = train([tmp_path / "d"], tmp_path / "p.safetensors", cfg=cfg, sizes=TINY)
+    ck = load_checkpoint(r.path)
+    assert ck.meta["metrics"]["best_step"] in range(5, 41, 5)
+    _, val = split_episodes(load_episodes([tmp_path / "d"]), cfg.val_fraction, cfg.seed)
+    part = {k: evaluate(ck.build_model(), ChunkDataset([e for e in val if e.kind == k], 5), ck.normalizer, torch.device("cpu")) for k in ("demo", "clip")}
+    assert r.val_loss == pytest.approx(0.7 * part["clip"] + 0.3 * part["demo"], rel=1e-5)

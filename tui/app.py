@@ -1,0 +1,553 @@
+"""``copilot tui``: the operator's console, and the controller, on one asyncio loop.
+
+Textual runs on asyncio, so the console starts the very controller that ``copilot run --headless``
+runs (:func:`sim.headless.build_session`, :meth:`Controller.run`) as a worker on Textual's loop.
+Building the session (URDFs, the MuJoCo scene) blocks, so it runs in a thread first.
+
+The console only reads the bus's latest values, ``tui.refresh_hz`` times a second, and sends
+operator commands through :meth:`Controller.send`; events (mode changes, holds, faults) arrive
+through bus subscriptions relayed as Textual messages. Everything the screen shows is sampled once
+per refresh into a :class:`~tui.widgets.ConsoleView` (two small forward-kinematics calls, a few
+field reads), and only the screen lines whose text changed are repainted. The 1 kHz control loop
+shares this loop, so the refresh wakes on a kernel timer locked to the control loop's deadlines,
+just after a tick, and Textual renders the frame in the same gap: a refresh that landed on a
+deadline would show as a late tick.
+
+The controller starts in HOLD, as it always does: ``g`` (resume) enters TELEOP, then the space bar
+hands control to the policy and back. On the simulated leader a scripted hand plays the person: it
+grabs the handle whenever the mode is TELEOP and lets go otherwise, so the leader mirrors the arm.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import gc
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+import numpy as np
+from textual import on
+from textual.app import App, ComposeResult
+from textual.filter import ANSIToTruecolor, LineFilter
+from textual.message import Message
+from textual.widgets import Footer
+from textual.worker import Worker, WorkerState
+
+from copilot.bus import Subscription
+from copilot.config import CopilotConfig
+from copilot.controller import Controller
+from copilot.messages import Fault, Hold, LoopStats, Mode, ModeChange, OperatorAction
+from copilot.timing import PeriodicTimer, Ring
+from sim.headless import Session, build_session
+from tui.widgets import ConfirmQuit, ConsoleView, Dashboard, DeviceView, LoopView
+
+__all__ = [
+    "CopilotApp",
+    "ViewSampler",
+    "ControllerReady",
+    "ControllerStopped",
+    "BusEvent",
+    "RECORD_TOGGLE",
+    "RECORD_START",
+    "RECORD_STOP",
+    "FINETUNE",
+    "operator_action",
+    "start_resource_tracker",
+]
+
+# Operator actions of the recorder and the fine-tuner, looked up by name at run time: a build
+# without those subsystems has no such actions, and its keys then say "not available".
+RECORD_TOGGLE = ("RECORD_TOGGLE",)
+RECORD_START = ("RECORD_START",)
+RECORD_STOP = ("RECORD_STOP",)
+FINETUNE = ("FINETUNE",)
+_QUIT_HOLD_WAIT_S = 0.5  # longest wait for the HOLD to take effect before stopping [s]
+_QUIT_STOP_WAIT_S = 5.0  # longest wait for the controller to close the devices [s]
+_KEY_DISPLAY = {"plus": "+", "minus": "-", "space": "space", "escape": "esc", "equals_sign": "="}
+
+
+def start_resource_tracker() -> None:
+    """Start multiprocessing's resource tracker now, while ``sys.stderr`` is the real one.
+
+    While the app runs, Textual replaces ``sys.stderr`` with an object whose ``fileno()`` is -1,
+    and the tracker, started lazily by the first process a driver spawns (the MuJoCo physics
+    process), passes that descriptor to its child and fails. Started once here, it is reused.
+    """
+    from multiprocessing import resource_tracker
+
+    resource_tracker.ensure_running()
+
+
+def operator_action(*names: str) -> OperatorAction | None:
+    """The first of ``names`` that OperatorAction defines, or None."""
+    for name in names:
+        action = getattr(OperatorAction, name, None)
+        if isinstance(action, OperatorAction):
+            return action
+    return None
+
+
+# ------------------------------------------------------------------------------------ messages
+@dataclass
+class ControllerReady(Message):
+    """The session is built and the controller is running."""
+
+
+@dataclass
+class ControllerStopped(Message):
+    """The controller's worker ended.
+
+    Attributes:
+        reason: "stopped" after a clean stop, else the error.
+    """
+
+    reason: str
+
+
+@dataclass
+class BusEvent(Message):
+    """An event for the log, from a bus subscription or from the console itself.
+
+    Attributes:
+        t_s: controller time [s].
+        kind: "mode", "hold", "fault" or "info".
+        text: what happened.
+        style: how the kind is shown.
+    """
+
+    t_s: float
+    kind: str
+    text: str
+    style: str = ""
+
+
+# ------------------------------------------------------------------------------------- sampler
+def _xyz(p: np.ndarray) -> tuple[float, float, float]:
+    return (float(p[0]), float(p[1]), float(p[2]))
+
+
+def _finite(a: np.ndarray | None) -> bool:
+    return a is not None and math.isfinite(float(a.sum()))
+
+
+class ViewSampler:
+    """Samples the controller and the bus into a :class:`ConsoleView`, cheaply, at the UI rate.
+
+    It owns copies of the two kinematic models (the controller's own buffers stay untouched) and a
+    subscription to the loop statistics, so each loop's latest figures are kept by name.
+
+    Args:
+        controller: the running controller.
+    """
+
+    COUNTERS_EVERY_S = 0.5  # traffic and error counters change on every tick: sample them at 2 Hz
+
+    def __init__(self, controller: Controller) -> None:
+        self.controller = controller
+        self._leader = controller.pipeline.leader.copy()
+        self._follower = controller.pipeline.follower.copy()
+        self._stats: Subscription[LoopStats] = controller.bus.loop_stats.subscribe(maxsize=64)
+        self._loops: dict[str, LoopView] = {}
+        self._counters: dict[str, Any] = {}
+        self._counters_at = -math.inf
+
+    def close(self) -> None:
+        """Stop receiving loop statistics."""
+        self._stats.close()
+
+    def _loop_views(self) -> tuple[LoopView, ...]:
+        for st in self._stats.drain():
+            nominal = 1e3 / st.target_hz if st.target_hz > 0 else 0.0
+            self._loops[st.name] = LoopView(
+                st.name, st.target_hz, st.hz, st.period_ms_p99, st.period_ms_p99 - nominal, st.overruns, st.work_ms_p99
+            )
+        return tuple(self._loops.values())
+
+    def _slow_figures(self) -> dict[str, Any]:
+        """Device counters and policy query counts, refreshed every ``COUNTERS_EVERY_S``.
+
+        Each of them changes on every tick, so each would repaint its line on every refresh.
+        """
+        now = time.monotonic()
+        if now - self._counters_at >= self.COUNTERS_EVERY_S:
+            c = self.controller
+            self._counters_at = now
+            self._counters = {
+                "leader": tuple((str(k), int(v)) for k, v in c.leader.counters.items()),
+                "follower": tuple((str(k), int(v)) for k, v in c.follower.counters.items()),
+                "policy_queries": c.runner.queries,
+                "policy_errors": c.runner.errors,
+            }
+        return self._counters
+
+    def _devices(self, counters: dict[str, Any]) -> tuple[DeviceView, ...]:
+        c = self.controller
+        return tuple(
+            DeviceView(role, dev.name, dev.connected, counters[role])
+            for role, dev in (("leader", c.leader), ("follower", c.follower))
+        )
+
+    def _positions(self) -> dict[str, Any]:
+        c = self.controller
+        ls, fs = c.bus.leader_state.latest(), c.bus.follower_state.latest()
+        out: dict[str, Any] = {}
+        if ls is not None and _finite(ls.q):
+            out["leader_ee"] = _xyz(self._leader.fk(ls.q).position)
+        if fs is not None and _finite(fs.q):
+            out["follower_ee"] = _xyz(self._follower.fk(fs.q).position)
+        return out
+
+    def sample(self, status: str) -> ConsoleView:
+        """The view now; ``status`` is the controller's life ("running", "stopped: ...")."""
+        c = self.controller
+        bus = c.bus
+        mc, ms = bus.mode.latest(), bus.map_state.latest()
+        policy = c.runner.policy
+        slow = self._slow_figures()
+        return ConsoleView(
+            status=status,
+            t_s=c.t_s(),
+            mode=mc.mode if mc is not None else None,
+            mode_reason=mc.reason if mc is not None else "",
+            mode_since_s=c.t_s(mc.t_ns) if mc is not None else 0.0,
+            alpha=ms.alpha if ms is not None else math.nan,
+            presets=tuple(c.cfg.map.presets),
+            alpha_step=c.cfg.map.alpha_step,
+            c_t=_xyz(ms.c_t) if ms is not None else None,
+            drift_m=ms.drift if ms is not None else math.nan,
+            recorder=bus.recorder.latest(),
+            finetune=bus.finetune.latest(),
+            policy_name=policy.name,
+            policy_version=str(policy.version),
+            policy_queries=slow["policy_queries"],
+            policy_errors=slow["policy_errors"],
+            loops=self._loop_views(),
+            devices=self._devices(slow),
+            tracking_m=c.metrics.tracking_now_m,
+            policy_gap_rad=c.metrics.policy_gap_rad,
+            **self._positions(),
+        )
+
+
+# ------------------------------------------------------------------------------------------ app
+class CopilotApp(App[int]):
+    """The operator's console over one controller.
+
+    Args:
+        cfg: the configuration (the simulated setup by default).
+        session_factory: builds the session from ``cfg`` (blocking; run in a thread).
+        driver_class: Textual driver (the benchmark passes one that renders into a sink).
+
+    Attributes:
+        session: the running session, once built.
+        dashboard: the widget that draws the banner, the panels and the event log.
+        refreshes: figure refreshes done (every panel sampled and redrawn where it changed).
+        refresh_ns: total time spent in them [ns].
+        refresh_took_ns: the most recent refreshes' durations [ns].
+    """
+
+    CSS = """
+    Screen { layout: vertical; }
+    """
+    ENABLE_COMMAND_PALETTE = False
+    TITLE = "copilot"
+
+    def __init__(
+        self,
+        cfg: CopilotConfig | None = None,
+        *,
+        session_factory: Callable[[CopilotConfig], Session] = build_session,
+        driver_class: Any = None,
+    ) -> None:
+        super().__init__(driver_class=driver_class)
+        start_resource_tracker()
+        self.cfg = cfg or CopilotConfig()
+        self._factory = session_factory
+        self.session: Session | None = None
+        self.sampler: ViewSampler | None = None
+        self.status = "starting"
+        self.refreshes = 0
+        self.refresh_ns = 0
+        self.refresh_took_ns = Ring(4096)
+        self.view = ConsoleView()
+        self._worker: Worker[None] | None = None
+        self._figures_worker: Worker[None] | None = None
+        self._subs: list[Subscription[Any]] = []
+        self._quitting = False
+        self.dashboard = Dashboard(keep=self.cfg.tui.log_lines, id="dashboard")
+        self._bind_keys()
+
+    # -------------------------------------------------------------------- set-up
+    def _bind_keys(self) -> None:
+        """Bindings from ``cfg.tui.keys`` (only the first key of an action shows in the footer)."""
+        presets = self.cfg.map.presets
+        labels = {
+            "toggle": ("switch", "take over / hand back"),
+            "alpha_up": ("alpha(1)", "α up"),
+            "alpha_down": ("alpha(-1)", "α down"),
+            "record": ("record", "record"),
+            "finetune": ("finetune", "fine-tune"),
+            "hold": ("hold", "HOLD"),
+            "resume": ("resume", "resume"),
+            "quit": ("quit", "quit"),
+        }
+        for i, a in enumerate(presets):
+            labels[f"preset_{i + 1}"] = (f"preset({i})", f"α {a:g}")
+        for name, spec in self.cfg.tui.keys.bindings():
+            if name not in labels:
+                continue  # a preset key beyond the configured presets
+            action, description = labels[name]
+            for j, key in enumerate(k.strip() for k in spec.split(",")):
+                # Per-instance bindings: Textual's BINDINGS are per class, and its keymap can only
+                # re-key bindings that exist, while these (and their labels) come from the config.
+                self._bindings.bind(key, action, description, show=j == 0, key_display=_KEY_DISPLAY.get(key))
+
+    def compose(self) -> ComposeResult:
+        """The console (banner, panels, event log) and the footer with the keys."""
+        yield self.dashboard
+        yield Footer()
+
+    def on_mount(self) -> None:
+        """Start the controller; draw the starting screen."""
+        self._refresh_now()
+        self._worker = self.run_worker(self._run_controller(), name="controller", group="controller", exit_on_error=False)
+
+    async def _run_controller(self) -> None:
+        """Build the session off the loop, then run the controller on it until stopped."""
+        session = await asyncio.to_thread(self._factory, self.cfg)
+        self.session = session
+        self.sampler = ViewSampler(session.controller)
+        self._start_relays(session)
+        self.post_message(ControllerReady())
+        await session.controller.run()
+
+    def _start_relays(self, session: Session) -> None:
+        bus = session.controller.bus
+        for topic, fmt in ((bus.mode, self._fmt_mode), (bus.holds, self._fmt_hold), (bus.faults, self._fmt_fault)):
+            sub = topic.subscribe(maxsize=256)
+            self._subs.append(sub)
+            self.run_worker(self._relay(sub, fmt), group="relays", exit_on_error=False)
+
+    async def _relay(self, sub: Subscription[Any], fmt: Callable[[Any], BusEvent]) -> None:
+        async for msg in sub:
+            self.post_message(fmt(msg))
+
+    # ------------------------------------------------------------------ events in
+    def _ctl_t(self, t_ns: int) -> float:
+        c = self.controller
+        return c.t_s(t_ns) if c is not None else 0.0
+
+    def _fmt_mode(self, mc: ModeChange) -> BusEvent:
+        hand = self.session.hand if self.session is not None else None
+        if hand is not None:
+            hand.engage(mc.mode is Mode.TELEOP)  # the simulated person grabs the handle in TELEOP only
+        if mc.previous is mc.mode:
+            return BusEvent(self._ctl_t(mc.t_ns), "mode", f"{mc.mode.name} ({mc.reason})", "bold")
+        style = {Mode.TELEOP: "bold green", Mode.POLICY: "bold blue", Mode.HOLD: "bold red"}[mc.mode]
+        return BusEvent(self._ctl_t(mc.t_ns), "mode", f"{mc.previous.name} → {mc.mode.name}: {mc.reason}", style)
+
+    def _fmt_hold(self, h: Hold) -> BusEvent:
+        return BusEvent(self._ctl_t(h.t_ns), "hold", h.reason, "bold red")
+
+    def _fmt_fault(self, f: Fault) -> BusEvent:
+        return BusEvent(self._ctl_t(f.t_ns), "fault", f"[{f.source}] {f.reason}", "bold yellow")
+
+    @on(BusEvent)
+    def _handle_bus_event(self, event: BusEvent) -> None:
+        self.dashboard.add_event(event.t_s, event.kind, event.text, event.style)
+
+    def notice(self, text: str, style: str = "cyan") -> None:
+        """Log one of the console's own notices."""
+        c = self.controller
+        self.post_message(BusEvent(c.t_s() if c is not None else 0.0, "info", text, style))
+
+    @on(ControllerReady)
+    def _handle_ready(self, _: ControllerReady) -> None:
+        self.status = "running"
+        self._figures_worker = self.run_worker(self._figures(), name="figures", group="figures")
+        self.notice("controller running in HOLD: press g to resume into TELEOP")
+        # Freeze what set-up allocated: the collector's full passes are the largest pauses the
+        # control loop would otherwise see (as in the headless run).
+        gc.collect()
+        gc.freeze()
+
+    @on(Worker.StateChanged)
+    def _handle_worker(self, event: Worker.StateChanged) -> None:
+        ended = (WorkerState.SUCCESS, WorkerState.ERROR, WorkerState.CANCELLED)
+        if event.worker is not self._worker or event.state not in ended:
+            return
+        err = event.worker.error
+        self.post_message(ControllerStopped("stopped" if err is None else f"{type(err).__name__}: {err}"))
+
+    @on(ControllerStopped)
+    def _handle_stopped(self, event: ControllerStopped) -> None:
+        self.status = f"stopped: {event.reason}"
+        if self._figures_worker is not None:
+            self._figures_worker.cancel()
+        self.notice(f"controller {self.status}", "bold red" if event.reason != "stopped" else "cyan")
+        self._refresh_now()
+
+    # -------------------------------------------------------------------- refresh
+    def _sample(self) -> ConsoleView:
+        view = self.sampler.sample(self.status) if self.sampler is not None else ConsoleView(status=self.status)
+        self.view = view
+        return view
+
+    def _refresh_now(self) -> None:
+        """Sample the view and show every part at once (start-up, stop, tests)."""
+        self.dashboard.show(self._sample())
+
+    async def _figures(self) -> None:
+        """Refresh the figures at ``refresh_hz`` in the control loop's idle time (a worker).
+
+        The control loop ticks on a kernel timer at absolute multiples of its period. This worker
+        wakes on a kernel timer locked to the same grid, a quarter of a control period after a
+        deadline, when the tick has run: it samples the view, turns it into text and marks the
+        changed lines, all in the gap before the next tick. Textual renders those lines a few
+        loop turns later; a frame takes longer than the gap on a slow machine, and it then
+        mostly runs right after the next tick, delaying the one after by a fraction of a period.
+        """
+        control_ns = round(1e9 / self.cfg.loops.control_hz)
+        period_ns = max(2, round(1e9 / self.cfg.tui.refresh_hz / control_ns)) * control_ns
+        with PeriodicTimer(period_ns * 1e-9, phase=(control_ns // 4) / period_ns) as timer:
+            while True:
+                await timer.tick()
+                t0 = time.perf_counter_ns()
+                self.dashboard.apply(self.dashboard.text_of(self._sample()))
+                self._count_refresh(time.perf_counter_ns() - t0)
+
+    def get_line_filters(self) -> Sequence[LineFilter]:
+        """Textual's line filters, less the ANSI-to-truecolor one.
+
+        That filter runs on every line of every widget a frame touches, about a fifth of the cost
+        of a frame; without it the terminal shows the 16 ANSI colours in its own palette.
+        """
+        return [f for f in super().get_line_filters() if not isinstance(f, ANSIToTruecolor)]
+
+    def _count_refresh(self, took_ns: int) -> None:
+        self.refreshes += 1
+        self.refresh_ns += took_ns
+        self.refresh_took_ns.append(took_ns)
+
+    # ---------------------------------------------------------------- commands out
+    @property
+    def controller(self) -> Controller | None:
+        """The controller, once the session is built."""
+        return self.session.controller if self.session is not None else None
+
+    def _live_controller(self) -> Controller | None:
+        c = self.controller
+        if c is None or self.status != "running":
+            self.notice(f"controller not running ({self.status})", "yellow")
+            return None
+        return c
+
+    def _send_op(self, action: OperatorAction, value: float | None = None) -> bool:
+        c = self._live_controller()
+        if c is None:
+            return False
+        c.send(action, value, origin="tui")
+        return True
+
+    def action_switch(self) -> None:
+        """Take over (POLICY -> TELEOP) or hand back (TELEOP -> POLICY)."""
+        self._send_op(OperatorAction.TOGGLE)
+
+    def action_alpha(self, direction: int) -> None:
+        """Multiply (direction 1) or divide (-1) alpha by ``map.alpha_step``."""
+        c = self._live_controller()
+        if c is None:
+            return
+        alpha = c.mapping.position.alpha * self.cfg.map.alpha_step ** int(direction)
+        c.send(OperatorAction.SET_ALPHA, alpha, origin="tui")
+
+    def action_preset(self, index: int) -> None:
+        """Pick the preset alpha number ``index`` (0-based)."""
+        presets = self.cfg.map.presets
+        if 0 <= index < len(presets):
+            self._send_op(OperatorAction.SET_ALPHA, float(presets[index]))
+
+    def action_hold(self) -> None:
+        """The stop."""
+        self._send_op(OperatorAction.HOLD)
+
+    def action_resume(self) -> None:
+        """Leave HOLD into TELEOP."""
+        self._send_op(OperatorAction.RESUME)
+
+    def _recording(self) -> bool:
+        c = self.controller
+        st = c.bus.recorder.latest() if c is not None else None
+        return bool(st is not None and st.recording)
+
+    def action_record(self) -> None:
+        """Start or stop a demo recording (through the recorder's operator actions)."""
+        action = operator_action(*RECORD_TOGGLE) or operator_action(*(RECORD_STOP if self._recording() else RECORD_START))
+        if action is None:
+            self.notice("record: not available (no recording actions in this build)", "yellow")
+        elif self._send_op(action):
+            self.notice(f"record: sent {action.name}")
+
+    def action_finetune(self) -> None:
+        """Trigger a fine-tune (through the fine-tuner's operator action)."""
+        action = operator_action(*FINETUNE)
+        if action is None:
+            self.notice("fine-tune: not available (no fine-tune action in this build)", "yellow")
+        elif self._send_op(action):
+            self.notice(f"fine-tune: sent {action.name}")
+
+    # ----------------------------------------------------------------------- quit
+    async def action_quit(self) -> None:
+        """Quit safely; asks first while a recording is open."""
+        if self._quitting or isinstance(self.screen, ConfirmQuit):
+            return
+        st = self.controller.bus.recorder.latest() if self.controller is not None else None
+        if st is not None and st.recording:
+            self.push_screen(ConfirmQuit(st.kind or "recording"), self._quit_answer)
+            return
+        await self.quit_safely()
+
+    def _quit_answer(self, yes: bool | None) -> None:
+        if yes:
+            self.run_worker(self.quit_safely(), group="quit", exclusive=True)
+        else:
+            self.notice("quit cancelled")
+
+    async def quit_safely(self) -> None:
+        """HOLD, close the open clip, stop the devices, then leave."""
+        self._quitting = True
+        c = self.controller
+        if c is not None and self.status == "running":
+            self.notice("quitting: HOLD, closing the open clip, stopping the devices")
+            c.send(OperatorAction.HOLD, origin="tui quit")
+            stop = operator_action(*RECORD_STOP)
+            if stop is not None and self._recording():
+                c.send(stop, origin="tui quit")
+            await self._wait(lambda: c.mode is Mode.HOLD, _QUIT_HOLD_WAIT_S)
+            c.stop()
+        if self._worker is not None and not self._worker.is_finished:
+            await self._wait(lambda: self._worker is not None and self._worker.is_finished, _QUIT_STOP_WAIT_S)
+        code = 1 if self._worker is not None and self._worker.error is not None else 0
+        self.exit(code, return_code=code)
+
+    @staticmethod
+    async def _wait(done: Callable[[], bool], timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not done():
+            if time.monotonic() > deadline:
+                return False
+            await asyncio.sleep(0.005)
+        return True
+
+    def on_unmount(self) -> None:
+        """Release the subscriptions and the frozen heap (tests run many apps in one process)."""
+        for sub in self._subs:
+            sub.close()
+        if self.sampler is not None:
+            self.sampler.close()
+        c = self.controller
+        if c is not None:
+            c.stop()  # the worker is cancelled too; Controller.run's finally closes the devices
+        gc.unfreeze()

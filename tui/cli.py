@@ -1,0 +1,224 @@
+"""``copilot tui`` and ``copilot bench tui``: parsers here, implementations imported when they run.
+
+``copilot bench tui --json`` measures, in one process, the control loop's period p99 running
+headless and with the console on the same event loop (alternating the two, ``--rounds`` times),
+and how often the console's figures reach the screen. The console renders through a driver that
+builds every frame's terminal output exactly as on a real terminal (Textual's headless driver
+skips that step) and counts it instead of writing it, so Textual's whole rendering cost is in the
+figure. Other busy processes on the machine blur both phases alike; ``chrt -r 10 copilot bench
+tui`` (as root) takes them out of the comparison.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import gc
+import sys
+import time
+from functools import partial
+from typing import Any
+
+import numpy as np
+
+__all__ = ["register", "run_tui_bench"]
+
+
+def _tui(args: argparse.Namespace) -> int:
+    from copilot.config import load_config
+    from tui.app import CopilotApp
+
+    app = CopilotApp(load_config(args.config))
+    app.run()
+    return int(app.return_code or 0)
+
+
+def _bench_tui(args: argparse.Namespace) -> int:
+    import json
+
+    from copilot.config import load_config
+
+    result = run_tui_bench(args.duration, args.warmup, load_config(args.config), rounds=args.rounds)
+    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
+    """Add ``copilot tui`` and ``copilot bench tui``."""
+    tui = sub.add_parser("tui", help="the operator's console (the controller runs inside it)")
+    tui.add_argument("--config", default=None, help="TOML configuration (default: the simulated setup)")
+    tui.set_defaults(func=_tui)
+
+    bt = bench.add_parser("tui", help="control-loop p99 headless vs with the console; figure update rate")
+    bt.add_argument("--duration", type=float, default=5.0, help="measured seconds of each phase")
+    bt.add_argument("--warmup", type=float, default=2.0, help="seconds before measuring in each phase")
+    bt.add_argument("--rounds", type=int, default=2, help="alternations of the two phases")
+    bt.add_argument("--config", default=None, help="TOML configuration (default: the simulated setup)")
+    bt.add_argument("--json", action="store_true", help="print compact JSON on one line")
+    bt.set_defaults(func=_bench_tui)
+
+
+# ------------------------------------------------------------------------------------ the bench
+def _window(meter: Any, ticks_before: int) -> np.ndarray:
+    """The control loop's periods [ms] over the ticks since ``ticks_before``."""
+    return meter.periods_ms(last=max(1, meter.ticks - ticks_before - 1))
+
+
+def _summary(periods: np.ndarray, duration_s: float) -> dict[str, float]:
+    if periods.size == 0:  # the loop did not run (a device failed to start)
+        return {"period_ms_p50": 0.0, "period_ms_p99": 0.0, "period_ms_max": 0.0, "hz": 0.0, "ticks": 0}
+    return {
+        "period_ms_p50": round(float(np.percentile(periods, 50)), 4),
+        "period_ms_p99": round(float(np.percentile(periods, 99)), 4),
+        "period_ms_max": round(float(periods.max()), 4),
+        "hz": round((periods.size + 1) / duration_s, 2),
+        "ticks": int(periods.size + 1),
+    }
+
+
+async def _headless_phase(cfg: Any, duration_s: float, warmup_s: float) -> tuple[dict[str, Any], np.ndarray]:
+    """The controller alone on the loop, in TELEOP, as ``copilot run --headless`` runs it."""
+    from copilot.messages import OperatorAction
+    from sim.headless import build_session
+
+    window = int(cfg.loops.control_hz * (duration_s + warmup_s + 5))
+    session = build_session(cfg, stats_window=window)
+    c = session.controller
+    gc.collect()
+    gc.freeze()
+    try:
+        c.send(OperatorAction.RESUME, origin="bench")
+        task = asyncio.create_task(c.run())
+        await asyncio.sleep(warmup_s)
+        meter = c.meters["control"]
+        before, overruns, cpu = meter.ticks, meter.overruns, time.thread_time()
+        await asyncio.sleep(duration_s)
+        periods = _window(meter, before)
+        out: dict[str, Any] = {**_summary(periods, duration_s), "overruns": meter.overruns - overruns, "mode": c.mode.name}
+        out["loop_cpu_ms_per_s"] = round((time.thread_time() - cpu) * 1e3 / duration_s, 1)
+        out["holds"] = [reason for reason, _ in c.metrics.holds]
+        c.stop()
+        await task
+    finally:
+        gc.unfreeze()
+    return out, periods
+
+
+def _sink_driver() -> type:
+    """A driver that renders every frame as for a terminal and counts it instead of writing it."""
+    from textual.drivers.headless_driver import HeadlessDriver
+
+    class SinkDriver(HeadlessDriver):
+        """Counts the frames and bytes Textual would send to the terminal."""
+
+        frames = 0
+        bytes = 0
+
+        @property
+        def is_headless(self) -> bool:
+            return False  # so that the app builds the terminal output of every frame
+
+        def write(self, data: str) -> None:
+            SinkDriver.frames += 1
+            SinkDriver.bytes += len(data)
+
+    return SinkDriver
+
+
+async def _ui_phase(cfg: Any, duration_s: float, warmup_s: float, size: tuple[int, int]) -> tuple[dict[str, Any], np.ndarray]:
+    """The console with the controller on its loop; resumes into TELEOP with its own key (g)."""
+    from sim.headless import build_session
+    from tui.app import CopilotApp
+
+    window = int(cfg.loops.control_hz * (duration_s + warmup_s + 5))
+    driver = _sink_driver()
+    app = CopilotApp(cfg, session_factory=partial(build_session, stats_window=window), driver_class=driver)
+    out: dict[str, Any] = {}
+    got: list[np.ndarray] = []
+
+    async def pilot(_: Any) -> None:
+        while app.status == "starting":
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(0.5)  # as a person would: the first frames are drawn before the first key
+        app.simulate_key(cfg.tui.keys.resume.split(",")[0].strip())
+        await asyncio.sleep(warmup_s)
+        c = app.controller
+        assert c is not None
+        meter, board = c.meters["control"], app.dashboard
+        before = (meter.ticks, meter.overruns, app.refreshes, driver.frames, driver.bytes)
+        updates, cpu = dict(board.updates), time.thread_time()
+        await asyncio.sleep(duration_s)
+        cpu = time.thread_time() - cpu
+        periods = _window(meter, before[0])
+        got.append(periods)
+        took = app.refresh_took_ns.values(last=app.refreshes - before[2]) * 1e-6
+        out.update(_summary(periods, duration_s))
+        out.update({
+            "overruns": meter.overruns - before[1],
+            "mode": c.mode.name,
+            "holds": [reason for reason, _ in c.metrics.holds],
+            "loop_cpu_ms_per_s": round(cpu * 1e3 / duration_s, 1),
+            "refresh_hz": round((app.refreshes - before[2]) / duration_s, 2),
+            "refresh_ms_p50": round(float(np.percentile(took, 50)), 4) if took.size else 0.0,
+            "refresh_ms_p99": round(float(np.percentile(took, 99)), 4) if took.size else 0.0,
+            "screen_frames_hz": round((driver.frames - before[3]) / duration_s, 2),
+            "screen_kib_per_s": round((driver.bytes - before[4]) / duration_s / 1024, 1),
+            "part_updates_hz": {k: round((n - updates[k]) / duration_s, 2) for k, n in board.updates.items()},
+        })
+        await app.quit_safely()
+
+    await app.run_async(headless=False, size=size, auto_pilot=pilot)
+    return out, got[0] if got else np.zeros(1)
+
+
+def run_tui_bench(
+    duration_s: float = 5.0,
+    warmup_s: float = 2.0,
+    cfg: Any = None,
+    size: tuple[int, int] = (120, 36),
+    rounds: int = 2,
+) -> dict[str, Any]:
+    """Control-loop period p99 headless and with the console, and the console's update rates.
+
+    Both phases run the same configuration in TELEOP (the scripted hand moving the leader) in
+    this process, alternating (headless, console) ``rounds`` times so that a change in the
+    machine's load hits both alike; each phase is measured over ``duration_s`` after
+    ``warmup_s``. The p99 figures pool every round's periods.
+    """
+    from copilot.config import CopilotConfig
+
+    cfg = cfg or CopilotConfig()
+    runs: dict[str, list[dict[str, Any]]] = {"headless": [], "tui": []}
+    pooled: dict[str, list[np.ndarray]] = {"headless": [], "tui": []}
+    for _ in range(max(1, rounds)):
+        for name, phase in (("headless", _headless_phase), ("tui", partial(_ui_phase, size=size))):
+            out, periods = asyncio.run(phase(cfg, duration_s, warmup_s))
+            runs[name].append(out)
+            pooled[name].append(periods)
+    total_s = duration_s * max(1, rounds)
+    headless = _summary(np.concatenate(pooled["headless"]), total_s)
+    tui = _summary(np.concatenate(pooled["tui"]), total_s)
+    for name, summary in (("headless", headless), ("tui", tui)):
+        summary["loop_cpu_ms_per_s"] = round(float(np.mean([r["loop_cpu_ms_per_s"] for r in runs[name]])), 1)
+    ratio = tui["period_ms_p99"] / headless["period_ms_p99"] if headless["period_ms_p99"] > 0 else float("inf")
+    # Frames that reached the terminal: one per refresh whose figures changed (the loop figures
+    # change at 10 Hz, the positions on every refresh while the arm moves).
+    figures_hz = min(r["screen_frames_hz"] for r in runs["tui"])
+    tracking_hz = min(r["part_updates_hz"].get("tracking", 0.0) for r in runs["tui"])
+    return {
+        "duration_s": duration_s,
+        "rounds": max(1, rounds),
+        "control_hz": cfg.loops.control_hz,
+        "refresh_hz": cfg.tui.refresh_hz,
+        "follower": cfg.follower.driver,
+        "headless": headless,
+        "tui": tui,
+        "p99_ratio": round(ratio, 3),
+        "p99_within_20pct": bool(ratio <= 1.2),
+        "figures_update_hz": figures_hz,
+        "figures_at_least_10hz": bool(figures_hz >= 10.0),
+        "tracking_repaint_hz": tracking_hz,
+        "runs": runs,
+        "terminal": f"{size[0]}x{size[1]}",
+        "python": sys.version.split()[0],
+    }
