@@ -239,6 +239,8 @@ class Controller:
             asyncio.create_task(self._policy_loop(), name="policy"),
             asyncio.create_task(self._stats_loop(), name="stats"),
         ]
+        for k, coro in enumerate(self.runner.policy.background(self.bus, self.cfg)):
+            tasks.append(asyncio.create_task(coro, name=f"policy-service-{k}"))
         try:
             if duration_s is not None:
                 try:

@@ -12,7 +12,7 @@ import abc
 import asyncio
 import importlib
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Coroutine
 
 import numpy as np
 from numpy.typing import NDArray
@@ -87,6 +87,11 @@ class Policy(abc.ABC):
 
     def observe(self, cmd: FollowerCommand) -> None:
         """Sees every command forwarded to the follower (a replay policy records human segments)."""
+
+    def background(self, bus: Any, cfg: Any) -> list[Coroutine[Any, Any, None]]:
+        """Coroutines the controller runs beside its loops while this policy serves (a learned
+        policy's live fine-tuner, watching the bus for its trigger). None by default."""
+        return []
 
 
 # name -> (module, class); imported only when chosen.

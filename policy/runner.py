@@ -407,6 +407,12 @@ class ActPolicy(Policy):
         return out
 
     # --------------------------------------------------------------- hot swap
+    def background(self, bus: Any, cfg: Any) -> list[Any]:
+        """The live fine-tuner: watches for the operator's trigger or K new clips (Algorithm 1)."""
+        from policy.finetune import FinetuneSettings, Finetuner
+
+        return [Finetuner(bus, self, FinetuneSettings.from_config(cfg)).run()]
+
     def swap_weights(self, checkpoint: str | Path) -> str:
         """Load, check and stage ``checkpoint``; it takes over at the next chunk boundary.
 

@@ -279,3 +279,34 @@ def test_force_feedback_is_clamped() -> None:
         assert force[2] < 0
 
     asyncio.run(main())
+
+
+def test_policy_background_services_run_beside_the_loops() -> None:
+    """A policy's services (ACT's live fine-tuner) run while the controller runs, and stop with it."""
+    seen: list[str] = []
+
+    class ServicePolicy(Policy):
+        name = "service"
+
+        def act(self, obs: Observation) -> PolicyOutput:
+            return PolicyOutput(np.array(obs.q), 0.0)
+
+        def background(self, bus, cfg):  # type: ignore[no-untyped-def]
+            async def watch() -> None:
+                seen.append("started")
+                try:
+                    await asyncio.sleep(3600)
+                finally:
+                    seen.append("stopped")
+
+            return [watch()]
+
+    from copilot.clock import MONOTONIC
+
+    cfg = CopilotConfig()
+    lm, fm = robot("leader"), robot("panda")
+    c = Controller(cfg, leader=SimLeader(lm, ScriptedHand(), np.asarray(cfg.leader.home)),
+                   follower=KinematicFollower(fm, cfg.follower.home), leader_model=lm, follower_model=fm,
+                   policy=ServicePolicy(), clock=MONOTONIC)
+    asyncio.run(c.run(0.2))
+    assert seen == ["started", "stopped"]
