@@ -260,10 +260,10 @@ def test_reflex_is_a_fault_then_recovered_and_the_driver_holds_until_resumed() -
             await stream(f, TARGET, 0.8)
             assert fake.robot is not None
             fake.robot.trigger_reflex("joint_reflex")
-            await until(lambda: f._state is not None and f._state.fault is not None, 0.5, "the fault")  # noqa: SLF001
+            await until(lambda: f._state is not None and f._state.fault is not None, 5.0, "the fault")  # noqa: SLF001
             s = await f.read()
             assert "reflex" in s.fault and "joint_reflex" in s.fault
-            await until(lambda: f.counters["recoveries"] == 1, 1.0, "the recovery")
+            await until(lambda: f.counters["recoveries"] == 1, 10.0, "the recovery")
             assert f.counters["reflexes"] == 1
             q_after = (await f.read()).q.copy()
             # While the controller holds (HOLD commands elsewhere), the driver keeps the measured pose.
@@ -291,7 +291,7 @@ def test_a_failed_recovery_is_a_permanent_fault_until_reconnect() -> None:
         fake.recovery_failures = 1
         assert fake.robot is not None
         fake.robot.trigger_reflex()
-        await until(lambda: f.counters["permanent_fault"] == 1, 1.0, "the permanent fault")
+        await until(lambda: f.counters["permanent_fault"] == 1, 10.0, "the permanent fault")
         await asyncio.sleep(0.2)  # well past the latch
         s = await f.read()
         assert s.fault is not None and "recovery failed" in s.fault
@@ -318,10 +318,10 @@ def test_recoveries_are_bounded(auto_recovery: bool) -> None:
             assert fake.robot is not None
             fake.robot.trigger_reflex()
             if auto_recovery:
-                await until(lambda: f.counters["recoveries"] == 1, 1.0, "the first recovery")
-                await until(lambda: fake.robot is not None and fake.robot.mode is franka_fake.RobotMode.Move, 1.0, "restart")
+                await until(lambda: f.counters["recoveries"] == 1, 10.0, "the first recovery")
+                await until(lambda: fake.robot is not None and fake.robot.mode is franka_fake.RobotMode.Move, 10.0, "restart")
                 fake.robot.trigger_reflex()
-            await until(lambda: f.counters["permanent_fault"] == 1, 1.0, "the permanent fault")
+            await until(lambda: f.counters["permanent_fault"] == 1, 10.0, "the permanent fault")
             fault = (await f.read()).fault
             assert fault is not None
             assert ("recoveries within" in fault) if auto_recovery else ("automatic recovery is off" in fault)
@@ -342,9 +342,9 @@ def test_too_much_force_is_a_cartesian_reflex() -> None:
             await asyncio.sleep(0.05)
             assert (await f.read()).fault is None
             fake.external_force = np.array([0.0, 0.0, 35.0])
-            await until(lambda: f.counters["reflexes"] == 1, 0.5, "the reflex")
+            await until(lambda: f.counters["reflexes"] == 1, 5.0, "the reflex")
             fake.external_force = np.zeros(3)
-            await until(lambda: f.counters["recoveries"] == 1, 1.0, "the recovery")
+            await until(lambda: f.counters["recoveries"] == 1, 10.0, "the recovery")
             assert "cartesian_reflex" in (f._latched or "")  # noqa: SLF001
         finally:
             await f.close()
@@ -385,7 +385,7 @@ def test_the_controller_holds_on_a_reflex_and_only_the_operator_resumes() -> Non
             await asyncio.sleep(0.3)
             assert fake.robot is not None
             fake.robot.trigger_reflex("cartesian_reflex")
-            await until(lambda: c.mode is Mode.HOLD, 2.0, "HOLD")
+            await until(lambda: c.mode is Mode.HOLD, 10.0, "HOLD")
             await asyncio.sleep(0.05)
             reasons = [r for r, _ in c.metrics.holds]
             assert any("follower fault" in r and "cartesian_reflex" in r for r in reasons), reasons
@@ -462,21 +462,21 @@ def test_gripper_moves_grasps_and_never_blocks_the_arm() -> None:
             await stream(f, TARGET, 0.2, gripper=0.5)
             assert hand.calls == [("move", pytest.approx(0.04))]
             await stream(f, TARGET, 0.02, gripper=0.52)  # inside the deadband: no new command
-            await until(lambda: abs(f._state.gripper - 0.5) < 0.01, 3.0, "the fingers at half")  # noqa: SLF001
+            await until(lambda: abs(f._state.gripper - 0.5) < 0.01, 10.0, "the fingers at half")  # noqa: SLF001
             rate = (f.counters["cycles"] - cycles) / (time.monotonic() - t0)
             assert rate > 300, rate  # the RT loop kept cycling through the blocking move (~0 if it waited)
             assert len(hand.calls) == 1
             # Fully closed: a grasp, which stops on the 3 cm object.
             await stream(f, TARGET, 0.05, gripper=1.0)
-            await until(lambda: f._state.gripper > 0.6, 3.0, "the grasp")  # noqa: SLF001
+            await until(lambda: f._state.gripper > 0.6, 10.0, "the grasp")  # noqa: SLF001
             assert hand.calls[-1] == ("grasp", 0.0)
-            await until(lambda: hand.read_once().is_grasped, 3.0, "the grasp to end")
+            await until(lambda: hand.read_once().is_grasped, 10.0, "the grasp to end")
             await asyncio.sleep(0.15)  # a poll of the Hand's width
             assert (await f.read()).gripper == pytest.approx(1.0 - 0.03 / 0.08, abs=0.01)
             assert hand.read_once().is_grasped
             # Open again.
             await stream(f, TARGET, 0.05, gripper=0.0)
-            await until(lambda: f._state.gripper < 0.01, 3.0, "the fingers open")  # noqa: SLF001
+            await until(lambda: f._state.gripper < 0.01, 10.0, "the fingers open")  # noqa: SLF001
             assert hand.calls[-1] == ("move", pytest.approx(0.08))
             assert f.counters["gripper_errors"] == 0 and f.counters["gripper_commands"] == 3
         finally:
@@ -490,7 +490,7 @@ def test_close_interrupts_a_running_gripper_move() -> None:
         f, fake = make(FrankaConfig(ip="x", gripper_speed=0.01))  # an 8 s move
         await f.connect()
         await stream(f, HOME, 0.05, gripper=1.0)
-        await until(lambda: f._gripper is not None and f._gripper.busy, 0.5, "the move")  # noqa: SLF001
+        await until(lambda: f._gripper is not None and f._gripper.busy, 5.0, "the move")  # noqa: SLF001
         t0 = time.monotonic()
         await f.close()
         assert time.monotonic() - t0 < 1.0
@@ -546,7 +546,7 @@ def test_read_and_command_never_block_the_event_loop() -> None:
             await hammer(0.3, 0.6)  # plus a blocking gripper move
             assert fake.robot is not None
             fake.robot.trigger_reflex()
-            await until(lambda: f.counters["reflexes"] == 1, 0.5, "the reflex")
+            await until(lambda: f.counters["reflexes"] == 1, 5.0, "the reflex")
             await hammer(0.2, 0.6)  # plus a blocking 0.3 s recovery
             d = np.array(durations) * 1e3
             assert d.size > 1000

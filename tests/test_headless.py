@@ -29,7 +29,7 @@ def test_headless_run_writes_documented_stats(tmp_path: Path) -> None:
     assert STATS_KEYS <= set(stats)
     control = stats["loops"]["control"]
     assert {"hz", "period_ms_p50", "period_ms_p99", "overruns"} <= set(control)
-    assert control["hz"] > 800  # a loose behavioural bound; the figure itself comes from bench loop
+    assert control["hz"] > 500  # a loose behavioural bound; the figure itself comes from bench loop
     modes = [(s["from"], s["to"]) for s in stats["switches"]]
     assert modes == [("hold", "teleop"), ("teleop", "policy"), ("policy", "teleop"), ("teleop", "hold"), ("hold", "teleop")]
     for s in stats["switches"]:

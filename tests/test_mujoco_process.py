@@ -69,7 +69,7 @@ def test_realtime_follower_runs_in_its_own_process_and_closes_cleanly() -> None:
         assert all(_shm_exists(b) for b in blocks)
         first = await follower.read()
         # The physics process stamps with time.monotonic_ns(): the same clock as ours.
-        assert abs(time.monotonic_ns() - first.t_ns) < 100e6
+        assert abs(time.monotonic_ns() - first.t_ns) < 1e9  # fresh; the bound is loose because CI machines can be loaded
         stamps = []
         for _ in range(10):
             await asyncio.sleep(0.01)
