@@ -53,7 +53,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from copilot.clock import SimClock
-from copilot.config import CopilotConfig, LeaderConfig, LoopConfig, RecordingConfig
+from copilot.config import CopilotConfig, LoopConfig, RecordingConfig
 from copilot.controller import Controller
 from copilot.errors import ConfigError, CopilotError, DeviceError
 from copilot.geometry import Pose
@@ -78,6 +78,7 @@ __all__ = [
     "run_experiment",
     "AlphaConfig",
     "run_alpha_study",
+    "alignment_phase",
     "format_tables",
 ]
 
@@ -160,7 +161,8 @@ class TrainSettings:
         steps: optimiser steps of a from-scratch run (base, baseline).
         finetune_steps: optimiser steps of each fine-tune.
         batch_size: samples per step.
-        lr: learning rate.
+        lr: learning rate of a from-scratch run.
+        finetune_lr: learning rate of a fine-tune (a third of it: the policy starts converged).
         sizes: ACT sizes (``policy.act.ActConfig`` fields other than joints, extra_dim, cameras).
         intervention_share: share of clip samples in each fine-tuning batch [-].
     """
@@ -169,13 +171,15 @@ class TrainSettings:
     finetune_steps: int = 1000
     batch_size: int = 64
     lr: float = 3e-4
+    finetune_lr: float = 1e-4
     sizes: tuple[tuple[str, Any], ...] = ()
     intervention_share: float = 0.5
 
-    def config(self, *, steps: int, seed: int) -> Any:
+    def config(self, *, steps: int, seed: int, finetune: bool = False) -> Any:
         from policy.train import TrainConfig
 
-        return TrainConfig(steps=steps, batch_size=self.batch_size, lr=self.lr, seed=seed, threads=1,
+        lr = self.finetune_lr if finetune else self.lr
+        return TrainConfig(steps=steps, batch_size=self.batch_size, lr=lr, seed=seed, threads=1,
                            val_fraction=0.0, val_every=0, log_every=max(1, min(50, steps)),
                            intervention_share=self.intervention_share, device="cpu")
 
@@ -796,7 +800,7 @@ def _train_job(data: list[str], out: str, steps: int, settings: TrainSettings, s
     from policy.train import train
 
     t0 = time.perf_counter()
-    cfg = settings.config(steps=steps, seed=seed)
+    cfg = settings.config(steps=steps, seed=seed, finetune=init is not None)
     r = train(data, out, cfg=cfg, sizes=None if init else sizes, init=init)
     return {"path": str(r.path), "steps": r.steps, "first_loss": r.first_loss, "train_loss": r.train_loss,
             "seconds": time.perf_counter() - t0, "demos": r.demos, "clips": r.clips, "samples_per_s": r.samples_per_s}
@@ -832,6 +836,7 @@ class _Progress:
                             TextColumn("{task.fields[info]}"), TimeElapsedColumn(),
                             console=Console(stderr=True), disable=not enabled)
         self.ids: dict[str, Any] = {}
+        self.totals: dict[str, int] = {}
 
     def __enter__(self) -> "_Progress":
         self.bar.__enter__()
@@ -842,13 +847,13 @@ class _Progress:
 
     def add(self, key: str, text: str, total: int) -> None:
         self.ids[key] = self.bar.add_task(text, total=total, info="")
+        self.totals[key] = total
 
     def advance(self, key: str, n: int = 1, info: str = "") -> None:
         self.bar.update(self.ids[key], advance=n, info=info)
 
     def done(self, key: str, info: str = "") -> None:
-        t = self.ids[key]
-        self.bar.update(t, completed=self.bar.tasks[[x.id for x in self.bar.tasks].index(t)].total, info=info)
+        self.bar.update(self.ids[key], completed=self.totals[key], info=info)
 
 
 class _Jobs:
@@ -920,14 +925,16 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
             bar.add("finetune", "fine-tune (copilot)", 1)
             bar.add("eval", "evaluate 3 policies", 3 * cfg.rollouts)
             t = time.perf_counter()
-            warm, nxt = _collect_demos(rig, cfg, cfg.warmup, 0, data / "warmup", bar, "warmup", log)
+            # The demos of both sets live under one folder: a trainer given several folders names
+            # each file relative to its own folder, and two recorders both start at demo_000001.
+            warm, nxt = _collect_demos(rig, cfg, cfg.warmup, 0, data / "demos" / "warmup", bar, "warmup", log)
             timings["warmup_demos_s"] = time.perf_counter() - t
-            base_f = jobs.submit(_train_job, [str(data / "warmup")], str(ckpt / "base.pt"), cfg.train.steps, cfg.train,
+            base_f = jobs.submit(_train_job, [str(data / "demos" / "warmup")], str(ckpt / "base.pt"), cfg.train.steps, cfg.train,
                                  cfg.seed, sizes, None)
             t = time.perf_counter()
-            added, _ = _collect_demos(rig, cfg, cfg.added, nxt, data / "added", bar, "added", log)
+            added, _ = _collect_demos(rig, cfg, cfg.added, nxt, data / "demos" / "added", bar, "added", log)
             timings["added_demos_s"] = time.perf_counter() - t
-            full_f = jobs.submit(_train_job, [str(data / "warmup"), str(data / "added")], str(ckpt / "base_full.pt"),
+            full_f = jobs.submit(_train_job, [str(data / "demos")], str(ckpt / "base_full.pt"),
                                  cfg.train.steps, cfg.train, cfg.seed, sizes, None)
             base = base_f.result()
             bar.done("base", f"loss {base['train_loss']:.3f}, {base['seconds']:.0f} s")
@@ -1029,7 +1036,7 @@ def _copilot(rig: Rig, cfg: ExperimentConfig, base_ckpt: str, data: Path, ckpt: 
             if k and since >= k and with_interventions < cfg.added:
                 count += 1
                 out = ckpt / f"copilot_{count}.pt"
-                last = jobs.submit(_train_job, [str(data / "warmup"), str(clips_root)], str(out), cfg.train.finetune_steps,
+                last = jobs.submit(_train_job, [str(data / "demos" / "warmup"), str(clips_root)], str(out), cfg.train.finetune_steps,
                                    cfg.train, cfg.seed + count, {}, current).result()
                 current = last["path"]
                 policy.close()
@@ -1043,7 +1050,7 @@ def _copilot(rig: Rig, cfg: ExperimentConfig, base_ckpt: str, data: Path, ckpt: 
         bar.done("finetune", "no clips: the base policy is kept")
         return results, {"path": current, "count": count, "last": last}
     count += 1
-    last = jobs.submit(_train_job, [str(data / "warmup"), str(clips_root)], str(ckpt / "copilot.pt"),
+    last = jobs.submit(_train_job, [str(data / "demos" / "warmup"), str(clips_root)], str(ckpt / "copilot.pt"),
                        cfg.train.finetune_steps, cfg.train, cfg.seed + count, {}, current).result()
     bar.done("finetune", f"loss {last['train_loss']:.3f}, {last['seconds']:.0f} s")
     return results, {"path": last["path"], "count": count, "last": last}

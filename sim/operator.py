@@ -142,6 +142,16 @@ def look(task: Task, data: mujoco.MjData, t_s: float, gripper_cmd: float,
     return Percept(t_s, plan, tcp, task.closing_yaw(data), points, task.stages(data), gripper_cmd)
 
 
+def _resume_at(plan: Plan, p: Percept) -> int:
+    """The latest waypoint of ``plan`` the scene is already at (within twice its tolerance, and
+    at least a centimetre), or 0."""
+    for i in range(len(plan.waypoints) - 1, 0, -1):
+        w = plan.waypoints[i]
+        if float(np.linalg.norm(w.target - p.points[w.point])) <= max(2.0 * w.tol, 0.01):
+            return i
+    return 0
+
+
 class _Eyes:
     """A delay line of percepts: the operator acts on what it saw ``reaction_s`` ago."""
 
@@ -313,8 +323,11 @@ class ScriptedOperator(OperatorModel):
         p = self.perceive(t_s)
         plan = p.plan
         if plan.key != self.key:
-            self.key, self.cursor, self._reached_at, self._wp_since = plan.key, 0, None, t_s
-            self.trace.append((t_s, plan.key, 0))
+            # Taking over in the middle of a phase, a person carries on from where the follower
+            # is (the can already over the bin: just open), not from the phase's first step.
+            start = _resume_at(plan, p) if not self.key else 0
+            self.key, self.cursor, self._reached_at, self._wp_since = plan.key, start, None, t_s
+            self.trace.append((t_s, plan.key, start))
         if plan.done:
             self.waypoint = None
             self._target_vel = np.zeros(3)

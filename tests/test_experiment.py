@@ -257,7 +257,12 @@ def test_tiny_experiment_runs_the_whole_protocol(tmp_path: Path, capsys: pytest.
     assert len(d["eval_seeds"]) == 2
     for name in ("base.pt", "base_full.pt", "copilot.pt"):
         assert (out / "checkpoints" / name).stat().st_size > 0
-    demos = sorted((out / "data" / "warmup").rglob("*.hdf5")) + sorted((out / "data" / "added").rglob("*.hdf5"))
+    # Each policy was trained on what the protocol says: D0, D0 + the added demos, D0 + the clips.
+    tr = d["train"]
+    assert (tr["base"]["demos"], tr["base"]["clips"]) == (2, 0)
+    assert (tr["base_full"]["demos"], tr["base_full"]["clips"]) == (3, 0)
+    assert (tr["copilot"]["demos"], tr["copilot"]["clips"]) == (2, d["clips"])
+    demos = sorted((out / "data" / "demos").rglob("*.hdf5"))
     clips = sorted((out / "data" / "clips").rglob("*.hdf5"))
     assert len(demos) == 3 and len(clips) == d["clips"]
     files, problems, incomplete = verify(out / "data")

@@ -68,8 +68,9 @@ def test_realtime_follower_runs_in_its_own_process_and_closes_cleanly() -> None:
         blocks = [follower._client.state_source()[0]]  # type: ignore[union-attr]
         assert all(_shm_exists(b) for b in blocks)
         first = await follower.read()
-        # The physics process stamps with time.monotonic_ns(): the same clock as ours.
-        assert abs(time.monotonic_ns() - first.t_ns) < 1e9  # fresh; the bound is loose because CI machines can be loaded
+        # The physics process stamps with time.monotonic_ns(): the same clock as ours. (Fresh; the
+        # bound is loose because CI machines can be loaded.)
+        assert abs(time.monotonic_ns() - first.t_ns) < 1e9
         stamps = []
         for _ in range(10):
             await asyncio.sleep(0.01)

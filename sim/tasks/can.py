@@ -15,7 +15,7 @@ import mujoco
 import numpy as np
 
 from copilot.errors import ConfigError
-from sim.tasks.base import FloatArray, Placement, Plan, Region, Task, Waypoint, add_open_box, inside_box
+from sim.tasks.base import FloatArray, Placement, Plan, Region, Task, add_open_box, inside_box
 
 __all__ = ["CanConfig", "CanTask"]
 
@@ -40,7 +40,7 @@ class CanConfig:
     radius: float = 0.031
     half_height: float = 0.045
     mass: float = 0.12
-    spawn: Region = Region(x=(0.42, 0.60), y=(0.06, 0.24))
+    spawn: Region = Region(x=(0.40, 0.64), y=(0.02, 0.26))
     bin_xy: tuple[float, float] = (0.52, -0.22)
     bin_inner: float = 0.08
     bin_wall: float = 0.01

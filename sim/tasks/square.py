@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 
 from copilot.errors import ConfigError
-from sim.tasks.base import FloatArray, Placement, Plan, Region, Task, Waypoint, wrap_angle
+from sim.tasks.base import FloatArray, Placement, Plan, Region, Task, wrap_angle
 
 __all__ = ["SquareConfig", "SquareTask"]
 
