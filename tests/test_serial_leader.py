@@ -426,11 +426,12 @@ def test_headless_run_on_the_emulated_leader_reports_the_link() -> None:
 
 
 def test_registry_builds_the_serial_leader_only_with_a_calibration(tmp_path: Path) -> None:
-    cfg = CopilotConfig(leader=LeaderConfig(driver="serial", port="/dev/ttyACM9"))
+    port = str(tmp_path / "port-that-is-never-opened")  # building a driver must not touch its port
+    cfg = CopilotConfig(leader=LeaderConfig(driver="serial", port=port))
     with pytest.raises(CalibrationError, match="copilot calibrate leader"):
         make_leader(cfg, robot("leader"))
     path = save_calibration(calibration(), tmp_path / "cal.json")
-    cfg = CopilotConfig(leader=LeaderConfig(driver="serial", port="/dev/ttyACM9", calibration=str(path)))
+    cfg = CopilotConfig(leader=LeaderConfig(driver="serial", port=port, calibration=str(path)))
     leader = make_leader(cfg, robot("leader"))
     assert isinstance(leader, SerialLeader) and not leader.connected  # nothing opened yet
 
