@@ -382,6 +382,28 @@ class EpisodeResult:
         return d
 
 
+def _operator_for(rig: Rig, task: Task, data: mujoco.MjData, controller: Callable[[], Controller | None], seed: int, *,
+                  planner: Callable[[mujoco.MjData], Plan] | None = None,
+                  refresh: Callable[[], object] | None = None) -> ScriptedOperator:
+    """The scripted operator of an episode: it presses keys through, and watches the gripper
+    command of, the controller that ``controller()`` returns (built after the operator)."""
+    cfg = rig.copilot
+
+    def send(action: OperatorAction, value: float | None) -> None:
+        c = controller()
+        assert c is not None, "the operator acts before the controller exists"
+        c.send(action, value, origin="operator")
+
+    def gripper_cmd() -> float:
+        c = controller()
+        cmd = c.bus.follower_command.latest() if c is not None else None
+        return float(cmd.gripper) if cmd is not None else 0.0
+
+    return ScriptedOperator(task, data, send, alignment=np.asarray(cfg.map.alignment), gripper_cmd=gripper_cmd,
+                            alpha=cfg.map.alpha, config=rig.cfg.hand, rng=np.random.default_rng([seed, 7]),
+                            planner=planner, refresh=refresh)
+
+
 class _Episode:
     """One episode's world: scene, devices, operator, controller, recorder and cameras."""
 
@@ -413,21 +435,8 @@ class _Episode:
         data = self.follower.data
         self.task.attach(self.follower.model, self.follower.layout)
         self.layout = self.task.reset(data, np.random.default_rng(self.seed))
-        controller: Controller | None = None
-
-        def send(action: OperatorAction, value: float | None) -> None:
-            assert controller is not None
-            controller.send(action, value, origin="operator")
-
-        def gripper_cmd() -> float:
-            cmd = controller.bus.follower_command.latest() if controller is not None else None
-            return float(cmd.gripper) if cmd is not None else 0.0
-
-        self.operator = ScriptedOperator(
-            self.task, data, send, alignment=np.asarray(cfg.map.alignment), gripper_cmd=gripper_cmd,
-            alpha=cfg.map.alpha, config=rig.cfg.hand, rng=np.random.default_rng([self.seed, 7]),
-            planner=self.planner,
-        )
+        self.controller: Controller | None = None
+        self.operator = _operator_for(rig, self.task, data, lambda: self.controller, self.seed, planner=self.planner)
         leader = SimLeader(self.rig.leader_model, self.operator, np.asarray(cfg.leader.home, dtype=np.float64), clock=self.clock)
         policy = self.policy
         if policy is None:
@@ -437,7 +446,7 @@ class _Episode:
         controller = Controller(cfg, leader=leader, follower=self.follower, leader_model=rig.leader_model,
                                 follower_model=rig.follower_model, policy=policy, clock=self.clock, stats_window=1000)
         self.controller = controller
-        self.gate = Gate(self.operator, send, rig.cfg.gate)
+        self.gate = Gate(self.operator, self.operator.send, rig.cfg.gate)
         if hasattr(policy, "attach"):
             policy.attach(controller.bus if rig.cfg.cameras else None, extra=lambda: self.task.extra(data))
         if rig.cfg.cameras:
@@ -631,22 +640,11 @@ async def _demo_realtime(rig: Rig, seed: int, root: Path | None) -> EpisodeResul
     await follower.connect()
     task.attach(follower.model, follower.layout)
     eyes, ours = _Mirror(follower), _Mirror(follower)  # the operator looks from the emulator's thread
-    controller: Controller | None = None
-
-    def send(action: OperatorAction, value: float | None) -> None:
-        assert controller is not None
-        controller.send(action, value, origin="operator")
-
-    def gripper_cmd() -> float:
-        cmd = controller.bus.follower_command.latest() if controller is not None else None
-        return float(cmd.gripper) if cmd is not None else 0.0
-
-    op = ScriptedOperator(task, eyes.data, send, alignment=np.asarray(cfg.map.alignment), gripper_cmd=gripper_cmd,
-                          alpha=cfg.map.alpha, config=rig.cfg.hand, rng=np.random.default_rng([seed, 7]),
-                          refresh=eyes.refresh)
+    ref: dict[str, Controller] = {}
+    op = _operator_for(rig, task, eyes.data, lambda: ref.get("c"), seed, refresh=eyes.refresh)
     leader = emulated_leader(cfg, rig.leader_model, operator=op, seed=seed)
-    controller = Controller(cfg, leader=leader, follower=follower, leader_model=rig.leader_model,
-                            follower_model=rig.follower_model, policy=ReplayPolicy(), clock=MONOTONIC)
+    controller = ref["c"] = Controller(cfg, leader=leader, follower=follower, leader_model=rig.leader_model,
+                                       follower_model=rig.follower_model, policy=ReplayPolicy(), clock=MONOTONIC)
     recorder = None
     if root is not None:
         rec = RecordingConfig(dir=str(root), task=rig.task, rate_hz=rig.cfg.record_hz, pre_steps=rig.cfg.pre_steps)

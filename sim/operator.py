@@ -73,6 +73,8 @@ class HandConfig:
         yaw_tol: a yaw error below this counts as aligned [rad].
         grip_s: time for the trigger to travel fully [s].
         retry_s: a waypoint not reached in this long sends the hand back one step (lift, realign) [s].
+        coarse_alpha: the transport scale [-]; a waypoint at a smaller one is fine work.
+        fine_range: fine work farther than this from its goal starts the phase over [m].
     """
 
     reaction_s: float = 0.15
@@ -94,10 +96,12 @@ class HandConfig:
     yaw_tol: float = 0.05
     grip_s: float = 0.3
     retry_s: float = 4.0
+    coarse_alpha: float = 2.0
+    fine_range: float = 0.08
 
     def __post_init__(self) -> None:
         for name in ("decision_hz", "gain", "max_speed", "max_accel", "tremor_hz", "wander_s", "misjudge_s",
-                     "yaw_gain", "max_yaw_rate", "yaw_tol", "grip_s", "retry_s"):
+                     "yaw_gain", "max_yaw_rate", "yaw_tol", "grip_s", "retry_s", "coarse_alpha", "fine_range"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"HandConfig.{name} must be a finite number > 0, got {v!r}")
@@ -119,6 +123,7 @@ class Percept:
         points: position of every body a waypoint of the plan refers to [m].
         stages: the task's stage checks then.
         gripper_cmd: the gripper command forwarded to the follower then, 0 .. 1 [-].
+        gripper_state: how closed the fingers were then, 0 open .. 1 closed [-].
     """
 
     t_s: float
@@ -128,6 +133,7 @@ class Percept:
     points: dict[str, FloatArray]
     stages: tuple[bool, bool]
     gripper_cmd: float
+    gripper_state: float
 
 
 def look(task: Task, data: mujoco.MjData, t_s: float, gripper_cmd: float,
@@ -139,15 +145,21 @@ def look(task: Task, data: mujoco.MjData, t_s: float, gripper_cmd: float,
     for w in plan.waypoints:
         if w.point not in points:
             points[w.point] = task.pos(data, w.point)
-    return Percept(t_s, plan, tcp, task.closing_yaw(data), points, task.stages(data), gripper_cmd)
+    return Percept(t_s, plan, tcp, task.closing_yaw(data), points, task.stages(data), gripper_cmd, task.closure(data))
 
 
 def _resume_at(plan: Plan, p: Percept) -> int:
-    """The latest waypoint of ``plan`` the scene is already at (within twice its tolerance, and
-    at least a centimetre), or 0."""
-    for i in range(len(plan.waypoints) - 1, 0, -1):
-        w = plan.waypoints[i]
-        if float(np.linalg.norm(w.target - p.points[w.point])) <= max(2.0 * w.tol, 0.01):
+    """The latest waypoint of ``plan`` the scene is already at (within its tolerance), or 0.
+
+    Never a step that changes the grip (closing, opening): the operator took over because that
+    step was going wrong, so it comes to it again from the step before.
+    """
+    wps = plan.waypoints
+    for i in range(len(wps) - 1, 0, -1):
+        w = wps[i]
+        if w.gripper != wps[i - 1].gripper:
+            continue
+        if float(np.linalg.norm(w.target - p.points[w.point])) <= w.tol:
             return i
     return 0
 
@@ -336,6 +348,13 @@ class ScriptedOperator(OperatorModel):
         n = len(plan.waypoints)
         self.cursor = min(self.cursor, n - 1)
         wp = plan.waypoints[self.cursor]
+        if self.cursor > 0 and wp.alpha < self.cfg.coarse_alpha and np.linalg.norm(wp.target - p.points[wp.point]) > self.cfg.fine_range:
+            # Fine work only near the goal: the object moved away (pushed, dropped), so the phase
+            # starts over at the coarse scale instead of chasing it at 0.5 (twice the hand travel).
+            self.cursor = 0
+            self._reached_at, self._wp_since = None, t_s
+            self.trace.append((t_s, plan.key, 0))
+            wp = plan.waypoints[0]
         self.waypoint = wp
         if abs(wp.alpha - self.alpha) > 1e-9:
             self.alpha = wp.alpha
@@ -499,7 +518,7 @@ class Gate:
     _last_t: float | None = None
     _taken_index: int = -1
     _complete_s: float | None = None
-    _last_grip: float | None = None
+    _last_grip: tuple[float, float] | None = None
 
     @property
     def in_control(self) -> bool:
@@ -547,11 +566,13 @@ class Gate:
             if float(np.linalg.norm(p.tcp - self._last_tcp)) / dt > c.idle_speed:
                 self._moving_s = t_s
         self._last_tcp, self._last_t = p.tcp.copy(), t_s
-        # The moment the fingers start to close (or open) is when a person sees a grasp (or a
-        # release) coming and judges it.
-        prev, self._last_grip = self._last_grip, p.gripper_cmd
-        closing = prev is not None and prev < 0.3 <= p.gripper_cmd
-        opening = prev is not None and prev > 0.7 >= p.gripper_cmd
+        # The moment the fingers start to close (or to let go) is when a person sees a grasp (or
+        # a release) coming and judges it. Letting go is the command falling below the fingers'
+        # closure: above it the fingers still squeeze whatever they hold.
+        slack = p.gripper_cmd - p.gripper_state
+        prev, self._last_grip = self._last_grip, (p.gripper_cmd, slack)
+        closing = prev is not None and prev[0] < 0.3 <= p.gripper_cmd
+        opening = prev is not None and prev[1] >= -0.05 > slack
         if plan.done:
             return None
         if lost:

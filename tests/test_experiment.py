@@ -240,8 +240,8 @@ def test_tables_have_the_papers_layout() -> None:
 # ------------------------------------------------------------------------- the commands
 def test_tiny_experiment_runs_the_whole_protocol(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "run"
-    argv = ["experiment", "--task", "can", "--warmup", "2", "--added", "1", "--rollouts", "2", "--seed", "3",
-            "--out", str(out), "--workers", "1", "--train-steps", "4", "--finetune-steps", "2",
+    argv = ["experiment", "--task", "can", "--warmup", "2", "--added", "2", "--rollouts", "2", "--seed", "3",
+            "--out", str(out), "--workers", "1", "--train-steps", "4", "--finetune-steps", "2", "--finetune-every", "1",
             "--control-hz", "125", "--stage-limits", "2", "2", "--quiet", *TINY]
     assert main(argv) == 0
     res = json.loads((out / "results.json").read_text())
@@ -253,21 +253,26 @@ def test_tiny_experiment_runs_the_whole_protocol(tmp_path: Path, capsys: pytest.
     cs = res["collection_s"]
     assert set(cs) == {"base_full", "copilot"} and cs["base_full"] > 0 and cs["copilot"] > 0
     d = res["details"]
-    assert d["copilot_trajectories_with_interventions"] == 1 and d["clips"] >= 1 and d["finetunes"] == 1
+    # Algorithm 1 with K = 1: a fine-tune after the first trajectory's clips, redeployed for the
+    # second, and the last fine-tune after it.
+    assert d["copilot_trajectories_with_interventions"] == 2 and d["clips"] >= 2 and d["finetunes"] == 2
+    assert (out / "checkpoints" / "copilot_1.pt").is_file()
     assert len(d["eval_seeds"]) == 2
     for name in ("base.pt", "base_full.pt", "copilot.pt"):
         assert (out / "checkpoints" / name).stat().st_size > 0
     # Each policy was trained on what the protocol says: D0, D0 + the added demos, D0 + the clips.
     tr = d["train"]
     assert (tr["base"]["demos"], tr["base"]["clips"]) == (2, 0)
-    assert (tr["base_full"]["demos"], tr["base_full"]["clips"]) == (3, 0)
+    assert (tr["base_full"]["demos"], tr["base_full"]["clips"]) == (4, 0)
     assert (tr["copilot"]["demos"], tr["copilot"]["clips"]) == (2, d["clips"])
     demos = sorted((out / "data" / "demos").rglob("*.hdf5"))
     clips = sorted((out / "data" / "clips").rglob("*.hdf5"))
-    assert len(demos) == 3 and len(clips) == d["clips"]
+    assert len(demos) == 4 and len(clips) == d["clips"]
     files, problems, incomplete = verify(out / "data")
-    assert len(files) == 3 + len(clips) and not problems and not incomplete
+    assert len(files) == 4 + len(clips) and not problems and not incomplete
     episodes = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    copilot = [e for e in episodes if e["kind"] == "copilot"]
+    assert copilot[0]["policy_version"] != copilot[-1]["policy_version"]  # redeployed
     evals = [e for e in episodes if e["kind"] == "eval"]
     assert len(evals) == 6 and {e["policy"] for e in evals} == {"base_warmup", "base_full", "copilot"}
     # Every policy met the same scenes.

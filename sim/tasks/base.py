@@ -272,6 +272,9 @@ class Task(abc.ABC):
         self._geom_body: NDArray[np.intp] = np.zeros(0, dtype=np.intp)
         self._preset: dict[str, Placement] | None = None
         self.gripper: Gripper | None = None
+        self._finger_adr = np.zeros(0, dtype=np.intp)  # finger joints' qpos addresses, once attached
+        self._finger_open = np.zeros(0)
+        self._finger_span = np.zeros(0)
 
     def preset(self, layout: dict[str, Placement]) -> "Task":
         """Build the scene with everything already at ``layout`` (the model's initial state).
@@ -393,6 +396,9 @@ class Task(abc.ABC):
             self._mocap[n] = int(model.body_mocapid[bodies[n]])
         self._geom_body = model.geom_bodyid.astype(np.intp).copy()
         self.gripper = _gripper_of(model, layout)
+        self._finger_adr = np.asarray(layout.gripper_qpos_adr, dtype=np.intp)
+        self._finger_open = np.asarray(layout.gripper_open, dtype=np.float64)
+        self._finger_span = np.asarray(layout.gripper_closed, dtype=np.float64) - self._finger_open
         self._model = model
         self.on_attach(model)
         return self
@@ -504,6 +510,16 @@ class Task(abc.ABC):
         assert g is not None, "attach() first"
         return self.table_z + g.reach + margin
 
+    def grounded(self, data: mujoco.MjData, name: str) -> FloatArray:
+        """A free object's position, with its height no more than where it rests on the table [m].
+
+        Grasp targets are planned from it: once the fingers lift the object, the grasp (and the
+        lift above it) must stay where they were, not rise with the object out of reach.
+        """
+        p = self.pos(data, name)
+        p[2] = min(p[2], self.table_z + self._objects[name])
+        return p
+
     def grasp_height(self, centre_z: float, top_z: float, margin: float = 0.004) -> float:
         """TCP height [m] for a grasp of an object whose centre and top are at these heights: at
         the centre, unless the palm would touch the top, and never with the fingertips on the table."""
@@ -586,6 +602,11 @@ class Task(abc.ABC):
         assert g is not None, "attach() first"
         a = data.xmat[g.ee_body].reshape(3, 3) @ g.closing_axis
         return math.atan2(a[1], a[0])
+
+    def closure(self, data: mujoco.MjData) -> float:
+        """How closed the fingers are, 0 open .. 1 closed [-] (the mean over the finger joints)."""
+        span = np.where(self._finger_span != 0.0, self._finger_span, 1.0)
+        return float(np.clip(np.mean((data.qpos[self._finger_adr] - self._finger_open) / span), 0.0, 1.0))
 
     def touching_fingers(self, data: mujoco.MjData, name: str) -> int:
         """How many distinct fingers touch the body ``name`` now."""

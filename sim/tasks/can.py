@@ -113,7 +113,7 @@ class CanTask(Task):
     # ------------------------------------------------------------------ the expert
     def plan(self, data: mujoco.MjData) -> Plan:
         c = self.config
-        can, b = self.pos(data, "can"), self.pos(data, "bin")
+        can, b = self.grounded(data, "can"), self.pos(data, "bin")
         if self.stages(data)[1]:
             return Plan(key="done", index=2, stage=1)
         holding = self.carried(data, "can")

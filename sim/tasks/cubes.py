@@ -153,7 +153,7 @@ class CubesTask(Task):
         i = done.index(False)
         colour = list(COLOURS)[i]
         cube = f"{colour}_cube"
-        p = self.pos(data, cube)
+        p = self.grounded(data, cube)
         holding = self.carried(data, cube)
         stage = 0 if i == 0 and not holding and not self._in_box(data, colour, 0.1) else 1
         if holding or self._in_box(data, colour, 0.1):

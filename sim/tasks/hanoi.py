@@ -165,6 +165,6 @@ class HanoiTask(Task):
             z = self.pole_top - 0.015 + c.disk_half
             return Plan(key="place:disk", index=1, stage=1,
                         waypoints=self.put("disk", t[0], t[1], z, fine=0.0006, clearance=0.03, align=0.018))
-        d = self.pos(data, "disk")
+        d = self.grounded(data, "disk")
         z = self.grasp_height(d[2], d[2] + c.disk_half)
         return Plan(key="grasp:disk", index=0, stage=0, waypoints=self.pick(d[0], d[1], z))

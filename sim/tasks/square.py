@@ -118,8 +118,9 @@ class SquareTask(Task):
 
     # ------------------------------------------------------------------ checks
     def _handle(self, data: mujoco.MjData) -> FloatArray:
+        """The middle of the handle, at most as high as when the nut lies on the table [m]."""
         m = data.xmat[self.body("nut")].reshape(3, 3)
-        return self.pos(data, "nut") + m[:, 0] * self.config.handle_offset
+        return self.grounded(data, "nut") + m[:, 0] * self.config.handle_offset
 
     def _on_peg(self, data: mujoco.MjData, height: float) -> bool:
         """The nut's centre is within the hole's play of the peg's axis and below ``height`` [m]."""
