@@ -296,13 +296,21 @@ def record_calibration(
     port: str | None = None,
     duration_s: float = 1.0,
     opener: Any = None,
+    wait_button: bool = False,
+    button_timeout_s: float = 120.0,
+    settle_s: float = 0.5,
+    prompt: Any = None,
 ) -> Calibration:
     """Record a calibration from the device on ``port`` (default ``cfg.port``); blocks for ``duration_s``.
 
     The device must sit still in its reference pose (``cfg.reference_pose``, or ``cfg.home``).
+    With ``wait_button``, recording starts once the handle's button (bit 0) has been pressed and
+    released, after ``settle_s`` more for the hand to leave the device at rest; ``prompt(text)``
+    (if given) is told when the device waits and when it records.
 
     Raises:
-        CalibrationError: the device moved, or did not stream enough frames.
+        CalibrationError: the device moved, did not stream enough frames, or the button was not
+            pressed within ``button_timeout_s``.
         ConnectionLost, DeviceTimeout, ProtocolError: the device could not be reached.
     """
     from drivers.serial_leader import open_link  # the handshake lives with the driver
@@ -311,9 +319,41 @@ def record_calibration(
     link = open_link(port or cfg.port, cfg.baudrate, timeout_s=cfg.connect_timeout_s, opener=opener)
     frames: list[StateFrame] = [f for f in link.frames if isinstance(f, StateFrame)]
     try:
+        if wait_button:
+            if prompt is not None:
+                prompt("put the device in its reference pose, then press and release the handle's button")
+            _wait_for_button(link, frames, button_timeout_s)
+            _drain_for(link, settle_s)  # the press itself moved the device a little
+            frames = []
+            if prompt is not None:
+                prompt(f"recording {duration_s:.1f} s: keep the device still")
         deadline = time.monotonic() + duration_s
         while time.monotonic() < deadline:
             frames.extend(f for f in link.read_frames() if isinstance(f, StateFrame))
     finally:
         link.close()
     return calibrate_from_frames(frames, link.info, ref)
+
+
+def _wait_for_button(link: Any, pending: list[StateFrame], timeout_s: float) -> None:
+    """Read until the takeover button (bit 0) goes down and up again."""
+    pressed = False
+    deadline = time.monotonic() + timeout_s
+    batch: list[StateFrame] = list(pending)
+    while True:
+        for f in batch:
+            down = bool(f.buttons & 1)
+            if down:
+                pressed = True
+            elif pressed:
+                return
+        if time.monotonic() > deadline:
+            raise CalibrationError(f"the handle's button was not pressed and released within {timeout_s:.0f} s")
+        batch = [f for f in link.read_frames() if isinstance(f, StateFrame)]
+
+
+def _drain_for(link: Any, seconds: float) -> None:
+    """Read and drop frames for ``seconds``."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        link.read_frames()

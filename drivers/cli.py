@@ -87,8 +87,13 @@ def _calibrate_leader(args: argparse.Namespace) -> int:
     if not out:
         raise CalibrationError("calibrate leader: no output file: pass --out PATH or set [leader] calibration")
     port = args.port or lc.port
-    print(f"recording {args.seconds:.1f} s from {port}: keep the handle still in its reference pose", file=sys.stderr)
-    cal = record_calibration(lc, port=port, duration_s=args.seconds)
+    def say(text: str) -> None:
+        print(f"{port}: {text}", file=sys.stderr, flush=True)
+
+    if not args.wait_button:
+        say(f"recording {args.seconds:.1f} s: keep the handle still in its reference pose")
+    cal = record_calibration(lc, port=port, duration_s=args.seconds, wait_button=args.wait_button,
+                             button_timeout_s=args.button_timeout, prompt=say)
     path = save_calibration(cal, out)
     print(json.dumps({"calibration": str(path), "device_id": cal.device_id, "joints": cal.joints,
                       "zero_counts": cal.zero_counts, "magnetometer": cal.mag_reference is not None}))
@@ -345,6 +350,9 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     c.add_argument("--port", default=None, help="the device's port (default: [leader] port)")
     c.add_argument("--out", default=None, help="calibration file to write (default: [leader] calibration)")
     c.add_argument("--seconds", type=float, default=1.0, help="how long to record [s]")
+    c.add_argument("--wait-button", action="store_true",
+                   help="start recording once the handle's button is pressed and released")
+    c.add_argument("--button-timeout", type=float, default=120.0, help="how long to wait for the button [s]")
     c.set_defaults(func=_calibrate_leader)
 
     b = bench.add_parser("leader", help="emulator to bus at 1 kHz: latency p50/p99 and the driver's CPU")

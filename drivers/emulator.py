@@ -296,6 +296,13 @@ class StillHand(OperatorModel):
     def __init__(self, engaged: bool = True) -> None:
         self.engaged = engaged
         self._anchor: FloatArray | None = None
+        self._press: tuple[float, float] | None = None  # (from, until) of a button press [s]
+        self._t_s = 0.0
+
+    def press(self, after_s: float = 0.0, hold_s: float = 0.2) -> None:
+        """Press the handle's button (bit 0) ``after_s`` from now, for ``hold_s`` [s]."""
+        start = self._t_s + after_s
+        self._press = (start, start + hold_s)
 
     def engage(self, engaged: bool) -> None:
         """Grab (True) or let go of (False) the handle."""
@@ -306,7 +313,13 @@ class StillHand(OperatorModel):
     def sample(self, t_s: float, handle: FloatArray) -> HandSample:
         if self._anchor is None:
             self._anchor = np.array(handle, dtype=np.float64)
-        return HandSample(self._anchor, np.eye(3), self.engaged)
+        return HandSample(self._anchor, np.eye(3), self.engaged, buttons=self.buttons_at(t_s))
+
+    def buttons_at(self, t_s: float) -> int:
+        """The button bitmask at ``t_s`` (also read while the device is docked)."""
+        self._t_s = t_s
+        p = self._press
+        return 1 if p is not None and p[0] <= t_s < p[1] else 0
 
 
 # ---------------------------------------------------------------------------- physics
@@ -466,6 +479,7 @@ class LeaderEmulator:
         self._seq = 0
         self._rotation = np.eye(3)
         self._hand: HandSample | None = None
+        self._docked_buttons = 0
         self._velocity_prev = np.zeros(3)
         self._truth: Truth | None = None
         self._stop = threading.Event()
@@ -611,8 +625,12 @@ class LeaderEmulator:
         self._receive(now)
         torque_on = self._torque_on(now)
         hand = None
+        self._docked_buttons = 0
         if not self.docked and self.operator is not None:
             hand = self.operator.sample(t_s, self.dynamics.handle)
+        elif self.operator is not None and hasattr(self.operator, "buttons_at"):
+            # A hand can press the button while the device sits in its cradle (calibration).
+            self._docked_buttons = int(self.operator.buttons_at(t_s))
         self._hand = hand
         if self.docked:
             self.dynamics.hold(self.reference)
@@ -711,7 +729,7 @@ class LeaderEmulator:
             t_us=time.monotonic_ns() // 1000,
             counts=tuple(int(c) for c in self.counts(self.dynamics.q)),
             gripper=float(hand.gripper) if hand is not None else 0.0,
-            buttons=int(hand.buttons) if hand is not None else 0,
+            buttons=int(hand.buttons) if hand is not None else self._docked_buttons,
             gyro=tuple(gyro.tolist()),
             accel=tuple(acc.tolist()),
             mag=tuple(mag.tolist()) if mag is not None else (0.0, 0.0, 0.0),

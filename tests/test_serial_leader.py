@@ -93,6 +93,21 @@ def test_calibration_file_round_trip_and_clear_errors(tmp_path: Path) -> None:
         load_calibration(tmp_path / "bad.json")
 
 
+def test_calibration_waits_for_the_button_and_times_out_without_it() -> None:
+    hand = StillHand()
+    with emulator(hand) as emu:
+        said: list[str] = []
+        hand.press(after_s=0.3, hold_s=0.15)
+        t0 = time.monotonic()
+        cal = record_calibration(LeaderConfig(), port=emu.port, duration_s=0.2, wait_button=True, settle_s=0.1,
+                                 prompt=said.append)
+        # It waited for the press (0.3 s) and its release (0.15 s), settled and recorded.
+        assert time.monotonic() - t0 >= 0.3 + 0.15 + 0.1 + 0.2 - 0.05
+        assert cal.samples >= 10 and len(said) == 2 and "button" in said[0] and "recording" in said[1]
+        with pytest.raises(CalibrationError, match="button was not pressed"):
+            record_calibration(LeaderConfig(), port=emu.port, duration_s=0.2, wait_button=True, button_timeout_s=0.3)
+
+
 def test_calibration_refuses_a_moving_device() -> None:
     info = Info(nonce=0, device_id=1, joints=3)
     still = [StateFrame(seq=i, t_us=i, counts=(10, 20, 30), accel=(0.0, 0.0, 9.81), status=Status.IMU_OK) for i in range(50)]

@@ -197,18 +197,36 @@ def test_finetune_key_sends_the_command_or_says_not_available(monkeypatch: pytes
     run_app(body)
 
 
-def test_record_key_toggles_a_demo_recording() -> None:
+def test_record_key_without_a_recorder_says_how_to_start_one() -> None:
     async def body(app: CopilotApp, pilot: Any) -> None:
         sent = Sent(app)
         await key(app, "r")
-        expected = tui_app.operator_action(*tui_app.RECORD_TOGGLE) or tui_app.operator_action(*tui_app.RECORD_START)
-        if expected is None:
-            await shown(app, "log", "record: not available")
-        else:
-            await wait_for(lambda: expected in sent.actions(), what=expected.name)
-            await shown(app, "log", f"record: sent {expected.name}")
+        await shown(app, "log", "copilot tui --record DIR")
+        assert not any(a.name.startswith("RECORD") for a in sent.actions())
 
     run_app(body)
+
+
+def test_record_key_records_a_demo_with_the_recorder_running(tmp_path: Path) -> None:
+    from copilot.recording.dataset import verify
+
+    async def body(app: CopilotApp, pilot: Any) -> None:
+        await shown(app, "recorder", "idle", 30.0)
+        await shown(app, "recorder", "since fine-tune 0/10")
+        await resume(app)
+        expected = tui_app.operator_action(*tui_app.RECORD_TOGGLE) or tui_app.operator_action(*tui_app.RECORD_START)
+        assert expected is not None
+        await key(app, "r")
+        await shown(app, "recorder", "● REC demo", 10.0)
+        await asyncio.sleep(1.0)  # a second of teleoperation
+        await key(app, "r")
+        await shown(app, "recorder", "demos   1", 10.0)
+        await key(app, "q")
+        await wait_for(lambda: not app.controller.follower.connected, 20.0, "the devices to close")
+
+    run_app(body, record=tmp_path)
+    files, problems, incomplete = verify(tmp_path)
+    assert len(files) == 1 and not problems and not incomplete, (files, problems, incomplete)
 
 
 def test_hold_and_escape_stop_and_g_resumes() -> None:
@@ -269,7 +287,7 @@ def test_panels_light_up_when_their_topics_get_data() -> None:
         await wait_for(lambda: "—" not in app.dashboard.section_text("tracking").splitlines()[2], what="arm position")
         bus.recorder.publish(RecorderStatus(now_ns(), recording=True, kind="demo", demos=2, clips=5, clips_since_finetune=3))
         await shown(app, "recorder", "● REC demo")
-        await shown(app, "recorder", "clips   5  since fine-tune 3")
+        await shown(app, "recorder", "clips   5  since fine-tune 3/10")
         bus.finetune.publish(FinetuneStatus(now_ns(), "running", step=40, total=200, loss=0.0123, eta_s=31.0, policy_version="act-7"))
         await shown(app, "policy", "fine-tune running  40/200")
         await shown(app, "policy", "loss 0.0123  ETA 31 s")

@@ -25,6 +25,7 @@ import gc
 import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -40,7 +41,7 @@ from copilot.config import CopilotConfig
 from copilot.controller import Controller
 from copilot.messages import Fault, Hold, LoopStats, Mode, ModeChange, OperatorAction
 from copilot.timing import PeriodicTimer, Ring
-from sim.headless import Session, build_session
+from sim.headless import Session, SessionRecording, build_session
 from tui.widgets import ConfirmQuit, ConsoleView, Dashboard, DeviceView, LoopView
 
 __all__ = [
@@ -219,6 +220,7 @@ class ViewSampler:
             drift_m=ms.drift if ms is not None else math.nan,
             recorder=bus.recorder.latest(),
             finetune=bus.finetune.latest(),
+            finetune_k=c.cfg.policy.finetune_k,
             policy_name=policy.name,
             policy_version=str(policy.version),
             policy_queries=slow["policy_queries"],
@@ -239,6 +241,9 @@ class CopilotApp(App[int]):
         cfg: the configuration (the simulated setup by default).
         session_factory: builds the session from ``cfg`` (blocking; run in a thread).
         driver_class: Textual driver (the benchmark passes one that renders into a sink).
+        record: a directory to record demos and takeover clips under (the recorder and its
+            cameras run next to the controller, and the record key opens and closes demos);
+            None: no recorder (the record key says how to start one).
 
     Attributes:
         session: the running session, once built.
@@ -260,11 +265,14 @@ class CopilotApp(App[int]):
         *,
         session_factory: Callable[[CopilotConfig], Session] = build_session,
         driver_class: Any = None,
+        record: str | Path | None = None,
     ) -> None:
         super().__init__(driver_class=driver_class)
         start_resource_tracker()
         self.cfg = cfg or CopilotConfig()
         self._factory = session_factory
+        self._record = record
+        self.recording: SessionRecording | None = None
         self.session: Session | None = None
         self.sampler: ViewSampler | None = None
         self.status = "starting"
@@ -320,8 +328,18 @@ class CopilotApp(App[int]):
         self.session = session
         self.sampler = ViewSampler(session.controller)
         self._start_relays(session)
+        tasks: list[asyncio.Task[None]] = []
+        if self._record is not None:
+            self.recording = SessionRecording(session, self.cfg, self._record, self.notice)
+            tasks = self.recording.tasks()
         self.post_message(ControllerReady())
-        await session.controller.run()
+        try:
+            await session.controller.run()
+        finally:
+            # The recorder closes the open files once the controller has stopped (its stopping
+            # event); wait for it so that quitting never leaves a clip half written.
+            if tasks:
+                await asyncio.gather(*tasks, return_exceptions=True)
 
     def _start_relays(self, session: Session) -> None:
         bus = session.controller.bus
@@ -484,6 +502,9 @@ class CopilotApp(App[int]):
 
     def action_record(self) -> None:
         """Start or stop a demo recording (through the recorder's operator actions)."""
+        if self._record is None:
+            self.notice("record: no recorder runs; start the console with copilot tui --record DIR", "yellow")
+            return
         action = operator_action(*RECORD_TOGGLE) or operator_action(*(RECORD_STOP if self._recording() else RECORD_START))
         if action is None:
             self.notice("record: not available (no recording actions in this build)", "yellow")

@@ -28,7 +28,7 @@ def _tui(args: argparse.Namespace) -> int:
     from copilot.config import load_config
     from tui.app import CopilotApp
 
-    app = CopilotApp(load_config(args.config))
+    app = CopilotApp(load_config(args.config), record=args.record)
     app.run()
     return int(app.return_code or 0)
 
@@ -47,6 +47,8 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     """Add ``copilot tui`` and ``copilot bench tui``."""
     tui = sub.add_parser("tui", help="the operator's console (the controller runs inside it)")
     tui.add_argument("--config", default=None, help="TOML configuration (default: the simulated setup)")
+    tui.add_argument("--record", metavar="DIR", default=None,
+                     help="record demos (the record key) and takeover clips under DIR")
     tui.set_defaults(func=_tui)
 
     bt = bench.add_parser("tui", help="control-loop p99 headless vs with the console; figure update rate")

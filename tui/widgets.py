@@ -112,6 +112,7 @@ class ConsoleView:
         c_t: (3,) task-workspace centre [m]; drift_m: its distance from the configured centre [m].
         recorder: the recorder's last status, None while no recorder runs.
         finetune: the last fine-tune status, None while no fine-tuner runs.
+        finetune_k: clips that start a fine-tune (K of Algorithm 1; 0: only on command).
         policy_name, policy_version: the policy serving the policy channel.
         policy_queries, policy_errors: queries answered and failed.
         loops: every loop's statistics.
@@ -135,6 +136,7 @@ class ConsoleView:
     drift_m: float = math.nan
     recorder: RecorderStatus | None = None
     finetune: FinetuneStatus | None = None
+    finetune_k: int = 0
     policy_name: str = ""
     policy_version: str = ""
     policy_queries: int = 0
@@ -305,6 +307,11 @@ class RecorderSection(Section):
 
     name, title = "recorder", "recording"
 
+    @staticmethod
+    def _since(n: int, k: int) -> str:
+        """Clips since the last fine-tune, out of the K that start the next one (none: on command only)."""
+        return f"{n}/{k}" if k > 0 else str(n)
+
     def lines(self, view: ConsoleView) -> list[Line]:
         st = view.recorder
         if st is None:
@@ -312,7 +319,7 @@ class RecorderSection(Section):
         state: Part = (f"● REC {st.kind}", "bold red") if st.recording else ("idle", "")
         out: list[Line] = [
             ("state   ", state),
-            ("clips   ", (str(st.clips), "bold"), f"  since fine-tune {st.clips_since_finetune}"),
+            ("clips   ", (str(st.clips), "bold"), f"  since fine-tune {self._since(st.clips_since_finetune, view.finetune_k)}"),
             ("demos   ", str(st.demos), f"  queue {st.queue_depth}"),
         ]
         if st.dropped:
