@@ -735,6 +735,9 @@ async def _rollout(rig: Rig, policy: Policy, seed: int, mode: str, root: Path | 
             if reached:
                 st["done"] = True
                 ep.stop()
+            elif gate.gave_up_s is not None:
+                st["notes"] = f"the operator gave up a takeover after {rig.cfg.gate.give_up_s:.0f} s"
+                ep.stop()
             return
         if st["phase"] == "s1":
             if goal.stage1 or reached:
@@ -763,6 +766,10 @@ async def _rollout(rig: Rig, policy: Policy, seed: int, mode: str, root: Path | 
     horizon = t1 + t2 + reset_limit + 1.0 if mode == "eval" else t1 + t2 + 2 * task.demo_limit_s
     await ep.run(horizon)
     files = await ep.finish()
+    if gate.gave_up_s is not None and files and "clips" in Path(files[-1]).parts:
+        # The clip of the takeover given up shows a failed mend, not a correction: not training data.
+        _remove(files[-1:])
+        files = files[:-1]
     done = st["done"] or goal.update(ep.t_s)
     if mode == "copilot":
         st["s1"], st["s2"] = goal.stage1, done
@@ -947,7 +954,7 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
         jobs.close()
     for name, results in evals.items():
         log += [r.to_dict() | {"policy": name} for r in results]
-    interventions = [r for r in copilot_res if r.takeovers]
+    interventions = [r for r in copilot_res if r.files]
     results = {
         "task": cfg.task,
         "rollouts": cfg.rollouts,
@@ -1024,12 +1031,12 @@ def _copilot(rig: Rig, cfg: ExperimentConfig, base_ckpt: str, data: Path, ckpt: 
             results.append(r)
             log.append(r.to_dict() | {"index": i, "policy_version": policy.version})
             i += 1
-            if r.takeovers:
+            if r.files:  # a trajectory carries an intervention once a clip of it is kept
                 with_interventions += 1
                 since += len(r.files)
                 bar.advance("copilot", info=f"{sum(len(x.files) for x in results)} clips, {sum(x.operator_s for x in results):.0f} s")
             else:
-                bar.advance("copilot", 0, info=f"rollout {i} needed no help")
+                bar.advance("copilot", 0, info=f"rollout {i}: {'given up' if r.takeovers else 'no help needed'}")
             k = cfg.finetune_every
             if k and since >= k and with_interventions < cfg.added:
                 count += 1

@@ -441,6 +441,9 @@ class GateConfig:
         grace_s: after a hand-back (or the start), no takeover for this long [s].
         settle_s: hand back this long after the phase is complete [s].
         policy_alpha: the scale set before handing back [-].
+        give_up_s: a takeover that has not put its phase right in this long is given up (the
+            scene is beyond what the operator can mend, e.g. the object fell over): a person
+            would reset the scene, and the rollout ends [s].
     """
 
     phase_s: float = 8.0
@@ -453,10 +456,11 @@ class GateConfig:
     grace_s: float = 1.0
     settle_s: float = 0.3
     policy_alpha: float = 2.0
+    give_up_s: float = 20.0
 
     def __post_init__(self) -> None:
         for name in ("phase_s", "idle_s", "idle_speed", "stray_m", "grasp_tol", "grasp_height_tol", "release_tol",
-                     "policy_alpha"):
+                     "policy_alpha", "give_up_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"GateConfig.{name} must be a finite number > 0, got {v!r}")
@@ -519,6 +523,7 @@ class Gate:
     _taken_index: int = -1
     _complete_s: float | None = None
     _last_grip: tuple[float, float] | None = None
+    gave_up_s: float | None = None  # when the operator gave up a takeover (None: never)
 
     @property
     def in_control(self) -> bool:
@@ -537,6 +542,9 @@ class Gate:
             # The operator's own loop perceives; act on its latest view.
             p = op.seen
             if p is None:
+                return None
+            if self.gave_up_s is None and self.takeovers and t_s - self.takeovers[-1].t_s > self.config.give_up_s:
+                self.gave_up_s = t_s
                 return None
             if p.plan.index > self._taken_index or p.plan.done:
                 if self._complete_s is None:

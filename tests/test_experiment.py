@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -177,6 +178,18 @@ def test_gate_takes_over_a_stalled_policy_and_hands_back_after_the_phase(rigs: d
         inter, pre = h["intervention"][:], h["pre_intervention"][:]
         assert inter.any() and pre[: int(h.attrs["pre_steps"])].all() and not inter[pre].any()
         assert h["obs/extra"].shape[0] == len(inter)
+
+
+def test_operator_gives_up_a_takeover_it_cannot_mend_and_drops_its_clip(tmp_path: Path) -> None:
+    # With 1 s to mend the grasp (it takes several), the operator gives up: the rollout ends there
+    # and the clip of the failed mend is not kept, but the time spent on it is counted.
+    rig = Rig("can", dataclasses.replace(FAST, gate=GateConfig(give_up_s=1.0)))
+    r = run_rollout(rig, HoldPolicy(), episode_seed(0, "copilot", 0), mode="copilot", root=tmp_path)
+    assert not r.done and "gave up" in r.notes
+    (t,) = r.takeovers
+    assert t.t_back_s is None and r.sim_s == pytest.approx(t.t_s + 1.0, abs=0.2)
+    assert r.operator_s == pytest.approx(1.0, abs=0.2)
+    assert r.files == () and not list(tmp_path.rglob("*.hdf5"))
 
 
 def test_evaluation_resets_a_failed_stage_one_and_still_scores_stage_two(rigs: dict[str, Rig]) -> None:
