@@ -241,6 +241,9 @@ class FrankaConfig:
             controller (stiffness ``joint_impedance``); "impedance": joint torques from the driver's
             joint impedance law (``kp``, ``kd``, Coriolis compensated; the robot compensates gravity).
         realtime: libfranka refuses to run without a real-time kernel; False only for a first test.
+        rt_process: run libfranka's 1 kHz loop in a process of its own, exchanging command and state
+            through shared memory (pylibfranka 0.21 holds the GIL in readOnce, so an RT thread
+            starves the event loop); False: an RT thread in the controller's process.
         lower_torque_thresholds: (7,) joint torques above which contact is flagged [N m].
         upper_torque_thresholds: (7,) joint torques above which the collision reflex stops the arm [N m].
         lower_force_thresholds: (6,) end-effector wrench contact thresholds [N, N, N, N m, N m, N m].
@@ -274,6 +277,7 @@ class FrankaConfig:
     ip: str = ""
     control_mode: str = "position"
     realtime: bool = True
+    rt_process: bool = True
     lower_torque_thresholds: tuple[float, ...] = (20.0, 20.0, 18.0, 18.0, 16.0, 14.0, 12.0)
     upper_torque_thresholds: tuple[float, ...] = (40.0, 40.0, 36.0, 36.0, 32.0, 28.0, 24.0)
     lower_force_thresholds: tuple[float, ...] = (20.0, 20.0, 20.0, 25.0, 25.0, 25.0)
@@ -304,7 +308,7 @@ class FrankaConfig:
             raise ConfigError(f"ip: must be a string (the robot's FCI address), got {self.ip!r}")
         if self.control_mode not in ("position", "impedance"):
             raise ConfigError(f"control_mode: must be one of position, impedance; got {self.control_mode!r}")
-        for name in ("realtime", "gripper", "gripper_homing", "auto_recovery"):
+        for name in ("realtime", "rt_process", "gripper", "gripper_homing", "auto_recovery"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name}: must be true or false, got {getattr(self, name)!r}")
         for name, n in (

@@ -14,6 +14,12 @@ Threads and what they exchange:
   ``read`` returns the latest state. Single reference assignments are atomic in CPython, so
   neither side takes a lock and the event loop never waits on the robot.
 
+pylibfranka 0.21 does not release the GIL in ``readOnce`` / ``writeOnce``, so on a robot this RT
+thread starves the event loop (docs/hardware.md, "The GIL"). :mod:`drivers.franka_process` runs
+this same class in a process of its own and exchanges command and state through shared memory;
+the RT loop reaches both only through :meth:`FrankaFollower._take_command` and
+:meth:`FrankaFollower._store`, the two methods it overrides.
+
 Safety in the RT loop:
 
 * A command older than ``watchdog_s`` (its arrival time on this driver's monotonic clock) makes
@@ -62,7 +68,7 @@ from copilot.kinematics import RobotModel
 from copilot.messages import FollowerCommand, FollowerState, Source, vec
 from copilot.timing import LoopMeter
 
-__all__ = ["FrankaFollower", "JointReference", "external_force", "load_pylibfranka", "DOF"]
+__all__ = ["FrankaFollower", "JointReference", "external_force", "load_pylibfranka", "make_command", "check_arm", "DOF"]
 
 FloatArray = NDArray[np.float64]
 
@@ -189,6 +195,58 @@ class _Command:
     arrival_ns: int
 
 
+def make_command(
+    cmd: FollowerCommand,
+    prev: _Command | None,
+    lo: FloatArray,
+    hi: FloatArray,
+    v_max: FloatArray,
+    name: str,
+    joint_names: tuple[str, ...],
+) -> _Command:
+    """Check a follower command and turn it into what the RT loop acts on, stamped on arrival.
+
+    Args:
+        cmd: the controller's command.
+        prev: the previous command (its targets and time give the stream's velocity), or None.
+        lo, hi: (7,) the joint limits less the margin [rad]; targets are clamped into them.
+        v_max: (7,) the stream's velocity is clamped to this [rad/s].
+        name, joint_names: for the error messages.
+
+    Raises:
+        DeviceError: the command does not have 7 finite joint values and a finite gripper value.
+    """
+    q = np.asarray(cmd.q, dtype=np.float64)
+    if q.shape != (DOF,):
+        raise DeviceError(f"{name}: command has {q.size} joint values, expected {DOF} ({', '.join(joint_names)})")
+    if not (math.isfinite(float(q.sum())) and math.isfinite(cmd.gripper)):
+        raise DeviceError(f"{name}: command is not finite: q={q}, gripper={cmd.gripper}")
+    q = np.minimum(np.maximum(q, lo), hi)
+    dq = np.zeros(DOF)
+    if prev is not None:
+        dt = (cmd.t_ns - prev.t_ns) * 1e-9
+        if 0.0 < dt <= _VELOCITY_FROM_STREAM_S:
+            dq = np.clip((q - prev.q) / dt, -v_max, v_max)
+    g = min(1.0, max(0.0, float(cmd.gripper)))
+    # time.monotonic_ns is one clock for every process on Linux: the watchdog can judge a command
+    # stamped here in another process (the RT process of drivers.franka_process).
+    return _Command(readonly(q), readonly(dq), g, cmd.source, int(cmd.t_ns), time.monotonic_ns())
+
+
+def check_arm(model: RobotModel, watchdog_s: float) -> None:
+    """The checks a Franka follower makes on construction.
+
+    Raises:
+        ConfigError: the model does not have 7 joints, or ``watchdog_s`` is not a finite number > 0.
+    """
+    if model.dof != DOF:
+        raise ConfigError(
+            f"franka: the arm has {DOF} joints, but the model has {model.dof} ({', '.join(model.joint_names)})"
+        )
+    if not (watchdog_s > 0 and math.isfinite(watchdog_s)):
+        raise ConfigError(f"franka: watchdog_s must be a finite number > 0, got {watchdog_s!r}")
+
+
 class _GripperWorker:
     """Runs the Hand's blocking commands on its own thread, always for the newest goal."""
 
@@ -300,12 +358,7 @@ class FrankaFollower(Follower):
         clock: Clock = MONOTONIC,
     ) -> None:
         super().__init__()
-        if model.dof != DOF:
-            raise ConfigError(
-                f"franka: the arm has {DOF} joints, but the model has {model.dof} ({', '.join(model.joint_names)})"
-            )
-        if not (watchdog_s > 0 and math.isfinite(watchdog_s)):
-            raise ConfigError(f"franka: watchdog_s must be a finite number > 0, got {watchdog_s!r}")
+        check_arm(model, watchdog_s)
         self.model = model
         self.config = config
         self.dof = DOF
@@ -404,27 +457,13 @@ class FrankaFollower(Follower):
         return state
 
     async def _command(self, cmd: FollowerCommand) -> None:
-        q = np.asarray(cmd.q, dtype=np.float64)
-        if q.shape != (DOF,):
-            raise DeviceError(
-                f"{self.name}: command has {q.size} joint values, expected {DOF} ({', '.join(self.joint_names)})"
-            )
-        if not (math.isfinite(float(q.sum())) and math.isfinite(cmd.gripper)):
-            raise DeviceError(f"{self.name}: command is not finite: q={q}, gripper={cmd.gripper}")
-        q = np.minimum(np.maximum(q, self._lo), self._hi)
-        prev = self._cmd
-        dq = np.zeros(DOF)
-        if prev is not None:
-            dt = (cmd.t_ns - prev.t_ns) * 1e-9
-            if 0.0 < dt <= _VELOCITY_FROM_STREAM_S:
-                dq = np.clip((q - prev.q) / dt, -self._v_max, self._v_max)
-        g = min(1.0, max(0.0, float(cmd.gripper)))
-        self._cmd = _Command(readonly(q), readonly(dq), g, cmd.source, int(cmd.t_ns), time.monotonic_ns())
+        c = make_command(cmd, self._cmd, self._lo, self._hi, self._v_max, self.name, self.joint_names)
+        self._cmd = c
         self._counts["commands"] += 1
         worker = self._gripper
-        if worker is not None and g != self._gripper_sent:
-            self._gripper_sent = g
-            worker.submit(g)
+        if worker is not None and c.gripper != self._gripper_sent:
+            self._gripper_sent = c.gripper
+            worker.submit(c.gripper)
 
     # ------------------------------------------------------------------ connect and close
     def _open(self) -> None:
@@ -557,7 +596,7 @@ class FrankaFollower(Follower):
                 self._first.set()
             dt = dt if dt > 0 else _CYCLE_S
             # ---- the target: the latest command, or hold
-            cmd = self._cmd
+            cmd = self._take_command()
             target_v: FloatArray | None = None
             if self._stop.is_set():
                 if stopping_since is None:
@@ -670,9 +709,9 @@ class FrankaFollower(Follower):
         """The last state again (same measurement time) with the fault as it stands now."""
         state = self._state
         if state is not None:
-            self._state = FollowerState(
+            self._store(FollowerState(
                 state.t_ns, state.q, state.dq, state.gripper, state.ee_force, self._fault_now(time.monotonic_ns())
-            )
+            ))
 
     def _fault_now(self, now: int) -> str | None:
         if self._permanent is not None:
@@ -687,7 +726,18 @@ class FrankaFollower(Follower):
         f = external_force(state.O_F_ext_hat_K, sign=cfg.wrench_sign, deadband=cfg.force_deadband)
         worker = self._gripper
         g = worker.opening if worker is not None else (self._cmd.gripper if self._cmd is not None else 0.0)
-        self._state = FollowerState(
+        self._store(FollowerState(
             t_ns=self.clock.now_ns(), q=vec(state.q), dq=vec(state.dq), gripper=g, ee_force=vec(f),
             fault=self._fault_now(time.monotonic_ns()),
-        )
+        ))
+
+    # --------------------------------------------------- where commands come from, states go
+    # The RT loop takes its command and hands over its state only through these two methods, so
+    # that the RT process (drivers.franka_process) runs this same loop on shared memory instead.
+    def _take_command(self) -> _Command | None:
+        """The command the RT cycle acts on: the one ``command`` swapped in last."""
+        return self._cmd
+
+    def _store(self, state: FollowerState) -> None:
+        """Make ``state`` the one ``read`` returns (an atomic reference swap)."""
+        self._state = state

@@ -16,12 +16,28 @@ def franka_follower(
 ) -> Any:
     """A Franka arm from ``[follower.franka]``; it holds when a command is older than ``[safety] watchdog_ms``.
 
+    With ``rt_process = true`` (the default) the RT loop runs in a process of its own
+    (:class:`drivers.franka_process.FrankaProcessFollower`), which imports its backend by name;
+    an injected backend object can only live in this process, so it gets the RT thread
+    (:class:`drivers.franka.FrankaFollower`).
+
     Args:
-        backend: the pylibfranka module or a stand-in with its names (``drivers.franka_fake.FakeFranka``);
-            None imports pylibfranka when the follower connects.
+        backend: None (pylibfranka), a backend spec for the RT process (``"pylibfranka"``,
+            ``"package.module:factory"`` or a :class:`drivers.franka_process.BackendSpec`), or the
+            pylibfranka module or a stand-in object with its names
+            (``drivers.franka_fake.FakeFranka()``), which keeps the RT thread. With
+            ``rt_process = false`` a spec string is imported (and a factory called) here.
     """
     from drivers.franka import FrankaFollower
+    from drivers.franka_process import BackendSpec, FrankaProcessFollower
 
-    return FrankaFollower(
-        model, cfg.follower.franka, backend=backend, watchdog_s=cfg.safety.watchdog_ms * 1e-3, clock=clock
-    )
+    fr = cfg.follower.franka
+    watchdog_s = cfg.safety.watchdog_ms * 1e-3
+    named = backend is None or isinstance(backend, (str, BackendSpec))
+    if fr.rt_process and named:
+        return FrankaProcessFollower(model, fr, backend=backend or "pylibfranka", watchdog_s=watchdog_s, clock=clock)
+    if named and backend is not None:
+        # The RT thread takes an object: import the named backend here (pylibfranka: in connect).
+        spec = backend if isinstance(backend, BackendSpec) else BackendSpec.of(backend)
+        backend = None if spec.target == "pylibfranka" else spec.load()
+    return FrankaFollower(model, fr, backend=backend, watchdog_s=watchdog_s, clock=clock)

@@ -22,13 +22,23 @@ does where the driver depends on it:
   commanded positions out of the joint limits, commanded velocity, acceleration or jerk above
   the Panda's limits (as finite differences over the cycles elapsed), a torque rate above
   1000 N m/s, non-finite values, an external force above the upper force threshold
-  (``cartesian_reflex``) and a reflex asked for with :meth:`FakeRobot.trigger_reflex`.
+  (``cartesian_reflex``), a reflex asked for with :meth:`FakeRobot.trigger_reflex` and one
+  scheduled with ``reflexes``.
+* ``connection_lost_at`` cuts the connection at a given robot cycle: ``readOnce`` raises
+  ``NetworkException`` (libfranka's UDP timeout) and the robot stays unreachable.
+* ``hold_gil``: ``readOnce`` waits for the cycle without releasing the GIL, as pylibfranka 0.21's
+  bindings do (docs/hardware.md, "The GIL"), so tests can show what that does to other threads.
 * The estimated external wrench is reported as libfranka reports it: the wrench the robot exerts
   on its environment, i.e. minus the force applied to the hand (``external_force``), in the base
   frame (``O_F_ext_hat_K``) and in the stiffness frame (``K_F_ext_hat_K``).
 * ``Gripper`` moves its fingers at the commanded speed; ``move``, ``grasp`` and ``homing`` block
   for the travel time (``stop()`` from another thread interrupts them) and a grasp stops on an
   object of ``object_width`` between the fingers.
+
+The constructor takes only JSON values (lists for arrays) apart from ``fk``, so the RT process of
+:mod:`drivers.franka_process` can build it from ``"drivers.franka_fake:FakeFranka"`` and keyword
+arguments; ``reflexes``, ``connection_lost_at`` and ``recovery_failures`` script its faults there,
+where a test cannot reach the object.
 
 What the fake does not model: gravity (the robot compensates it), contact dynamics (an external
 force is reported, it does not push the arm), the Cartesian interfaces and the dynamics model
@@ -37,9 +47,11 @@ beyond ``coriolis`` and ``gravity``.
 
 from __future__ import annotations
 
+import ctypes
 import enum
 import math
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -76,6 +88,8 @@ PANDA_DDDQ_MAX = (7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0)
 PANDA_DTAU_MAX = 1000.0
 _TAU_MAX = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # [N m]
 _CYCLE_S = 0.001
+# Calls through a PyDLL keep the GIL, as a pybind11 binding without gil_scoped_release does.
+_GIL_HOLDING_LIBC = ctypes.PyDLL(None)
 _START_POSE_TOL = 1e-3  # how far the first position command may be from the measured pose [rad]
 _ERROR_NAMES = (
     "joint_position_limits_violation",
@@ -244,7 +258,9 @@ class FakeGripperState:
 
 
 def _column_major(T: FloatArray) -> list[float]:
-    return [float(v) for v in np.asarray(T, dtype=np.float64).reshape(4, 4).T.ravel()]
+    # tolist() rather than a copy of the transposed view: numpy releases the GIL in such copies,
+    # and hold_gil must hold it through a whole readOnce.
+    return [float(v) for column in np.asarray(T, dtype=np.float64).reshape(4, 4).T.tolist() for v in column]
 
 
 # A hand pointing down (the Panda's usual pose): the stiffness frame is then not the base frame.
@@ -284,6 +300,14 @@ class FakeFranka:
         coriolis_gain: the velocity-squared term ``c = gain * dq * |dq|`` [N m s^2/rad^2].
         gripper_max_width: the Hand's opening [m]; object_width: an object between the fingers [m].
         recovery_time_s: how long ``automatic_error_recovery`` blocks [s].
+        reflexes: ``(cycle, error)`` pairs: the running motion aborts with ``error`` (a name of
+            :class:`Errors`) at the first read at or after robot cycle ``cycle`` (cycles count
+            1 ms periods of motion since the arm was created, across motions).
+        connection_lost_at: from this robot cycle on the robot does not answer (``readOnce``
+            raises ``NetworkException``, so do later ``Robot()`` and ``read_once``); None: never.
+        recovery_failures: the first this many ``automatic_error_recovery`` calls fail.
+        hold_gil: ``readOnce`` waits for the next cycle holding the GIL (pylibfranka 0.21's
+            behaviour) instead of releasing it.
 
     Attributes (set by a test while the driver runs):
         external_force: (3,) force the environment applies to the hand, base frame [N].
@@ -319,10 +343,17 @@ class FakeFranka:
         gripper_max_width: float = 0.08,
         object_width: float | None = None,
         recovery_time_s: float = 0.05,
+        reflexes: Sequence[Sequence[int | str]] = (),
+        connection_lost_at: int | None = None,
+        recovery_failures: int = 0,
+        hold_gil: bool = False,
     ) -> None:
         q = np.asarray(q0, dtype=np.float64)
         if q.shape != (7,) or not np.all(np.isfinite(q)):
             raise ValueError(f"q0 must be 7 finite joint positions [rad], got {q0!r}")
+        schedule = sorted((int(at), str(error)) for at, error in reflexes)
+        for _, error in schedule:
+            Errors((error,))  # validates the name
         self.q0 = q
         self.fk = fk
         self.reachable = reachable
@@ -333,8 +364,11 @@ class FakeFranka:
         self.gripper_max_width = float(gripper_max_width)
         self.object_width = object_width
         self.recovery_time_s = float(recovery_time_s)
+        self.reflexes = schedule
+        self.connection_lost_at = None if connection_lost_at is None else int(connection_lost_at)
+        self.hold_gil = bool(hold_gil)
         self.external_force = np.zeros(3)
-        self.recovery_failures = 0
+        self.recovery_failures = int(recovery_failures)
         self.robot: FakeRobot | None = None
         self.gripper: FakeGripper | None = None
         self._arm: _Arm | None = None
@@ -413,6 +447,8 @@ class FakeRobot:
         self.joint_impedance = k
 
     def read_once(self) -> FakeRobotState:
+        if not self._sim.reachable:
+            raise NetworkException("libfranka: UDP receive: Timeout")
         if self.active is not None:
             raise InvalidOperationException("libfranka: readOnce not allowed while a motion is running")
         with self._lock:
@@ -531,6 +567,7 @@ class FakeActiveControl:
         self._robot = robot
         self.kind = kind
         self._timer: PeriodicTimer | None = PeriodicTimer(_CYCLE_S)
+        self._next_ns: int | None = None  # the next tick when waiting with the GIL held [ns]
         self._first_read = True
         self._written = True  # nothing owed before the first read
         self._first_command = True
@@ -547,14 +584,18 @@ class FakeActiveControl:
             raise InvalidOperationException("libfranka: the motion has finished; start a new one")
         robot, arm, sim = self._robot, self._robot._arm, self._robot._sim  # noqa: SLF001
         assert self._timer is not None
-        elapsed = self._timer.wait()
+        elapsed = self._wait_holding_the_gil(self._timer) if sim.hold_gil else self._timer.wait()
         if self._first_read:
             self._first_read, elapsed = False, 0
         elif not self._written:
             arm.missed += elapsed
         self._written = False
         self.reads += 1
-        errors = self._errors_now(sim)
+        lost = sim.connection_lost_at
+        if lost is not None and arm.cycles + elapsed >= lost:
+            self._lose_connection()
+            raise NetworkException("libfranka: UDP receive: Timeout")
+        errors = self._errors_now(sim, arm.cycles + elapsed)
         if errors:
             self._end(errors)
             raise ControlException(f"libfranka: Move command aborted: motion aborted by reflex! {Errors(errors)}")
@@ -596,19 +637,49 @@ class FakeActiveControl:
             self._end(())
 
     # ------------------------------------------------------------------------ internals
-    def _errors_now(self, sim: FakeFranka) -> tuple[str, ...]:
+    def _errors_now(self, sim: FakeFranka, cycle: int) -> tuple[str, ...]:
         if self._aborted is not None:
             return ("joint_reflex",)
         robot = self._robot
         request, robot._reflex_request = robot._reflex_request, None  # noqa: SLF001
         errors = [e for e in (self._pending_error, request) if e]
+        while sim.reflexes and sim.reflexes[0][0] <= cycle:
+            errors.append(sim.reflexes.pop(0)[1])
         upper = robot.collision_behavior[3] if robot.collision_behavior else [20.0, 20.0, 20.0, 25.0, 25.0, 25.0]
         if np.any(np.abs(np.asarray(sim.external_force, dtype=np.float64)) > np.asarray(upper[:3])):
             errors.append("cartesian_reflex")
         return tuple(dict.fromkeys(errors))
 
+    def _wait_holding_the_gil(self, timer: PeriodicTimer) -> int:
+        """``timer.wait()`` on the same grid, but without releasing the GIL anywhere (no system
+        call through Python), as pylibfranka's readOnce; returns the periods elapsed."""
+        p = timer.period_ns
+        if self._next_ns is None:
+            self._next_ns = timer.start_ns
+        now = time.monotonic_ns()
+        if now < self._next_ns:
+            _GIL_HOLDING_LIBC.usleep(ctypes.c_uint((self._next_ns - now) // 1000 + 1))
+            now = time.monotonic_ns()
+        elapsed = 1 + max(0, (now - self._next_ns) // p)
+        self._next_ns += elapsed * p
+        return int(elapsed)
+
     def _abort(self, why: str) -> None:
         self._aborted = why
+
+    def _lose_connection(self) -> None:
+        """The robot stops answering: the motion is gone, and so is the robot until it is reachable."""
+        robot = self._robot
+        robot._sim.reachable = False  # noqa: SLF001
+        self._finished = True
+        if self._timer is not None:
+            self._timer.close()
+            self._timer = None
+        with robot._lock:  # noqa: SLF001
+            robot._arm.mode = RobotMode.Other  # noqa: SLF001
+            robot._arm.history.append("connection lost")  # noqa: SLF001
+        if robot.active is self:
+            robot.active = None
 
     def _end(self, errors: tuple[str, ...]) -> None:
         self._finished = True

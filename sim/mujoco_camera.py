@@ -4,7 +4,7 @@
 
 - Realtime follower: every camera of the follower is rendered in one render process
   (:mod:`sim.render_server`, started on the first camera's ``connect``), at its ``fps`` on absolute
-  deadlines, into a shared-memory frame slot per camera (a seqlock block, :mod:`sim.seqlock`).
+  deadlines, into a shared-memory frame slot per camera (a seqlock block, :mod:`copilot.seqlock`).
   ``read`` copies the latest frame out of the slot (about 0.1 ms for 320x240) and never waits for
   a render. The render process runs at ``SCHED_IDLE`` priority: frames are best effort and never
   cost the physics or the control loop a tick (see :mod:`sim.render_server` for the figures).
@@ -37,9 +37,9 @@ import mujoco
 from copilot.devices import Camera
 from copilot.errors import ConfigError, ConnectionLost, DeviceError, DeviceTimeout
 from copilot.messages import CameraFrame
+from copilot.seqlock import BlockLayout, SharedBlock, Snapshot
 from sim.physics_server import JOIN_TIMEOUT_S, RequestPipe, stop_process
 from sim.render_server import frame_layout, render_main
-from sim.seqlock import BlockLayout, SharedBlock, Snapshot
 
 if TYPE_CHECKING:
     from sim.mujoco_follower import MujocoFollower

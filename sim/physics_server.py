@@ -10,7 +10,7 @@ path and end-effector frame (plus :class:`SceneConfig` and ``q0``) with exactly 
 in-process follower (:class:`sim.mujoco_physics.FollowerPhysics`), then steps on a
 :class:`copilot.timing.PeriodicTimer` (half a period off the control loop's grid) with bounded
 catch-up. The hot path crosses the process boundary through two seqlock blocks of shared memory
-(:mod:`sim.seqlock`), without locks or system calls:
+(:mod:`copilot.seqlock`), without locks or system calls:
 
 - the command block (client writes, server reads once per wake): joint targets, gripper, t_ns and
   a counter; the server computes the velocity feed-forward from successive commands, as in
@@ -50,10 +50,10 @@ from copilot.errors import ConfigError, ConnectionLost, DeviceError, DeviceTimeo
 from copilot.geometry import Pose, readonly
 from copilot.kinematics import RobotModel
 from copilot.messages import FollowerState
+from copilot.seqlock import BlockLayout, SharedBlock
 from copilot.timing import LoopMeter, PeriodicTimer
 from sim.mujoco_physics import MAX_CATCHUP, FollowerPhysics
 from sim.mujoco_scene import SceneConfig, SceneLayout
-from sim.seqlock import BlockLayout, SharedBlock
 
 __all__ = [
     "ServerSpec", "PhysicsClient", "RequestPipe", "serve", "stop_process", "state_layout", "command_layout",

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from sim.seqlock import BlockLayout, SharedBlock
+from copilot.seqlock import BlockLayout, SharedBlock
 
 __all__ = ["render_main", "frame_layout"]
 

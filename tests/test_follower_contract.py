@@ -1,4 +1,5 @@
-"""One contract that every follower passes: the simulated ones, the Franka on its fake, the CAN arm.
+"""One contract that every follower passes: the simulated ones, the Franka on its fake (RT thread and
+RT process), the CAN arm.
 
 Each implementation enters as one factory in ``FOLLOWERS``: it builds the follower unconnected and
 says how time passes for it (simulated steps or wall-clock time), how closely it tracks a held
@@ -106,6 +107,24 @@ def franka_on_fake() -> Subject:
     return Subject(f, model, PANDA_HOME, _sleep, tolerance=1e-3, settle_s=0.8, stopped=stopped)
 
 
+def franka_process_on_fake() -> Subject:
+    """The Franka driver with its RT loop in a process of its own, on the fake built there."""
+    from copilot.config import FrankaConfig
+    from drivers.franka_process import FrankaProcessFollower
+
+    model = robot("panda")
+    f = FrankaProcessFollower(
+        model, FrankaConfig(ip="fake", gripper_speed=0.2), backend="drivers.franka_fake:FakeFranka",
+        backend_kwargs={"q0": PANDA_HOME.tolist()},
+    )
+
+    def stopped() -> bool:
+        proc = f.process
+        return proc is not None and not proc.is_alive() and proc.exitcode == 0 and f.finished_cleanly
+
+    return Subject(f, model, PANDA_HOME, _sleep, tolerance=1e-3, settle_s=0.8, stopped=stopped)
+
+
 def can_arm() -> Subject:
     """A Unitree Z1's URDF on emulated MIT-mode motors (with brakes) on python-can's virtual bus."""
     import uuid
@@ -140,6 +159,7 @@ FOLLOWERS = [
     pytest.param(mujoco, id="mujoco"),
     pytest.param(mujoco_realtime, id="mujoco-realtime"),
     pytest.param(franka_on_fake, id="franka-fake"),
+    pytest.param(franka_process_on_fake, id="franka-process-fake"),
     pytest.param(can_arm, id="can-arm"),
 ]
 

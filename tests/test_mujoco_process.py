@@ -26,13 +26,13 @@ from copilot.clock import SimClock  # noqa: E402
 from copilot.config import CopilotConfig  # noqa: E402
 from copilot.errors import ConfigError, ConnectionLost, DeviceError  # noqa: E402
 from copilot.messages import FollowerCommand, Mode, OperatorAction, Source  # noqa: E402
+from copilot.seqlock import BlockLayout, SharedBlock  # noqa: E402
 from copilot.timing import PeriodicTimer  # noqa: E402
 from sim.headless import build_session  # noqa: E402
 from sim.mujoco_camera import MujocoCamera, RenderProcess  # noqa: E402
 from sim.mujoco_follower import MujocoFollower  # noqa: E402
 from sim.mujoco_scene import SceneConfig, build_follower_scene  # noqa: E402
 from sim.physics_server import state_layout  # noqa: E402
-from sim.seqlock import BlockLayout, SharedBlock  # noqa: E402
 from tests.conftest import robot  # noqa: E402
 
 SCENE = SceneConfig(table_top_z=-0.5)  # servos, not contacts

@@ -1,0 +1,737 @@
+"""The Franka follower with its RT loop in a process of its own: :class:`FrankaProcessFollower`.
+
+Why a process: pylibfranka 0.21's bindings hold the GIL inside ``readOnce`` / ``writeOnce``, and
+``readOnce`` waits most of every millisecond for the robot's packet. An RT *thread* then owns the
+interpreter almost all the time and the event loop (controller, leader, console) only runs when
+CPython forces a switch, every ``sys.getswitchinterval()`` (5 ms). In a process of its own the RT
+loop holds its own GIL (docs/hardware.md, "The GIL").
+
+The child (started with "spawn", like :mod:`sim.physics_server`) rebuilds the arm's model from
+its URDF, imports the backend by name (:class:`BackendSpec`: ``"pylibfranka"`` or a factory such
+as ``"drivers.franka_fake:FakeFranka"`` with JSON keyword arguments) and runs
+:class:`drivers.franka.FrankaFollower`'s own connect, RT loop, reflex recovery and clean stop.
+Only the loop's two ends change (:class:`_RTFollower` overrides ``_take_command`` and
+``_store``): each RT cycle takes the newest command from shared memory and publishes its state
+there, on the loop's own thread, without locks or system calls (:mod:`copilot.seqlock`):
+
+- the command block (the parent writes it in ``command``): the fields of the driver's
+  ``_Command``, built and checked in the parent by :func:`drivers.franka.make_command`, whose
+  arrival stamp (``time.monotonic_ns``, one clock for every process on Linux) is what the
+  child's watchdog compares with;
+- the state block (the child writes it after every robot packet, at a reflex, after a recovery
+  and when the loop ends): t_ns, q, dq, ee_force, gripper, the fault text, the Hand's last error,
+  the loop's phase and counters.
+
+Threads in the child: the main thread runs the RT loop (libfranka's real-time scheduling applies
+to the thread that starts the motion: this one); the gripper worker as in thread mode; a listener
+that blocks on the pipe until ``shutdown`` (or its end-of-file: the parent died) and then sets the
+stop flag, so the loop makes its clean stop. The listener is not in the cycle's path.
+
+The pipe carries the start-up and the end: the child sends ``("opened", None)`` once connected or
+``("error", exc)`` with the very ``DeviceError`` / ``ConnectionLost`` / ``DriverUnavailable`` the
+thread mode raises, and ``("closed", summary)`` after the clean stop.
+
+Liveness, judged by the parent on every ``read`` that finds nothing new: a child that exited, or
+one whose loop says it is cycling but that has published nothing for ``SILENT_S``, is a permanent
+fault on the state (the controller holds, as for any permanent fault); ``LOST_AFTER_S`` later,
+``read`` raises :class:`~copilot.errors.ConnectionLost`. A fault the child reports itself (a lost
+connection, a failed recovery) is on the state exactly as in thread mode.
+
+Like every "spawn" child, the RT process imports the parent's ``__main__`` module: a script that
+starts one must guard its entry point with ``if __name__ == "__main__":``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import gc
+import importlib
+import json
+import multiprocessing as mp
+import pickle
+import re
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from copilot.clock import MONOTONIC, Clock
+from copilot.config import FrankaConfig
+from copilot.devices import Follower
+from copilot.errors import ConfigError, ConnectionLost, DeviceError, DeviceTimeout, DriverUnavailable
+from copilot.geometry import readonly
+from copilot.kinematics import RobotModel
+from copilot.messages import FollowerCommand, FollowerState, Source, vec
+from copilot.seqlock import BlockLayout, SharedBlock
+from drivers.franka import (
+    _JOIN_TIMEOUT_S,
+    _STOP_TIMEOUT_S,
+    DOF,
+    FrankaFollower,
+    _Command,
+    check_arm,
+    load_pylibfranka,
+    make_command,
+)
+
+__all__ = [
+    "FrankaProcessFollower", "BackendSpec", "serve", "command_layout", "state_layout",
+    "SILENT_S", "LOST_AFTER_S", "START_TIMEOUT_S",
+]
+
+FloatArray = NDArray[np.float64]
+
+START_TIMEOUT_S = 60.0  # spawn, imports, the URDF and the robot's connect, on a loaded machine [s]
+FIRST_CYCLE_TIMEOUT_S = 10.0  # from "opened" to the first RT cycle in the state block [s]
+SILENT_S = 2.0  # a cycling loop that publishes nothing this long is a dead one [s]
+LOST_AFTER_S = 1.0  # a dead child's fault stands this long before read raises ConnectionLost [s]
+CLOSE_TIMEOUT_S = _JOIN_TIMEOUT_S + _STOP_TIMEOUT_S + 2.0  # the clean stop, then the reply [s]
+EXIT_TIMEOUT_S = 15.0  # for a child that replied to shutdown to exit (interpreter teardown) [s]
+KILL_TIMEOUT_S = 2.0
+FAULT_BYTES = 1024  # longest fault text kept in the state block [bytes, UTF-8]
+ERROR_BYTES = 256  # longest Hand error kept [bytes, UTF-8]
+
+# The RT loop's phase, in the state block: the parent's silence check applies to RUNNING only
+# (a recovery blocks the loop for a while; an ended loop publishes no more by design).
+STARTING, RUNNING, RECOVERING, ENDED = range(4)
+
+# The state block's int64 head, one store per publish.
+HEAD = (
+    "t_ns", "phase", "cycles", "missed_cycles", "stale_holds", "reflexes", "recoveries", "recovery_failures",
+    "gripper_commands", "gripper_errors", "permanent_fault", "finished_cleanly", "fault_seq", "fault_len",
+    "error_seq", "error_len",
+)
+_H = {name: i for i, name in enumerate(HEAD)}
+# The counters the child counts, in the order FrankaFollower.counters lists them ("commands" and
+# "permanent_fault" are the parent's).
+_RT_COUNTERS = ("cycles", "missed_cycles", "stale_holds", "reflexes", "recoveries", "recovery_failures")
+_GRIPPER_COUNTERS = ("gripper_commands", "gripper_errors")
+
+# The command block's int64 head.
+C_COUNT, C_T_NS, C_ARRIVAL_NS, C_SOURCE = range(4)
+_SOURCES = tuple(Source)
+_SOURCE_CODE = {s: i for i, s in enumerate(_SOURCES)}
+
+_TARGET = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*$")
+
+
+def command_layout() -> BlockLayout:
+    """The command block: the latest command, as the RT loop acts on it."""
+    return BlockLayout.of([
+        ("head", "i", 4),  # [count, t_ns (the command's stamp) [ns], arrival_ns (monotonic) [ns], source]
+        ("gripper", "f"),  # 0 open .. 1 closed [-]
+        ("q", "f", DOF),  # joint targets, clamped [rad]
+        ("dq", "f", DOF),  # the stream's velocity [rad/s]
+    ])
+
+
+def state_layout() -> BlockLayout:
+    """The state block: the RT loop's latest published state and its counters."""
+    return BlockLayout.of([
+        ("head", "i", len(HEAD)),  # t_ns (time.monotonic_ns of the state) [ns], phase, counters, text lengths
+        ("gripper", "f"),  # 0 open .. 1 closed [-]
+        ("q", "f", DOF),  # [rad]
+        ("dq", "f", DOF),  # [rad/s]
+        ("ee_force", "f", 3),  # force on the hand, base frame [N]
+        ("fault", "b", FAULT_BYTES),
+        ("error", "b", ERROR_BYTES),  # the Hand's last error
+    ])
+
+
+@dataclass(frozen=True, slots=True)
+class BackendSpec:
+    """Which pylibfranka the RT process imports: a process cannot be handed a module object.
+
+    Attributes:
+        target: ``"pylibfranka"``, or ``"package.module:factory"``: a callable returning an object
+            with pylibfranka's names (``"drivers.franka_fake:FakeFranka"``).
+        kwargs_json: the factory's keyword arguments as JSON text (what reaches the other process
+            unchanged); ``"{}"`` for pylibfranka.
+
+    Raises:
+        ConfigError: a malformed target, arguments for pylibfranka, or arguments that are not a
+            JSON object.
+    """
+
+    target: str = "pylibfranka"
+    kwargs_json: str = "{}"
+
+    def __post_init__(self) -> None:
+        if self.target != "pylibfranka" and not _TARGET.match(self.target):
+            raise ConfigError(
+                f"franka: backend must be 'pylibfranka' or 'package.module:factory', got {self.target!r}"
+            )
+        try:
+            kwargs = json.loads(self.kwargs_json)
+        except ValueError as err:
+            raise ConfigError(f"franka: backend arguments must be JSON text: {err}") from err
+        if not isinstance(kwargs, dict):
+            raise ConfigError(f"franka: backend arguments must be a JSON object, got {self.kwargs_json}")
+        if self.target == "pylibfranka" and self.kwargs_json != "{}":
+            raise ConfigError("franka: the pylibfranka backend takes no arguments")
+
+    @classmethod
+    def of(cls, target: str, kwargs: dict[str, Any] | None = None) -> "BackendSpec":
+        """A spec from a target and keyword arguments that JSON can carry."""
+        try:
+            text = json.dumps(kwargs or {}, sort_keys=True, allow_nan=False)
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"franka: backend arguments must be JSON values (lists for arrays): {err}") from err
+        return cls(target, text)
+
+    @property
+    def kwargs(self) -> dict[str, Any]:
+        """The factory's keyword arguments."""
+        return json.loads(self.kwargs_json)
+
+    def load(self) -> Any:
+        """Import the backend (in the RT process).
+
+        Raises:
+            DriverUnavailable: the module does not import.
+            ConfigError: the factory does not exist or rejects its arguments.
+        """
+        if self.target == "pylibfranka":
+            return load_pylibfranka()
+        module, _, attr = self.target.partition(":")
+        try:
+            factory = getattr(importlib.import_module(module), attr)
+        except ImportError as err:
+            raise DriverUnavailable(f"franka: cannot import the backend {self.target!r}: {err}") from err
+        except AttributeError as err:
+            raise ConfigError(f"franka: the backend module {module!r} has no {attr!r}") from err
+        try:
+            return factory(**self.kwargs)
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"franka: the backend {self.target} rejects its arguments {self.kwargs_json}: {err}") from err
+
+
+@dataclass(frozen=True, slots=True)
+class _ChildSpec:
+    """What the RT process needs (pickled into it).
+
+    Attributes:
+        name: device name, prefix of fault messages.
+        urdf, ee_frame: the arm's URDF path and end-effector frame (the model is rebuilt there).
+        joint_names: the arm joints in command order (checked against the rebuilt model).
+        lower, upper: (7,) the parent's joint limits [rad] (the child clamps with the same).
+        config: the ``[follower.franka]`` settings.
+        watchdog_s: a command older than this makes the loop hold [s].
+        backend: what to import.
+        command_block, state_block: the shared-memory segments' names.
+    """
+
+    name: str
+    urdf: str
+    ee_frame: str
+    joint_names: tuple[str, ...]
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+    config: FrankaConfig
+    watchdog_s: float
+    backend: BackendSpec
+    command_block: str
+    state_block: str
+
+
+def _portable(err: BaseException) -> BaseException:
+    """``err`` if it survives pickling, else a DeviceError with its text."""
+    try:
+        pickle.loads(pickle.dumps(err))
+        return err
+    except Exception:  # noqa: BLE001 - any failure to round-trip means "send the text"
+        return DeviceError(f"{type(err).__name__}: {err}")
+
+
+def _write_text(field: np.ndarray, text: str) -> int:
+    raw = text.encode("utf-8", errors="replace")[: field.size]
+    field[: len(raw)] = np.frombuffer(raw, dtype=np.uint8)
+    return len(raw)
+
+
+def _read_text(field: np.ndarray, n: int) -> str:
+    return bytes(field[:n]).decode("utf-8", errors="replace")
+
+
+# --------------------------------------------------------------------------------- the child
+class _RTFollower(FrankaFollower):
+    """FrankaFollower's loop with shared memory at both ends (lives in the RT process)."""
+
+    def __init__(self, model: RobotModel, spec: _ChildSpec, backend: Any, command: SharedBlock, state: SharedBlock) -> None:
+        super().__init__(model, spec.config, backend=backend, watchdog_s=spec.watchdog_s, clock=MONOTONIC)
+        self.name = spec.name
+        self._lo = np.asarray(spec.lower, dtype=np.float64) + spec.config.joint_margin
+        self._hi = np.asarray(spec.upper, dtype=np.float64) - spec.config.joint_margin
+        self.phase = STARTING
+        self._cblock, self._csnap = command, command.snapshot()
+        self._cseq = 0
+        self._ccount = 0
+        self._sblock = state
+        f = state.fields
+        self._s = (f["head"], f["gripper"], f["q"], f["dq"], f["ee_force"])
+        self._fault_text, self._error_text = f["fault"], f["error"]
+        self._fault_written: str | None = None
+        self._error_written = ""
+        self._fault_seq = self._fault_len = self._error_seq = self._error_len = 0
+
+    # ----------------------------------------------------------------- the phase markers
+    def _run_motion(self) -> None:
+        self.phase = RUNNING
+        super()._run_motion()
+
+    def _recover(self, err: Exception) -> bool:
+        self.phase = RECOVERING
+        return super()._recover(err)
+
+    # --------------------------------------------------------------------- the two ends
+    def _take_command(self) -> _Command | None:
+        block = self._cblock
+        seq = block.seq
+        if seq != self._cseq and not seq & 1 and block.read(self._csnap):
+            self._cseq = self._csnap.seq
+            self._adopt()
+        return self._cmd
+
+    def _adopt(self) -> None:
+        """Turn the command block's copy into the loop's command (a new one only)."""
+        snap = self._csnap
+        head = snap["head"]
+        n = int(head[C_COUNT])
+        if n == self._ccount:
+            return
+        self._ccount = n
+        g = float(snap["gripper"][0])
+        self._cmd = _Command(
+            readonly(snap["q"]), readonly(snap["dq"]), g, _SOURCES[int(head[C_SOURCE])],
+            int(head[C_T_NS]), int(head[C_ARRIVAL_NS]),
+        )
+        worker = self._gripper
+        if worker is not None and g != self._gripper_sent:
+            self._gripper_sent = g
+            worker.submit(g)  # an attribute and an Event: it does not wait for the Hand
+
+    def _store(self, state: FollowerState) -> None:
+        self._state = state
+        head, grip, q, dq, force = self._s
+        c, worker = self._counts, self._gripper
+        block = self._sblock
+        block.begin()
+        if state.fault is not self._fault_written and state.fault != self._fault_written:
+            self._fault_written = state.fault
+            self._fault_seq += 1
+            self._fault_len = _write_text(self._fault_text, state.fault or "")
+        error = worker.last_error if worker is not None else ""
+        if error is not self._error_written and error != self._error_written:
+            self._error_written = error
+            self._error_seq += 1
+            self._error_len = _write_text(self._error_text, error)
+        head[:] = (
+            state.t_ns, self.phase, c["cycles"], c["missed_cycles"], c["stale_holds"], c["reflexes"], c["recoveries"],
+            c["recovery_failures"], worker.commands if worker else 0, worker.errors if worker else 0,
+            int(self._permanent is not None), int(self._finished_cleanly), self._fault_seq, self._fault_len,
+            self._error_seq, self._error_len,
+        )
+        grip[0] = state.gripper
+        q[:] = state.q
+        dq[:] = state.dq
+        if state.ee_force is not None:
+            force[:] = state.ee_force
+        block.end()
+
+    # ------------------------------------------------------------------------ lifetime
+    def run(self) -> None:
+        """The RT loop until stopped; the state then says the loop has ended."""
+        if self._gripper is not None:
+            self._gripper.start()
+        self._rt_main()
+        self.phase = ENDED
+        self._republish()
+
+    def release(self) -> dict[str, Any]:
+        """After the loop: stop the gripper worker, let the robot go; what the parent is told."""
+        worker = self._gripper
+        stopped = True
+        if worker is not None and worker._thread.is_alive():  # noqa: SLF001
+            stopped = worker.stop(_JOIN_TIMEOUT_S)
+        self._robot = self._dyn = None  # pylibfranka disconnects when the object goes
+        self._republish()  # the final counters
+        return {"finished_cleanly": self._finished_cleanly, "gripper_stopped": stopped}
+
+
+def _build(spec: _ChildSpec, command: SharedBlock, state: SharedBlock) -> _RTFollower:
+    model = RobotModel(spec.urdf, spec.ee_frame)
+    if model.joint_names != spec.joint_names:
+        raise DeviceError(
+            f"{spec.name}: the RT process rebuilt joints {model.joint_names} from {spec.urdf}, "
+            f"expected {spec.joint_names}"
+        )
+    return _RTFollower(model, spec, spec.backend.load(), command, state)
+
+
+def _listen(conn: Connection, stop: threading.Event) -> None:
+    """Block on the pipe until ``shutdown`` or its end-of-file (the parent is gone); then stop."""
+    try:
+        while conn.recv() != "shutdown":
+            pass
+    except (EOFError, OSError):
+        pass
+    stop.set()
+
+
+def serve(conn: Connection, spec: _ChildSpec) -> None:
+    """The RT process's main function: connect, run the RT loop, stop cleanly when told."""
+    # Ctrl-C reaches the whole process group; the parent decides when the arm stops.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    blocks: list[SharedBlock] = []
+    try:
+        try:
+            blocks.append(command := SharedBlock(command_layout(), spec.command_block))
+            blocks.append(state := SharedBlock(state_layout(), spec.state_block))
+            follower = _build(spec, command, state)
+            follower._open()  # noqa: SLF001 - the same connect as thread mode, on this thread
+        except BaseException as err:  # noqa: BLE001 - the parent must learn why, whatever it was
+            conn.send(("error", _portable(err)))
+            return
+        stop = follower._stop  # noqa: SLF001
+        threading.Thread(target=_listen, args=(conn, stop), name=f"{spec.name}-rt-listener", daemon=True).start()
+        conn.send(("opened", None))
+        # What set-up allocated stays: the collector then has little to scan at 1 kHz.
+        gc.collect()
+        gc.freeze()
+        follower.run()
+        stop.wait()
+        summary = follower.release()
+        try:
+            conn.send(("closed", summary))
+        except OSError:
+            pass  # the parent is gone
+    finally:
+        for block in blocks:
+            block.close()
+        conn.close()
+
+
+# -------------------------------------------------------------------------------- the parent
+class FrankaProcessFollower(Follower):
+    """A Franka arm (Panda, FR3) as a follower, its RT loop in a process of its own.
+
+    Args:
+        model: the arm's kinematic model (7 joints in command order, limits from the URDF); the
+            RT process rebuilds it from its URDF.
+        config: the ``[follower.franka]`` settings.
+        backend: ``"pylibfranka"``, a factory ``"package.module:factory"`` (with ``backend_kwargs``)
+            or a :class:`BackendSpec`: what the RT process imports.
+        backend_kwargs: the factory's keyword arguments (JSON values).
+        watchdog_s: a command older than this makes the RT loop hold [s].
+        clock: must be the monotonic clock: states are stamped in the RT process with
+            ``time.monotonic_ns``.
+
+    Raises:
+        ConfigError: the model does not have 7 joints, a bad backend spec, or a simulated clock.
+
+    Constructing touches nothing; :meth:`connect` starts the RT process, which connects to the
+    robot. ``read`` and ``command`` touch only shared memory and never wait.
+    """
+
+    name = "franka"
+
+    def __init__(
+        self,
+        model: RobotModel,
+        config: FrankaConfig,
+        *,
+        backend: str | BackendSpec = "pylibfranka",
+        backend_kwargs: dict[str, Any] | None = None,
+        watchdog_s: float = 0.05,
+        clock: Clock = MONOTONIC,
+    ) -> None:
+        super().__init__()
+        check_arm(model, watchdog_s)
+        if getattr(clock, "simulated", False):
+            raise ConfigError("franka: the RT process stamps states with the monotonic clock; a simulated clock cannot drive it")
+        if isinstance(backend, BackendSpec):
+            if backend_kwargs:
+                raise ConfigError("franka: backend_kwargs go with a backend target string, not a BackendSpec")
+            self.backend = backend
+        elif isinstance(backend, str):
+            self.backend = BackendSpec.of(backend, backend_kwargs)
+        else:
+            raise ConfigError(
+                f"franka: the RT process imports its backend by name ('pylibfranka' or 'module:factory'), got "
+                f"{type(backend).__name__}; an injected backend object needs FrankaFollower (rt_process = false)"
+            )
+        self.model = model
+        self.config = config
+        self.dof = DOF
+        self.joint_names = model.joint_names
+        self.clock = clock
+        self.watchdog_s = float(watchdog_s)
+        self.watchdog_ns = int(watchdog_s * 1e9)
+        lim = model.limits
+        self._lo = lim.lower + config.joint_margin
+        self._hi = lim.upper - config.joint_margin
+        self._v_max = np.asarray(config.max_velocity, dtype=np.float64)
+        self._process: mp.process.BaseProcess | None = None
+        self._conn: Connection | None = None
+        self._cblock: SharedBlock | None = None
+        self._sblock: SharedBlock | None = None
+        self._lock = threading.Lock()  # read() and the properties may come from different threads
+        self._commands = 0
+        self._reset()
+
+    def _reset(self) -> None:
+        self._head = np.zeros(len(HEAD), dtype=np.int64)
+        self._last: FollowerState | None = None
+        self._dead: FollowerState | None = None
+        self._lost: tuple[int, str] | None = None  # (when, why): the child is dead or silent
+        self._seen = -1
+        self._last_new_ns = time.monotonic_ns()
+        self._fault: str | None = None
+        self._error = ""
+        self._prev: _Command | None = None
+
+    # ------------------------------------------------------------------ public properties
+    @property
+    def counters(self) -> dict[str, int]:
+        """As :attr:`FrankaFollower.counters`, from the RT process's latest state (the last known
+        ones once closed); permanent_fault also counts a dead or silent RT process."""
+        self._refresh()
+        h = self._head
+        c = {k: int(h[_H[k]]) for k in _RT_COUNTERS[:2]}
+        c["commands"] = self._commands
+        c.update({k: int(h[_H[k]]) for k in _RT_COUNTERS[2:] + _GRIPPER_COUNTERS})
+        c["permanent_fault"] = int(bool(h[_H["permanent_fault"]]) or self._lost is not None)
+        return c
+
+    @property
+    def fault(self) -> str | None:
+        """The fault the state carries now (permanent, latched after a recovery, a dead RT process)."""
+        state = self._refresh()
+        return None if state is None else state.fault
+
+    @property
+    def finished_cleanly(self) -> bool:
+        """Whether the last motion ended by finishing at rest (the clean stop of ``close``)."""
+        self._refresh()
+        return bool(self._head[_H["finished_cleanly"]])
+
+    @property
+    def gripper_error(self) -> str:
+        """The Hand's last error ("" when none)."""
+        self._refresh()
+        return self._error
+
+    @property
+    def last_state(self) -> FollowerState | None:
+        """The latest state the RT process published (after close: its last one, the stopped arm)."""
+        return self._refresh()
+
+    @property
+    def process(self) -> mp.process.BaseProcess | None:
+        """The RT process (once connected; kept after close for its exit code)."""
+        return self._process
+
+    # ------------------------------------------------------------------------ Follower API
+    async def _connect(self) -> None:
+        self._reset()
+        await asyncio.to_thread(self._start)
+        try:
+            await self._await_first_cycle()
+        except BaseException:
+            await asyncio.to_thread(self._stop_quietly)
+            raise
+
+    async def _close(self) -> None:
+        await asyncio.to_thread(self._stop_child)
+
+    async def _read(self) -> FollowerState:
+        state = self._poll()
+        lost = self._lost
+        if lost is not None and time.monotonic_ns() - lost[0] > int(LOST_AFTER_S * 1e9):
+            raise ConnectionLost(lost[1])
+        return state
+
+    async def _command(self, cmd: FollowerCommand) -> None:
+        c = make_command(cmd, self._prev, self._lo, self._hi, self._v_max, self.name, self.joint_names)
+        self._prev = c
+        block = self._cblock
+        assert block is not None  # attached while connected
+        f = block.fields
+        self._commands += 1
+        block.begin()
+        f["head"][:] = (self._commands, c.t_ns, c.arrival_ns, _SOURCE_CODE[c.source])
+        f["gripper"][0] = c.gripper
+        f["q"][:] = c.q
+        f["dq"][:] = c.dq
+        block.end()
+
+    # ------------------------------------------------------------------- start and stop
+    def _start(self) -> None:
+        """Create the blocks, spawn the RT process and wait until it has connected (blocking)."""
+        self._process = None
+        self._cblock = SharedBlock(command_layout())
+        self._sblock = SharedBlock(state_layout())
+        self._snap = self._sblock.snapshot()
+        spec = _ChildSpec(
+            name=self.name, urdf=str(self.model.urdf_path), ee_frame=self.model.ee_frame,
+            joint_names=tuple(self.joint_names), lower=tuple(float(v) for v in self.model.limits.lower),
+            upper=tuple(float(v) for v in self.model.limits.upper), config=self.config, watchdog_s=self.watchdog_s,
+            backend=self.backend, command_block=self._cblock.name, state_block=self._sblock.name,
+        )
+        ctx = mp.get_context("spawn")
+        parent, child = ctx.Pipe()
+        proc = ctx.Process(target=serve, args=(child, spec), name=f"{self.name}-rt", daemon=True)
+        self._conn = parent
+        try:
+            proc.start()
+            self._process = proc
+            child.close()
+            self._handshake(parent, proc)
+        except BaseException:
+            child.close()
+            self._stop_quietly()
+            raise
+
+    def _handshake(self, conn: Connection, proc: mp.process.BaseProcess) -> None:
+        if not conn.poll(START_TIMEOUT_S):
+            raise DeviceTimeout(f"{self.name}: the RT process did not connect within {START_TIMEOUT_S} s")
+        try:
+            status, value = conn.recv()
+        except EOFError:
+            proc.join(KILL_TIMEOUT_S)
+            raise DeviceError(f"{self.name}: the RT process exited (code {proc.exitcode}) during start-up") from None
+        if status == "error":
+            raise value
+
+    async def _await_first_cycle(self) -> None:
+        """Wait (on the loop, polling shared memory) for the RT loop's first cycle, as thread mode does."""
+        deadline = time.monotonic() + FIRST_CYCLE_TIMEOUT_S
+        while True:
+            state = self._refresh()
+            head = self._head
+            started = state is not None and (
+                head[_H["cycles"]] >= 1 or head[_H["phase"]] == ENDED or self._lost is not None
+            )
+            if started or time.monotonic() > deadline:
+                break
+            await asyncio.sleep(0.002)
+        if started and not head[_H["permanent_fault"]] and self._lost is None:
+            return
+        why = (state.fault if state is not None else None) or (
+            f"no state from the control loop within {FIRST_CYCLE_TIMEOUT_S} s"
+        )
+        raise (DeviceError if started else DeviceTimeout)(f"{self.name}: the control loop did not start: {why}")
+
+    def _stop_child(self) -> None:
+        """The clean stop in the child, then join it; kill it if it will not go (blocking).
+
+        Raises:
+            DeviceError: the loop did not stop in time (the process was killed), or the gripper
+                worker did not.
+        """
+        proc, conn = self._process, self._conn
+        summary: dict[str, Any] | None = None
+        forced = False
+        if proc is not None and conn is not None:
+            if proc.is_alive():
+                summary = self._ask_shutdown(conn)
+            proc.join(EXIT_TIMEOUT_S if summary is not None else KILL_TIMEOUT_S)
+            if proc.is_alive():
+                forced = True
+                proc.terminate()
+                proc.join(KILL_TIMEOUT_S)
+                if proc.is_alive():
+                    proc.kill()
+                    proc.join()
+        self._refresh()  # the last state and counters stay readable
+        with self._lock:
+            if conn is not None:
+                conn.close()
+            for block in (self._cblock, self._sblock):
+                if block is not None:
+                    block.close()
+                    block.unlink()  # this side created the segments
+            self._conn = self._cblock = self._sblock = None
+        if forced:
+            raise DeviceError(f"{self.name}: the control loop did not stop within {CLOSE_TIMEOUT_S} s; RT process killed")
+        if summary is not None and not summary["gripper_stopped"]:
+            raise DeviceError(f"{self.name}: the gripper worker did not stop within {_JOIN_TIMEOUT_S} s")
+
+    def _stop_quietly(self) -> None:
+        """:meth:`_stop_child` after a failed connect: the connect's error is the one that counts."""
+        try:
+            self._stop_child()
+        except DeviceError:
+            pass
+
+    def _ask_shutdown(self, conn: Connection) -> dict[str, Any] | None:
+        """Send ``shutdown`` and wait for the child's summary (None: no answer in time)."""
+        deadline = time.monotonic() + CLOSE_TIMEOUT_S
+        try:
+            conn.send("shutdown")
+            while (left := deadline - time.monotonic()) > 0 and conn.poll(left):
+                status, value = conn.recv()
+                if status == "closed":
+                    return value
+        except (EOFError, OSError):
+            pass  # it died meanwhile: the join decides
+        return None
+
+    # ------------------------------------------------------------------- the state block
+    def _poll(self) -> FollowerState:
+        """The latest state (``read``'s): there is one from the handshake on."""
+        state = self._refresh()
+        if state is None:
+            raise DeviceError(f"{self.name}: no state from the RT process")
+        return state
+
+    def _refresh(self) -> FollowerState | None:
+        """The latest state from shared memory, or the previous one; a dead child's fault; the
+        last known one once closed; None before the first."""
+        with self._lock:
+            block = self._sblock
+            if block is None:
+                return self._dead or self._last
+            now = time.monotonic_ns()
+            if block.seq != self._seen and block.read(self._snap):
+                self._seen = self._snap.seq
+                self._last_new_ns = now
+                self._decode()
+            elif self._lost is None:
+                self._check_alive(now)
+            last = self._last
+            if last is None or self._lost is None:
+                return last
+            if self._dead is None or self._dead.t_ns != last.t_ns:
+                self._dead = FollowerState(last.t_ns, last.q, last.dq, last.gripper, last.ee_force, self._lost[1])
+            return self._dead
+
+    def _decode(self) -> None:
+        snap = self._snap
+        head = snap["head"]
+        if head[_H["fault_seq"]] != self._head[_H["fault_seq"]] or self._last is None:
+            n = int(head[_H["fault_len"]])
+            self._fault = _read_text(snap["fault"], n) if n else None
+        if head[_H["error_seq"]] != self._head[_H["error_seq"]]:
+            self._error = _read_text(snap["error"], int(head[_H["error_len"]]))
+        self._head = head.copy()
+        self._last = FollowerState(
+            int(head[_H["t_ns"]]), vec(snap["q"]), vec(snap["dq"]), float(snap["gripper"][0]), vec(snap["ee_force"]),
+            self._fault,
+        )
+
+    def _check_alive(self, now: int) -> None:
+        """Nothing new in the block: is the child still there, and still cycling?"""
+        proc = self._process
+        code = None if proc is None else proc.exitcode  # waitpid(WNOHANG): it does not wait
+        if code is not None:
+            last = self._fault
+            self._lost = (now, f"{self.name}: the RT process exited (code {code})" + (f"; {last}" if last else ""))
+        elif self._head[_H["phase"]] == RUNNING and now - self._last_new_ns > int(SILENT_S * 1e9):
+            silent = (now - self._last_new_ns) * 1e-9
+            self._lost = (now, f"{self.name}: the RT process stopped publishing ({silent:.1f} s without a state)")
