@@ -23,15 +23,15 @@ import asyncio
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Awaitable, Callable
+from typing import Any, Awaitable, Callable
 
 import numpy as np
 from numpy.typing import NDArray
 
 from copilot.bus import Bus
 from copilot.clock import MONOTONIC, Clock, SimClock
-from copilot.errors import CopilotError
 from copilot.config import CopilotConfig
+from copilot.errors import CopilotError, DeviceError
 from copilot.devices import Follower, Leader
 from copilot.geometry import Pose, readonly
 from copilot.kinematics import RobotModel
@@ -199,6 +199,8 @@ class Controller:
         self._switch_window: list | None = None  # [from, to, reason, t0, last q, max step, max ee step]
         self._operator = self.bus.operator.subscribe(maxsize=256)
         self._last_leader: LeaderState | None = None
+        self._device_errors: dict[tuple[str, str], str] = {}  # the last failure published per device
+        self._lost: str | None = None  # why a device could not be read this tick
         self._last_follower: FollowerState | None = None
         self._teleop_target: Pose | None = None
         self.meters = {
@@ -341,8 +343,9 @@ class Controller:
     async def tick(self, t_ns: int | None = None) -> FollowerCommand:
         """One control tick: pull samples, decide, forward. Returns the forwarded command."""
         t = self.clock.now_ns() if t_ns is None else t_ns
-        ls = await self.leader.read()
-        fs = await self.follower.read()
+        ls, lost_l = await self._read(self.leader, self._last_leader, "leader")
+        fs, lost_f = await self._read(self.follower, self._last_follower, "follower")
+        self._lost = lost_f or lost_l
         if ls is not self._last_leader:
             self.bus.leader_state.publish(ls)
             self._last_leader = ls
@@ -351,17 +354,50 @@ class Controller:
             self._last_follower = fs
         for op in self._operator.drain():
             self._apply(op, t, ls, fs)
-        problem = self._check(t, ls, fs)
+        problem = self._lost or self._check(t, ls, fs)
         if problem is not None and self.mode is not Mode.HOLD:
             self._enter_hold(t, problem)
         teleop = self._teleop_channel(t, ls) if problem is None or not problem.startswith("leader") else None
         fwd = self._arbitrate(t, ls, teleop)
-        await self.follower.command(fwd)
+        await self._send(self.follower, fwd, t, "follower")
         lcmd = self._leader_command(t, ls, fs)
         if lcmd is not None:
-            await self.leader.command(lcmd)
+            await self._send(self.leader, lcmd, t, "leader")
         self._measure(t, ls, fs)
         return fwd
+
+    async def _read(self, device: Any, last: Any, what: str) -> tuple[Any, str | None]:
+        """The device's state, or (after it raised) its last one and why the follower must hold.
+
+        A driver whose link is gone may raise instead of serving a stale state; the loop must
+        keep running (HOLD, the faults on the bus, the operator's keys) rather than die with it.
+        """
+        try:
+            state = await device.read()
+        except DeviceError as err:
+            if last is None:  # nothing to hold on to: the start-up read failed
+                raise
+            self._device_failed(what, "read", err)
+            return last, f"{what} lost: {err}"
+        self._device_errors.pop((what, "read"), None)  # a later failure is news again
+        self._device_errors.pop((what, "command"), None)
+        return state, None
+
+    async def _send(self, device: Any, cmd: Any, t: int, what: str) -> None:
+        """Hand ``cmd`` to the device; a device that refuses it puts the follower in HOLD."""
+        try:
+            await device.command(cmd)
+        except DeviceError as err:
+            self._device_failed(what, "command", err)
+            if self.mode is not Mode.HOLD:
+                self._enter_hold(t, f"{what} lost: {err}")
+
+    def _device_failed(self, what: str, op: str, err: Exception) -> None:
+        """Publish a device's failure once per distinct message (it repeats every tick)."""
+        text = f"{op} failed: {err}"
+        if self._device_errors.get((what, op)) != text:
+            self._device_errors[(what, op)] = text
+            self._fault(self.clock.now_ns(), what, text)
 
     def _check(self, t: int, ls: LeaderState, fs: FollowerState) -> str | None:
         """The reason the follower must not move, or None."""
@@ -546,7 +582,7 @@ class Controller:
     def _resume(self, t: int, ls: LeaderState, fs: FollowerState) -> None:
         if self.mode is not Mode.HOLD:
             return
-        problem = self._check(t, ls, fs)
+        problem = self._lost or self._check(t, ls, fs)
         if problem is not None:
             self._fault(t, "operator", f"cannot resume: {problem}")
             return

@@ -16,6 +16,7 @@ import pytest
 from copilot.clock import SimClock
 from copilot.config import CopilotConfig, MapConfig, SafetyConfig
 from copilot.controller import Controller
+from copilot.errors import ConnectionLost
 from copilot.kinematics import RobotModel
 from copilot.messages import Mode, OperatorAction, Source
 from copilot.policy import Observation, Policy, PolicyOutput, make_policy
@@ -223,6 +224,40 @@ def test_driver_fault_holds() -> None:
         await ticks(c, 2)
         assert c.mode is Mode.HOLD
         assert "reflex" in c.bus.holds.latest().reason
+
+    asyncio.run(main())
+
+
+def test_a_device_that_raises_holds_and_the_loop_keeps_running() -> None:
+    """A driver whose link is gone may raise from read/command: HOLD, one fault, no crash."""
+
+    async def main() -> None:
+        c, leader, follower, hand = make()
+        await start(c)
+        c.send(OperatorAction.RESUME)
+        await ticks(c, 20)
+        assert c.mode is Mode.TELEOP
+        real_read, real_command = follower._read, follower._command
+
+        async def lost(*_: object) -> None:
+            raise ConnectionLost("kinematic: the RT process died")
+
+        follower._read, follower._command = lost, lost  # type: ignore[method-assign]
+        cmds = await ticks(c, 50)
+        assert c.mode is Mode.HOLD and "follower lost" in c.bus.holds.latest().reason
+        cmds += await ticks(c, 5)
+        faults = [f for f in c.metrics.faults if f[0] == "follower"]
+        assert [f[1] for f in faults] == ["read failed: kinematic: the RT process died",
+                                          "command failed: kinematic: the RT process died"]  # once each
+        assert all(np.array_equal(cmd.q, cmds[0].q) for cmd in cmds)  # held where it was
+        c.send(OperatorAction.RESUME)  # cannot resume on a lost device
+        await ticks(c, 5)
+        assert c.mode is Mode.HOLD
+        follower._read, follower._command = real_read, real_command  # the link is back
+        await ticks(c, 5)
+        c.send(OperatorAction.RESUME)
+        await ticks(c, 5)
+        assert c.mode is Mode.TELEOP
 
     asyncio.run(main())
 
