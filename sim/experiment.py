@@ -736,7 +736,7 @@ async def _rollout(rig: Rig, policy: Policy, seed: int, mode: str, root: Path | 
                 st["done"] = True
                 ep.stop()
             elif gate.gave_up_s is not None:
-                st["notes"] = f"the operator gave up a takeover after {rig.cfg.gate.give_up_s:.0f} s"
+                st["notes"] = f"the operator gave up and reset the scene: {gate.gave_up_why}"
                 ep.stop()
             return
         if st["phase"] == "s1":
@@ -766,7 +766,7 @@ async def _rollout(rig: Rig, policy: Policy, seed: int, mode: str, root: Path | 
     horizon = t1 + t2 + reset_limit + 1.0 if mode == "eval" else t1 + t2 + 2 * task.demo_limit_s
     await ep.run(horizon)
     files = await ep.finish()
-    if gate.gave_up_s is not None and files and "clips" in Path(files[-1]).parts:
+    if gate.gave_up_mid_takeover and files and "clips" in Path(files[-1]).parts:
         # The clip of the takeover given up shows a failed mend, not a correction: not training data.
         _remove(files[-1:])
         files = files[:-1]

@@ -75,6 +75,8 @@ class HandConfig:
         retry_s: a waypoint not reached in this long sends the hand back one step (lift, realign) [s].
         coarse_alpha: the transport scale [-]; a waypoint at a smaller one is fine work.
         fine_range: fine work farther than this from its goal starts the phase over [m].
+        resume_range: a takeover starts from the earliest step of the phase within this of where
+            the scene is (a local correction), when the scene is at none of them [m].
     """
 
     reaction_s: float = 0.15
@@ -98,10 +100,12 @@ class HandConfig:
     retry_s: float = 4.0
     coarse_alpha: float = 2.0
     fine_range: float = 0.08
+    resume_range: float = 0.04
 
     def __post_init__(self) -> None:
         for name in ("decision_hz", "gain", "max_speed", "max_accel", "tremor_hz", "wander_s", "misjudge_s",
-                     "yaw_gain", "max_yaw_rate", "yaw_tol", "grip_s", "retry_s", "coarse_alpha", "fine_range"):
+                     "yaw_gain", "max_yaw_rate", "yaw_tol", "grip_s", "retry_s", "coarse_alpha", "fine_range",
+                     "resume_range"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"HandConfig.{name} must be a finite number > 0, got {v!r}")
@@ -148,18 +152,23 @@ def look(task: Task, data: mujoco.MjData, t_s: float, gripper_cmd: float,
     return Percept(t_s, plan, tcp, task.closing_yaw(data), points, task.stages(data), gripper_cmd, task.closure(data))
 
 
-def _resume_at(plan: Plan, p: Percept) -> int:
-    """The latest waypoint of ``plan`` the scene is already at (within its tolerance), or 0.
+def _resume_at(plan: Plan, p: Percept, near: float = 0.0) -> int:
+    """Where a takeover in the middle of ``plan`` starts: the latest waypoint the scene is already
+    at (within its tolerance); else the earliest one within ``near`` of where the scene is (a
+    local correction: a grasp 1 cm off is realigned from just above, not from the safe height);
+    else 0.
 
     Never a step that changes the grip (closing, opening): the operator took over because that
     step was going wrong, so it comes to it again from the step before.
     """
     wps = plan.waypoints
-    for i in range(len(wps) - 1, 0, -1):
-        w = wps[i]
-        if w.gripper != wps[i - 1].gripper:
-            continue
-        if float(np.linalg.norm(w.target - p.points[w.point])) <= w.tol:
+    candidates = [i for i in range(1, len(wps)) if wps[i].gripper == wps[i - 1].gripper]
+    dist = {i: float(np.linalg.norm(wps[i].target - p.points[wps[i].point])) for i in candidates}
+    for i in reversed(candidates):
+        if dist[i] <= wps[i].tol:
+            return i
+    for i in candidates:
+        if dist[i] <= near:
             return i
     return 0
 
@@ -337,7 +346,7 @@ class ScriptedOperator(OperatorModel):
         if plan.key != self.key:
             # Taking over in the middle of a phase, a person carries on from where the follower
             # is (the can already over the bin: just open), not from the phase's first step.
-            start = _resume_at(plan, p) if not self.key else 0
+            start = _resume_at(plan, p, self.cfg.resume_range) if not self.key else 0
             self.key, self.cursor, self._reached_at, self._wp_since = plan.key, start, None, t_s
             self.trace.append((t_s, plan.key, start))
         if plan.done:
@@ -442,8 +451,9 @@ class GateConfig:
         settle_s: hand back this long after the phase is complete [s].
         policy_alpha: the scale set before handing back [-].
         give_up_s: a takeover that has not put its phase right in this long is given up (the
-            scene is beyond what the operator can mend, e.g. the object fell over): a person
-            would reset the scene, and the rollout ends [s].
+            scene is beyond what the operator can mend): a person would reset the scene, and
+            the rollout ends [s]. An object the task needs upright lying tipped over is given
+            up at once.
     """
 
     phase_s: float = 8.0
@@ -456,7 +466,7 @@ class GateConfig:
     grace_s: float = 1.0
     settle_s: float = 0.3
     policy_alpha: float = 2.0
-    give_up_s: float = 20.0
+    give_up_s: float = 15.0
 
     def __post_init__(self) -> None:
         for name in ("phase_s", "idle_s", "idle_speed", "stray_m", "grasp_tol", "grasp_height_tol", "release_tol",
@@ -524,6 +534,8 @@ class Gate:
     _complete_s: float | None = None
     _last_grip: tuple[float, float] | None = None
     gave_up_s: float | None = None  # when the operator gave up a takeover (None: never)
+    gave_up_why: str = ""
+    gave_up_mid_takeover: bool = False  # the operator was in control then (its clip is no mend)
 
     @property
     def in_control(self) -> bool:
@@ -543,9 +555,14 @@ class Gate:
             p = op.seen
             if p is None:
                 return None
-            if self.gave_up_s is None and self.takeovers and t_s - self.takeovers[-1].t_s > self.config.give_up_s:
-                self.gave_up_s = t_s
-                return None
+            if self.gave_up_s is None and self.takeovers:
+                # Beyond mending: the object lies tipped over (seen at once), or the mend has
+                # gone on too long. The open takeover's clip shows no correction.
+                tipped = op.task.tipped(op.data)
+                if tipped is not None or t_s - self.takeovers[-1].t_s > self.config.give_up_s:
+                    self._give_up(t_s, f"the {tipped} tipped over" if tipped else
+                                  f"no mend within {self.config.give_up_s:.0f} s", mid_takeover=True)
+                    return None
             if p.plan.index > self._taken_index or p.plan.done:
                 if self._complete_s is None:
                     self._complete_s = t_s
@@ -554,6 +571,11 @@ class Gate:
             else:
                 self._complete_s = None
             return None
+        if self.gave_up_s is None:
+            tipped = op.task.tipped(op.data)
+            if tipped is not None:  # the policy tipped it over: a person resets, no takeover
+                self._give_up(t_s, f"the {tipped} tipped over", mid_takeover=False)
+                return None
         p = op.perceive(t_s)
         reason = self._judge(t_s, p)
         if reason is not None and t_s - self._since_s >= self.config.grace_s and not p.plan.done:
@@ -607,6 +629,9 @@ class Gate:
             if off > c.release_tol:
                 return f"about to fail: opening {1000 * off:.0f} mm from the goal in {plan.key}"
         return None
+
+    def _give_up(self, t_s: float, why: str, *, mid_takeover: bool) -> None:
+        self.gave_up_s, self.gave_up_why, self.gave_up_mid_takeover = t_s, why, mid_takeover
 
     def take_over(self, t_s: float, reason: str) -> None:
         """Take over now, whatever the policy does (an evaluation's reset of a failed stage)."""

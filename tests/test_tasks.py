@@ -145,6 +145,20 @@ def test_can_stages_on_hand_placed_states() -> None:
     assert task.stages(f.data) == (False, False)
 
 
+@pytest.mark.parametrize("name, obj", [("can", "can"), ("square", "nut"), ("hanoi", "disk")])
+def test_an_upright_object_lying_tipped_over_is_reported(name: str, obj: str) -> None:
+    task, f = scene(name)
+    arm_at(task, f, (0.3, 0.3, 0.3), gripper=0.0)
+    assert task.tipped(f.data) is None  # the rest layout: upright
+    b = task.body(obj)
+    adr = f.model.jnt_qposadr[f.model.body_jntadr[b]]
+    tilt = 1.2  # rad about x
+    f.data.qpos[adr + 3 : adr + 7] = [math.cos(tilt / 2), math.sin(tilt / 2), 0.0, 0.0]
+    mujoco.mj_forward(f.model, f.data)
+    assert task.tipped(f.data) == obj
+    assert make_task("cubes").upright == ()  # a cube rests on any face
+
+
 def test_square_nut_counts_only_when_fully_down_on_the_peg() -> None:
     task, f = scene("square")
     c = task.config  # type: ignore[attr-defined]

@@ -253,6 +253,9 @@ class Task(abc.ABC):
     extra_names: ClassVar[tuple[str, ...]] = ()
     stage_limits_s: ClassVar[tuple[float, float]] = (10.0, 10.0)
     demo_limit_s: ClassVar[float] = 30.0
+    # Objects the expert can only pick up standing upright: one lying tipped over is beyond a
+    # correction (a person resets the scene).
+    upright: ClassVar[tuple[str, ...]] = ()
 
     @property
     def workspace(self) -> "Region":
@@ -558,6 +561,15 @@ class Task(abc.ABC):
             Waypoint(target=[x, y, z], gripper=1.0, alpha=0.5, tol=0.01, dwell_s=0.5, label="close"),
             Waypoint(target=[x, y, z + up + 0.01], gripper=1.0, alpha=0.5, tol=0.006, label="lift"),
         )
+
+    def tipped(self, data: mujoco.MjData, max_tilt_rad: float = 0.8) -> str | None:
+        """The first of :attr:`upright` that lies tilted more than ``max_tilt_rad`` from upright
+        outside the gripper, or None."""
+        for name in self.upright:
+            z = data.xmat[self.body(name)].reshape(3, 3)[2, 2]  # the body's z axis, vertical part
+            if z < math.cos(max_tilt_rad) and not self.in_gripper(data, name):
+                return name
+        return None
 
     def carried(self, data: mujoco.MjData, name: str) -> bool:
         """The object is in the gripper and as high as the expert's fine lift takes it."""

@@ -79,6 +79,7 @@ class SquareTask(Task):
     extra_names = ("nut_x", "nut_y", "nut_z", "nut_cos", "nut_sin", "nut_tilt", "peg_x", "peg_y")
     stage_limits_s = (12.0, 12.0)
     demo_limit_s = 35.0
+    upright = ("nut",)
 
     def __init__(self, config: SquareConfig | None = None) -> None:
         super().__init__()
