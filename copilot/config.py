@@ -261,6 +261,11 @@ class FrankaConfig:
         wrench_sign: -1 or 1; libfranka reports the wrench the robot exerts on its environment, and
             -1 turns it into the force acting on the hand (check it at the first power-on).
         gripper: a Franka Hand is attached and driven by the gripper command.
+        gripper_process: run the Hand's blocking calls (move, grasp, homing) in a process of their
+            own, exchanging goal and width through shared memory (pylibfranka 0.21 holds the GIL in
+            them, so beside the RT loop they would stall it for a whole finger move); needs a
+            backend by name (a backend object can only live in this process and gets a worker
+            thread). False: a worker thread beside the RT loop, for bindings that release the GIL.
         gripper_homing: home the hand on connect (its fingers move to calibrate).
         gripper_speed: finger speed of moves and grasps [m/s].
         grasp_force: force of a grasp [N].
@@ -293,6 +298,7 @@ class FrankaConfig:
     force_deadband: float = 1.0
     wrench_sign: int = -1
     gripper: bool = True
+    gripper_process: bool = True
     gripper_homing: bool = False
     gripper_speed: float = 0.1
     grasp_force: float = 40.0
@@ -308,7 +314,7 @@ class FrankaConfig:
             raise ConfigError(f"ip: must be a string (the robot's FCI address), got {self.ip!r}")
         if self.control_mode not in ("position", "impedance"):
             raise ConfigError(f"control_mode: must be one of position, impedance; got {self.control_mode!r}")
-        for name in ("realtime", "rt_process", "gripper", "gripper_homing", "auto_recovery"):
+        for name in ("realtime", "rt_process", "gripper", "gripper_process", "gripper_homing", "auto_recovery"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name}: must be true or false, got {getattr(self, name)!r}")
         for name, n in (

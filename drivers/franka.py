@@ -9,7 +9,11 @@ Threads and what they exchange:
   from the driver's impedance law). The motion is started on this thread, so the real-time
   scheduling libfranka asks for (``realtime = true``) applies to it.
 * The **gripper worker** runs the Franka Hand's blocking ``move`` / ``grasp`` calls and polls the
-  Hand's width; it always acts on the newest gripper command (older ones are dropped).
+  Hand's width; it always acts on the newest gripper command (older ones are dropped). With
+  ``gripper_process = true`` (the default) and a backend by name it is a process of its own
+  (:class:`drivers.franka_gripper.GripperProcess`: pylibfranka holds the GIL in those calls too,
+  which would stall the RT loop for a whole finger move); the RT cycle reads the Hand's width from
+  shared memory. With an injected backend object it is a thread beside the RT loop.
 * The **event loop** only swaps references: ``command`` stores an immutable :class:`_Command`,
   ``read`` returns the latest state. Single reference assignments are atomic in CPython, so
   neither side takes a lock and the event loop never waits on the robot.
@@ -49,7 +53,6 @@ object with the same names (such as :class:`drivers.franka_fake.FakeFranka`) can
 from __future__ import annotations
 
 import asyncio
-import importlib
 import math
 import threading
 import time
@@ -62,11 +65,12 @@ from numpy.typing import ArrayLike, NDArray
 from copilot.clock import MONOTONIC, Clock
 from copilot.config import FrankaConfig
 from copilot.devices import Follower
-from copilot.errors import ConfigError, ConnectionLost, DeviceError, DeviceTimeout, DriverUnavailable
+from copilot.errors import ConfigError, ConnectionLost, DeviceError, DeviceTimeout
 from copilot.geometry import readonly
 from copilot.kinematics import RobotModel
 from copilot.messages import FollowerCommand, FollowerState, Source, vec
 from copilot.timing import LoopMeter
+from drivers.franka_gripper import BackendSpec, GripperProcess, _GripperWorker, load_pylibfranka, open_hand
 
 __all__ = ["FrankaFollower", "JointReference", "external_force", "load_pylibfranka", "make_command", "check_arm", "DOF"]
 
@@ -81,19 +85,7 @@ _FIRST_STATE_TIMEOUT_S = 3.0
 _JOIN_TIMEOUT_S = 3.0
 _STOP_TIMEOUT_S = 2.0  # longest deceleration before the motion is finished anyway [s]
 _AT_REST = 1e-4  # reference speed counted as at rest [rad/s]
-_GRIPPER_POLL_S = 0.05  # how often the idle gripper worker reads the Hand's width [s]
-_GRASP_EPSILON_INNER = 0.005  # [m]
 _VELOCITY_FROM_STREAM_S = 0.05  # successive commands further apart give no velocity [s]
-
-
-def load_pylibfranka() -> Any:
-    """Import pylibfranka, or say how to install it."""
-    try:
-        return importlib.import_module("pylibfranka")
-    except ImportError as err:
-        raise DriverUnavailable(
-            f"the franka driver needs pylibfranka ({err}); install it with: pip install 'copilot[franka]'"
-        ) from err
 
 
 def external_force(o_f_ext_hat_k: ArrayLike, *, sign: float = -1.0, deadband: float = 0.0) -> FloatArray:
@@ -247,88 +239,6 @@ def check_arm(model: RobotModel, watchdog_s: float) -> None:
         raise ConfigError(f"franka: watchdog_s must be a finite number > 0, got {watchdog_s!r}")
 
 
-class _GripperWorker:
-    """Runs the Hand's blocking commands on its own thread, always for the newest goal."""
-
-    def __init__(self, gripper: Any, cfg: FrankaConfig, max_width: float, name: str) -> None:
-        self._gripper = gripper
-        self._cfg = cfg
-        self.max_width = max_width
-        self.name = name
-        self._goal: float | None = None
-        self._wake = threading.Event()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"{name}-gripper", daemon=True)
-        self.opening = 0.0  # 0 open .. 1 closed, from the Hand's measured width
-        self.busy = False
-        self.commands = 0
-        self.errors = 0
-        self.last_error = ""
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def submit(self, goal: float) -> None:
-        """Ask for ``goal`` (0 open .. 1 closed); returns at once."""
-        self._goal = goal
-        self._wake.set()
-
-    def stop(self, timeout: float) -> bool:
-        """End the worker, interrupting a running move; True when it ended in time."""
-        self._stop.set()
-        self._wake.set()
-        if self.busy:
-            try:
-                self._gripper.stop()
-            except Exception:  # noqa: BLE001 - stopping is best effort; the join is what counts
-                pass
-        self._thread.join(timeout)
-        return not self._thread.is_alive()
-
-    def _differs(self, goal: float, done: float | None) -> bool:
-        if done is None:
-            return True
-        t = self._cfg.grasp_threshold
-        if (goal >= t) != (done >= t):
-            return True
-        return goal < t and abs(goal - done) > self._cfg.gripper_deadband
-
-    def _execute(self, goal: float) -> None:
-        cfg = self._cfg
-        if goal >= cfg.grasp_threshold:
-            # Close until something stops the fingers: any final width counts as a grasp.
-            self._gripper.grasp(0.0, cfg.gripper_speed, cfg.grasp_force, _GRASP_EPSILON_INNER, self.max_width)
-        else:
-            self._gripper.move((1.0 - goal) * self.max_width, cfg.gripper_speed)
-
-    def _poll(self) -> None:
-        s = self._gripper.read_once()
-        if self.max_width > 0:
-            self.opening = min(1.0, max(0.0, 1.0 - float(s.width) / self.max_width))
-
-    def _run(self) -> None:
-        done: float | None = None
-        while not self._stop.is_set():
-            self._wake.wait(_GRIPPER_POLL_S)
-            self._wake.clear()
-            if self._stop.is_set():
-                break
-            goal = self._goal
-            try:
-                if goal is not None and self._differs(goal, done):
-                    done = goal
-                    self.busy = True
-                    self.commands += 1
-                    try:
-                        self._execute(goal)
-                    finally:
-                        self.busy = False
-                self._poll()
-            except Exception as err:  # noqa: BLE001 - a Hand error must not end the worker
-                self.errors += 1
-                self.last_error = f"{type(err).__name__}: {err}"
-
-
 class FrankaFollower(Follower):
     """A Franka arm (Panda, FR3) as a follower.
 
@@ -339,6 +249,10 @@ class FrankaFollower(Follower):
             pylibfranka in :meth:`connect`.
         watchdog_s: a command older than this makes the driver hold [s].
         clock: the clock that stamps the published states.
+        gripper_backend: what the Hand's process imports (``gripper_process = true``); default:
+            pylibfranka when ``backend`` is None or the pylibfranka module. With another
+            ``backend`` object and no spec the Hand gets a worker thread (an object cannot cross
+            a process boundary).
 
     Raises:
         ConfigError: the model does not have 7 joints.
@@ -356,9 +270,13 @@ class FrankaFollower(Follower):
         backend: Any = None,
         watchdog_s: float = 0.05,
         clock: Clock = MONOTONIC,
+        gripper_backend: BackendSpec | None = None,
     ) -> None:
         super().__init__()
         check_arm(model, watchdog_s)
+        if gripper_backend is None and (backend is None or getattr(backend, "__name__", None) == "pylibfranka"):
+            gripper_backend = BackendSpec()
+        self.gripper_backend = gripper_backend
         self.model = model
         self.config = config
         self.dof = DOF
@@ -373,7 +291,7 @@ class FrankaFollower(Follower):
         self._bk: Any = None
         self._robot: Any = None
         self._dyn: Any = None
-        self._gripper: _GripperWorker | None = None
+        self._gripper: _GripperWorker | GripperProcess | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._first = threading.Event()
@@ -436,12 +354,13 @@ class FrankaFollower(Follower):
         try:
             await asyncio.to_thread(self._open)
         except BaseException:
-            self._robot = self._dyn = self._gripper = None
+            worker, self._gripper = self._gripper, None
+            if worker is not None:  # the Hand was up when a later step failed
+                await asyncio.to_thread(worker.stop, _JOIN_TIMEOUT_S)
+            self._robot = self._dyn = None
             raise
         self._thread = threading.Thread(target=self._rt_main, name=f"{self.name}-rt", daemon=True)
         self._thread.start()
-        if self._gripper is not None:
-            self._gripper.start()
         started = await asyncio.to_thread(self._first.wait, _FIRST_STATE_TIMEOUT_S)
         if not started or self._permanent is not None:
             why = self._permanent or f"no state from the control loop within {_FIRST_STATE_TIMEOUT_S} s"
@@ -509,27 +428,16 @@ class FrankaFollower(Follower):
         self._gripper = self._open_gripper(bk) if cfg.gripper else None
         self._publish(state)
 
-    def _open_gripper(self, bk: Any) -> _GripperWorker:
+    def _open_gripper(self, bk: Any) -> _GripperWorker | GripperProcess:
+        """Connect the Hand: in a process of its own when it can have one, else a worker thread.
+        Either runs from here on."""
         cfg = self.config
-        try:
-            hand = bk.Gripper(cfg.ip)
-            if cfg.gripper_homing:
-                hand.homing()
-            hand_state = hand.read_once()
-            max_width = float(hand_state.max_width)
-        except Exception as err:
-            raise DeviceError(
-                f"{self.name}: the Franka Hand does not answer ({type(err).__name__}: {err}); "
-                "set [follower.franka] gripper = false without a Hand"
-            ) from err
-        if not max_width > 0:
-            raise DeviceError(
-                f"{self.name}: the Hand reports no opening (max_width {max_width} m): home it once "
-                "([follower.franka] gripper_homing = true)"
-            )
-        worker = _GripperWorker(hand, cfg, max_width, self.name)
-        worker.opening = min(1.0, max(0.0, 1.0 - float(hand_state.width) / max_width))
-        return worker
+        if cfg.gripper_process and self.gripper_backend is not None:
+            hand = GripperProcess(self.gripper_backend, cfg, self.name)
+            hand.start()
+            return hand
+        gripper, max_width, state = open_hand(bk, cfg, self.name)
+        return _GripperWorker(gripper, cfg, max_width, self.name, state)
 
     async def _shutdown(self) -> None:
         """Stop the RT loop cleanly (decelerate, finish the motion), then the gripper; release."""
@@ -537,9 +445,10 @@ class FrankaFollower(Follower):
         thread, self._thread = self._thread, None
         if thread is not None:
             await asyncio.to_thread(thread.join, _JOIN_TIMEOUT_S + _STOP_TIMEOUT_S)
+        # Dropped before it stops: nothing reads a gripper process's blocks while they go away.
         worker, self._gripper = self._gripper, None
         worker_ok = True
-        if worker is not None and worker._thread.is_alive():  # noqa: SLF001
+        if worker is not None:
             worker_ok = await asyncio.to_thread(worker.stop, _JOIN_TIMEOUT_S)
         self._robot = None  # pylibfranka disconnects when the object goes
         self._dyn = None

@@ -19,14 +19,16 @@ def franka_follower(
     With ``rt_process = true`` (the default) the RT loop runs in a process of its own
     (:class:`drivers.franka_process.FrankaProcessFollower`), which imports its backend by name;
     an injected backend object can only live in this process, so it gets the RT thread
-    (:class:`drivers.franka.FrankaFollower`).
+    (:class:`drivers.franka.FrankaFollower`). The Hand gets a process of its own likewise
+    (``gripper_process = true``, the default) when its backend is named, in either mode.
 
     Args:
         backend: None (pylibfranka), a backend spec for the RT process (``"pylibfranka"``,
             ``"package.module:factory"`` or a :class:`drivers.franka_process.BackendSpec`), or the
             pylibfranka module or a stand-in object with its names
             (``drivers.franka_fake.FakeFranka()``), which keeps the RT thread. With
-            ``rt_process = false`` a spec string is imported (and a factory called) here.
+            ``rt_process = false`` a spec string is imported (and a factory called) here, and the
+            Hand's process imports it again by name.
     """
     from drivers.franka import FrankaFollower
     from drivers.franka_process import BackendSpec, FrankaProcessFollower
@@ -36,8 +38,11 @@ def franka_follower(
     named = backend is None or isinstance(backend, (str, BackendSpec))
     if fr.rt_process and named:
         return FrankaProcessFollower(model, fr, backend=backend or "pylibfranka", watchdog_s=watchdog_s, clock=clock)
+    spec: BackendSpec | None = None
     if named and backend is not None:
         # The RT thread takes an object: import the named backend here (pylibfranka: in connect).
         spec = backend if isinstance(backend, BackendSpec) else BackendSpec.of(backend)
         backend = None if spec.target == "pylibfranka" else spec.load()
-    return FrankaFollower(model, fr, backend=backend, watchdog_s=watchdog_s, clock=clock)
+    # The Hand's own process imports the backend by the same spec (None: pylibfranka, or a thread
+    # for an injected object).
+    return FrankaFollower(model, fr, backend=backend, watchdog_s=watchdog_s, clock=clock, gripper_backend=spec)

@@ -33,7 +33,9 @@ does where the driver depends on it:
   frame (``O_F_ext_hat_K``) and in the stiffness frame (``K_F_ext_hat_K``).
 * ``Gripper`` moves its fingers at the commanded speed; ``move``, ``grasp`` and ``homing`` block
   for the travel time (``stop()`` from another thread interrupts them) and a grasp stops on an
-  object of ``object_width`` between the fingers.
+  object of ``object_width`` between the fingers. ``gripper_hold_gil``: they block holding the GIL
+  for the whole travel, as pylibfranka 0.21's bindings do (no other thread of that process runs,
+  so nothing can interrupt them either).
 
 The constructor takes only JSON values (lists for arrays) apart from ``fk``, so the RT process of
 :mod:`drivers.franka_process` can build it from ``"drivers.franka_fake:FakeFranka"`` and keyword
@@ -257,6 +259,14 @@ class FakeGripperState:
     time: Duration
 
 
+def _sleep_holding_the_gil(seconds: float) -> None:
+    """Sleep without letting go of the GIL: one call through a PyDLL, so no other thread of this
+    process runs meanwhile (a loop only to finish a sleep that a signal cut short)."""
+    end = time.monotonic_ns() + int(seconds * 1e9)
+    while (left := end - time.monotonic_ns()) > 0:
+        _GIL_HOLDING_LIBC.usleep(ctypes.c_uint(left // 1000 + 1))
+
+
 def _column_major(T: FloatArray) -> list[float]:
     # tolist() rather than a copy of the transposed view: numpy releases the GIL in such copies,
     # and hold_gil must hold it through a whole readOnce.
@@ -308,6 +318,8 @@ class FakeFranka:
         recovery_failures: the first this many ``automatic_error_recovery`` calls fail.
         hold_gil: ``readOnce`` waits for the next cycle holding the GIL (pylibfranka 0.21's
             behaviour) instead of releasing it.
+        gripper_hold_gil: the Hand's ``move``, ``grasp`` and ``homing`` hold the GIL while the
+            fingers travel (pylibfranka 0.21's behaviour) instead of releasing it.
 
     Attributes (set by a test while the driver runs):
         external_force: (3,) force the environment applies to the hand, base frame [N].
@@ -347,6 +359,7 @@ class FakeFranka:
         connection_lost_at: int | None = None,
         recovery_failures: int = 0,
         hold_gil: bool = False,
+        gripper_hold_gil: bool = False,
     ) -> None:
         q = np.asarray(q0, dtype=np.float64)
         if q.shape != (7,) or not np.all(np.isfinite(q)):
@@ -367,6 +380,7 @@ class FakeFranka:
         self.reflexes = schedule
         self.connection_lost_at = None if connection_lost_at is None else int(connection_lost_at)
         self.hold_gil = bool(hold_gil)
+        self.gripper_hold_gil = bool(gripper_hold_gil)
         self.external_force = np.zeros(3)
         self.recovery_failures = int(recovery_failures)
         self.robot: FakeRobot | None = None
@@ -809,7 +823,12 @@ class FakeGripper:
             self._t1 = t0 + abs(stop_at - start) / speed
             self._grasped = False
             self._interrupt.clear()
-        interrupted = self._interrupt.wait(max(0.0, self._t1 - t0))
+        travel = max(0.0, self._t1 - t0)
+        if self._sim.gripper_hold_gil:
+            _sleep_holding_the_gil(travel)
+            interrupted = self._interrupt.is_set()
+        else:
+            interrupted = self._interrupt.wait(travel)
         with self._lock:
             if interrupted:
                 w = self._width_now()

@@ -22,10 +22,21 @@ there, on the loop's own thread, without locks or system calls (:mod:`copilot.se
   and when the loop ends): t_ns, q, dq, ee_force, gripper, the fault text, the Hand's last error,
   the loop's phase and counters.
 
+The Hand: its ``move`` / ``grasp`` / ``homing`` hold the GIL in pylibfranka 0.21 too, so a worker
+thread in the RT process would stop the loop for a whole finger move. With ``gripper_process =
+true`` (the default) the parent starts the Hand's own process
+(:class:`drivers.franka_gripper.GripperProcess`, same :class:`BackendSpec`) beside the RT process
+and the RT process runs without a Hand: ``command`` writes the newest gripper goal to the Hand's
+goal block, ``read`` takes the opening from its status block, and the counters and
+``gripper_error`` come from there. A Hand process that dies is a Hand error, not a fault: the arm
+goes on. With ``gripper_process = false`` the worker thread runs in the RT process as in thread
+mode (for bindings that release the GIL).
+
 Threads in the child: the main thread runs the RT loop (libfranka's real-time scheduling applies
-to the thread that starts the motion: this one); the gripper worker as in thread mode; a listener
-that blocks on the pipe until ``shutdown`` (or its end-of-file: the parent died) and then sets the
-stop flag, so the loop makes its clean stop. The listener is not in the cycle's path.
+to the thread that starts the motion: this one); the gripper worker, with ``gripper_process =
+false`` only; a listener that blocks on the pipe until ``shutdown`` (or its end-of-file: the parent
+died) and then sets the stop flag, so the loop makes its clean stop. The listener is not in the
+cycle's path.
 
 The pipe carries the start-up and the end: the child sends ``("opened", None)`` once connected or
 ``("error", exc)`` with the very ``DeviceError`` / ``ConnectionLost`` / ``DriverUnavailable`` the
@@ -45,15 +56,11 @@ from __future__ import annotations
 
 import asyncio
 import gc
-import importlib
-import json
 import multiprocessing as mp
-import pickle
-import re
 import signal
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -63,7 +70,7 @@ from numpy.typing import NDArray
 from copilot.clock import MONOTONIC, Clock
 from copilot.config import FrankaConfig
 from copilot.devices import Follower
-from copilot.errors import ConfigError, ConnectionLost, DeviceError, DeviceTimeout, DriverUnavailable
+from copilot.errors import ConfigError, ConnectionLost, DeviceError, DeviceTimeout
 from copilot.geometry import readonly
 from copilot.kinematics import RobotModel
 from copilot.messages import FollowerCommand, FollowerState, Source, vec
@@ -75,9 +82,9 @@ from drivers.franka import (
     FrankaFollower,
     _Command,
     check_arm,
-    load_pylibfranka,
     make_command,
 )
+from drivers.franka_gripper import BackendSpec, GripperProcess, GripperStatus, portable, read_text, write_text
 
 __all__ = [
     "FrankaProcessFollower", "BackendSpec", "serve", "command_layout", "state_layout",
@@ -94,7 +101,7 @@ CLOSE_TIMEOUT_S = _JOIN_TIMEOUT_S + _STOP_TIMEOUT_S + 2.0  # the clean stop, the
 EXIT_TIMEOUT_S = 15.0  # for a child that replied to shutdown to exit (interpreter teardown) [s]
 KILL_TIMEOUT_S = 2.0
 FAULT_BYTES = 1024  # longest fault text kept in the state block [bytes, UTF-8]
-ERROR_BYTES = 256  # longest Hand error kept [bytes, UTF-8]
+ERROR_BYTES = 256  # longest Hand error kept (a worker thread in the RT process) [bytes, UTF-8]
 
 # The RT loop's phase, in the state block: the parent's silence check applies to RUNNING only
 # (a recovery blocks the loop for a while; an ended loop publishes no more by design).
@@ -117,9 +124,6 @@ C_COUNT, C_T_NS, C_ARRIVAL_NS, C_SOURCE = range(4)
 _SOURCES = tuple(Source)
 _SOURCE_CODE = {s: i for i, s in enumerate(_SOURCES)}
 
-_TARGET = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*$")
-
-
 def command_layout() -> BlockLayout:
     """The command block: the latest command, as the RT loop acts on it."""
     return BlockLayout.of([
@@ -141,74 +145,6 @@ def state_layout() -> BlockLayout:
         ("fault", "b", FAULT_BYTES),
         ("error", "b", ERROR_BYTES),  # the Hand's last error
     ])
-
-
-@dataclass(frozen=True, slots=True)
-class BackendSpec:
-    """Which pylibfranka the RT process imports: a process cannot be handed a module object.
-
-    Attributes:
-        target: ``"pylibfranka"``, or ``"package.module:factory"``: a callable returning an object
-            with pylibfranka's names (``"drivers.franka_fake:FakeFranka"``).
-        kwargs_json: the factory's keyword arguments as JSON text (what reaches the other process
-            unchanged); ``"{}"`` for pylibfranka.
-
-    Raises:
-        ConfigError: a malformed target, arguments for pylibfranka, or arguments that are not a
-            JSON object.
-    """
-
-    target: str = "pylibfranka"
-    kwargs_json: str = "{}"
-
-    def __post_init__(self) -> None:
-        if self.target != "pylibfranka" and not _TARGET.match(self.target):
-            raise ConfigError(
-                f"franka: backend must be 'pylibfranka' or 'package.module:factory', got {self.target!r}"
-            )
-        try:
-            kwargs = json.loads(self.kwargs_json)
-        except ValueError as err:
-            raise ConfigError(f"franka: backend arguments must be JSON text: {err}") from err
-        if not isinstance(kwargs, dict):
-            raise ConfigError(f"franka: backend arguments must be a JSON object, got {self.kwargs_json}")
-        if self.target == "pylibfranka" and self.kwargs_json != "{}":
-            raise ConfigError("franka: the pylibfranka backend takes no arguments")
-
-    @classmethod
-    def of(cls, target: str, kwargs: dict[str, Any] | None = None) -> "BackendSpec":
-        """A spec from a target and keyword arguments that JSON can carry."""
-        try:
-            text = json.dumps(kwargs or {}, sort_keys=True, allow_nan=False)
-        except (TypeError, ValueError) as err:
-            raise ConfigError(f"franka: backend arguments must be JSON values (lists for arrays): {err}") from err
-        return cls(target, text)
-
-    @property
-    def kwargs(self) -> dict[str, Any]:
-        """The factory's keyword arguments."""
-        return json.loads(self.kwargs_json)
-
-    def load(self) -> Any:
-        """Import the backend (in the RT process).
-
-        Raises:
-            DriverUnavailable: the module does not import.
-            ConfigError: the factory does not exist or rejects its arguments.
-        """
-        if self.target == "pylibfranka":
-            return load_pylibfranka()
-        module, _, attr = self.target.partition(":")
-        try:
-            factory = getattr(importlib.import_module(module), attr)
-        except ImportError as err:
-            raise DriverUnavailable(f"franka: cannot import the backend {self.target!r}: {err}") from err
-        except AttributeError as err:
-            raise ConfigError(f"franka: the backend module {module!r} has no {attr!r}") from err
-        try:
-            return factory(**self.kwargs)
-        except (TypeError, ValueError) as err:
-            raise ConfigError(f"franka: the backend {self.target} rejects its arguments {self.kwargs_json}: {err}") from err
 
 
 @dataclass(frozen=True, slots=True)
@@ -237,25 +173,6 @@ class _ChildSpec:
     backend: BackendSpec
     command_block: str
     state_block: str
-
-
-def _portable(err: BaseException) -> BaseException:
-    """``err`` if it survives pickling, else a DeviceError with its text."""
-    try:
-        pickle.loads(pickle.dumps(err))
-        return err
-    except Exception:  # noqa: BLE001 - any failure to round-trip means "send the text"
-        return DeviceError(f"{type(err).__name__}: {err}")
-
-
-def _write_text(field: np.ndarray, text: str) -> int:
-    raw = text.encode("utf-8", errors="replace")[: field.size]
-    field[: len(raw)] = np.frombuffer(raw, dtype=np.uint8)
-    return len(raw)
-
-
-def _read_text(field: np.ndarray, n: int) -> str:
-    return bytes(field[:n]).decode("utf-8", errors="replace")
 
 
 # --------------------------------------------------------------------------------- the child
@@ -324,12 +241,12 @@ class _RTFollower(FrankaFollower):
         if state.fault is not self._fault_written and state.fault != self._fault_written:
             self._fault_written = state.fault
             self._fault_seq += 1
-            self._fault_len = _write_text(self._fault_text, state.fault or "")
+            self._fault_len = write_text(self._fault_text, state.fault or "")
         error = worker.last_error if worker is not None else ""
         if error is not self._error_written and error != self._error_written:
             self._error_written = error
             self._error_seq += 1
-            self._error_len = _write_text(self._error_text, error)
+            self._error_len = write_text(self._error_text, error)
         head[:] = (
             state.t_ns, self.phase, c["cycles"], c["missed_cycles"], c["stale_holds"], c["reflexes"], c["recoveries"],
             c["recovery_failures"], worker.commands if worker else 0, worker.errors if worker else 0,
@@ -346,8 +263,6 @@ class _RTFollower(FrankaFollower):
     # ------------------------------------------------------------------------ lifetime
     def run(self) -> None:
         """The RT loop until stopped; the state then says the loop has ended."""
-        if self._gripper is not None:
-            self._gripper.start()
         self._rt_main()
         self.phase = ENDED
         self._republish()
@@ -355,9 +270,7 @@ class _RTFollower(FrankaFollower):
     def release(self) -> dict[str, Any]:
         """After the loop: stop the gripper worker, let the robot go; what the parent is told."""
         worker = self._gripper
-        stopped = True
-        if worker is not None and worker._thread.is_alive():  # noqa: SLF001
-            stopped = worker.stop(_JOIN_TIMEOUT_S)
+        stopped = worker.stop(_JOIN_TIMEOUT_S) if worker is not None else True
         self._robot = self._dyn = None  # pylibfranka disconnects when the object goes
         self._republish()  # the final counters
         return {"finished_cleanly": self._finished_cleanly, "gripper_stopped": stopped}
@@ -395,7 +308,7 @@ def serve(conn: Connection, spec: _ChildSpec) -> None:
             follower = _build(spec, command, state)
             follower._open()  # noqa: SLF001 - the same connect as thread mode, on this thread
         except BaseException as err:  # noqa: BLE001 - the parent must learn why, whatever it was
-            conn.send(("error", _portable(err)))
+            conn.send(("error", portable(err)))
             return
         stop = follower._stop  # noqa: SLF001
         threading.Thread(target=_listen, args=(conn, stop), name=f"{spec.name}-rt-listener", daemon=True).start()
@@ -435,7 +348,8 @@ class FrankaProcessFollower(Follower):
         ConfigError: the model does not have 7 joints, a bad backend spec, or a simulated clock.
 
     Constructing touches nothing; :meth:`connect` starts the RT process, which connects to the
-    robot. ``read`` and ``command`` touch only shared memory and never wait.
+    robot, and the Hand's process (``gripper`` and ``gripper_process``). ``read`` and ``command``
+    touch only shared memory and never wait; ``close`` stops both.
     """
 
     name = "franka"
@@ -481,6 +395,8 @@ class FrankaProcessFollower(Follower):
         self._cblock: SharedBlock | None = None
         self._sblock: SharedBlock | None = None
         self._lock = threading.Lock()  # read() and the properties may come from different threads
+        self._hand: GripperProcess | None = None  # the Hand's own process, while connected
+        self._hand_last: GripperStatus | None = None  # its last status, once stopped
         self._commands = 0
         self._reset()
 
@@ -494,6 +410,8 @@ class FrankaProcessFollower(Follower):
         self._fault: str | None = None
         self._error = ""
         self._prev: _Command | None = None
+        self._hand_sent: float | None = None
+        self._hand_last = None
 
     # ------------------------------------------------------------------ public properties
     @property
@@ -505,6 +423,9 @@ class FrankaProcessFollower(Follower):
         c = {k: int(h[_H[k]]) for k in _RT_COUNTERS[:2]}
         c["commands"] = self._commands
         c.update({k: int(h[_H[k]]) for k in _RT_COUNTERS[2:] + _GRIPPER_COUNTERS})
+        hand = self._hand_status()
+        if hand is not None:
+            c["gripper_commands"], c["gripper_errors"] = hand.commands, hand.errors
         c["permanent_fault"] = int(bool(h[_H["permanent_fault"]]) or self._lost is not None)
         return c
 
@@ -522,9 +443,23 @@ class FrankaProcessFollower(Follower):
 
     @property
     def gripper_error(self) -> str:
-        """The Hand's last error ("" when none)."""
+        """The Hand's last error ("" when none), a gripper process that exited on its own included."""
         self._refresh()
-        return self._error
+        hand = self._hand_status()
+        return self._error if hand is None else hand.last_error
+
+    @property
+    def gripper_status(self) -> GripperStatus | None:
+        """The Hand as its own process last published it (the last known once closed); None
+        without one (``gripper = false``, or ``gripper_process = false``: a worker thread in the
+        RT process)."""
+        return self._hand_status()
+
+    @property
+    def gripper_process(self) -> mp.process.BaseProcess | None:
+        """The Hand's own process (while connected)."""
+        hand = self._hand
+        return None if hand is None else hand.process
 
     @property
     def last_state(self) -> FollowerState | None:
@@ -569,18 +504,30 @@ class FrankaProcessFollower(Follower):
         f["q"][:] = c.q
         f["dq"][:] = c.dq
         block.end()
+        hand = self._hand
+        if hand is not None and c.gripper != self._hand_sent:
+            self._hand_sent = c.gripper
+            hand.submit(c.gripper)  # shared memory: it does not wait for the Hand
 
     # ------------------------------------------------------------------- start and stop
     def _start(self) -> None:
-        """Create the blocks, spawn the RT process and wait until it has connected (blocking)."""
+        """Create the blocks, spawn the RT process (and the Hand's) and wait until they have
+        connected (blocking)."""
         self._process = None
+        cfg = self.config
+        own_hand = cfg.gripper and cfg.gripper_process
+        if own_hand:
+            # Started first: the Hand connects while the RT process starts.
+            self._hand = GripperProcess(self.backend, cfg, self.name)
+            self._hand.launch()
         self._cblock = SharedBlock(command_layout())
         self._sblock = SharedBlock(state_layout())
         self._snap = self._sblock.snapshot()
         spec = _ChildSpec(
             name=self.name, urdf=str(self.model.urdf_path), ee_frame=self.model.ee_frame,
             joint_names=tuple(self.joint_names), lower=tuple(float(v) for v in self.model.limits.lower),
-            upper=tuple(float(v) for v in self.model.limits.upper), config=self.config, watchdog_s=self.watchdog_s,
+            upper=tuple(float(v) for v in self.model.limits.upper),
+            config=replace(cfg, gripper=False) if own_hand else cfg, watchdog_s=self.watchdog_s,
             backend=self.backend, command_block=self._cblock.name, state_block=self._sblock.name,
         )
         ctx = mp.get_context("spawn")
@@ -592,6 +539,8 @@ class FrankaProcessFollower(Follower):
             self._process = proc
             child.close()
             self._handshake(parent, proc)
+            if self._hand is not None:
+                self._hand.await_open()
         except BaseException:
             child.close()
             self._stop_quietly()
@@ -628,15 +577,19 @@ class FrankaProcessFollower(Follower):
         raise (DeviceError if started else DeviceTimeout)(f"{self.name}: the control loop did not start: {why}")
 
     def _stop_child(self) -> None:
-        """The clean stop in the child, then join it; kill it if it will not go (blocking).
+        """The clean stop in the child, then join it; kill it if it will not go; then the Hand's
+        process (blocking).
 
         Raises:
             DeviceError: the loop did not stop in time (the process was killed), or the gripper
-                worker did not.
+                worker or process did not.
         """
         proc, conn = self._process, self._conn
         summary: dict[str, Any] | None = None
         forced = False
+        hand = self._hand
+        if hand is not None:
+            hand.request_stop()  # the Hand stops while the arm makes its clean stop
         if proc is not None and conn is not None:
             if proc.is_alive():
                 summary = self._ask_shutdown(conn)
@@ -649,6 +602,7 @@ class FrankaProcessFollower(Follower):
                     proc.kill()
                     proc.join()
         self._refresh()  # the last state and counters stay readable
+        hand_ok = self._stop_hand()
         with self._lock:
             if conn is not None:
                 conn.close()
@@ -661,6 +615,27 @@ class FrankaProcessFollower(Follower):
             raise DeviceError(f"{self.name}: the control loop did not stop within {CLOSE_TIMEOUT_S} s; RT process killed")
         if summary is not None and not summary["gripper_stopped"]:
             raise DeviceError(f"{self.name}: the gripper worker did not stop within {_JOIN_TIMEOUT_S} s")
+        if not hand_ok:
+            raise DeviceError(f"{self.name}: the gripper process did not stop within {_JOIN_TIMEOUT_S} s; killed")
+
+    def _stop_hand(self) -> bool:
+        """Stop the Hand's process, if there is one; False when it had to be killed (blocking)."""
+        with self._lock:
+            # Dropped first (its last status kept): nothing reads its blocks while they go away.
+            hand, self._hand = self._hand, None
+            if hand is not None:
+                self._hand_last = hand.status
+        if hand is None:
+            return True
+        ok = hand.stop(_JOIN_TIMEOUT_S)
+        with self._lock:
+            self._hand_last = hand.status
+        return ok
+
+    def _hand_status(self) -> GripperStatus | None:
+        with self._lock:
+            hand = self._hand
+            return self._hand_last if hand is None else hand.status
 
     def _stop_quietly(self) -> None:
         """:meth:`_stop_child` after a failed connect: the connect's error is the one that counts."""
@@ -716,13 +691,14 @@ class FrankaProcessFollower(Follower):
         head = snap["head"]
         if head[_H["fault_seq"]] != self._head[_H["fault_seq"]] or self._last is None:
             n = int(head[_H["fault_len"]])
-            self._fault = _read_text(snap["fault"], n) if n else None
+            self._fault = read_text(snap["fault"], n) if n else None
         if head[_H["error_seq"]] != self._head[_H["error_seq"]]:
-            self._error = _read_text(snap["error"], int(head[_H["error_len"]]))
+            self._error = read_text(snap["error"], int(head[_H["error_len"]]))
         self._head = head.copy()
+        hand = self._hand  # under the lock, as _stop_hand's swap
+        gripper = float(snap["gripper"][0]) if hand is None else hand.opening
         self._last = FollowerState(
-            int(head[_H["t_ns"]]), vec(snap["q"]), vec(snap["dq"]), float(snap["gripper"][0]), vec(snap["ee_force"]),
-            self._fault,
+            int(head[_H["t_ns"]]), vec(snap["q"]), vec(snap["dq"]), gripper, vec(snap["ee_force"]), self._fault,
         )
 
     def _check_alive(self, now: int) -> None:

@@ -25,6 +25,7 @@ from copilot.messages import FollowerCommand, FollowerState, Source
 from copilot.registry import make_follower
 from drivers import franka_fake
 from drivers.franka import FrankaFollower, JointReference, external_force
+from drivers.franka_gripper import BackendSpec, GripperProcess, _GripperWorker
 from drivers.franka_fake import (
     PANDA_DDDQ_MAX,
     PANDA_DDQ_MAX,
@@ -494,6 +495,41 @@ def test_close_interrupts_a_running_gripper_move() -> None:
         t0 = time.monotonic()
         await f.close()
         assert time.monotonic() - t0 < 1.0
+
+    run(main)
+
+
+def test_the_hand_gets_a_process_of_its_own_in_thread_mode_too() -> None:
+    """With a backend by name for the Hand, its GIL-holding moves (pylibfranka's) run in a process
+    of their own and the RT thread keeps cycling; an injected object alone gets a worker thread."""
+
+    async def main() -> None:
+        spec = BackendSpec.of("drivers.franka_fake:FakeFranka", {"q0": HOME.tolist(), "gripper_hold_gil": True})
+        f, fake = make(FrankaConfig(ip="x", gripper_speed=0.08), gripper_backend=spec)  # a 0.5 s move
+        await f.connect()
+        try:
+            hand = f._gripper  # noqa: SLF001
+            assert isinstance(hand, GripperProcess) and fake.gripper is None  # not this process's fake
+            proc = hand.process
+            assert proc is not None and proc.is_alive()
+            await stream(f, TARGET, 0.05, gripper=0.0)
+            await until(lambda: f.counters["gripper_commands"] == 1, 10.0, "the first goal")
+            cycles, t0 = f.counters["cycles"], time.monotonic()
+            await stream(f, TARGET, 0.05, gripper=0.5)
+            await until(lambda: abs(f._state.gripper - 0.5) < 0.01, 10.0, "the fingers at half")  # noqa: SLF001
+            rate = (f.counters["cycles"] - cycles) / (time.monotonic() - t0)
+            assert rate > 300, rate  # a worker thread holding the GIL here would leave ~0 cycles
+            assert f.counters["gripper_commands"] == 2 and f.counters["gripper_errors"] == 0
+        finally:
+            await f.close()
+        assert proc.exitcode == 0
+        g, _ = make(FrankaConfig(ip="x"))
+        assert g.gripper_backend is None  # an object cannot cross: the worker thread
+        await g.connect()
+        try:
+            assert isinstance(g._gripper, _GripperWorker)  # noqa: SLF001
+        finally:
+            await g.close()
 
     run(main)
 

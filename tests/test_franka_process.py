@@ -2,7 +2,8 @@
 
 The RT process builds the fake from ``"drivers.franka_fake:FakeFranka"`` and JSON keyword
 arguments; faults are scripted through them (``reflexes``, ``connection_lost_at``, ``reachable``,
-``realtime_kernel``), since a test cannot reach the object in the other process. Timing bounds are
+``realtime_kernel``), since a test cannot reach the object in the other process. The Hand's own
+process builds another fake from the same spec and drives its ``FakeGripper``. Timing bounds are
 loose: the test machine is small and loaded.
 """
 
@@ -25,6 +26,7 @@ from copilot.messages import FollowerCommand, FollowerState, Source
 from copilot.registry import make_follower
 from drivers.franka import FrankaFollower
 from drivers.franka_fake import FakeFranka
+from drivers.franka_gripper import GripperStatus
 from drivers.franka_process import LOST_AFTER_S, SILENT_S, BackendSpec, FrankaProcessFollower
 from tests.conftest import robot
 
@@ -52,11 +54,12 @@ async def stream(
     source: Source = Source.HUMAN,
     faults: list[str] | None = None,
     until: Callable[[], bool] | None = None,
+    gripper: float = 0.0,
 ) -> FollowerState:
     """Command every ~2 ms for ``seconds`` (or until ``until()``); collects the faults read."""
     t0 = time.monotonic()
     while (t := time.monotonic() - t0) < seconds and not (until is not None and until()):
-        await f.command(cmd(q(t) if callable(q) else q, source=source))
+        await f.command(cmd(q(t) if callable(q) else q, gripper=gripper, source=source))
         s = await f.read()
         if faults is not None and s.fault:
             faults.append(s.fault)
@@ -327,6 +330,119 @@ def test_the_event_loop_keeps_its_rate_while_the_rt_process_runs() -> None:
     run(main)
 
 
+# ------------------------------------------------------------ the Hand in its own process
+def _hand(f: FrankaProcessFollower) -> GripperStatus:
+    status = f.gripper_status
+    assert status is not None, "no gripper process"
+    return status
+
+
+def test_the_hand_runs_in_its_own_process_acts_on_the_newest_goal_and_stops_with_close() -> None:
+    async def main() -> None:
+        # A 4 cm move takes 0.8 s at 5 cm/s; an object of 3 cm stops a grasp.
+        f = make(FrankaConfig(ip="x", gripper_speed=0.05), object_width=0.03)
+        await f.connect()
+        try:
+            hand, rt = f.gripper_process, f.process
+            assert hand is not None and rt is not None and hand.is_alive()
+            assert len({hand.pid, rt.pid, os.getpid()}) == 3
+            s = _hand(f)
+            assert s.alive and s.max_width == pytest.approx(0.08) and s.opening == pytest.approx(0.0)
+            assert (await f.read()).gripper == pytest.approx(0.0)
+            # Half closed, and while that move runs two more goals: only the newest (a grasp) is
+            # acted on once the move is over; the one in between is dropped.
+            await f.command(cmd(HOME, gripper=0.5))
+            await until(lambda: _hand(f).busy, 10.0, "the move")
+            await f.command(cmd(HOME, gripper=0.2))
+            await f.command(cmd(HOME, gripper=1.0))
+            await stream(f, HOME, 15.0, gripper=1.0, until=lambda: _hand(f).grasped)
+            s = _hand(f)
+            assert s.grasped and s.commands == 2 and s.errors == 0 and f.gripper_error == "", s
+            assert s.width == pytest.approx(0.03, abs=1e-6)
+            assert (await f.read()).gripper == pytest.approx(1.0 - 0.03 / 0.08, abs=0.01)  # on the state
+            c = f.counters
+            assert c["gripper_commands"] == 2 and c["gripper_errors"] == 0 and c["reflexes"] == 0, c
+            # Opening (a 1 s move), then close: the Hand's process interrupts it and ends.
+            await f.command(cmd(HOME, gripper=0.0))
+            await until(lambda: _hand(f).busy, 10.0, "the opening move")
+        finally:
+            await f.close()
+        assert f.finished_cleanly and hand.exitcode == 0 and rt.exitcode == 0
+        assert alive_children() == []
+        s = _hand(f)  # the last status stays readable
+        assert not s.alive and not s.busy and s.errors == 0
+        assert s.opening > 0.05, s  # stopped before the fingers were open: the move was interrupted
+
+    run(main)
+
+
+def test_a_dead_gripper_process_is_a_hand_error_and_the_arm_keeps_tracking() -> None:
+    async def main() -> None:
+        f = make(FrankaConfig(ip="x"))
+        await f.connect()
+        try:
+            hand = f.gripper_process
+            assert hand is not None and hand.pid is not None
+            os.kill(hand.pid, signal.SIGKILL)
+            await until(lambda: "gripper process exited (code -9)" in f.gripper_error, 10.0, "the Hand error")
+            c = f.counters
+            assert c["gripper_errors"] == 1 and c["permanent_fault"] == 0, c
+            assert not _hand(f).alive
+            # The arm is not lost with the Hand: it follows, no fault; a gripper goal does not wait.
+            s = await stream(f, TARGET, 1.5, gripper=1.0)
+            assert s.fault is None and np.max(np.abs(s.q - TARGET)) < 1e-3, s.q - TARGET
+            assert f.process is not None and f.process.is_alive() and f.counters["gripper_errors"] == 1
+        finally:
+            await f.close()  # no error: the Hand's death was reported already
+        assert f.finished_cleanly and f.process.exitcode == 0 and alive_children() == []
+        assert f.counters["gripper_errors"] == 1 and "exited" in f.gripper_error
+
+    run(main)
+
+
+async def _missed_during_a_finger_move(cfg: FrankaConfig) -> int:
+    """Robot packets the RT loop missed while the fake Hand's 0.5 s move held its GIL."""
+    f = make(cfg, gripper_hold_gil=True)
+    await f.connect()
+    try:
+        await stream(f, HOME, 10.0, until=lambda: f.counters["gripper_commands"] == 1)  # open: no travel
+        await stream(f, HOME, 0.1)
+        missed = f.counters["missed_cycles"]
+        await stream(f, HOME, 20.0, gripper=0.5, until=lambda: abs(_gripper(f) - 0.5) < 0.01)
+        assert f.counters["gripper_commands"] == 2 and f.fault is None
+        return f.counters["missed_cycles"] - missed
+    finally:
+        await f.close()
+
+
+def _gripper(f: FrankaProcessFollower) -> float:
+    state = f.last_state
+    return state.gripper if state is not None else 0.0
+
+
+def test_a_finger_move_that_holds_the_gil_does_not_stall_the_rt_loop() -> None:
+    """pylibfranka's Hand calls hold the GIL like its readOnce: a worker thread in the RT process
+    stops the loop for the whole move (each of its ~500 cycles is a missed packet, which the
+    robot punishes with communication_constraints_violation); the Hand's own process does not."""
+
+    async def main() -> None:
+        speed = 0.08  # a 4 cm move: 0.5 s
+        in_rt = await _missed_during_a_finger_move(FrankaConfig(ip="x", gripper_speed=speed, gripper_process=False))
+        own = await _missed_during_a_finger_move(FrankaConfig(ip="x", gripper_speed=speed))
+        assert in_rt > 250, in_rt  # the loop could not run for most of the move
+        assert own < in_rt / 2, (own, in_rt)  # only the direction is checked: the machine is loaded
+
+    run(main)
+
+
+def test_gripper_process_must_be_a_boolean(tmp_path: Path) -> None:
+    assert FrankaConfig().gripper_process and load_config(ROOT / "configs" / "panda.toml").follower.franka.gripper
+    p = tmp_path / "setup.toml"
+    p.write_text('[follower.franka]\ngripper_process = 1\n')
+    with pytest.raises(ConfigError, match="franka.gripper_process: must be true or false"):
+        load_config(p)
+
+
 # ----------------------------------------------------------------- configuration, factory
 def test_the_factory_picks_the_rt_process_for_named_backends() -> None:
     cfg = load_config(ROOT / "configs" / "panda.toml")
@@ -342,6 +458,7 @@ def test_the_factory_picks_the_rt_process_for_named_backends() -> None:
     )
     f = make_follower(thread_cfg, model, backend=FAKE)
     assert isinstance(f, FrankaFollower) and isinstance(f._backend_given, FakeFranka)  # noqa: SLF001
+    assert f.gripper_backend == BackendSpec(FAKE)  # the Hand's own process imports it by name too
 
     async def main() -> None:
         g = make_follower(cfg, model, backend=BackendSpec.of(FAKE, {"q0": list(cfg.follower.home)}))
