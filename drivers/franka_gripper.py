@@ -42,7 +42,6 @@ from __future__ import annotations
 import importlib
 import json
 import multiprocessing as mp
-import pickle
 import re
 import signal
 import threading
@@ -53,6 +52,7 @@ from typing import Any
 
 import numpy as np
 
+from copilot.child import listen_for_shutdown, portable
 from copilot.config import FrankaConfig
 from copilot.errors import ConfigError, DeviceError, DeviceTimeout, DriverUnavailable
 from copilot.seqlock import BlockLayout, SharedBlock
@@ -150,15 +150,6 @@ class BackendSpec:
             return factory(**self.kwargs)
         except (TypeError, ValueError) as err:
             raise ConfigError(f"franka: the backend {self.target} rejects its arguments {self.kwargs_json}: {err}") from err
-
-
-def portable(err: BaseException) -> BaseException:
-    """``err`` if it survives pickling (the pipe to the parent), else a DeviceError with its text."""
-    try:
-        pickle.loads(pickle.dumps(err))
-        return err
-    except Exception:  # noqa: BLE001 - any failure to round-trip means "send the text"
-        return DeviceError(f"{type(err).__name__}: {err}")
 
 
 def write_text(field: np.ndarray, text: str) -> int:
@@ -423,16 +414,6 @@ class _PublishingWorker(_GripperWorker):
         block.end()
 
 
-def _listen(conn: Connection, worker: _GripperWorker) -> None:
-    """Block on the pipe until ``shutdown`` or its end-of-file (the owner is gone); then stop."""
-    try:
-        while conn.recv() != "shutdown":
-            pass
-    except (EOFError, OSError):
-        pass
-    worker.interrupt()
-
-
 def serve(conn: Connection, spec: _HandSpec) -> None:
     """The gripper process's main function: connect the Hand, follow the goals until told to stop."""
     # Ctrl-C reaches the whole process group; the owner decides when the Hand stops.
@@ -448,7 +429,7 @@ def serve(conn: Connection, spec: _HandSpec) -> None:
         except BaseException as err:  # noqa: BLE001 - the owner must learn why, whatever it was
             conn.send(("error", portable(err)))
             return
-        threading.Thread(target=_listen, args=(conn, worker), name=f"{spec.name}-gripper-listener", daemon=True).start()
+        listen_for_shutdown(conn, worker.interrupt, f"{spec.name}-gripper-listener")
         conn.send(("opened", max_width))
         worker.run()
         try:

@@ -67,6 +67,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from copilot.child import listen_for_shutdown, portable
 from copilot.clock import MONOTONIC, Clock
 from copilot.config import FrankaConfig
 from copilot.devices import Follower
@@ -84,7 +85,7 @@ from drivers.franka import (
     check_arm,
     make_command,
 )
-from drivers.franka_gripper import BackendSpec, GripperProcess, GripperStatus, portable, read_text, write_text
+from drivers.franka_gripper import BackendSpec, GripperProcess, GripperStatus, read_text, write_text
 
 __all__ = [
     "FrankaProcessFollower", "BackendSpec", "serve", "command_layout", "state_layout",
@@ -286,16 +287,6 @@ def _build(spec: _ChildSpec, command: SharedBlock, state: SharedBlock) -> _RTFol
     return _RTFollower(model, spec, spec.backend.load(), command, state)
 
 
-def _listen(conn: Connection, stop: threading.Event) -> None:
-    """Block on the pipe until ``shutdown`` or its end-of-file (the parent is gone); then stop."""
-    try:
-        while conn.recv() != "shutdown":
-            pass
-    except (EOFError, OSError):
-        pass
-    stop.set()
-
-
 def serve(conn: Connection, spec: _ChildSpec) -> None:
     """The RT process's main function: connect, run the RT loop, stop cleanly when told."""
     # Ctrl-C reaches the whole process group; the parent decides when the arm stops.
@@ -311,7 +302,7 @@ def serve(conn: Connection, spec: _ChildSpec) -> None:
             conn.send(("error", portable(err)))
             return
         stop = follower._stop  # noqa: SLF001
-        threading.Thread(target=_listen, args=(conn, stop), name=f"{spec.name}-rt-listener", daemon=True).start()
+        listen_for_shutdown(conn, stop.set, f"{spec.name}-rt-listener")
         conn.send(("opened", None))
         # What set-up allocated stays: the collector then has little to scan at 1 kHz.
         gc.collect()

@@ -46,6 +46,7 @@ from typing import Any
 
 import numpy as np
 
+from copilot.child import portable
 from copilot.errors import ConfigError, ConnectionLost, DeviceError, DeviceTimeout
 from copilot.geometry import Pose, readonly
 from copilot.kinematics import RobotModel
@@ -133,15 +134,6 @@ class _Ready:
     command_layout: BlockLayout
     model: bytes  # the compiled MjModel, pickled
     layout: SceneLayout
-
-
-def _portable(err: BaseException) -> BaseException:
-    """``err`` if it survives pickling, else a DeviceError with its text."""
-    try:
-        pickle.loads(pickle.dumps(err))
-        return err
-    except Exception:  # noqa: BLE001 - any failure to round-trip means "send the text"
-        return DeviceError(f"{type(err).__name__}: {err}")
 
 
 # ------------------------------------------------------------------------------------- server
@@ -264,7 +256,7 @@ class _Server:
             try:
                 reply: tuple[str, Any] = ("ok", self._handle(op, args))
             except Exception as err:  # noqa: BLE001 - every failure goes back to the caller
-                reply = ("error", _portable(err))
+                reply = ("error", portable(err))
             try:
                 conn.send((rid, *reply))
             except (OSError, ValueError):
@@ -317,7 +309,7 @@ def serve(conn: Connection, spec: ServerSpec) -> None:
     try:
         server = _Server(conn, spec)
     except BaseException as err:  # noqa: BLE001 - the parent must learn why, whatever it was
-        conn.send(("error", _portable(err)))
+        conn.send(("error", portable(err)))
         conn.close()
         return
     try:

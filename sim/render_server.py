@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from copilot.child import portable
 from copilot.seqlock import BlockLayout, SharedBlock
 
 __all__ = ["render_main", "frame_layout"]
@@ -192,7 +193,7 @@ class _RenderLoop:
                 try:
                     reply: tuple[str, Any] = ("ok", self.handle(op, args))
                 except Exception as err:  # noqa: BLE001 - every failure goes back to the caller
-                    reply = ("error", _portable(err))
+                    reply = ("error", portable(err))
                 conn.send((rid, *reply))
                 if op == "shutdown":
                     return
@@ -213,16 +214,6 @@ class _RenderLoop:
         for name in list(self.cams):
             self.remove(name)
         self.state.close()
-
-
-def _portable(err: BaseException) -> BaseException:
-    from copilot.errors import DeviceError
-
-    try:
-        pickle.loads(pickle.dumps(err))
-        return err
-    except Exception:  # noqa: BLE001
-        return DeviceError(f"{type(err).__name__}: {err}")
 
 
 def render_main(conn: Connection, backend: str, model: bytes, state_name: str, state_layout: BlockLayout) -> None:
@@ -257,7 +248,7 @@ def render_main(conn: Connection, backend: str, model: bytes, state_name: str, s
     try:
         loop = _RenderLoop(conn, pickle.loads(model), SharedBlock(state_layout, state_name), policy)
     except BaseException as err:  # noqa: BLE001
-        conn.send(("error", _portable(err)))
+        conn.send(("error", portable(err)))
         conn.close()
         return
     conn.send(("ready", {"policy": policy, "backend": backend, "pid": os.getpid()}))
