@@ -145,7 +145,7 @@ def test_can_stages_on_hand_placed_states() -> None:
     assert task.stages(f.data) == (False, False)
 
 
-@pytest.mark.parametrize("name, obj", [("can", "can"), ("square", "nut"), ("hanoi", "disk")])
+@pytest.mark.parametrize("name, obj", [("square", "nut"), ("hanoi", "disk")])
 def test_an_upright_object_lying_tipped_over_is_reported(name: str, obj: str) -> None:
     task, f = scene(name)
     arm_at(task, f, (0.3, 0.3, 0.3), gripper=0.0)
@@ -157,6 +157,7 @@ def test_an_upright_object_lying_tipped_over_is_reported(name: str, obj: str) ->
     mujoco.mj_forward(f.model, f.data)
     assert task.tipped(f.data) == obj
     assert make_task("cubes").upright == ()  # a cube rests on any face
+    assert make_task("can").upright == ()  # a can on its side is pinched across its middle
 
 
 def test_square_nut_counts_only_when_fully_down_on_the_peg() -> None:

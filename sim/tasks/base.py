@@ -562,12 +562,16 @@ class Task(abc.ABC):
             Waypoint(target=[x, y, z + up + 0.01], gripper=1.0, alpha=0.5, tol=0.006, label="lift"),
         )
 
-    def tipped(self, data: mujoco.MjData, max_tilt_rad: float = 0.8) -> str | None:
-        """The first of :attr:`upright` that lies tilted more than ``max_tilt_rad`` from upright
-        outside the gripper, or None."""
+    def tipped(self, data: mujoco.MjData, max_tilt_rad: float = 0.8, rest_speed: float = 0.02) -> str | None:
+        """The first of :attr:`upright` that lies tipped over: tilted more than ``max_tilt_rad``
+        from upright, touched by no part of the arm and at rest (slower than ``rest_speed`` [m/s];
+        a can leaning on the hand, or still falling back upright, is not yet), or None."""
         for name in self.upright:
             z = data.xmat[self.body(name)].reshape(3, 3)[2, 2]  # the body's z axis, vertical part
-            if z < math.cos(max_tilt_rad) and not self.in_gripper(data, name):
+            if z >= math.cos(max_tilt_rad):
+                continue
+            v = self._qvel_adr[name]
+            if float(np.linalg.norm(data.qvel[v : v + 3])) < rest_speed and not self.touching_robot(data, name):
                 return name
         return None
 
@@ -619,6 +623,20 @@ class Task(abc.ABC):
         """How closed the fingers are, 0 open .. 1 closed [-] (the mean over the finger joints)."""
         span = np.where(self._finger_span != 0.0, self._finger_span, 1.0)
         return float(np.clip(np.mean((data.qpos[self._finger_adr] - self._finger_open) / span), 0.0, 1.0))
+
+    def touching_robot(self, data: mujoco.MjData, name: str) -> bool:
+        """Whether any body of the arm (the tree the hand hangs from) touches the body ``name``."""
+        g = self.gripper
+        assert g is not None and self._model is not None, "attach() first"
+        n = data.ncon
+        if n == 0:
+            return False
+        pairs = self._geom_body[np.asarray(data.contact.geom[:n])]
+        b = self.body(name)
+        other = np.where(pairs[:, 0] == b, pairs[:, 1], np.where(pairs[:, 1] == b, pairs[:, 0], -1))
+        other = other[other >= 0]
+        roots = self._model.body_rootid[other]
+        return bool(np.any(roots == self._model.body_rootid[g.ee_body]))
 
     def touching_fingers(self, data: mujoco.MjData, name: str) -> int:
         """How many distinct fingers touch the body ``name`` now."""
