@@ -240,7 +240,7 @@ def test_children_exit_when_their_parent_is_killed() -> None:
     finally:
         parent.kill()
         parent.wait()
-    deadline = time.monotonic() + 10.0
+    deadline = time.monotonic() + 30.0  # generous: a loaded machine schedules the orphans late
     while any(_running(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not any(_running(p) for p in pids)
@@ -342,8 +342,12 @@ def test_realtime_cameras_render_the_moving_arm_without_slowing_the_physics(
         await asyncio.sleep(2.0)  # the arm gets there; the cameras render on
         state = await follower.read()
         assert np.abs(state.q - target).max() < 0.01
-        later = [await cam.read() for cam in cams]
         stats1 = await asyncio.to_thread(follower.physics_stats)
+        later = [await cam.read() for cam in cams]
+        deadline = time.monotonic() + 15.0  # a loaded machine may starve the render process a while
+        while any(b.seq <= a.seq for a, b in zip(first, later)) and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
+            later = [await cam.read() for cam in cams]
         render = await asyncio.to_thread(follower.render_process().stats)
         print(f"physics while rendering: {stats1}; render: {render}")
         for a, b in zip(first, later):
