@@ -11,14 +11,16 @@ the same, so a child never outlives its owner running an arm.
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import pickle
 import threading
+import time
 from multiprocessing.connection import Connection
-from typing import Callable
+from typing import Any, Callable
 
-from copilot.errors import DeviceError
+from copilot.errors import DeviceError, DeviceTimeout
 
-__all__ = ["portable", "listen_for_shutdown"]
+__all__ = ["portable", "listen_for_shutdown", "await_start", "await_reply", "end_process"]
 
 
 def portable(err: BaseException) -> BaseException:
@@ -45,3 +47,58 @@ def listen_for_shutdown(conn: Connection, on_stop: Callable[[], None], name: str
     t = threading.Thread(target=_listen, args=(conn, on_stop), name=name, daemon=True)
     t.start()
     return t
+
+
+def await_start(conn: Connection, proc: mp.process.BaseProcess, what: str, *, timeout: float,
+                join_s: float, doing: str = "start") -> Any:
+    """The child's start-up reply: the value of its ``(status, value)`` message, after which the
+    owner may use it; an ``("error", exc)`` message re-raises ``exc``.
+
+    Args:
+        what: the child in messages ("franka: the RT process").
+        doing: what the timeout message says it did not do ("start", "connect", ...).
+
+    Raises:
+        DeviceTimeout: no reply within ``timeout`` [s].
+        DeviceError: the child exited before replying (joined for ``join_s`` [s] for its code).
+    """
+    if not conn.poll(timeout):
+        raise DeviceTimeout(f"{what} did not {doing} within {timeout} s")
+    try:
+        status, value = conn.recv()
+    except EOFError:
+        proc.join(join_s)
+        raise DeviceError(f"{what} exited (code {proc.exitcode}) during start-up") from None
+    if status == "error":
+        raise value
+    return value
+
+
+def await_reply(conn: Connection, status: str, timeout: float) -> tuple[bool, Any]:
+    """Wait up to ``timeout`` [s] for a ``(status, value)`` message, skipping others.
+
+    Returns (True, value), or (False, None) when none came in time or the child died meanwhile.
+    """
+    deadline = time.monotonic() + timeout
+    try:
+        while (left := deadline - time.monotonic()) > 0 and conn.poll(left):
+            got, value = conn.recv()
+            if got == status:
+                return True, value
+    except (EOFError, OSError):
+        pass  # it died meanwhile: the owner's join decides
+    return False, None
+
+
+def end_process(proc: mp.process.BaseProcess, join_s: float, kill_s: float) -> bool:
+    """Join a child that was asked to stop for ``join_s`` [s]; one that will not go is terminated,
+    then killed (``kill_s`` [s] each). Returns True when it had to be forced."""
+    proc.join(join_s)
+    if not proc.is_alive():
+        return False
+    proc.terminate()
+    proc.join(kill_s)
+    if proc.is_alive():
+        proc.kill()
+        proc.join()
+    return True

@@ -399,6 +399,14 @@ class MotorBus:
         )
         self._idle_thread.start()
 
+    def release(self, ids: Iterable[int] | None = None, reply_s: float = 0.1) -> None:
+        """The first half of a driver's shutdown (blocking): stop the idle sender, then disable the
+        motors (all by default) and give them ``reply_s`` [s] to answer; a closed bus is left be."""
+        self.stop_idle()
+        if self.is_open:
+            self.disable(ids)
+            self.wait_for_replies(reply_s)
+
     def stop_idle(self) -> None:
         """Stop the idle sender (a no-op when none runs)."""
         self._idle_stop.set()

@@ -256,11 +256,8 @@ class CanLeader(Leader):
         await self._shutdown()
 
     async def _shutdown(self) -> None:
-        await asyncio.to_thread(self.motors.stop_idle)
         try:
-            if self.motors.is_open:
-                self.motors.disable([j.motor_id for j in self.joints])
-                await asyncio.to_thread(self.motors.wait_for_replies, 0.1)
+            await asyncio.to_thread(self.motors.release, [j.motor_id for j in self.joints])
         finally:
             try:
                 await self.orientation.stop()

@@ -52,9 +52,9 @@ from typing import Any
 
 import numpy as np
 
-from copilot.child import listen_for_shutdown, portable
+from copilot.child import await_reply, await_start, end_process, listen_for_shutdown, portable
 from copilot.config import FrankaConfig
-from copilot.errors import ConfigError, DeviceError, DeviceTimeout, DriverUnavailable
+from copilot.errors import ConfigError, DeviceError, DriverUnavailable
 from copilot.seqlock import BlockLayout, SharedBlock
 
 __all__ = [
@@ -510,15 +510,8 @@ class GripperProcess:
         conn, proc = self._conn, self._process
         assert conn is not None and proc is not None  # launched
         try:
-            if not conn.poll(START_TIMEOUT_S):
-                raise DeviceTimeout(f"{self.name}: the gripper process did not connect the Hand within {START_TIMEOUT_S} s")
-            try:
-                status, value = conn.recv()
-            except EOFError:
-                proc.join(KILL_TIMEOUT_S)
-                raise DeviceError(f"{self.name}: the gripper process exited (code {proc.exitcode}) during start-up") from None
-            if status == "error":
-                raise value
+            await_start(conn, proc, f"{self.name}: the gripper process", timeout=START_TIMEOUT_S,
+                        join_s=KILL_TIMEOUT_S, doing="connect the Hand")
         except BaseException:
             self.stop(KILL_TIMEOUT_S)
             raise
@@ -547,31 +540,12 @@ class GripperProcess:
         proc, conn = self._process, self._conn
         ended = True
         if proc is not None:
-            replied = proc.is_alive() and conn is not None and self._await_closed(conn, timeout)
-            proc.join(EXIT_TIMEOUT_S if replied else KILL_TIMEOUT_S)
-            if proc.is_alive():
-                ended = False
-                proc.terminate()
-                proc.join(KILL_TIMEOUT_S)
-                if proc.is_alive():
-                    proc.kill()
-                    proc.join()
+            replied = proc.is_alive() and conn is not None and await_reply(conn, "closed", timeout)[0]
+            ended = not end_process(proc, EXIT_TIMEOUT_S if replied else KILL_TIMEOUT_S, KILL_TIMEOUT_S)
             self._refresh()  # its last status (after an interrupted move) stays readable
         self._live = replace(self._live, busy=False, alive=False)
         self._release()
         return ended
-
-    @staticmethod
-    def _await_closed(conn: Connection, timeout: float) -> bool:
-        """Wait for the reply to ``shutdown``; False: none in time, or the process died."""
-        deadline = time.monotonic() + timeout
-        try:
-            while (left := deadline - time.monotonic()) > 0 and conn.poll(left):
-                if conn.recv()[0] == "closed":
-                    return True
-        except (EOFError, OSError):
-            pass  # it died meanwhile: the join decides
-        return False
 
     def _release(self) -> None:
         if self._conn is not None:

@@ -67,7 +67,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from copilot.child import listen_for_shutdown, portable
+from copilot.child import await_reply, await_start, end_process, listen_for_shutdown, portable
 from copilot.clock import MONOTONIC, Clock
 from copilot.config import FrankaConfig
 from copilot.devices import Follower
@@ -538,15 +538,8 @@ class FrankaProcessFollower(Follower):
             raise
 
     def _handshake(self, conn: Connection, proc: mp.process.BaseProcess) -> None:
-        if not conn.poll(START_TIMEOUT_S):
-            raise DeviceTimeout(f"{self.name}: the RT process did not connect within {START_TIMEOUT_S} s")
-        try:
-            status, value = conn.recv()
-        except EOFError:
-            proc.join(KILL_TIMEOUT_S)
-            raise DeviceError(f"{self.name}: the RT process exited (code {proc.exitcode}) during start-up") from None
-        if status == "error":
-            raise value
+        await_start(conn, proc, f"{self.name}: the RT process", timeout=START_TIMEOUT_S, join_s=KILL_TIMEOUT_S,
+                    doing="connect")
 
     async def _await_first_cycle(self) -> None:
         """Wait (on the loop, polling shared memory) for the RT loop's first cycle, as thread mode does."""
@@ -584,14 +577,7 @@ class FrankaProcessFollower(Follower):
         if proc is not None and conn is not None:
             if proc.is_alive():
                 summary = self._ask_shutdown(conn)
-            proc.join(EXIT_TIMEOUT_S if summary is not None else KILL_TIMEOUT_S)
-            if proc.is_alive():
-                forced = True
-                proc.terminate()
-                proc.join(KILL_TIMEOUT_S)
-                if proc.is_alive():
-                    proc.kill()
-                    proc.join()
+            forced = end_process(proc, EXIT_TIMEOUT_S if summary is not None else KILL_TIMEOUT_S, KILL_TIMEOUT_S)
         self._refresh()  # the last state and counters stay readable
         hand_ok = self._stop_hand()
         with self._lock:
@@ -637,16 +623,12 @@ class FrankaProcessFollower(Follower):
 
     def _ask_shutdown(self, conn: Connection) -> dict[str, Any] | None:
         """Send ``shutdown`` and wait for the child's summary (None: no answer in time)."""
-        deadline = time.monotonic() + CLOSE_TIMEOUT_S
         try:
             conn.send("shutdown")
-            while (left := deadline - time.monotonic()) > 0 and conn.poll(left):
-                status, value = conn.recv()
-                if status == "closed":
-                    return value
-        except (EOFError, OSError):
-            pass  # it died meanwhile: the join decides
-        return None
+        except OSError:
+            return None  # it died: the join decides
+        got, summary = await_reply(conn, "closed", CLOSE_TIMEOUT_S)
+        return summary if got else None
 
     # ------------------------------------------------------------------- the state block
     def _poll(self) -> FollowerState:

@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from copilot.child import portable
+from copilot.child import await_start, end_process, portable
 from copilot.errors import ConfigError, ConnectionLost, DeviceError, DeviceTimeout
 from copilot.geometry import Pose, readonly
 from copilot.kinematics import RobotModel
@@ -412,15 +412,7 @@ def stop_process(process: mp.process.BaseProcess, pipe: RequestPipe | None, time
             pass  # gone or hung: the join below decides
     # A child that acknowledged is on its way out; the interpreter's teardown can take seconds
     # on a loaded machine, and is not a reason to kill it.
-    process.join(max(timeout, EXIT_TIMEOUT_S) if acknowledged else timeout)
-    forced = False
-    if process.is_alive():
-        forced = True
-        process.terminate()
-        process.join(JOIN_TIMEOUT_S)
-        if process.is_alive():
-            process.kill()
-            process.join()
+    forced = end_process(process, max(timeout, EXIT_TIMEOUT_S) if acknowledged else timeout, JOIN_TIMEOUT_S)
     if pipe is not None:
         pipe.close()
     return forced
@@ -481,18 +473,8 @@ class PhysicsClient:
         self.process = proc
         self._pipe = RequestPipe(parent, proc, f"{self.name}: physics process")
         try:
-            if not parent.poll(timeout):
-                raise DeviceTimeout(f"{self.name}: the physics process did not start within {timeout} s")
-            try:
-                status, value = parent.recv()
-            except EOFError:
-                proc.join(JOIN_TIMEOUT_S)
-                raise DeviceError(
-                    f"{self.name}: physics process exited (code {proc.exitcode}) during start-up"
-                ) from None
-            if status != "ready":
-                raise value
-            ready: _Ready = value
+            ready: _Ready = await_start(parent, proc, f"{self.name}: the physics process", timeout=timeout,
+                                        join_s=JOIN_TIMEOUT_S)
             self._state = SharedBlock(ready.state_layout, ready.state)
             self._command = SharedBlock(ready.command_layout, ready.command)
             self.model = pickle.loads(ready.model)
