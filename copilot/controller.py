@@ -379,8 +379,9 @@ class Controller:
                 raise
             self._device_failed(what, "read", err)
             return last, f"{what} lost: {err}"
-        self._device_errors.pop((what, "read"), None)  # a later failure is news again
-        self._device_errors.pop((what, "command"), None)
+        if self._device_errors:  # the device is back: a later failure is news again
+            self._device_errors.pop((what, "read"), None)
+            self._device_errors.pop((what, "command"), None)
         return state, None
 
     async def _send(self, device: Any, cmd: Any, t: int, what: str) -> None:

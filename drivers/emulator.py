@@ -628,7 +628,7 @@ class LeaderEmulator:
         self._docked_buttons = 0
         if not self.docked and self.operator is not None:
             hand = self.operator.sample(t_s, self.dynamics.handle)
-        elif self.operator is not None and hasattr(self.operator, "buttons_at"):
+        elif self.operator is not None:
             # A hand can press the button while the device sits in its cradle (calibration).
             self._docked_buttons = int(self.operator.buttons_at(t_s))
         self._hand = hand

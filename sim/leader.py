@@ -57,6 +57,11 @@ class OperatorModel(abc.ABC):
     def sample(self, t_s: float, handle: FloatArray) -> HandSample:
         """The hand at time ``t_s`` [s]; ``handle`` is the handle's current position [m]."""
 
+    def buttons_at(self, t_s: float) -> int:
+        """The buttons pressed at ``t_s`` while the device sits docked (the hand is not sampled
+        then); none by default."""
+        return 0
+
 
 class ScriptedHand(OperatorModel):
     """A hand that traces a closed figure-eight around where it grabbed the handle.
