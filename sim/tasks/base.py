@@ -628,27 +628,24 @@ class Task(abc.ABC):
         """Whether any body of the arm (the tree the hand hangs from) touches the body ``name``."""
         g = self.gripper
         assert g is not None and self._model is not None, "attach() first"
-        n = data.ncon
-        if n == 0:
-            return False
-        pairs = self._geom_body[np.asarray(data.contact.geom[:n])]
-        b = self.body(name)
-        other = np.where(pairs[:, 0] == b, pairs[:, 1], np.where(pairs[:, 1] == b, pairs[:, 0], -1))
-        other = other[other >= 0]
-        roots = self._model.body_rootid[other]
+        roots = self._model.body_rootid[self._touching(data, name)]
         return bool(np.any(roots == self._model.body_rootid[g.ee_body]))
 
     def touching_fingers(self, data: mujoco.MjData, name: str) -> int:
         """How many distinct fingers touch the body ``name`` now."""
         g = self.gripper
         assert g is not None, "attach() first"
+        return len(set(self._touching(data, name).tolist()) & set(g.fingers))
+
+    def _touching(self, data: mujoco.MjData, name: str) -> NDArray[np.intp]:
+        """The bodies in contact with the body ``name`` now (one entry per contact)."""
         n = data.ncon
         if n == 0:
-            return 0
+            return np.zeros(0, dtype=np.intp)
         pairs = self._geom_body[np.asarray(data.contact.geom[:n])]  # (n, 2) body ids
         b = self.body(name)
         other = np.where(pairs[:, 0] == b, pairs[:, 1], np.where(pairs[:, 1] == b, pairs[:, 0], -1))
-        return len(set(other.tolist()) & set(g.fingers))
+        return other[other >= 0]
 
     def in_gripper(self, data: mujoco.MjData, name: str) -> bool:
         """The body is pinched between the fingers."""
