@@ -11,6 +11,7 @@ the same, so a child never outlives its owner running an arm.
 
 from __future__ import annotations
 
+import asyncio
 import multiprocessing as mp
 import pickle
 import threading
@@ -20,7 +21,7 @@ from typing import Any, Callable
 
 from copilot.errors import DeviceError, DeviceTimeout
 
-__all__ = ["portable", "listen_for_shutdown", "await_start", "await_reply", "end_process"]
+__all__ = ["portable", "listen_for_shutdown", "await_start", "await_reply", "end_process", "start_off_loop"]
 
 
 def portable(err: BaseException) -> BaseException:
@@ -102,3 +103,32 @@ def end_process(proc: mp.process.BaseProcess, join_s: float, kill_s: float) -> b
         proc.kill()
         proc.join()
     return True
+
+
+async def start_off_loop(start: Callable[[], None], stop: Callable[[], None]) -> None:
+    """Run a blocking ``start`` (which spawns a child and waits for it) on a worker thread; if it
+    fails or the caller is cancelled meanwhile, ``stop`` ends whatever it started before the
+    error propagates.
+
+    A thread cannot be interrupted: on cancellation the start is left to finish (it is bounded by
+    its own timeout), then stopped, so a cancelled ``connect()`` never leaves a child behind.
+    ``stop`` must be idempotent and safe after a failed or partial start.
+    """
+    loop = asyncio.get_running_loop()
+    finished = threading.Event()
+
+    def run() -> None:
+        try:
+            start()
+        finally:
+            finished.set()
+
+    def stop_when_finished() -> None:
+        finished.wait()
+        stop()
+
+    try:
+        await asyncio.shield(loop.run_in_executor(None, run))
+    except BaseException:
+        await asyncio.shield(loop.run_in_executor(None, stop_when_finished))
+        raise

@@ -67,7 +67,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from copilot.child import await_reply, await_start, end_process, listen_for_shutdown, portable
+from copilot.child import await_reply, await_start, end_process, listen_for_shutdown, portable, start_off_loop
 from copilot.clock import MONOTONIC, Clock
 from copilot.config import FrankaConfig
 from copilot.devices import Follower
@@ -465,7 +465,7 @@ class FrankaProcessFollower(Follower):
     # ------------------------------------------------------------------------ Follower API
     async def _connect(self) -> None:
         self._reset()
-        await asyncio.to_thread(self._start)
+        await start_off_loop(self._start, self._stop_quietly)
         try:
             await self._await_first_cycle()
         except BaseException:
@@ -507,25 +507,25 @@ class FrankaProcessFollower(Follower):
         self._process = None
         cfg = self.config
         own_hand = cfg.gripper and cfg.gripper_process
-        if own_hand:
-            # Started first: the Hand connects while the RT process starts.
-            self._hand = GripperProcess(self.backend, cfg, self.name)
-            self._hand.launch()
-        self._cblock = SharedBlock(command_layout())
-        self._sblock = SharedBlock(state_layout())
-        self._snap = self._sblock.snapshot()
-        spec = _ChildSpec(
-            name=self.name, urdf=str(self.model.urdf_path), ee_frame=self.model.ee_frame,
-            joint_names=tuple(self.joint_names), lower=tuple(float(v) for v in self.model.limits.lower),
-            upper=tuple(float(v) for v in self.model.limits.upper),
-            config=replace(cfg, gripper=False) if own_hand else cfg, watchdog_s=self.watchdog_s,
-            backend=self.backend, command_block=self._cblock.name, state_block=self._sblock.name,
-        )
         ctx = mp.get_context("spawn")
         parent, child = ctx.Pipe()
-        proc = ctx.Process(target=serve, args=(child, spec), name=f"{self.name}-rt", daemon=True)
         self._conn = parent
         try:
+            if own_hand:
+                # Started first: the Hand connects while the RT process starts.
+                self._hand = GripperProcess(self.backend, cfg, self.name)
+                self._hand.launch()
+            self._cblock = SharedBlock(command_layout())
+            self._sblock = SharedBlock(state_layout())
+            self._snap = self._sblock.snapshot()
+            spec = _ChildSpec(
+                name=self.name, urdf=str(self.model.urdf_path), ee_frame=self.model.ee_frame,
+                joint_names=tuple(self.joint_names), lower=tuple(float(v) for v in self.model.limits.lower),
+                upper=tuple(float(v) for v in self.model.limits.upper),
+                config=replace(cfg, gripper=False) if own_hand else cfg, watchdog_s=self.watchdog_s,
+                backend=self.backend, command_block=self._cblock.name, state_block=self._sblock.name,
+            )
+            proc = ctx.Process(target=serve, args=(child, spec), name=f"{self.name}-rt", daemon=True)
             proc.start()
             self._process = proc
             child.close()

@@ -29,6 +29,7 @@ import math
 import multiprocessing as mp
 import os
 import pickle
+import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any
 
@@ -49,6 +50,7 @@ __all__ = ["MujocoCamera", "RenderProcess", "GL_BACKENDS", "gl_backends"]
 GL_BACKENDS = ("egl", "osmesa")  # tried in this order after the environment's MUJOCO_GL
 START_TIMEOUT_S = 60.0  # spawn, imports and the GL probe of one backend
 ADD_TIMEOUT_S = 30.0  # a camera's renderer (GL context, meshes uploaded) and its first frame
+FIRST_FRAME_TIMEOUT_S = 5.0  # the slot's first consistent read after add_camera returned (torn reads retried)
 
 
 def gl_backends() -> tuple[str, ...]:
@@ -104,11 +106,11 @@ class RenderProcess:
                 target=render_main, args=(child, backend, self._model, *self._state),
                 name=f"{self.name}-render", daemon=True,
             )
-            proc.start()
-            child.close()
             status: str = "gl_error"
             value: Any = "no answer"
             try:
+                proc.start()
+                child.close()
                 if parent.poll(timeout):
                     status, value = parent.recv()
                 else:
@@ -116,6 +118,13 @@ class RenderProcess:
             except EOFError:
                 proc.join(JOIN_TIMEOUT_S)
                 value = f"the render process exited (code {proc.exitcode})"
+            except BaseException:
+                # An interrupt or a reply that does not unpickle: the child must not outlive this call.
+                child.close()
+                if proc.pid is not None:
+                    stop_process(proc, None, JOIN_TIMEOUT_S)
+                parent.close()
+                raise
             if status == "ready":
                 self.process, self.backend, self.info = proc, backend, value
                 self._pipe = RequestPipe(parent, proc, f"{self.name}: render process")
@@ -286,9 +295,7 @@ class MujocoCamera(Camera):
             render = await asyncio.to_thread(follower.render_process)
             self._slot = await asyncio.to_thread(render.add_camera, self.name, self.width, self.height, self.fps)
             self._render, self._snap, self._frame = render, self._slot.snapshot(), None
-            self._latest()
-            if self._frame is None:
-                raise DeviceTimeout(f"{self.name}: no consistent first frame in the frame slot")
+            await self._await_first_frame()
         else:
             local = _LocalRenderer(follower, self.name, self.width, self.height)
             loop = asyncio.get_running_loop()
@@ -327,6 +334,20 @@ class MujocoCamera(Camera):
         latest = self._frame
         assert latest is not None  # connect waited for the first one
         return latest
+
+    async def _await_first_frame(self) -> None:
+        """Retry the slot's seqlock read until the first frame is consistent: the render process
+        may be writing the next frame at the moment of the first read."""
+        deadline = time.monotonic() + FIRST_FRAME_TIMEOUT_S
+        while True:
+            self._latest()
+            if self._frame is not None:
+                return
+            if time.monotonic() >= deadline:
+                raise DeviceTimeout(
+                    f"{self.name}: no consistent first frame in the frame slot within {FIRST_FRAME_TIMEOUT_S} s"
+                )
+            await asyncio.sleep(0.001)
 
     def _latest(self) -> None:
         """Copy the slot's frame out if it is newer than the one held."""

@@ -32,6 +32,7 @@ import mujoco
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from copilot.child import start_off_loop
 from copilot.clock import MONOTONIC, Clock
 from copilot.devices import Follower
 from copilot.errors import ConfigError, DeviceError
@@ -167,7 +168,7 @@ class MujocoFollower(Follower):
                 scene=self.scene, q0=None if self._q0 is None else tuple(float(v) for v in self._q0),
             )
             client = PhysicsClient(spec)
-            await asyncio.to_thread(client.start)
+            await start_off_loop(client.start, client.shutdown_quietly)
             self._client = client
         else:
             self._physics = await asyncio.to_thread(

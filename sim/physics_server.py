@@ -453,8 +453,8 @@ class PhysicsClient:
 
         Raises:
             ConfigError: the spec cannot be pickled (``SceneConfig.extend`` is a lambda, say).
-            DeviceTimeout: no handshake within ``timeout``.
-            DeviceError: the server failed to build the scene (the server's own error when it can
+            DeviceTimeout: no handshake, or no consistent first state snapshot, within ``timeout``.
+            DeviceError: the server exited during start-up, or failed to build the scene (the server's own error when it can
                 be pickled: a URDFError stays a URDFError).
         """
         ctx = mp.get_context("spawn")
@@ -472,6 +472,7 @@ class PhysicsClient:
         child.close()
         self.process = proc
         self._pipe = RequestPipe(parent, proc, f"{self.name}: physics process")
+        deadline = time.monotonic() + timeout
         try:
             ready: _Ready = await_start(parent, proc, f"{self.name}: the physics process", timeout=timeout,
                                         join_s=JOIN_TIMEOUT_S)
@@ -479,20 +480,44 @@ class PhysicsClient:
             self._command = SharedBlock(ready.command_layout, ready.command)
             self.model = pickle.loads(ready.model)
             self.layout = ready.layout
+            self._snap = self._state.snapshot()
+            self._info = self._state.snapshot()  # for counters and sim_time, apart from read()'s
+            f = self._snap.fields
+            self._r = (f["head"], f["q"], f["dq"], f["scalars"], f["fault_len"], f["fault"])
+            cf = self._command.fields
+            self._c = (cf["count"], cf["t_ns"], cf["gripper"], cf["q"])
+            self._seen = -1
+            self._last = None
+            self._dead = None
+            self._await_first_snapshot(deadline)
         except BaseException:
+            # Whatever failed (a timeout, a torn block, a bad model, an interrupt), the child
+            # this call started must not outlive it.
             self._shutdown(JOIN_TIMEOUT_S)
             raise
-        self._snap = self._state.snapshot()
-        self._info = self._state.snapshot()  # for counters and sim_time, apart from read()'s
-        f = self._snap.fields
-        self._r = (f["head"], f["q"], f["dq"], f["scalars"], f["fault_len"], f["fault"])
-        cf = self._command.fields
-        self._c = (cf["count"], cf["t_ns"], cf["gripper"], cf["q"])
-        self._seen = -1
-        self._last = None
-        self._dead = None
-        first = self.read()
-        assert first is not None
+
+    def _await_first_snapshot(self, deadline: float) -> None:
+        """Retry the seqlock read until a consistent snapshot exists: the server may be writing
+        the block at the moment of the first read (blocking, polls every 0.5 ms).
+
+        Raises:
+            DeviceError: the server exited before a consistent snapshot could be read.
+            DeviceTimeout: the block stayed torn until ``deadline`` (a stuck writer).
+        """
+        while True:
+            with self._read_lock:
+                if self._try_read() is not None:
+                    return
+            if self.exitcode is not None:
+                raise DeviceError(
+                    f"{self.name}: the physics process exited (code {self.exitcode}) before its first state"
+                )
+            if time.monotonic() >= deadline:
+                raise DeviceTimeout(
+                    f"{self.name}: no consistent state snapshot from the physics process by the start-up "
+                    f"deadline (the block stayed torn: a stuck writer)"
+                )
+            time.sleep(0.0005)
 
     def close(self, timeout: float = JOIN_TIMEOUT_S) -> None:
         """Shut the server down: ask, join, then terminate (blocking). Idempotent.
@@ -504,6 +529,11 @@ class PhysicsClient:
         forced = self._shutdown(timeout)
         if forced:
             raise DeviceError(f"{self.name}: the physics process did not stop within {timeout} s; terminated")
+
+    def shutdown_quietly(self) -> None:
+        """End the server whatever state the client is in (after a failed or abandoned start);
+        never raises. Idempotent."""
+        self._shutdown(JOIN_TIMEOUT_S)
 
     def _shutdown(self, timeout: float) -> bool:
         proc, pipe = self.process, self._pipe
@@ -532,11 +562,16 @@ class PhysicsClient:
             return self._read()
 
     def _read(self) -> FollowerState:
+        state = self._try_read()
+        return self._stale() if state is None else state
+
+    def _try_read(self) -> FollowerState | None:
+        """A new consistent snapshot as a state, or None (nothing new, or the block was torn)."""
         block = self._state
         if block is None:
             raise DeviceError(f"{self.name}: read() on a closed physics client")
         if block.seq == self._seen or not block.read(self._snap):
-            return self._stale()
+            return None
         self._seen = self._snap.seq
         head, q, dq, scalars, fault_len, fault = self._r
         n = int(fault_len[0])
@@ -554,7 +589,8 @@ class PhysicsClient:
         if self._dead is not None:
             return self._dead
         last = self._last
-        assert last is not None  # start() reads the first snapshot
+        if last is None:  # start() waits for the first snapshot; this is a client never started
+            raise DeviceError(f"{self.name}: read() before the physics client started")
         code = self.exitcode
         if code is None:
             return last

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import multiprocessing
 import os
+import signal
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -53,3 +57,52 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if "hardware" in item.keywords:
             item.add_marker(skip)
+
+
+# ------------------------------------------------------------------- leaked child processes
+LEAK_GRACE_S = 10.0  # a child that was told to stop may still be tearing down its interpreter
+# multiprocessing's own helpers: started once on first use and kept for the life of the session
+SESSION_HELPERS = ("multiprocessing.resource_tracker", "multiprocessing.forkserver")
+
+
+def _live_children() -> dict[int, str]:
+    """pid -> command line of this process's children that still run (zombies excluded)."""
+    multiprocessing.active_children()  # reaps finished multiprocessing children
+    out: dict[int, str] = {}
+    for task in Path(f"/proc/{os.getpid()}/task").iterdir():
+        try:
+            pids = (task / "children").read_text().split()
+        except OSError:
+            continue
+        for pid in map(int, pids):
+            try:
+                stat = Path(f"/proc/{pid}/stat").read_text()
+                if stat.rsplit(")", 1)[1].split()[0] == "Z":
+                    continue
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if not any(h in cmd for h in SESSION_HELPERS):
+                out[pid] = cmd.strip()[:120]
+    return out
+
+
+@pytest.fixture(autouse=True)
+def no_leaked_children():
+    """Fail the test that leaves a child process running, and end that child, so that the
+    following tests start clean (children alive before the test are not its business)."""
+    before = set(_live_children())
+    yield
+    deadline = time.monotonic() + LEAK_GRACE_S
+    while (leaked := {p: c for p, c in _live_children().items() if p not in before}) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if not leaked:
+        return
+    for pid in leaked:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    multiprocessing.active_children()
+    pytest.fail("the test left child processes running (killed now): "
+                + "; ".join(f"{pid}: {cmd}" for pid, cmd in leaked.items()), pytrace=False)
