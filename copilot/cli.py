@@ -1,7 +1,12 @@
-"""The ``copilot`` command line.
+"""The copilot command line.
 
 Parsers are declared here; each subcommand's implementation is imported only when it runs, so
 ``copilot bench ik`` does not pay for MuJoCo, torch or Textual.
+
+Exit status: 0 done; 1 the command ran but failed (a recording error, a problem found by
+``dataset verify``); 2 a bad argument or configuration (one line on stderr, before any work);
+128 + N stopped by signal N (130 SIGINT, 143 SIGTERM, 129 SIGHUP) after the same safe shutdown
+as the command's own quit (:mod:`copilot.shutdown`).
 """
 
 from __future__ import annotations
@@ -9,20 +14,33 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib
-import json
 import sys
 from typing import Any, Sequence
 
+from copilot.cliargs import Parser, non_negative_int, positive_float, positive_int, writable_dir, writable_file
 from copilot.errors import CopilotError
+from copilot.jsonio import dumps
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "version"]
+
+DESCRIPTION = "copilot: human-in-the-loop imitation learning with a tabletop leader and any follower arm"
+
+
+def version() -> str:
+    """copilot's installed version ("unknown" when run from a bare source tree)."""
+    import importlib.metadata
+
+    try:
+        return importlib.metadata.version("copilot")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
 
 
 def _emit(result: dict[str, Any], as_json: bool) -> None:
     if as_json:
-        print(json.dumps(result))
+        print(dumps(result))
     else:
-        print(json.dumps(result, indent=2))
+        print(dumps(result, indent=2))
 
 
 def _bench_ik(args: argparse.Namespace) -> int:
@@ -44,6 +62,7 @@ def _run(args: argparse.Namespace) -> int:
     import asyncio
 
     from copilot.config import load_config
+    from copilot.shutdown import SHUTDOWN, signal_name
     from sim.headless import run_headless, write_stats
 
     if not args.sim:
@@ -58,14 +77,39 @@ def _run(args: argparse.Namespace) -> int:
         if cfg.leader.driver != "emulated":
             raise CopilotError("--leader-faults injects faults into the emulated device: add --leader emulated")
         leader_options = {"faults": args.leader_faults}
-    session, stats = asyncio.run(
-        run_headless(
-            cfg, args.duration, log=lambda s: print(s, file=sys.stderr), record=args.record,
-            leader_options=leader_options,
-        )
-    )
     if args.stats_json:
-        write_stats(stats, args.stats_json)
+        writable_file(args.stats_json, "--stats-json")
+    if args.record:
+        writable_dir(args.record, "--record")
+    log = lambda s: print(s, file=sys.stderr)  # noqa: E731
+
+    async def run() -> tuple[Any, dict[str, Any]]:
+        stop = asyncio.Event()
+
+        def on_signal(signum: int) -> None:
+            log(f"copilot run: {signal_name(signum)}: stopping (HOLD, closing the open files, stopping the devices); "
+                "a second signal forces the exit")
+            stop.set()
+
+        with SHUTDOWN.stopping_with(on_signal, asyncio.get_running_loop()):
+            return await run_headless(cfg, args.duration, log=log, record=args.record,
+                                      leader_options=leader_options, stop=stop)
+
+    # A signal while the figures are written is noted; the shutdown is under way already.
+    with SHUTDOWN.deferring():
+        session, stats = asyncio.run(run())
+        if SHUTDOWN.signum is not None:
+            stats["stopped_by"] = signal_name(SHUTDOWN.signum)
+        if args.stats_json:
+            write_stats(stats, args.stats_json)
+        _run_summary(stats)
+    if SHUTDOWN.signum is not None:
+        log(f"copilot run: stopped by {signal_name(SHUTDOWN.signum)}")
+    failed = bool(stats.get("recording", {}).get("error"))
+    return 1 if failed else 0
+
+
+def _run_summary(stats: dict[str, Any]) -> None:
     control = stats["loops"]["control"]
     print(
         f"control {control['hz']:.1f} Hz, p99 {control['period_ms_p99']:.3f} ms, {control['overruns']} overruns; "
@@ -84,7 +128,6 @@ def _run(args: argparse.Namespace) -> int:
         r = stats["recording"]
         print(f"recorded {r['demos']} demos, {r['clips']} clips, {r['steps']} steps, {r['dropped']} dropped "
               f"under {r['dir']}" + (f"; error: {r['error']}" if r["error"] else ""), file=sys.stderr)
-    return 0
 
 
 def _bench_loop(args: argparse.Namespace) -> int:
@@ -98,17 +141,20 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     run = sub.add_parser("run", help="run the controller (headless, on the simulated devices)")
     run.add_argument("--sim", action="store_true", help="simulated leader and MuJoCo follower")
     run.add_argument("--headless", action="store_true", help="no console: run the scenario and exit")
-    run.add_argument("--duration", type=float, default=10.0, help="run length [s]")
-    run.add_argument("--stats-json", default=None, help="write the run statistics to this file")
+    run.add_argument("--duration", type=positive_float, default=10.0, help="run length [s]")
+    run.add_argument("--stats-json", default=None, metavar="FILE",
+                     help="write the run statistics to this file (checked writable before the run; default: none)")
     run.add_argument("--config", default=None, help="TOML configuration (default: the simulated setup)")
-    run.add_argument("--record", default=None, metavar="DIR", help="record demos and takeover clips under DIR")
+    run.add_argument("--record", default=None, metavar="DIR", help="record demos and takeover clips under DIR (created; default: no recording)")
     run.add_argument(
         "--leader", default=None, metavar="DRIVER",
-        help="leader driver, overriding the config (sim, emulated: the real serial driver on the firmware emulator)",
+        help="leader driver, overriding the config (sim, emulated: the real serial driver on the firmware emulator; "
+             "default: the config's)",
     )
     run.add_argument(
         "--leader-faults", default=None, metavar="PROFILE",
-        help="faults of the emulated leader: noisy (bit flips, garbage) or disconnect (port away at 5 s for 2 s)",
+        help="faults of the emulated leader: noisy (bit flips, garbage) or disconnect (port away at 5 s for 2 s; "
+             "default: none)",
     )
     run.set_defaults(func=_run)
 
@@ -120,20 +166,20 @@ def _add_bench(sub: argparse._SubParsersAction) -> argparse._SubParsersAction:
     ik = bsub.add_parser("ik", help="IK success, accuracy and time on a URDF")
     ik.add_argument("--urdf", required=True, help="URDF path, or relative to example-robot-data's robots/")
     ik.add_argument("--ee", required=True, help="end-effector frame name")
-    ik.add_argument("--samples", type=int, default=2000)
-    ik.add_argument("--seed", type=int, default=0)
+    ik.add_argument("--samples", type=positive_int, default=2000, help="poses tried in each test")
+    ik.add_argument("--seed", type=non_negative_int, default=0, help="random seed")
     ik.add_argument("--json", action="store_true", help="print compact JSON on one line")
     ik.set_defaults(func=_bench_ik)
 
     mp = bsub.add_parser("mapping", help="one full mapping tick: reference leader and Panda")
-    mp.add_argument("--ticks", type=int, default=5000)
-    mp.add_argument("--seed", type=int, default=0)
-    mp.add_argument("--json", action="store_true")
+    mp.add_argument("--ticks", type=positive_int, default=5000, help="ticks timed")
+    mp.add_argument("--seed", type=non_negative_int, default=0, help="random seed")
+    mp.add_argument("--json", action="store_true", help="print compact JSON on one line")
     mp.set_defaults(func=_bench_mapping)
 
     lp = bsub.add_parser("loop", help="the 1 kHz control loop on the simulated devices")
-    lp.add_argument("--duration", type=float, default=10.0)
-    lp.add_argument("--json", action="store_true")
+    lp.add_argument("--duration", type=positive_float, default=10.0, help="measured time [s]")
+    lp.add_argument("--json", action="store_true", help="print compact JSON on one line")
     lp.set_defaults(func=_bench_loop)
     return bsub
 
@@ -146,8 +192,11 @@ EXTENSIONS: tuple[str, ...] = ("drivers.cli", "drivers.can_cli", "copilot.record
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser (also used by the tests)."""
-    parser = argparse.ArgumentParser(prog="copilot", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = Parser(prog="copilot", description=DESCRIPTION,
+                    epilog="exit status: 0 done, 1 failed, 2 bad argument or configuration, "
+                           "128+N stopped by signal N (130 Ctrl-C, 143 SIGTERM) after a safe shutdown")
+    parser.add_argument("--version", action="version", version=f"copilot {version()}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_run(sub)
     bench = _add_bench(sub)
     for name in EXTENSIONS:
@@ -162,13 +211,30 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``copilot`` console script; returns the exit status."""
-    args = build_parser().parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except CopilotError as err:
-        print(f"copilot: error: {err}", file=sys.stderr)
-        return 2
+    """Entry point of the ``copilot`` console script; returns the exit status.
+
+    SIGINT, SIGTERM and SIGHUP go through :data:`copilot.shutdown.SHUTDOWN` for the whole
+    command: 128 + the signal number after a safe stop, no traceback.
+    """
+    from copilot.shutdown import SHUTDOWN, Interrupted, exit_code, signal_name
+
+    with SHUTDOWN.installed():
+        try:
+            args = build_parser().parse_args(argv)
+            try:
+                code = int(args.func(args) or 0)
+            except CopilotError as err:
+                print(f"copilot: error: {err}", file=sys.stderr)
+                code = 2
+            return SHUTDOWN.exit_code(code)
+        except Interrupted as stop:
+            # A command that cannot stop gracefully (training, an export) was interrupted: its
+            # ``finally`` blocks ran, a file being written stays under its temporary name.
+            with SHUTDOWN.deferring():
+                print(f"copilot: stopped by {signal_name(stop.signum)}", file=sys.stderr)
+            return exit_code(stop.signum)
+        except KeyboardInterrupt:  # SIGINT before the handler was installed (start-up)
+            return exit_code(2)
 
 
 if __name__ == "__main__":  # pragma: no cover

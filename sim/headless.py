@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import gc
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Awaitable, Callable
@@ -18,6 +17,7 @@ import numpy as np
 
 from copilot.config import CopilotConfig
 from copilot.controller import Controller
+from copilot.jsonio import write_json
 from copilot.kinematics import RobotModel, reference_leader_urdf
 from copilot.messages import OperatorAction
 from copilot.policy import policy_from_config
@@ -99,18 +99,51 @@ def scenario_steps(duration_s: float, *, record: bool = False) -> list[Step]:
     return steps
 
 
+REFUSAL_WAIT_S = 0.5  # longest wait for the controller to apply a step before printing it [s]
+RESUME_RETRY_S = 2.0  # a resume refused for a passing reason (stale data at start-up) is tried again this long [s]
+RESUME_RETRY_EVERY_S = 0.05  # [s]
+
+
 async def _play(session: Session, steps: list[Step], log: Callable[[str], None]) -> None:
+    """Play ``steps``; each is printed once the controller has applied it, as done or as refused
+    with the controller's reason (a fault from the operator's side, e.g. a take-over in HOLD).
+
+    A refused resume is tried again for up to ``RESUME_RETRY_S``, as a person would press the key
+    again (each refusal is printed): on a loaded machine the devices' first states can be stale.
+    """
     loop = asyncio.get_running_loop()
+    c = session.controller
     # The scenario's clock starts with the controller's first tick, as the run's duration does:
     # connecting the devices can take a while on a loaded machine.
-    meter = session.controller.meters["control"]
-    while meter.ticks == 0 and not session.controller.stopping.is_set():
+    meter = c.meters["control"]
+    while meter.ticks == 0 and not c.stopping.is_set():
         await asyncio.sleep(0.005)
-    t0 = loop.time()
-    for t, label, action in steps:
-        await asyncio.sleep(max(0.0, t0 + t - loop.time()))
-        log(f"[{t:6.2f} s] {label}")
+    faults = c.bus.faults.subscribe(maxsize=256)
+
+    async def apply(action: Callable[[Session], None]) -> list[str]:
+        faults.drain()
+        ticks = meter.ticks
         action(session)
+        # The command is applied at the start of the next tick: two ticks later it has been.
+        deadline = loop.time() + REFUSAL_WAIT_S
+        while meter.ticks < ticks + 2 and loop.time() < deadline and not c.stopping.is_set():
+            await asyncio.sleep(0.001)
+        return [f.reason for f in faults.drain() if f.source == "operator"]
+
+    try:
+        t0 = loop.time()
+        for t, label, action in steps:
+            await asyncio.sleep(max(0.0, t0 + t - loop.time()))
+            refused = await apply(action)
+            give_up = loop.time() + RESUME_RETRY_S
+            while refused and all(r.startswith("cannot resume") for r in refused) and loop.time() < give_up \
+                    and not c.stopping.is_set():
+                log(f"[{t:6.2f} s] {label}: refused: {'; '.join(refused)}; trying again")
+                await asyncio.sleep(RESUME_RETRY_EVERY_S)
+                refused = await apply(action)
+            log(f"[{t:6.2f} s] {label}" + (f": refused: {'; '.join(refused)}" if refused else ""))
+    finally:
+        faults.close()
 
 
 LEADER_LINK_COUNTERS = ("frames_ok", "frames_bad_crc", "bytes_skipped", "seq_gaps", "reconnects")
@@ -178,12 +211,14 @@ async def run_headless(
     extra: Callable[[Session], Awaitable[None]] | None = None,
     record: str | Path | None = None,
     leader_options: dict[str, Any] | None = None,
+    stop: asyncio.Event | None = None,
 ) -> tuple[Session, dict[str, Any]]:
     """Run the controller for ``duration_s`` (with the scenario) and return its statistics.
 
     With ``record`` (a directory), demos and takeover clips are recorded there (``cfg.recording``
     gives the rest) and the statistics gain ``"recording"``. ``leader_options`` go to the leader's
-    factory (``{"faults": "noisy"}`` for the emulated leader).
+    factory (``{"faults": "noisy"}`` for the emulated leader). Setting ``stop`` ends the run early
+    the safe way (HOLD, every open file closed, the devices stopped), figures as for a full run.
     """
     window = int(cfg.loops.control_hz * (duration_s + 5))
     session = build_session(cfg, stats_window=window, leader_options=leader_options)
@@ -201,6 +236,8 @@ async def run_headless(
         session.controller.send(OperatorAction.RESUME, origin="headless")
     if extra is not None:
         tasks.append(asyncio.create_task(extra(session)))
+    if stop is not None:
+        tasks.append(asyncio.create_task(_stop_on(stop, session.controller)))
     try:
         await session.controller.run(duration_s)
     finally:
@@ -212,6 +249,11 @@ async def run_headless(
     if recording is not None:
         stats["recording"] = recording.stats()
     return session, stats
+
+
+async def _stop_on(event: asyncio.Event, controller: Controller) -> None:
+    await event.wait()
+    controller.stop()
 
 
 class SessionRecording:
@@ -281,5 +323,5 @@ class SessionRecording:
 
 
 def write_stats(stats: dict[str, Any], path: str | Path) -> None:
-    """Write the statistics as JSON."""
-    Path(path).write_text(json.dumps(stats, indent=2) + "\n")
+    """Write the statistics as strict JSON (non-finite figures as null), atomically."""
+    write_json(path, stats)

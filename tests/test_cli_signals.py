@@ -1,0 +1,195 @@
+"""Signals as a user (or systemd, docker, ``timeout``) sends them to a running ``copilot``.
+
+Every test runs ``copilot`` as a subprocess in a session of its own and waits for conditions with
+deadlines. SIGTERM / SIGINT while a takeover clip is open must leave only closed, verified files,
+the statistics file, no traceback, and exit 128 + the signal; a second signal forces a fast exit
+that still leaves no file that looks valid and is not; no process of the run outlives it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+import h5py
+import pytest
+
+from copilot.recording.dataset import verify_file
+
+ROOT = Path(__file__).resolve().parents[1]
+START_S = 90.0  # a loaded 2-core machine: imports, MuJoCo's process, the first tick [s]
+STOP_S = 60.0  # the safe shutdown: the writer finishes its queue, the devices stop [s]
+
+
+class Copilot:
+    """``python -m copilot.cli ARGS`` in its own session, stderr collected line by line."""
+
+    def __init__(self, *args: str, cwd: Path) -> None:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.proc = subprocess.Popen([sys.executable, "-m", "copilot.cli", *args], cwd=cwd, env=env,
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True, start_new_session=True)
+        self.lines: list[str] = []
+        self.out = ""
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        self._out_reader = threading.Thread(target=self._read_out, daemon=True)
+        self._out_reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            self.lines.append(line.rstrip("\n"))
+
+    def _read_out(self) -> None:
+        assert self.proc.stdout is not None
+        self.out = self.proc.stdout.read()
+
+    @property
+    def err(self) -> str:
+        return "\n".join(self.lines)
+
+    def wait_for(self, done: Callable[[], bool], timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        while not done():
+            if self.proc.poll() is not None:
+                raise AssertionError(f"copilot exited ({self.proc.returncode}) before {what}:\n{self.err}")
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no {what} within {timeout} s:\n{self.err}")
+            time.sleep(0.02)
+
+    def wait_line(self, text: str, timeout: float = START_S) -> None:
+        self.wait_for(lambda: any(text in line for line in self.lines), timeout, repr(text))
+
+    def send(self, sig: int) -> None:
+        os.kill(self.proc.pid, sig)
+
+    def finish(self, timeout: float = STOP_S) -> int:
+        try:
+            rc = self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise AssertionError(f"copilot did not exit within {timeout} s of the signal:\n{self.err}") from None
+        self._reader.join(10)
+        self._out_reader.join(10)
+        assert_session_gone(self.proc.pid)
+        return rc
+
+    def kill(self) -> None:
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        self.proc.wait(10)
+
+
+def _session_members(sid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if fields[0] != "Z" and int(fields[3]) == sid:  # state, ppid, pgrp, session
+            out.append(int(d.name))
+    return out
+
+
+def assert_session_gone(sid: int, timeout: float = 15.0) -> None:
+    """No process of the run's session (the MuJoCo physics process, ...) is left behind."""
+    deadline = time.monotonic() + timeout
+    while (left := _session_members(sid)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if left:
+        for pid in left:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        raise AssertionError(f"processes of the run outlived it (killed now): {left}")
+
+
+@pytest.fixture
+def running():
+    started: list[Copilot] = []
+
+    def start(*args: str, cwd: Path) -> Copilot:
+        c = Copilot(*args, cwd=cwd)
+        started.append(c)
+        return c
+
+    yield start
+    for c in started:
+        if c.proc.poll() is None:
+            c.kill()
+
+
+def _open_clip(tmp_path: Path, running) -> tuple[Copilot, Path, Path]:
+    """A recorded run, stopped at a moment when a takeover clip is open."""
+    rec, stats = tmp_path / "rec", tmp_path / "stats.json"
+    c = running("run", "--sim", "--headless", "--duration", "8", "--record", str(rec), "--stats-json", str(stats),
+                cwd=tmp_path)
+    c.wait_line("take over to TELEOP")
+    clips = rec / "default" / "clips"
+    c.wait_for(lambda: any(clips.glob("*.hdf5.tmp")), 10.0, "the clip's .tmp file")
+    return c, rec, stats
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_signal_while_a_clip_is_open_closes_it_and_writes_the_figures(tmp_path: Path, running, sig: int) -> None:
+    c, rec, stats = _open_clip(tmp_path, running)
+    c.send(sig)
+    rc = c.finish()
+    assert rc == 128 + sig, c.err
+    assert "Traceback" not in c.err
+    assert f"stopped by {signal.Signals(sig).name}" in c.err
+    assert "recorded 1 demos, 1 clips" in c.err  # the summary
+    assert not list(rec.rglob("*.tmp")), "an open file was left unclosed"
+    files = sorted(rec.rglob("*.hdf5"))
+    assert [f.parent.name for f in files] == ["clips", "demos"]
+    for f in files:
+        assert verify_file(f) == [], f
+    with h5py.File(rec / "default" / "clips" / "clip_000001.hdf5", "r") as h:
+        # Closed by the shutdown's HOLD, not by the scenario's own stop at 6 s.
+        assert "scenario" not in str(h.attrs["end_reason"]), h.attrs["end_reason"]
+    figures = json.loads(stats.read_text(), parse_constant=lambda s: pytest.fail(f"not JSON: {s}"))
+    assert figures["stopped_by"] == signal.Signals(sig).name
+    assert figures["recording"]["clips"] == 1 and figures["recording"]["error"] == ""
+    assert figures["holds"][-1]["reason"] == "shutdown"
+
+
+def test_a_second_signal_forces_the_exit_and_leaves_no_false_file(tmp_path: Path, running) -> None:
+    c, rec, stats = _open_clip(tmp_path, running)
+    # Two different signals: two of the same kind sent at once would merge into one pending
+    # signal. Whichever the process takes first starts the shutdown, the other one forces it.
+    c.send(signal.SIGHUP)
+    c.send(signal.SIGTERM)
+    rc = c.finish()
+    assert rc == 143, c.err
+    assert "Traceback" not in c.err
+    assert "forced exit" in c.err
+    # Whatever the forced exit caught mid-way is a .tmp; every .hdf5 is whole.
+    for f in rec.rglob("*.hdf5"):
+        assert verify_file(f) == [], f
+    if stats.exists():  # written atomically: whole or absent
+        json.loads(stats.read_text())
+
+
+def test_sighup_stops_an_unrecorded_run_with_its_figures(tmp_path: Path, running) -> None:
+    stats = tmp_path / "s.json"
+    c = running("run", "--sim", "--headless", "--duration", "30", "--stats-json", str(stats), cwd=tmp_path)
+    c.wait_line("resume into TELEOP")
+    c.send(signal.SIGHUP)
+    assert c.finish() == 129, c.err
+    assert "Traceback" not in c.err
+    assert json.loads(stats.read_text())["stopped_by"] == "SIGHUP"
+    assert "control " in c.err  # the summary
