@@ -2,6 +2,7 @@
 
     copilot experiment --task can --warmup 20 --added 20 --rollouts 50 --seed 0 --out runs/can
     copilot experiment alpha --out runs/alpha
+    copilot experiment report results/ [--json] [--png FILE] [--interval bootstrap|wilson]
 
 Registering is cheap: :mod:`sim.experiment` (MuJoCo, torch) is imported only when a command runs.
 """
@@ -27,6 +28,10 @@ def _sizes(args: argparse.Namespace) -> tuple[tuple[str, object], ...]:
 def _experiment(args: argparse.Namespace) -> int:
     import os
 
+    if args.study == "report" or args.dir is not None or args.json or args.png or args.interval:
+        from sim.report import command_from_args
+
+        return command_from_args(args)
     if args.obs == "image":
         # Offscreen rendering in this process: MuJoCo picks its GL backend when first imported.
         os.environ.setdefault("MUJOCO_GL", "egl")
@@ -69,7 +74,13 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     """Add ``experiment`` to the ``copilot`` parser."""
     ex = sub.add_parser("experiment", help="the paper's experiment in simulation (or: experiment alpha)",
                         description=__doc__.splitlines()[0])
-    ex.add_argument("study", nargs="?", choices=["alpha"], help="run the alpha study instead of the protocol")
+    ex.add_argument("study", nargs="?", choices=["alpha", "report"],
+                    help="run the alpha study instead of the protocol, or report the results under DIR")
+    ex.add_argument("dir", nargs="?", metavar="DIR", help="report: the folder searched for results.json")
+    ex.add_argument("--json", action="store_true", help="report: print one JSON object instead of the tables")
+    ex.add_argument("--png", default=None, metavar="FILE", help="report: draw the figure (needs the [plot] extra)")
+    ex.add_argument("--interval", choices=["bootstrap", "wilson"], default=None,
+                    help="report: the 95%% interval shown (default: bootstrap over seeds and rollouts)")
     ex.add_argument("--task", choices=["can", "square", "cubes", "hanoi"], default=None)
     ex.add_argument("--warmup", type=int, default=20, help="demonstrations of the base policy")
     ex.add_argument("--added", type=int, default=20, help="trajectories each method adds")
