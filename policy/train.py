@@ -5,10 +5,17 @@ starts from a policy and trains on the base demos plus the clips (D0 and C), kee
 policy's normalisation. The loss is ACT's: L1 between the predicted and the recorded action chunk
 (padding masked) plus ``kl_weight`` times the CVAE's KL divergence, optimised with AdamW.
 
-Intervention weighting (as Sirius's intervention-weighted regression): every batch is drawn so that
-clip samples make up ``intervention_share`` of it (default 50 %), so they carry that share of the
-loss however few clips there are next to the demos. With weighting off, samples are drawn
-uniformly.
+Intervention weighting (``clip_share_mode``), so that a few clips are not drowned by the demos:
+
+- ``fixed``: every batch is drawn so that clip samples make up ``intervention_share`` of it
+  (default 50 %), however few clips there are (HG-DAgger / IWR's balanced batches);
+- ``proportional``: the share follows the clips' size: ``clip_share_scale`` times the clips' share
+  of all samples, held within [``clip_share_floor``, ``clip_share_cap``];
+- ``loss_weight``: batches drawn uniformly, clip samples weighted in the loss so that they carry
+  ``intervention_share`` of it in expectation (Sirius's intervention-weighted regression, which
+  reweights samples rather than resampling them).
+
+With weighting off, samples are drawn uniformly and weighted alike.
 
 The same code runs under ``torchrun --nproc_per_node N``: each process draws its own batches,
 DistributedDataParallel averages the gradients (gloo on CPUs, NCCL on GPUs), and rank 0 alone
@@ -35,7 +42,35 @@ from policy.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from policy.data import Batch, ChunkDataset, Episode, fingerprint, load_episodes, split_episodes
 from policy.normalize import Normalizer, normalize_images
 
-__all__ = ["TrainConfig", "TrainProgress", "TrainResult", "train", "finetune", "evaluate", "model_config_for"]
+__all__ = ["TrainConfig", "TrainProgress", "TrainResult", "train", "finetune", "evaluate", "model_config_for",
+           "clip_share", "clip_loss_weight", "CLIP_SHARE_MODES"]
+
+
+CLIP_SHARE_MODES = ("fixed", "proportional", "loss_weight")
+
+
+def clip_share(cfg: "TrainConfig", n_clip: int, n_demo: int) -> float:
+    """The share of the loss the clip samples carry under ``cfg``: [0, 1) [-] (0 with no clips,
+    no demos or weighting off).
+
+    Args:
+        n_clip, n_demo: the training samples of each kind.
+    """
+    if not cfg.intervention_weighting or n_clip == 0 or n_demo == 0:
+        return 0.0
+    if cfg.clip_share_mode == "proportional":
+        natural = n_clip / (n_clip + n_demo)
+        return min(cfg.clip_share_cap, max(cfg.clip_share_floor, cfg.clip_share_scale * natural))
+    return cfg.intervention_share
+
+
+def clip_loss_weight(cfg: "TrainConfig", n_clip: int, n_demo: int) -> float:
+    """The loss weight of a clip sample against a demo sample's 1 ("loss_weight" mode; else 1):
+    chosen so that, drawn uniformly, clips carry ``clip_share`` of the loss in expectation."""
+    share = clip_share(cfg, n_clip, n_demo)
+    if cfg.clip_share_mode != "loss_weight" or share == 0.0:
+        return 1.0
+    return max(1.0, share / (1.0 - share) * n_demo / n_clip)
 
 
 def _check(cond: bool, msg: str) -> None:
@@ -61,6 +96,12 @@ class TrainConfig:
         intervention_weighting: draw clip samples at a fixed share of each batch; the validation
             loss then weighs held-out clips and demos by the same shares.
         intervention_share: that share (0, 1) [-].
+        clip_share_mode: how clips are weighted: "fixed", "proportional" or "loss_weight" (see
+            the module's docstring).
+        clip_share_floor: the least share of a batch for clips in "proportional" mode (0, 1) [-].
+        clip_share_cap: the largest share in "proportional" mode (0, 1) [-].
+        clip_share_scale: the clips' share of all samples is multiplied by this in
+            "proportional" mode [-].
         keep_best: write the weights of the best validation (checked every ``val_every`` steps
             and at the end) rather than the last; for deployment, not for resuming exactly.
         std_floor: floor of the normalisation's std (a from-scratch run).
@@ -84,6 +125,10 @@ class TrainConfig:
     val_max_samples: int = 4096
     intervention_weighting: bool = True
     intervention_share: float = 0.5
+    clip_share_mode: str = "fixed"
+    clip_share_floor: float = 0.1
+    clip_share_cap: float = 0.5
+    clip_share_scale: float = 2.0
     keep_best: bool = False
     std_floor: float = 1e-2
     seed: int = 0
@@ -107,6 +152,12 @@ class TrainConfig:
             _check(math.isfinite(v) and v >= 0, f"{name}: must be a finite number >= 0, got {v!r}")
         _check(0.0 <= self.val_fraction < 1.0, f"val_fraction: must be in [0, 1), got {self.val_fraction!r}")
         _check(0.0 < self.intervention_share < 1.0, f"intervention_share: must be in (0, 1), got {self.intervention_share!r}")
+        _check(self.clip_share_mode in CLIP_SHARE_MODES,
+               f"clip_share_mode: must be one of {', '.join(CLIP_SHARE_MODES)}, got {self.clip_share_mode!r}")
+        _check(0.0 < self.clip_share_floor <= self.clip_share_cap < 1.0,
+               f"clip_share_floor, clip_share_cap: need 0 < floor <= cap < 1, got {self.clip_share_floor!r}, {self.clip_share_cap!r}")
+        _check(math.isfinite(self.clip_share_scale) and self.clip_share_scale > 0,
+               f"clip_share_scale: must be a finite number > 0, got {self.clip_share_scale!r}")
         _check(self.std_floor > 0, f"std_floor: must be > 0, got {self.std_floor!r}")
         _check(self.device in ("auto", "cpu", "cuda"), f"device: must be auto, cpu or cuda, got {self.device!r}")
 
@@ -215,11 +266,18 @@ def _masked_l1(pred: Tensor, target: Tensor, pad: Tensor) -> Tensor:
     return per / (valid.sum(dim=(1, 2)) * pred.shape[-1]).clamp_min(1.0)
 
 
-def loss_of(model: nn.Module, batch: Batch, norm: Normalizer, kl_weight: float, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
-    """(loss, l1, kl) of one training batch: L1 plus ``kl_weight`` times the KL divergence."""
+def loss_of(model: nn.Module, batch: Batch, norm: Normalizer, kl_weight: float, device: torch.device,
+            clip_weight: float = 1.0) -> tuple[Tensor, Tensor, Tensor]:
+    """(loss, l1, kl) of one training batch: L1 plus ``kl_weight`` times the KL divergence; clip
+    samples weigh ``clip_weight`` in the L1 mean (1: all alike)."""
     state, images, actions, pad = _to(batch, norm, device)
     out = model(state, images, actions, pad)
-    l1 = _masked_l1(out.actions, actions, pad).mean()
+    per = _masked_l1(out.actions, actions, pad)
+    if clip_weight == 1.0:
+        l1 = per.mean()
+    else:
+        w = torch.where(batch.clip.to(per.device), clip_weight, 1.0).to(per.dtype)
+        l1 = (per * w).sum() / w.sum()
     kl = kl_divergence(out.mu, out.logvar).mean()
     return l1 + kl_weight * kl, l1, kl
 
@@ -250,8 +308,9 @@ def _validate(model: nn.Module, run: "_Run", device: torch.device) -> float:
     parts = {k: evaluate(model, ds, run.norm, device, cfg.val_max_samples) for k, ds in run.val.items()}
     if not parts:
         return float("nan")
-    if cfg.intervention_weighting and len(parts) == 2:
-        return cfg.intervention_share * parts["clip"] + (1.0 - cfg.intervention_share) * parts["demo"]
+    share = clip_share(cfg, run.train.clip_indices.numel(), run.train.demo_indices.numel())
+    if share > 0.0 and len(parts) == 2:
+        return share * parts["clip"] + (1.0 - share) * parts["demo"]
     n = {k: len(ds) for k, ds in run.val.items()}
     return sum(parts[k] * n[k] for k in parts) / sum(n.values())
 
@@ -264,8 +323,11 @@ class _Sampler:
         self.n = len(data)
         self.clips, self.demos = data.clip_indices, data.demo_indices
         self.batch = cfg.batch_size
-        weighted = cfg.intervention_weighting and self.clips.numel() > 0 and self.demos.numel() > 0
-        self.n_clip = min(self.batch - 1, max(1, round(cfg.intervention_share * self.batch))) if weighted else 0
+        n_clip, n_demo = self.clips.numel(), self.demos.numel()
+        share = clip_share(cfg, n_clip, n_demo)
+        resample = share > 0.0 and cfg.clip_share_mode != "loss_weight"
+        self.n_clip = min(self.batch - 1, max(1, round(share * self.batch))) if resample else 0
+        self.clip_weight = clip_loss_weight(cfg, n_clip, n_demo)
 
     def draw(self) -> Tensor:
         if not self.n_clip:
@@ -448,7 +510,8 @@ def _loop(run: _Run, out: Path, d: _Dist, progress: bool, on_progress: Callable[
     with _progress_bar(progress and d.main) as bar:
         task = bar.add_task(run.kind, total=cfg.steps, completed=run.start_step, loss=float("nan"), sps=0.0)
         for step in range(run.start_step + 1, cfg.steps + 1):
-            loss, _, _ = loss_of(net, run.train.batch(sampler.draw()), run.norm, cfg.kl_weight, d.device)
+            loss, _, _ = loss_of(net, run.train.batch(sampler.draw()), run.norm, cfg.kl_weight, d.device,
+                                 sampler.clip_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip > 0:

@@ -25,6 +25,12 @@ def _sizes(args: argparse.Namespace) -> tuple[tuple[str, object], ...]:
     return tuple(out)
 
 
+def _recipes() -> tuple[str, ...]:
+    from sim.experiment import RECIPES
+
+    return tuple(RECIPES)
+
+
 def _experiment(args: argparse.Namespace) -> int:
     import os
 
@@ -57,7 +63,7 @@ def _experiment(args: argparse.Namespace) -> int:
     if args.task is None:
         raise ConfigError("copilot experiment needs --task (one of can, square, cubes, hanoi) or the 'alpha' study")
     train = TrainSettings(steps=args.train_steps, finetune_steps=args.finetune_steps, batch_size=args.batch_size,
-                          sizes=_sizes(args))
+                          sizes=_sizes(args), clip_share_mode=args.clip_share_mode, holdout_check=args.holdout_check)
     cfg = ExperimentConfig(
         task=args.task, warmup=args.warmup, added=args.added, rollouts=args.rollouts, seed=args.seed, obs=args.obs,
         finetune_every=args.finetune_every, workers=args.workers, leader=args.leader, rig=rig, train=train,
@@ -65,6 +71,16 @@ def _experiment(args: argparse.Namespace) -> int:
     )
     if args.obs == "image" and args.image_size is not None:
         cfg = replace(cfg, rig=replace(cfg.rig, image_size=tuple(args.image_size)))
+    if args.study == "recipes":
+        from sim.experiment import run_recipe_study
+
+        recipes = tuple(args.recipes.split(",")) if args.recipes else _recipes()
+        res = run_recipe_study(cfg, recipes, progress=not args.quiet)
+        for name, r in res["recipes"].items():
+            print(f"{name:>22}: total {r['total']:5.1f} %  (S1 {r['stage1']:.0f}, S2 {r['stage2']:.0f}); {r['verdict']}")
+        print(f"{'base (warm-up)':>22}: total {res['base_warmup']['total']:5.1f} %; {res['clips']} clips")
+        print(f"wrote {cfg.out}/recipes.json", file=sys.stderr)
+        return 0
     run_experiment(cfg, progress=not args.quiet, echo=echo)
     print(f"wrote {cfg.out}/results.json", file=sys.stderr)
     return 0
@@ -74,8 +90,9 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     """Add ``experiment`` to the ``copilot`` parser."""
     ex = sub.add_parser("experiment", help="the paper's experiment in simulation (or: experiment alpha)",
                         description=__doc__.splitlines()[0])
-    ex.add_argument("study", nargs="?", choices=["alpha", "report"],
-                    help="run the alpha study instead of the protocol, or report the results under DIR")
+    ex.add_argument("study", nargs="?", choices=["alpha", "report", "recipes"],
+                    help="run the alpha study instead of the protocol, report the results under DIR, or compare "
+                         "fine-tune recipes on one (development) seed")
     ex.add_argument("dir", nargs="?", metavar="DIR", help="report: the folder searched for results.json")
     ex.add_argument("--json", action="store_true", help="report: print one JSON object instead of the tables")
     ex.add_argument("--png", default=None, metavar="FILE", help="report: draw the figure (needs the [plot] extra)")
@@ -97,6 +114,11 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     ex.add_argument("--train-steps", type=int, default=2000, help="optimiser steps of a from-scratch training")
     ex.add_argument("--finetune-steps", type=int, default=1000, help="optimiser steps of a fine-tune")
     ex.add_argument("--batch-size", type=int, default=64)
+    ex.add_argument("--clip-share-mode", choices=["fixed", "proportional", "loss_weight"], default="fixed",
+                    help="the fine-tune's clip weighting (default: %(default)s)")
+    ex.add_argument("--holdout-check", action="store_true",
+                    help="keep the base policy when the fine-tuned one is worse on held-out clips and demos")
+    ex.add_argument("--recipes", default=None, help="recipes: comma-separated recipe names (default: all)")
     for name in ("chunk", "d_model", "ff_dim", "enc_layers", "dec_layers", "cvae_layers", "latent_dim", "heads"):
         ex.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=None, help="ACT size")
     ex.add_argument("--image-size", nargs=2, type=int, default=None, metavar=("W", "H"), help="recorded image size [px]")

@@ -62,6 +62,7 @@ from copilot.messages import Mode, OperatorAction
 from copilot.policy import Policy
 from sim.leader import SimLeader
 from sim.mujoco_scene import SceneConfig
+from sim.progress import Progress
 from sim.operator import Gate, GateConfig, HandConfig, ScriptedOperator, Takeover
 from sim.tasks import TASKS, make_task
 from sim.tasks.base import Plan, Task, Waypoint
@@ -76,6 +77,8 @@ __all__ = [
     "collect_demo",
     "run_rollout",
     "run_experiment",
+    "run_recipe_study",
+    "RECIPES",
     "AlphaConfig",
     "run_alpha_study",
     "alignment_phase",
@@ -164,7 +167,14 @@ class TrainSettings:
         lr: learning rate of a from-scratch run.
         finetune_lr: learning rate of a fine-tune (a third of it: the policy starts converged).
         sizes: ACT sizes (``policy.act.ActConfig`` fields other than joints, extra_dim, cameras).
-        intervention_share: share of clip samples in each fine-tuning batch [-].
+        intervention_share: share of clip samples in each fine-tuning batch [-] ("fixed" and
+            "loss_weight" recipes).
+        clip_share_mode: the fine-tune recipe's clip weighting: "fixed", "proportional" or
+            "loss_weight" (``policy.train.TrainConfig``).
+        holdout_check: hold out ``holdout_fraction`` of the clips and demos in the final
+            fine-tune and keep the policy it started from when the fine-tuned one is not better
+            on them (validation L1, weighed as the batches weigh the kinds).
+        holdout_fraction: that share of the episodes, per kind [-].
     """
 
     steps: int = 2000
@@ -174,14 +184,32 @@ class TrainSettings:
     finetune_lr: float = 1e-4
     sizes: tuple[tuple[str, Any], ...] = ()
     intervention_share: float = 0.5
+    clip_share_mode: str = "fixed"
+    holdout_check: bool = False
+    holdout_fraction: float = 0.2
+
+    def __post_init__(self) -> None:
+        from policy.train import CLIP_SHARE_MODES
+
+        if self.clip_share_mode not in CLIP_SHARE_MODES:
+            raise ConfigError(f"clip_share_mode: must be one of {', '.join(CLIP_SHARE_MODES)}, got {self.clip_share_mode!r}")
+        if not 0.0 < self.holdout_fraction < 1.0:
+            raise ConfigError(f"holdout_fraction: must be in (0, 1), got {self.holdout_fraction!r}")
 
     def config(self, *, steps: int, seed: int, finetune: bool = False) -> Any:
         from policy.train import TrainConfig
 
         lr = self.finetune_lr if finetune else self.lr
+        held = finetune and self.holdout_check
         return TrainConfig(steps=steps, batch_size=self.batch_size, lr=lr, seed=seed, threads=1,
-                           val_fraction=0.0, val_every=0, log_every=max(1, min(50, steps)),
-                           intervention_share=self.intervention_share, device="cpu")
+                           val_fraction=self.holdout_fraction if held else 0.0, val_every=0,
+                           log_every=max(1, min(50, steps)), intervention_share=self.intervention_share,
+                           clip_share_mode=self.clip_share_mode, device="cpu")
+
+    @property
+    def recipe(self) -> str:
+        """The fine-tune recipe's name ("fixed", "proportional+holdout", ...)."""
+        return self.clip_share_mode + ("+holdout" if self.holdout_check else "")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -808,7 +836,24 @@ def _train_job(data: list[str], out: str, steps: int, settings: TrainSettings, s
     cfg = settings.config(steps=steps, seed=seed, finetune=init is not None)
     r = train(data, out, cfg=cfg, sizes=None if init else sizes, init=init)
     return {"path": str(r.path), "steps": r.steps, "first_loss": r.first_loss, "train_loss": r.train_loss,
+            "val_loss": _finite(r.val_loss), "val_loss_before": _finite(r.val_loss_before),
             "seconds": time.perf_counter() - t0, "demos": r.demos, "clips": r.clips, "samples_per_s": r.samples_per_s}
+
+
+def _finite(x: float) -> float | None:
+    """A figure for strict JSON: None for NaN or inf."""
+    return float(x) if math.isfinite(x) else None
+
+
+def _holdout_verdict(ft: dict[str, Any], start: str) -> tuple[str, str]:
+    """(the checkpoint to deploy, why) after a fine-tune checked on held-out clips and demos:
+    the fine-tuned one unless it is worse than the policy it started from."""
+    before, after = ft.get("val_loss_before"), ft.get("val_loss")
+    if before is None or after is None:
+        return ft["path"], "no held-out samples: the fine-tuned policy is kept"
+    if after > before:
+        return start, f"held-out L1 {after:.4f} > {before:.4f} before: the base policy is kept"
+    return ft["path"], f"held-out L1 {after:.4f} <= {before:.4f} before: the fine-tuned policy is deployed"
 
 
 def _eval_job(task: str, rig_cfg: RigConfig, checkpoint: str, seeds: list[int]) -> list[EpisodeResult]:
@@ -828,37 +873,6 @@ def _pct(values: Sequence[bool]) -> float:
 def _scores(results: Sequence[EpisodeResult]) -> dict[str, float]:
     return {"stage1": _pct([r.stage1 for r in results]), "stage2": _pct([r.stage2 for r in results]),
             "total": _pct([r.total for r in results])}
-
-
-class _Progress:
-    """A rich progress bar on stderr, one line per phase (silent when disabled)."""
-
-    def __init__(self, enabled: bool) -> None:
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self.bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                            TextColumn("{task.fields[info]}"), TimeElapsedColumn(),
-                            console=Console(stderr=True), disable=not enabled)
-        self.ids: dict[str, Any] = {}
-        self.totals: dict[str, int] = {}
-
-    def __enter__(self) -> "_Progress":
-        self.bar.__enter__()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.bar.__exit__(*exc)
-
-    def add(self, key: str, text: str, total: int) -> None:
-        self.ids[key] = self.bar.add_task(text, total=total, info="")
-        self.totals[key] = total
-
-    def advance(self, key: str, n: int = 1, info: str = "") -> None:
-        self.bar.update(self.ids[key], advance=n, info=info)
-
-    def done(self, key: str, info: str = "") -> None:
-        self.bar.update(self.ids[key], completed=self.totals[key], info=info)
 
 
 class _Jobs:
@@ -885,7 +899,7 @@ class _Jobs:
             self.pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _collect_demos(rig: Rig, cfg: ExperimentConfig, count: int, start: int, root: Path, progress: _Progress, key: str,
+def _collect_demos(rig: Rig, cfg: ExperimentConfig, count: int, start: int, root: Path, progress: Progress, key: str,
                    log: list[dict[str, Any]]) -> tuple[list[EpisodeResult], int]:
     """``count`` successful demos from demo seeds ``start``...; failures are retried with new seeds."""
     kept: list[EpisodeResult] = []
@@ -921,7 +935,7 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
     jobs = _Jobs(cfg.workers)
     timings: dict[str, float] = {}
     try:
-        with _Progress(progress) as bar:
+        with Progress(progress) as bar:
             bar.add("warmup", "warm-up demos", cfg.warmup)
             bar.add("base", "train base policy", 1)
             bar.add("added", "added demos (baseline)", cfg.added)
@@ -930,26 +944,36 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
             bar.add("finetune", "fine-tune (copilot)", 1)
             bar.add("eval", "evaluate 3 policies", 3 * cfg.rollouts)
             t = time.perf_counter()
+            bar.start("warmup")
             # The demos of both sets live under one folder: a trainer given several folders names
             # each file relative to its own folder, and two recorders both start at demo_000001.
             warm, nxt = _collect_demos(rig, cfg, cfg.warmup, 0, data / "demos" / "warmup", bar, "warmup", log)
             timings["warmup_demos_s"] = time.perf_counter() - t
+            bar.done("warmup", f"{timings['warmup_demos_s']:.0f} s wall")
+            bar.start("base", "in a worker process")
             base_f = jobs.submit(_train_job, [str(data / "demos" / "warmup")], str(ckpt / "base.pt"), cfg.train.steps, cfg.train,
                                  cfg.seed, sizes, None)
             t = time.perf_counter()
+            bar.start("added")
             added, _ = _collect_demos(rig, cfg, cfg.added, nxt, data / "demos" / "added", bar, "added", log)
             timings["added_demos_s"] = time.perf_counter() - t
+            bar.done("added", f"{timings['added_demos_s']:.0f} s wall")
+            bar.start("full", "in a worker process")
             full_f = jobs.submit(_train_job, [str(data / "demos")], str(ckpt / "base_full.pt"),
                                  cfg.train.steps, cfg.train, cfg.seed, sizes, None)
             base = base_f.result()
             bar.done("base", f"loss {base['train_loss']:.3f}, {base['seconds']:.0f} s")
+            t = time.perf_counter()
             copilot_res, ft = _copilot(rig, cfg, base["path"], data, ckpt, jobs, bar, log)
+            timings["copilot_s"] = time.perf_counter() - t
             full = full_f.result()
             bar.done("full", f"loss {full['train_loss']:.3f}, {full['seconds']:.0f} s")
             t = time.perf_counter()
+            bar.start("eval")
             evals = _evaluate(cfg, {"base_warmup": base["path"], "base_full": full["path"], "copilot": ft["path"]},
                               jobs, bar)
             timings["evaluation_s"] = time.perf_counter() - t
+            bar.done("eval", f"{timings['evaluation_s']:.0f} s wall")
     finally:
         jobs.close()
     for name, results in evals.items():
@@ -1012,9 +1036,10 @@ def _plain(x: Any) -> Any:
     return x
 
 
-def _copilot(rig: Rig, cfg: ExperimentConfig, base_ckpt: str, data: Path, ckpt: Path, jobs: _Jobs, bar: _Progress,
-             log: list[dict[str, Any]]) -> tuple[list[EpisodeResult], dict[str, Any]]:
-    """Algorithm 1: deploy, intervene, record clips, fine-tune every K clips, redeploy."""
+def _copilot(rig: Rig, cfg: ExperimentConfig, base_ckpt: str, data: Path, ckpt: Path, jobs: _Jobs, bar: Progress,
+             log: list[dict[str, Any]], final_finetune: bool = True) -> tuple[list[EpisodeResult], dict[str, Any]]:
+    """Algorithm 1: deploy, intervene, record clips, fine-tune every K clips, redeploy (and,
+    with ``final_finetune``, the last fine-tune on all the clips)."""
     clips_root = data / "clips"
     current = base_ckpt
     policy = _act_policy(current)
@@ -1024,6 +1049,7 @@ def _copilot(rig: Rig, cfg: ExperimentConfig, base_ckpt: str, data: Path, ckpt: 
     count = 0
     last: dict[str, Any] = {}
     limit = cfg.max_copilot_rollouts or 5 * cfg.added
+    bar.start("copilot", f"at most {limit} rollouts")
     try:
         i = 0
         while with_interventions < cfg.added and i < limit:
@@ -1049,31 +1075,139 @@ def _copilot(rig: Rig, cfg: ExperimentConfig, base_ckpt: str, data: Path, ckpt: 
                 since = 0
     finally:
         policy.close()
+    bar.done("copilot", f"{len(results)} rollouts, {with_interventions} corrected")
     if not any(r.files for r in results):
         # The base policy never needed help in ``limit`` rollouts: there is nothing to fine-tune on,
         # and the copilot policy is the base policy (the results say so).
         bar.done("finetune", "no clips: the base policy is kept")
         return results, {"path": current, "count": count, "last": last}
+    if not final_finetune:
+        return results, {"path": current, "count": count, "last": last}
     count += 1
-    last = jobs.submit(_train_job, [str(data / "demos" / "warmup"), str(clips_root)], str(ckpt / "copilot.pt"),
-                       cfg.train.finetune_steps, cfg.train, cfg.seed + count, {}, current).result()
-    bar.done("finetune", f"loss {last['train_loss']:.3f}, {last['seconds']:.0f} s")
-    return results, {"path": last["path"], "count": count, "last": last}
+    bar.start("finetune", cfg.train.recipe)
+    last = finetune_job(cfg, data, clips_root, ckpt / "copilot.pt", current, count, jobs)
+    bar.done("finetune", f"loss {last['train_loss']:.3f}, {last['seconds']:.0f} s; {last['verdict']}")
+    return results, {"path": last["deployed"], "count": count, "last": last}
 
 
-def _evaluate(cfg: ExperimentConfig, checkpoints: dict[str, str], jobs: _Jobs, bar: _Progress) -> dict[str, list[EpisodeResult]]:
+def finetune_job(cfg: ExperimentConfig, data: Path, clips_root: Path, out: Path, start: str, count: int,
+                 jobs: "_Jobs") -> dict[str, Any]:
+    """The final fine-tune of the recipe in ``cfg.train`` (blocking); its figures with
+    ``deployed`` (the checkpoint to evaluate) and ``verdict`` (why)."""
+    last = jobs.submit(_train_job, [str(data / "demos" / "warmup"), str(clips_root)], str(out),
+                       cfg.train.finetune_steps, cfg.train, cfg.seed + count, {}, start).result()
+    if cfg.train.holdout_check:
+        deployed, verdict = _holdout_verdict(last, start)
+    else:
+        deployed, verdict = last["path"], "no held-out check"
+    return last | {"deployed": deployed, "verdict": verdict, "recipe": cfg.train.recipe}
+
+
+def _evaluate(cfg: ExperimentConfig, checkpoints: dict[str, str], jobs: _Jobs, bar: Progress) -> dict[str, list[EpisodeResult]]:
     seeds = [episode_seed(cfg.seed, "eval", i) for i in range(cfg.rollouts)]
     per = max(1, math.ceil(len(seeds) / max(1, 2 * cfg.workers)))  # small jobs: the bar moves, the load balances
     futures: list[tuple[str, Future]] = []
+    evaluated_as: dict[str, str] = {}  # checkpoint path -> the first name it is evaluated under
+    evaluated: set[str] = set()
     for name, path in checkpoints.items():
+        if path in evaluated_as:
+            continue
+        evaluated_as[path] = name
+        evaluated.add(name)
         for j in range(0, len(seeds), per):
             futures.append((name, jobs.submit(_eval_job, cfg.task, cfg.rig, path, seeds[j : j + per])))
     out: dict[str, list[EpisodeResult]] = {name: [] for name in checkpoints}
+    for name, path in checkpoints.items():
+        if name not in evaluated:  # the same checkpoint as an earlier name (a held-out check kept the base)
+            out[name] = out[evaluated_as[path]]  # the same list, filled below
+            bar.advance("eval", len(seeds), info=f"{name}: same policy as {evaluated_as[path]}")
     for name, f in futures:
         res = f.result()
         out[name] += res
         bar.advance("eval", len(res), info=name)
     return out
+
+
+# ------------------------------------------------------------------------------ recipe study
+RECIPES: dict[str, dict[str, Any]] = {
+    "fixed": {"clip_share_mode": "fixed"},
+    "proportional": {"clip_share_mode": "proportional"},
+    "loss_weight": {"clip_share_mode": "loss_weight"},
+    "fixed+holdout": {"clip_share_mode": "fixed", "holdout_check": True},
+    "proportional+holdout": {"clip_share_mode": "proportional", "holdout_check": True},
+}
+
+
+def run_recipe_study(cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIPES), *,
+                     progress: bool = True) -> dict[str, Any]:
+    """Compare fine-tune recipes on the same clips (meant for development seeds only).
+
+    The warm-up demos, the base policy and the copilot rollouts (Algorithm 1 with one fine-tune
+    at the end, K = 0: the rollouts run the base policy, so their clips do not depend on the
+    recipe) are made once; each recipe then fine-tunes the base policy on them, and the base
+    policy and every recipe's deployed policy are evaluated on the same ``rollouts`` seeds.
+    Writes ``<out>/recipes.json`` and returns what it holds.
+    """
+    if cfg.finetune_every:
+        raise ConfigError("the recipe study compares final fine-tunes: it needs finetune_every = 0")
+    unknown = [r for r in recipes if r not in RECIPES]
+    if unknown:
+        raise ConfigError(f"unknown recipe(s) {', '.join(unknown)}; known: {', '.join(RECIPES)}")
+    out = Path(cfg.out)
+    data, ckpt = out / "data", out / "checkpoints"
+    ckpt.mkdir(parents=True, exist_ok=True)
+    rig = Rig(cfg.task, cfg.rig)
+    sizes = dict(cfg.train.sizes) | ({"cameras": tuple(cfg.rig.cameras)} if cfg.rig.cameras else {})
+    log: list[dict[str, Any]] = []
+    t_start = time.perf_counter()
+    jobs = _Jobs(cfg.workers)
+    fts: dict[str, dict[str, Any]] = {}
+    try:
+        with Progress(progress) as bar:
+            bar.add("warmup", "warm-up demos", cfg.warmup)
+            bar.add("base", "train base policy", 1)
+            bar.add("copilot", "copilot rollouts", cfg.added)
+            bar.add("finetune", "fine-tune recipes", len(recipes))
+            bar.add("eval", f"evaluate base + {len(recipes)} recipes", (1 + len(recipes)) * cfg.rollouts)
+            bar.start("warmup")
+            _collect_demos(rig, cfg, cfg.warmup, 0, data / "demos" / "warmup", bar, "warmup", log)
+            bar.done("warmup")
+            bar.start("base")
+            base = jobs.submit(_train_job, [str(data / "demos" / "warmup")], str(ckpt / "base.pt"), cfg.train.steps,
+                               cfg.train, cfg.seed, sizes, None).result()
+            bar.done("base", f"loss {base['train_loss']:.3f}")
+            copilot_res, _ = _copilot(rig, cfg, base["path"], data, ckpt, jobs, bar, log, final_finetune=False)
+            bar.start("finetune")
+            futures = {}
+            for name in recipes:
+                c = replace(cfg, train=replace(cfg.train, **RECIPES[name]))
+                futures[name] = jobs.submit(_recipe_job, c, str(data), str(ckpt / f"copilot-{name}.pt"), base["path"])
+            for name, f in futures.items():
+                fts[name] = f.result()
+                bar.advance("finetune", info=f"{name}: {fts[name]['verdict']}")
+            bar.done("finetune")
+            bar.start("eval")
+            evals = _evaluate(cfg, {"base_warmup": base["path"]} | {n: fts[n]["deployed"] for n in recipes}, jobs, bar)
+            bar.done("eval")
+    finally:
+        jobs.close()
+    result = {
+        "task": cfg.task, "seed": cfg.seed, "rollouts": cfg.rollouts, "warmup": cfg.warmup, "added": cfg.added,
+        "clips": sum(len(r.files) for r in copilot_res),
+        "corrected": sum(1 for r in copilot_res if r.files),
+        "copilot_rollouts": len(copilot_res),
+        "base_warmup": _scores(evals["base_warmup"]),
+        "recipes": {n: _scores(evals[n]) | {"verdict": fts[n]["verdict"], "val_loss": fts[n]["val_loss"],
+                                             "val_loss_before": fts[n]["val_loss_before"]} for n in recipes},
+        "seconds": round(time.perf_counter() - t_start, 1),
+    }
+    (out / "recipes.json").write_text(json.dumps(_plain(result), indent=2, allow_nan=False) + "\n")
+    return result
+
+
+def _recipe_job(cfg: ExperimentConfig, data: str, out: str, start: str) -> dict[str, Any]:
+    """One recipe's fine-tune, in a worker process (it runs the training inline)."""
+    return finetune_job(cfg, Path(data), Path(data) / "clips", Path(out), start, 1, _Jobs(1))
 
 
 # ---------------------------------------------------------------------------------- the tables
@@ -1201,7 +1335,7 @@ def run_alpha_study(cfg: AlphaConfig, *, progress: bool = True, echo: Callable[[
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     runs: dict[float, list[dict[str, Any]]] = {a: [] for a in cfg.alphas}
-    with _Progress(progress) as bar:
+    with Progress(progress) as bar:
         bar.add("alpha", "alpha study", cfg.trials * len(cfg.alphas))
         for i in range(cfg.trials):
             seed = episode_seed(cfg.seed, "alpha", i)
