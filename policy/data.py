@@ -14,6 +14,12 @@ The split into training and validation is by episode (steps of one episode are s
 and is decided per file by a hash of its name, so adding clips never moves a base demo from one side
 to the other: a fine-tune validates on the episodes the base policy never trained on.
 
+A LeRobot v3 dataset (a directory with ``meta/info.json``, as ``copilot dataset export --format
+lerobot`` writes it) is read too: ``observation.state`` is the joints then the gripper,
+``observation.environment_state`` the extra state, and the samples are chosen from its
+``source`` / ``intervention`` labels and the episodes' ``copilot/kind`` as above (a LeRobot dataset
+without them: every frame of every episode, as demos).
+
 Datasets are loaded into memory (images as uint8, resized to the model's size); batches are
 gathered with tensor indexing, which is much faster on a CPU than a per-sample data loader.
 """
@@ -43,6 +49,7 @@ __all__ = [
     "ChunkDataset",
     "find_episode_files",
     "read_episode",
+    "read_lerobot_episodes",
     "load_episodes",
     "split_episodes",
     "fingerprint",
@@ -197,11 +204,52 @@ def read_episode(
     )
 
 
+def read_lerobot_episodes(
+    root: str | Path, *, cameras: Sequence[str] = (), image_hw: tuple[int, int] = (96, 128)
+) -> list[Episode]:
+    """The episodes of a LeRobot v3 dataset (see the module doc), named ``<root name>/episode_NNNNNN``.
+
+    Raises:
+        DatasetError: not a v3 dataset, a missing feature or camera, an undecodable frame.
+    """
+    from copilot.recording.lerobot import read_lerobot, trained_steps
+
+    root = Path(root)
+    out = []
+    for ep in read_lerobot(root, cameras=cameras):
+        names = ep.state_names
+        nj = ep.state.shape[1] - 1
+        joints = tuple(names[:nj]) if len(names) == nj + 1 else tuple(f"joint{i}" for i in range(nj))
+        state = np.concatenate([ep.state, ep.env_state], axis=1).astype(np.float32)
+        action = ep.action.astype(np.float32)
+        if action.shape[1] != nj + 1:
+            raise DatasetError(f"{root}: action has {action.shape[1]} dims, observation.state {nj + 1}")
+        if not (np.all(np.isfinite(state)) and np.all(np.isfinite(action))):
+            raise DatasetError(f"{root}: NaN or inf in episode {ep.index}")
+        kind = ep.kind if ep.kind in ("demo", "clip") else "demo"
+        sample = trained_steps(kind, ep.source, ep.intervention)
+        images = {c: _resize(ep.images[c], image_hw) for c in cameras}
+        digest = hashlib.sha256(state.tobytes() + action.tobytes() + sample.tobytes()).hexdigest()
+        out.append(Episode(name=f"{root.name}/{ep.name}", kind=kind, joint_names=joints, rate_hz=float(ep.fps),
+                           state=state, action=action, sample=sample, images=images, digest=digest))
+    if not out:
+        raise DatasetError(f"{root}: the LeRobot dataset has no episodes")
+    return out
+
+
 def load_episodes(
     paths: Iterable[str | Path], *, cameras: Sequence[str] = (), image_hw: tuple[int, int] = (96, 128)
 ) -> list[Episode]:
-    """Every episode under ``paths``, checked to agree on joints, state size and rate."""
-    episodes = [read_episode(f, n, cameras=cameras, image_hw=image_hw) for f, n in find_episode_files(paths)]
+    """Every episode under ``paths`` (schema-v1 files and directories, LeRobot v3 dataset
+    directories), checked to agree on joints, state size and rate."""
+    from copilot.recording.lerobot import is_lerobot_dataset
+
+    paths = list(paths)
+    lerobot = [p for p in paths if is_lerobot_dataset(p)]
+    others = [p for p in paths if not is_lerobot_dataset(p)]
+    episodes = [read_episode(f, n, cameras=cameras, image_hw=image_hw) for f, n in find_episode_files(others)] if others else []
+    for root in lerobot:
+        episodes += read_lerobot_episodes(root, cameras=cameras, image_hw=image_hw)
     first = episodes[0]
     for ep in episodes[1:]:
         if ep.joint_names != first.joint_names:

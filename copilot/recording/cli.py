@@ -74,9 +74,29 @@ def _export(args: argparse.Namespace) -> int:
     if args.format == "robomimic":
         result = export_robomimic(args.path, args.out, valid_fraction=args.valid_fraction, seed=args.seed,
                                   next_obs=args.next_obs)
+    elif args.format == "lerobot":
+        from copilot.recording.lerobot import LeRobotExportConfig, export_lerobot
+
+        cfg = LeRobotExportConfig(video=not args.images, codec=args.codec, crf=args.crf, trained_only=args.trained_only,
+                                  task=args.task, overwrite=bool(getattr(args, "force", False)))
+        result = export_lerobot(args.path, args.out, cfg)
     else:
         result = export_act(args.path, args.out)
     _emit(result, args.json)
+    return 0
+
+
+def _view(args: argparse.Namespace) -> int:
+    from copilot.recording.viewer import view
+
+    _emit(view(args.path, episode=args.episode, save=args.save), True)
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from copilot.recording.viewer import plot
+
+    _emit(plot(args.episode, args.png, frames=args.frames), True)
     return 0
 
 
@@ -93,15 +113,36 @@ def _add_dataset(sub: argparse._SubParsersAction) -> None:
     p.add_argument("path")
     p.set_defaults(func=_verify)
 
-    p = dsub.add_parser("export", help="write the episodes in robomimic's or ACT's layout")
+    p = dsub.add_parser("export", help="write the episodes in robomimic's, ACT's or LeRobot's (v3.0) layout")
     p.add_argument("path")
-    p.add_argument("--format", required=True, choices=("robomimic", "act"))
-    p.add_argument("out", help="robomimic: the output .hdf5 file; act: the output directory")
+    p.add_argument("--format", required=True, choices=("robomimic", "act", "lerobot"))
+    p.add_argument("out", help="robomimic: the output .hdf5 file; act, lerobot: the output directory")
     p.add_argument("--valid-fraction", type=float, default=0.1, help="robomimic: share of demos in mask/valid")
     p.add_argument("--seed", type=int, default=0, help="robomimic: seed of the train/valid split")
-    p.add_argument("--next-obs", action="store_true", help="robomimic: also write next_obs/<key>")
+    p.add_argument("--next-obs", action=argparse.BooleanOptionalAction, default=True,
+                   help="robomimic: write next_obs/<key>, which robomimic's SequenceDataset loads by default "
+                        "(--no-next-obs: half the size, load with load_next_obs=False)")
+    p.add_argument("--codec", choices=("h264", "av1"), default="h264", help="lerobot: video codec (PyAV)")
+    p.add_argument("--crf", type=int, default=18, help="lerobot: video quality, lower is closer to the frames")
+    p.add_argument("--images", action="store_true", help="lerobot: cameras as PNG images in the parquet files, not videos")
+    p.add_argument("--trained-only", action="store_true",
+                   help="lerobot: keep only the steps copilot trains on (demo: human; clip: intervention), "
+                        "each contiguous run as its own episode")
+    p.add_argument("--task", default=None, help="lerobot: the task string of every episode (default: the recording's task)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_export)
+
+    p = dsub.add_parser("view", help="open one episode in rerun: cameras, joints, commands, mode, flags, alpha")
+    p.add_argument("path", help="an episode file or a directory of them")
+    p.add_argument("--episode", type=int, default=0, help="which episode: demos first, then clips, in name order")
+    p.add_argument("--save", default=None, metavar="FILE.rrd", help="write a .rrd recording instead of opening the viewer")
+    p.set_defaults(func=_view)
+
+    p = dsub.add_parser("plot", help="a picture of one episode: camera contact sheet, joint and gripper traces")
+    p.add_argument("episode", help="an episode .hdf5 file")
+    p.add_argument("--png", required=True, metavar="FILE", help="the PNG to write")
+    p.add_argument("--frames", type=int, default=6, help="camera frames per row of the contact sheet")
+    p.set_defaults(func=_plot)
 
 
 # --------------------------------------------------------------------------------------- bench

@@ -363,14 +363,18 @@ def _intv_labels(h: h5py.File) -> NDArray[np.int8]:
     return labels
 
 
-def _copy_images(src: h5py.Dataset, dst_group: h5py.Group, name: str) -> None:
-    """Copy an image dataset chunk by chunk, still compressed (no decode, no re-encode)."""
+def _copy_images(src: h5py.Dataset, dst_group: h5py.Group, name: str, shift: NDArray[np.int64] | None = None) -> None:
+    """Copy an image dataset chunk by chunk, still compressed (no decode, no re-encode).
+
+    ``shift``: frame i of the copy is frame ``shift[i]`` of ``src`` (one frame per chunk).
+    """
     dst = dst_group.create_dataset(
         name, shape=src.shape, dtype=src.dtype, chunks=src.chunks, compression=src.compression,
         compression_opts=src.compression_opts,
     )
     for i in range(src.shape[0]):
-        mask, data = src.id.read_direct_chunk((i, 0, 0, 0))
+        j = i if shift is None else int(shift[i])
+        mask, data = src.id.read_direct_chunk((j, 0, 0, 0))
         dst.id.write_direct_chunk((i, 0, 0, 0), data, mask)
 
 
@@ -387,7 +391,7 @@ def _split(names: Sequence[str], valid_fraction: float, seed: int) -> tuple[list
 
 
 def export_robomimic(
-    path: str | Path, out: str | Path, *, valid_fraction: float = 0.1, seed: int = 0, next_obs: bool = False
+    path: str | Path, out: str | Path, *, valid_fraction: float = 0.1, seed: int = 0, next_obs: bool = True
 ) -> dict[str, Any]:
     """Write the episodes under ``path`` as one robomimic HDF5 file at ``out``.
 
@@ -396,7 +400,9 @@ def export_robomimic(
         out: the robomimic file to write (replaced).
         valid_fraction: share of demos in ``mask/valid`` (at least one when there are two or more).
         seed: the split's seed.
-        next_obs: also write ``next_obs/<key>`` (observations one step later, the last repeated).
+        next_obs: write ``next_obs/<key>`` (observations one step later, the last repeated), which
+            robomimic's ``SequenceDataset`` reads by default (``load_next_obs=True``); False saves
+            the space (images twice) for a reader that passes ``load_next_obs=False``.
 
     Returns:
         {"demos", "total", "train", "valid", "out"}.
@@ -456,8 +462,10 @@ def _robomimic_demo(src: h5py.File, demo: h5py.Group, f: Path, next_obs: bool) -
         nxt = demo.create_group("next_obs")
         shift = np.minimum(np.arange(n) + 1, n - 1)
         for key in obs:
-            nxt.create_dataset(key, data=np.asarray(obs[key])[shift], chunks=obs[key].chunks,
-                               compression=obs[key].compression)
+            if key.endswith("_image"):
+                _copy_images(obs[key], nxt, key, shift=shift)
+            else:
+                nxt.create_dataset(key, data=np.asarray(obs[key])[shift])
     actions = _actions(src)
     demo.create_dataset("actions", data=actions)
     demo.create_dataset("rewards", data=np.zeros(n))
