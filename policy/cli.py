@@ -24,7 +24,8 @@ def _train_settings(args: argparse.Namespace, **defaults: Any) -> Any:
     from policy.train import TrainConfig
 
     fields = {
-        "steps": args.steps, "batch_size": args.batch_size, "lr": args.lr, "kl_weight": args.kl_weight,
+        "steps": args.steps, "batch_size": args.batch_size, "lr": args.lr, "lr_backbone": args.backbone_lr,
+        "kl_weight": args.kl_weight,
         "seed": args.seed, "val_fraction": args.val_fraction, "threads": args.threads,
         "checkpoint_every": args.checkpoint_every, "device": args.device,
         "intervention_weighting": not args.no_intervention_weighting, "intervention_share": args.intervention_share,
@@ -76,11 +77,15 @@ def _bench_policy(args: argparse.Namespace) -> int:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", nargs="+", required=True, metavar="DIR", help="directories (searched recursively) of schema-v1 .hdf5 episodes")
+    p.add_argument("--data", nargs="+", required=True, metavar="DIR",
+                   help="directories (searched recursively) of schema-v1 .hdf5 episodes, or LeRobot v3 datasets "
+                        "(copilot dataset export --format lerobot)")
     p.add_argument("--out", required=True, metavar="CKPT", help="checkpoint to write (.safetensors)")
     p.add_argument("--steps", type=int, default=None, help="optimiser steps in all")
     p.add_argument("--batch-size", type=int, default=None, help="samples per step and process")
     p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--backbone-lr", type=float, default=None,
+                   help="the ResNet's learning rate (default: 1e-5 when it starts from --backbone-weights, else --lr)")
     p.add_argument("--kl-weight", type=float, default=None)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--val-fraction", type=float, default=None, help="share of episodes held out, per kind")

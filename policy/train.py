@@ -86,7 +86,10 @@ class TrainConfig:
         steps: optimiser steps in all (a resumed run continues up to this count).
         batch_size: samples per step and process.
         lr: AdamW learning rate of the transformer and heads.
-        lr_backbone: learning rate of the ResNet-18 backbone (lower: it starts pretrained).
+        lr_backbone: learning rate of the ResNet-18 backbone; None (the default) picks it: ACT's
+            1e-5 for a backbone that starts from pretrained weights (``backbone_weights``, or a
+            fine-tune of a policy that did), the head's ``lr`` for one that starts random. The
+            value used is stored in the checkpoint.
         weight_decay: AdamW weight decay.
         kl_weight: weight of the KL term (ACT's beta).
         grad_clip: largest gradient norm (0: no clipping).
@@ -116,7 +119,7 @@ class TrainConfig:
     steps: int = 3000
     batch_size: int = 64
     lr: float = 3e-4
-    lr_backbone: float = 1e-5
+    lr_backbone: float | None = None
     weight_decay: float = 1e-4
     kl_weight: float = 10.0
     grad_clip: float = 10.0
@@ -146,7 +149,9 @@ class TrainConfig:
             _check(isinstance(v, int) and v >= 0, f"{name}: must be an integer >= 0, got {v!r}")
         for name in ("lr", "lr_backbone"):
             v = getattr(self, name)
-            _check(math.isfinite(v) and v > 0, f"{name}: must be a finite number > 0, got {v!r}")
+            if v is None and name == "lr_backbone":
+                continue
+            _check(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, f"{name}: must be a finite number > 0, got {v!r}")
         for name in ("weight_decay", "kl_weight", "grad_clip"):
             v = getattr(self, name)
             _check(math.isfinite(v) and v >= 0, f"{name}: must be a finite number >= 0, got {v!r}")
@@ -355,11 +360,22 @@ def _check_fits(cfg: ActConfig, ck: Checkpoint | None, episodes: Sequence[Episod
         raise DatasetError(f"the data's joints {list(first.joint_names)} are not the policy's {list(ck.joint_names)}")
 
 
+PRETRAINED_BACKBONE_LR = 1e-5  # ACT's learning rate for an ImageNet-pretrained ResNet-18
+
+
+def backbone_lr(cfg: TrainConfig, pretrained: bool) -> float:
+    """The backbone's learning rate: the one asked for, else 1e-5 when pretrained, else the head's."""
+    if cfg.lr_backbone is not None:
+        return float(cfg.lr_backbone)
+    return PRETRAINED_BACKBONE_LR if pretrained else cfg.lr
+
+
 def _optimizer(model: ActModel, cfg: TrainConfig) -> torch.optim.AdamW:
     backbone = [p for n, p in model.named_parameters() if n.startswith("backbone.")]
     rest = [p for n, p in model.named_parameters() if not n.startswith("backbone.")]
     groups = [{"params": rest, "lr": cfg.lr}]
     if backbone:
+        assert cfg.lr_backbone is not None  # resolved by _prepare
         groups.append({"params": backbone, "lr": cfg.lr_backbone})
     return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
@@ -395,6 +411,7 @@ class _Run:
     parent: Checkpoint | None
     resumed: Checkpoint | None
     kind: str
+    backbone_pretrained: bool = False
 
 
 def _prepare(
@@ -428,10 +445,14 @@ def _prepare(
     model = ActModel(model_cfg) if parent is None else ActModel(ActConfig.from_dict({**model_cfg.to_dict(), "backbone_weights": ""}))
     if parent is not None:
         model.load_state_dict(parent.model_state)
+    # A backbone from pretrained weights (this run's, or the parent's lineage) learns slowly; a random one
+    # at the head's rate. The resolved rate goes into the checkpoint's train config (a resume keeps it).
+    pretrained = bool(parent.meta.get("backbone_pretrained", False)) if parent else bool(model_cfg.backbone_weights)
+    cfg = replace(cfg, lr_backbone=backbone_lr(cfg, pretrained))
     start = resumed.step if resumed is not None else 0
     if start >= cfg.steps:
         raise ConfigError(f"steps: the checkpoint is at step {start}; ask for more steps than that to resume")
-    return _Run(cfg, model_cfg, norm, model.to(d.device), train_ds, val_ds, episodes, start, parent, resumed, kind)
+    return _Run(cfg, model_cfg, norm, model.to(d.device), train_ds, val_ds, episodes, start, parent, resumed, kind, pretrained)
 
 
 # --------------------------------------------------------------------------------- the loop
@@ -570,6 +591,7 @@ def _save(run: _Run, out: Path, step: int, opt: torch.optim.Optimizer, sampler: 
         "world_size": d.world,
         "parent": run.parent.version if run.parent is not None and run.resumed is None else None,
         "episodes": {"demos": demos, "clips": len(run.episodes) - demos},
+        "backbone_pretrained": run.backbone_pretrained,
     }
     if run.resumed is not None:
         meta["parent"] = run.resumed.meta.get("parent")

@@ -141,3 +141,32 @@ def test_keep_best_writes_the_weights_of_the_best_intervention_weighted_validati
     _, val = split_episodes(load_episodes([tmp_path / "d"]), cfg.val_fraction, cfg.seed)
     part = {k: evaluate(ck.build_model(), ChunkDataset([e for e in val if e.kind == k], 5), ck.normalizer, torch.device("cpu")) for k in ("demo", "clip")}
     assert r.val_loss == pytest.approx(0.7 * part["clip"] + 0.3 * part["demo"], rel=1e-5)
+
+
+def test_backbone_lr_is_the_heads_for_a_random_resnet_and_1e5_for_pretrained_weights(tmp_path: Path) -> None:
+    from tests.test_act import torchvision_resnet18_state
+
+    write_synthetic_dataset(tmp_path / "d", demos=2, clips=1, steps=12, joints=2, extra_dim=1, cameras=("cam",), image_hw=(32, 32))
+    weights = tmp_path / "r18.pth"
+    torch.save(torchvision_resnet18_state(torch.Generator().manual_seed(0)), weights)
+    sizes = {**TINY, "cameras": ("cam",), "image_hw": (32, 32)}
+
+    def lrs(ckpt: Path) -> tuple[float, float, bool]:
+        ck = load_checkpoint(ckpt)
+        head, backbone = (g["lr"] for g in ck.meta["optim_groups"])
+        assert ck.meta["train"]["lr_backbone"] == backbone
+        return head, backbone, ck.meta["backbone_pretrained"]
+
+    cfg = fast(steps=1, batch_size=4, val_fraction=0.0, lr=2e-4)
+    assert lrs(train([tmp_path / "d"], tmp_path / "random.safetensors", cfg=cfg, sizes=sizes).path) == (2e-4, 2e-4, False)
+    pre = train([tmp_path / "d"], tmp_path / "pre.safetensors", cfg=cfg, sizes={**sizes, "backbone_weights": str(weights)})
+    assert lrs(pre.path) == (2e-4, 1e-5, True)
+    # a fine-tune keeps the lineage's rate: slow for a backbone that started pretrained
+    assert lrs(finetune(pre.path, [tmp_path / "d"], tmp_path / "ft.safetensors", cfg=cfg).path) == (2e-4, 1e-5, True)
+    out = tmp_path / "cli.safetensors"
+    assert main(["train", "--data", str(tmp_path / "d"), "--out", str(out), *TINY_ARGS, "--cameras", "cam", "--image-hw", "32", "32",
+                 "--steps", "1", "--batch-size", "4", "--val-fraction", "0", "--threads", "1", "--backbone-lr", "3e-5",
+                 "--no-progress", "--json"]) == 0
+    assert lrs(out)[1] == 3e-5
+    with pytest.raises(ConfigError, match="lr_backbone"):
+        TrainConfig(lr_backbone=0.0)
