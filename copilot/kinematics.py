@@ -7,8 +7,15 @@ displacements [m] for prismatic joints), one value per degree of freedom, in cha
 
 Nothing here depends on a robot's name: the chain, limits and inertias come from the URDF alone.
 
-A :class:`RobotModel` owns one Pinocchio ``Data`` buffer, so it is not thread-safe; use
-:meth:`RobotModel.copy` to give each thread its own.
+IK and end-effector FK run compiled (``copilot.ik_compiled``, numba): the whole solve, every
+iteration and restart, is machine code on a serial chain read from the Pinocchio model. The
+Pinocchio-based solver below is the reference the compiled one is tested against, and it runs
+instead when the environment variable ``COPILOT_IK_BACKEND`` is ``pinocchio``, or when numba cannot
+be imported or compile (``auto``, the default: one warning says why, :attr:`RobotModel.ik_backend`
+says which runs); ``COPILOT_IK_BACKEND=compiled`` makes that a :class:`KinematicsError` instead.
+
+A :class:`RobotModel` owns one Pinocchio ``Data`` buffer and its work buffers, so it is not
+thread-safe; use :meth:`RobotModel.copy` to give each thread its own.
 """
 
 from __future__ import annotations
@@ -17,9 +24,11 @@ import contextlib
 import math
 import os
 import tempfile
+import warnings
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import ModuleType
 from typing import Iterator
 
 import eigenpy
@@ -41,6 +50,8 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+BACKEND_ENV = "COPILOT_IK_BACKEND"
+BACKENDS = ("auto", "compiled", "pinocchio")
 # Range used for sampling and mid-range starts when a joint has no finite limit [rad].
 _UNBOUNDED_SPAN = np.pi
 
@@ -58,6 +69,36 @@ def example_robot_data_dir() -> Path:
 def reference_leader_urdf() -> Path:
     """The URDF of the paper's 3-DoF tabletop leader shipped with copilot (handle frame ``handle``)."""
     return Path(__file__).with_name("robots") / "reference_leader.urdf"
+
+_COMPILED: ModuleType | None = None
+_COMPILED_FAILURE: str = ""
+
+
+def _compiled_module() -> ModuleType:
+    """``copilot.ik_compiled``, imported (compiled, or loaded from numba's cache) on first use.
+
+    Raises:
+        KinematicsError: numba is missing or cannot compile the kernels (the reason is kept, so a
+            second model does not try again).
+    """
+    global _COMPILED, _COMPILED_FAILURE
+    if _COMPILED is None:
+        if _COMPILED_FAILURE:
+            raise KinematicsError(_COMPILED_FAILURE)
+        try:
+            import copilot.ik_compiled as compiled
+        except Exception as err:  # ImportError, or a numba compilation error of any class
+            _COMPILED_FAILURE = f"the compiled IK is unavailable ({type(err).__name__}: {err})"
+            raise KinematicsError(_COMPILED_FAILURE) from err
+        _COMPILED = compiled
+    return _COMPILED
+
+
+def _backend_setting() -> str:
+    value = os.environ.get(BACKEND_ENV, "auto").strip().lower() or "auto"
+    if value not in BACKENDS:
+        raise KinematicsError(f"{BACKEND_ENV}={value!r}: expected one of {', '.join(BACKENDS)}")
+    return value
 
 
 def resolve_urdf(path: str | os.PathLike[str]) -> Path:
@@ -326,7 +367,7 @@ class RobotModel:
         self._model = pin.buildReducedModel(full, other, q_ref) if other else full
         self._setup(ee_frame)
 
-    def _setup(self, ee_frame: str) -> None:
+    def _setup(self, ee_frame: str, backend: str | None = None) -> None:
         m = self._model
         self.ee_frame = ee_frame
         self._data = m.createData()
@@ -349,7 +390,43 @@ class RobotModel:
         )
         self._lo, self._hi = self.limits.lower, self.limits.upper
         self._weight_cache: dict[tuple[int, bool], tuple[object, ...]] = {}
-        self.posture = readonly(self.limits.middle())
+        self._chain = None
+        self._setup_backend(backend)
+        self.posture = self.limits.middle()
+
+    def _setup_backend(self, backend: str | None) -> None:
+        """Choose the compiled or the Pinocchio solver (``backend`` None: from the environment)."""
+        setting = backend or _backend_setting()
+        self.ik_backend: str = "pinocchio"
+        self.ik_backend_reason: str = f"{BACKEND_ENV}=pinocchio" if setting == "pinocchio" else ""
+        self._chain = None
+        if setting == "pinocchio":
+            return
+        try:
+            compiled = _compiled_module()
+            chain = compiled.CompiledChain.of(self._model, self._fid, self._lo, self._hi)
+        except KinematicsError as err:
+            if setting == "compiled":
+                raise KinematicsError(f"{self.name}: {BACKEND_ENV}=compiled, but {err}") from err
+            self.ik_backend_reason = str(err)
+            warnings.warn(f"{self.name}: IK and FK run on the slower Pinocchio solver: {err}", RuntimeWarning, stacklevel=3)
+            return
+        n = self.dof
+        self._kc = compiled
+        self._chain = chain
+        # The compiled solver's input: target position, rotation (row-major), warm start, posture;
+        # written through fixed views (cheaper than slicing on every call).
+        self._vec = np.zeros(12 + 2 * n)
+        self._vec_p = self._vec[0:3]
+        self._vec_r = self._vec[3:12].reshape(3, 3)
+        self._vec_q = self._vec[12 : 12 + n]
+        self._vec_posture = self._vec[12 + n :]
+        self._state = np.empty(compiled.STATE_SIZE)
+        self._work = np.zeros(compiled.work_size(self._model.njoints - 1, n))
+        self._no_starts = np.empty((0, n))
+        self._fk_q = np.empty(n)
+        self._opt_cache: dict[int, tuple[FloatArray, IKOptions]] = {}
+        self.ik_backend = "compiled"
 
     @staticmethod
     def _locked_reference(full: pin.Model, locked: dict[str, float]) -> FloatArray:
@@ -368,9 +445,26 @@ class RobotModel:
         twin = object.__new__(RobotModel)
         twin.urdf_path, twin.name, twin.gripper_joints = self.urdf_path, self.name, self.gripper_joints
         twin._model = self._model
-        twin._setup(self.ee_frame)
+        twin._setup(self.ee_frame, "pinocchio" if self.ik_backend == "pinocchio" else "compiled")
+        twin.ik_backend_reason = self.ik_backend_reason
         twin.posture = self.posture
         return twin
+
+    @property
+    def posture(self) -> FloatArray:
+        """(n,) joint values [rad or m] that a redundant arm's null-space pull draws towards
+        (read-only; the middle of the ranges unless set)."""
+        return self._posture
+
+    @posture.setter
+    def posture(self, value: ArrayLike) -> None:
+        try:
+            posture = readonly(value, (self.dof,))
+        except ValueError as err:
+            raise KinematicsError(f"{self.name}: posture must be {self.dof} joint values: {err}") from err
+        self._posture = posture
+        if self._chain is not None:
+            self._vec_posture[...] = posture
 
     # ------------------------------------------------------------------ queries
     @property
@@ -390,6 +484,13 @@ class RobotModel:
 
     def fk(self, q: ArrayLike) -> Pose:
         """End-effector pose in the base frame at joints ``q``."""
+        if self._chain is not None:
+            self._fk_q[...] = self._q(q)
+            p, r = np.empty(3), np.empty((3, 3))
+            self._kc.fk_into(self._chain.chain, self._chain.topo, self._fk_q, p, r)
+            p.setflags(write=False)
+            r.setflags(write=False)
+            return Pose(p, r)
         qp = self._space.to_pin(self._q(q))
         pin.forwardKinematics(self._model, self._data, qp)
         m = pin.updateFramePlacement(self._model, self._data, self._fid)
@@ -470,6 +571,8 @@ class RobotModel:
         seed: int,
     ) -> IKResult:
         q0a = self._q(q0)
+        if self._chain is not None:
+            return self._solve_compiled(p_t, r_t, q0a, opts, restarts, iter_budget, seed)
         # One sum per input: NaN or inf anywhere makes it non-finite (cheaper than isfinite().all()).
         if p_t.shape != (3,) or not math.isfinite(p_t.sum()) or (r_t is not None and not math.isfinite(r_t.sum())):
             raise KinematicsError(f"{self.name}: IK target must be finite, got {p_t} / {r_t}")
@@ -489,6 +592,56 @@ class RobotModel:
                 best = trial
         best.q.setflags(write=False)  # a fresh array owned by the attempt: safe to freeze
         return IKResult(best.q, best.converged, best.pos_err, best.rot_err, total)
+
+    def _solve_compiled(
+        self,
+        p_t: FloatArray,
+        r_t: FloatArray | None,
+        q0a: FloatArray,
+        opts: IKOptions,
+        restarts: int,
+        iter_budget: int | None,
+        seed: int,
+    ) -> IKResult:
+        """:meth:`_solve` in compiled code: one call for the warm-started attempt and each batch of
+        restarts (their random starts are drawn here, the same stream as the Pinocchio solver's)."""
+        n = self.dof
+        if p_t.shape != (3,) or (r_t is not None and r_t.shape != (3, 3)):
+            raise KinematicsError(f"{self.name}: IK target must be a finite (3,) position and (3, 3) rotation, got {p_t} / {r_t}")
+        cached = self._opt_cache.get(id(opts))
+        if cached is None:
+            if len(self._opt_cache) > 16:
+                self._opt_cache.clear()
+            o = opts
+            vec_o = self._kc.opt_vector(o.pos_weight, o.rot_weight, o.pos_tol, o.rot_tol, o.damping, o.singular_damping,
+                                        o.singular_threshold, o.max_step, o.posture_gain, o.posture_step,
+                                        o.stall_iters, o.max_iters)
+            cached = self._opt_cache[id(opts)] = (vec_o, opts)  # keeps opts alive: its id stays unique
+        opt = cached[0]
+        vec, state, chain = self._vec, self._state, self._chain
+        self._vec_p[...] = p_t
+        full = r_t is not None
+        if full:
+            self._vec_r[...] = r_t
+        self._vec_q[...] = q0a
+        budget = iter_budget if iter_budget is not None else opts.max_iters * (1 + restarts)
+        q = np.empty(n)
+        self._kc.solve(chain.chain, chain.topo, chain.lim, opt, vec, full, True, self._no_starts, budget, q, state, self._work)
+        if state[10] != 0.0:
+            if state[10] == 1.0:
+                raise KinematicsError(f"{self.name}: IK target must be finite, got {p_t} / {r_t}")
+            raise KinematicsError(f"{self.name}: IK warm start must be finite, got {q0a}")
+        done = 0
+        if restarts > 0 and state[0] == 0.0 and state[8] < budget:
+            rng = np.random.default_rng(seed)
+            lo, hi = self.limits.sampling_bounds()
+            while state[0] == 0.0 and done < restarts and state[8] < budget:
+                # Row by row the same draws as one random_q() per restart.
+                starts = rng.uniform(lo, hi, size=(min(restarts - done, _RESTART_BATCH), n))
+                self._kc.solve(chain.chain, chain.topo, chain.lim, opt, vec, full, False, starts, budget, q, state, self._work)
+                done += int(state[9])
+        q.setflags(write=False)
+        return IKResult(q, bool(state[0] != 0.0), float(state[11]), float(state[12]), int(state[8]))
 
     def _attempt(
         self, p_t: FloatArray, r_t: FloatArray | None, q: FloatArray, o: IKOptions, budget: int
@@ -597,4 +750,5 @@ class RobotModel:
 
 
 _EYE6, _EYE3 = np.eye(6), np.eye(3)
+_RESTART_BATCH = 16  # random starts drawn per call of the compiled solver
 _DEFAULT = IKOptions()
