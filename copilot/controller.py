@@ -289,7 +289,9 @@ class Controller:
                 await self.tick(t)
                 if k % every == 0 and self._last_follower is not None:
                     self.meters["policy"].tick(t)
-                    await self.runner.query(self._last_follower)
+                    # Inline: simulated time stands still while the policy thinks, so a worker
+                    # thread would only add a hand-off per query.
+                    await self.runner.query(self._last_follower, inline=True)
         finally:
             await self.shutdown()
 

@@ -144,12 +144,17 @@ class PolicyRunner:
         """Use ``policy`` from the next query on (the control loop never waits for this)."""
         self.policy = policy
 
-    async def query(self, state: FollowerState) -> FollowerCommand | None:
-        """Run the policy once on ``state``; returns the published command (None on failure)."""
+    async def query(self, state: FollowerState, *, inline: bool = False) -> FollowerCommand | None:
+        """Run the policy once on ``state``; returns the published command (None on failure).
+
+        A blocking policy runs on a worker thread so that the loop goes on meanwhile; ``inline``
+        runs it in the caller (a lockstep run in simulated time, where nothing else waits and a
+        thread hand-off per query would only cost time: the results are the same).
+        """
         obs = Observation.of(state)
         policy = self.policy
         try:
-            out = await asyncio.to_thread(policy.act, obs) if policy.blocking else policy.act(obs)
+            out = await asyncio.to_thread(policy.act, obs) if policy.blocking and not inline else policy.act(obs)
         except Exception as err:  # a failing policy must not take the controller down
             self.errors += 1
             self.last_error = f"{type(err).__name__}: {err}"
