@@ -31,15 +31,19 @@ STATS = ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A few seconds of the scripted headless scenario, recorded: one demo and one takeover clip."""
-    root = tmp_path_factory.mktemp("rec")
-    cmd = [sys.executable, "-c", "import sys; from copilot.cli import main; sys.exit(main())",
-           "run", "--sim", "--headless", "--duration", "6", "--record", str(root)]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
-    assert done.returncode == 0, done.stdout + done.stderr
-    files = sorted(root.rglob("*.hdf5"))
-    kinds = sorted(f.parent.name for f in files)
-    assert kinds == ["clips", "demos"], files
-    return root
+    # The scenario's takeover lasts 0.15 of the run; on a machine so loaded that the recorder's loop
+    # misses that whole window the clip holds no step of its own and is deleted (by design): the
+    # run is then made once more, the data being what these tests are about, not the scenario.
+    for attempt in range(2):
+        root = tmp_path_factory.mktemp("rec")
+        cmd = [sys.executable, "-c", "import sys; from copilot.cli import main; sys.exit(main())",
+               "run", "--sim", "--headless", "--duration", "8", "--record", str(root)]
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+        assert done.returncode == 0, done.stdout + done.stderr
+        kinds = sorted(f.parent.name for f in root.rglob("*.hdf5"))
+        if kinds == ["clips", "demos"]:
+            return root
+    raise AssertionError(f"the recording holds {kinds}, not one demo and one clip:\n{done.stdout}{done.stderr}")
 
 
 def _sources(recording: Path) -> list[Path]:
@@ -287,6 +291,20 @@ def test_robomimic_export_loads_with_sequence_datasets_defaults(recording: Path,
     with h5py.File(small) as f:
         assert all("next_obs" not in f[f"data/{d}"] for d in f["data"])
     assert small.stat().st_size < 0.7 * out.stat().st_size
+
+
+def test_robomimic_export_loads_in_robomimic_when_installed(recording: Path, tmp_path: Path) -> None:
+    rm_dataset = pytest.importorskip("robomimic.utils.dataset")  # not a dependency: skipped unless installed
+    obs_utils = pytest.importorskip("robomimic.utils.obs_utils")
+    out = tmp_path / "rm.hdf5"
+    assert main(["dataset", "export", str(recording), "--format", "robomimic", str(out)]) == 0
+    with h5py.File(out) as f:
+        keys = sorted(f["data/demo_0/obs"])
+    obs_utils.initialize_obs_modality_mapping_from_dict(
+        {"low_dim": [k for k in keys if not k.endswith("_image")], "rgb": [k for k in keys if k.endswith("_image")]})
+    ds = rm_dataset.SequenceDataset(hdf5_path=str(out), obs_keys=keys, dataset_keys=("actions", "rewards", "dones"))
+    item = ds[1]
+    assert set(item["next_obs"]) == set(keys) and item["actions"].shape[-1] == 8
 
 
 # ---------------------------------------------------------------------------------- import back
