@@ -496,7 +496,8 @@ def _work(buf, nj, n):  # pragma: no cover - compiled
 
 
 @njit(
-    "void(f8[:, ::1], i8[:, ::1], f8[:, ::1], f8[::1], f8[::1], b1, b1, f8[:, ::1], i8, f8[::1], f8[::1], f8[::1])",
+    "Tuple((i8, b1, f8, f8, i8, i8))"
+    "(f8[:, ::1], i8[:, ::1], f8[:, ::1], f8[::1], f8[::1], b1, b1, f8[:, ::1], i8, f8[::1], f8[::1], f8[::1])",
     **_JIT,
 )
 def solve(chain, topo, lim, opt, vec, full, first, starts, budget, q_best, state, buf):  # pragma: no cover - compiled
@@ -511,6 +512,11 @@ def solve(chain, topo, lim, opt, vec, full, first, starts, budget, q_best, state
             (0 ok, 1 non-finite target, 2 non-finite warm start), position error [m], orientation
             error [rad]; out, and in as well when not ``first``.
         buf: (work_size(nj, n)) scratch space.
+
+    Returns:
+        (status, converged, position error [m], orientation error [rad], iterations in all,
+        attempts run from ``starts``); status 0 is ok, 1 a non-finite target, 2 a non-finite warm
+        start (nothing was solved).
     """
     n = q_best.size
     w, e2, q, q_try = _work(buf, topo.shape[0] - 1, n)
@@ -520,12 +526,12 @@ def solve(chain, topo, lim, opt, vec, full, first, starts, budget, q_best, state
         for i in range(12 if full else 3):
             if not math.isfinite(vec[i]):
                 state[10] = 1.0
-                return
+                return 1, False, np.inf, np.inf, 0, 0
         for k in range(n):
             v = vec[12 + k]
             if not math.isfinite(v):
                 state[10] = 2.0
-                return
+                return 2, False, np.inf, np.inf, 0, 0
             q[k] = min(max(v, lim[0, k]), lim[1, k])
         conv, cost, its = _attempt(chain, topo, lim, opt, vec, full, q, budget, q_best, e2, w)
         state[0] = 1.0 if conv else 0.0
@@ -550,6 +556,7 @@ def solve(chain, topo, lim, opt, vec, full, first, starts, budget, q_best, state
     state[9] = used
     state[11] = math.sqrt(state[2] + state[3] + state[4])
     state[12] = math.sqrt(state[5] + state[6] + state[7]) if full else 0.0
+    return 0, state[0] != 0.0, state[11], state[12], int(state[8]), used
 
 
 @njit("void(f8[:, ::1], i8[:, ::1], f8[::1], f8[::1], f8[:, ::1])", **_JIT)

@@ -425,6 +425,7 @@ class RobotModel:
         self._work = np.zeros(compiled.work_size(self._model.njoints - 1, n))
         self._no_starts = np.empty((0, n))
         self._fk_q = np.empty(n)
+        self._sampling = self.limits.sampling_bounds()
         self._opt_cache: dict[int, tuple[FloatArray, IKOptions]] = {}
         self.ik_backend = "compiled"
 
@@ -626,22 +627,26 @@ class RobotModel:
         self._vec_q[...] = q0a
         budget = iter_budget if iter_budget is not None else opts.max_iters * (1 + restarts)
         q = np.empty(n)
-        self._kc.solve(chain.chain, chain.topo, chain.lim, opt, vec, full, True, self._no_starts, budget, q, state, self._work)
-        if state[10] != 0.0:
-            if state[10] == 1.0:
+        status, converged, pos_err, rot_err, iters, _ = self._kc.solve(
+            chain.chain, chain.topo, chain.lim, opt, vec, full, True, self._no_starts, budget, q, state, self._work
+        )
+        if status:
+            if status == 1:
                 raise KinematicsError(f"{self.name}: IK target must be finite, got {p_t} / {r_t}")
             raise KinematicsError(f"{self.name}: IK warm start must be finite, got {q0a}")
-        done = 0
-        if restarts > 0 and state[0] == 0.0 and state[8] < budget:
+        if restarts > 0 and not converged and iters < budget:
             rng = np.random.default_rng(seed)
-            lo, hi = self.limits.sampling_bounds()
-            while state[0] == 0.0 and done < restarts and state[8] < budget:
+            lo, hi = self._sampling
+            done = 0
+            while not converged and done < restarts and iters < budget:
                 # Row by row the same draws as one random_q() per restart.
                 starts = rng.uniform(lo, hi, size=(min(restarts - done, _RESTART_BATCH), n))
-                self._kc.solve(chain.chain, chain.topo, chain.lim, opt, vec, full, False, starts, budget, q, state, self._work)
-                done += int(state[9])
+                _, converged, pos_err, rot_err, iters, used = self._kc.solve(
+                    chain.chain, chain.topo, chain.lim, opt, vec, full, False, starts, budget, q, state, self._work
+                )
+                done += used
         q.setflags(write=False)
-        return IKResult(q, bool(state[0] != 0.0), float(state[11]), float(state[12]), int(state[8]))
+        return IKResult(q, converged, pos_err, rot_err, iters)
 
     def _attempt(
         self, p_t: FloatArray, r_t: FloatArray | None, q: FloatArray, o: IKOptions, budget: int

@@ -24,6 +24,17 @@ def test_bench_ik_json(capsys: pytest.CaptureFixture[str]) -> None:
         assert set(out[mode]) == {"success_rate", "pos_err_mm_p99", "rot_err_deg_p99", "time_us_p50", "time_us_p99"}
         assert 0.0 <= out[mode]["success_rate"] <= 1.0
     assert out["tracking"]["success_rate"] >= 0.95
+    # The compiled solver runs, loaded from numba's cache or compiled in this process.
+    assert out["backend"] == "compiled"
+    assert set(out["compile"]) == {"first_solve_us", "load_s", "cache_hits", "compiled"}
+    assert out["compile"]["cache_hits"] + out["compile"]["compiled"] >= 4 and out["compile"]["load_s"] > 0.0
+
+
+def test_bench_ik_on_the_pinocchio_solver(capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("COPILOT_IK_BACKEND", "pinocchio")
+    out = _run(capsys, ["bench", "ik", "--urdf", "so_arm_description/urdf/so101.urdf", "--ee", "gripper_frame_link",
+                        "--samples", "10", "--json"])
+    assert out["backend"] == "pinocchio" and set(out["compile"]) == {"first_solve_us"}
 
 
 def test_bench_ik_on_a_path_outside_example_robot_data(capsys: pytest.CaptureFixture[str]) -> None:
@@ -44,6 +55,7 @@ def test_bench_mapping_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert {"tick_us_p50", "tick_us_p99", "roundtrip_mm_p99"} <= set(out)
     assert out["roundtrip_mm_p99"] <= 0.1
     assert out["follower_ik_unconverged"] == 0
+    assert out["backend"] == "compiled"
 
 
 def test_console_script_runs() -> None:

@@ -3,6 +3,13 @@
 Tracking: target = FK(q) for q uniform within the limits, warm start q + U(-0.05, 0.05) rad per
 joint (what one control tick sees, with margin). Cold: start from the middle of the joint ranges,
 at most 300 iterations in all, random restarts allowed. Success: within 0.1 mm and 0.1 deg.
+
+Both modes time ``RobotModel.ik``, the call users make, on whichever solver the model runs
+(``backend``: ``compiled``, or ``pinocchio`` with ``COPILOT_IK_BACKEND=pinocchio``). ``compile``
+says what the compiled code cost this process before the first solve: ``load_s`` is the import of
+``copilot.ik_compiled`` (numba's import plus compiling the kernels, or loading them from numba's
+on-disk cache: ``cache_hits`` / ``compiled`` count the signatures each way), ``first_solve_us`` the
+first solve after it.
 """
 
 from __future__ import annotations
@@ -80,12 +87,23 @@ def run_ik_bench(urdf: str, ee_frame: str, cfg: IKBenchConfig | None = None) -> 
     """Run both modes on one robot and return the benchmark's JSON object."""
     cfg = cfg or IKBenchConfig()
     robot = RobotModel(urdf, ee_frame)
-    # One untimed warm-up solve so that first-call costs do not land in the p99.
-    robot.ik(robot.fk(robot.limits.middle()), robot.limits.middle())
+    # One untimed warm-up solve so that first-call costs do not land in the p99 (it is reported).
+    target = robot.fk(robot.limits.middle())
+    t0 = time.perf_counter()
+    robot.ik(target, robot.limits.middle())
+    first_us = (time.perf_counter() - t0) * 1e6
+    compile_info: dict[str, object] = {"first_solve_us": round(first_us, 1)}
+    if robot.ik_backend == "compiled":
+        import copilot.ik_compiled as compiled
+
+        hits, misses = compiled.cache_hits()
+        compile_info |= {"load_s": round(compiled.LOAD_SECONDS, 3), "cache_hits": hits, "compiled": misses}
     return {
         "robot": robot.name,
         "dof": robot.dof,
         "samples": cfg.samples,
+        "backend": robot.ik_backend,
+        "compile": compile_info,
         "tracking": _mode(robot, cfg, cold=False),
         "cold": _mode(robot, cfg, cold=True),
     }

@@ -104,6 +104,7 @@ def run_mapping_bench(cfg: MappingBenchConfig | None = None) -> dict[str, object
     return {
         "leader": pipe.leader.name,
         "follower": pipe.follower.name,
+        "backend": pipe.follower.ik_backend,
         "ticks": cfg.ticks,
         "alpha": cfg.alpha,
         "tick_us_p50": p50,
