@@ -29,6 +29,9 @@ _EXPORTS = {
     "verify": "copilot.recording.dataset",
     "export_robomimic": "copilot.recording.dataset",
     "export_act": "copilot.recording.dataset",
+    "export_lerobot": "copilot.recording.lerobot",
+    "LeRobotExportConfig": "copilot.recording.lerobot",
+    "read_lerobot": "copilot.recording.lerobot",
 }
 
 __all__ = list(_EXPORTS)

@@ -1,4 +1,4 @@
-"""``copilot dataset info|verify|export`` and ``copilot bench record``.
+"""``copilot dataset info|verify|export|view|plot`` and ``copilot bench record``.
 
 ``register`` only declares parsers (it runs on every ``copilot`` invocation); each command imports
 what it needs when it runs.

@@ -414,7 +414,7 @@ def export_lerobot(path: str | Path, out: str | Path, cfg: LeRobotExportConfig =
 
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not cfg.overwrite:
-        raise DatasetError(f"{out}: exists and is not empty (overwrite it with --force)")
+        raise DatasetError(f"{out}: exists and is not empty; remove it first, or export with overwrite")
     files = _episodes_for_export(path)
     layout = _layout(files)
     segments = _segments(files, cfg)
@@ -612,7 +612,7 @@ def decode_video(path: Path, timestamps: NDArray[np.float64], tolerance_s: float
             if frame.pts is None:
                 continue
             t = float(frame.pts * stream.time_base)
-            while j < len(want) and want[j] < t - tolerance_s:
+            if j < len(want) and want[j] < t - tolerance_s:
                 raise DatasetError(f"{path}: no frame at {want[j]:.4f} s (next frame at {t:.4f} s)")
             if j < len(want) and abs(t - want[j]) <= tolerance_s:
                 img = frame.to_ndarray(format="rgb24")
@@ -702,7 +702,8 @@ def read_lerobot(root: str | Path, *, cameras: Sequence[str] = ()) -> Iterator[L
         else:
             source = np.full(n, _HUMAN, np.uint8)
         images = {}
-        ts = np.asarray(rows.column("timestamp").to_numpy(), dtype=np.float64)
+        # frame_index / fps rather than the float32 timestamp column: exact however long the episode
+        ts = np.asarray(rows.column("frame_index").to_numpy(), dtype=np.float64) / fps
         for cam in cameras:
             key = IMAGE_PREFIX + cam
             if feats[key]["dtype"] == "video":
