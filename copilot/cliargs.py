@@ -28,6 +28,7 @@ __all__ = [
     "positive_float",
     "non_negative_float",
     "fraction",
+    "float_in",
     "int_range",
     "writable_file",
     "writable_dir",
@@ -96,6 +97,21 @@ def fraction(text: str) -> float:
     return v
 
 
+def float_in(lo: float, hi: float, *, lo_open: bool = False, hi_open: bool = False) -> Callable[[str], float]:
+    """A finite number in the interval from ``lo`` to ``hi`` (each end closed unless open)."""
+    text_range = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+
+    def parse(text: str) -> float:
+        v = _number(text, float)
+        ok = math.isfinite(v) and (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
+        if not ok:
+            raise argparse.ArgumentTypeError(f"must be a number in {text_range}, got {text!r}")
+        return v
+
+    parse.__name__ = f"number in {text_range}"
+    return parse
+
+
 # ----------------------------------------------------------------------------------- outputs
 def _probe(folder: Path) -> str | None:
     """None when a file can be created in ``folder``, else why not."""
@@ -108,12 +124,13 @@ def _probe(folder: Path) -> str | None:
     return None
 
 
-def writable_file(path: str | os.PathLike[str], option: str, *, overwrite: bool = True) -> Path:
+def writable_file(path: str | os.PathLike[str], option: str, *, overwrite: bool = True, parents: bool = False) -> Path:
     """Check that ``path`` can be written (its folder exists and takes a new file).
 
     Args:
         option: the option's name for the message (``--stats-json``).
         overwrite: False refuses an existing file (the caller offers ``--force``).
+        parents: create the missing folders (for a command that would create them anyway).
 
     Raises:
         ConfigError: one line naming the option, the value and the reason.
@@ -124,6 +141,11 @@ def writable_file(path: str | os.PathLike[str], option: str, *, overwrite: bool 
     if p.exists() and not overwrite:
         raise ConfigError(f"{option} {str(path)!r}: exists (add --force to overwrite it)")
     folder = p.parent if str(p.parent) else Path(".")
+    if parents and not folder.exists():
+        try:
+            folder.mkdir(parents=True)
+        except OSError as err:
+            raise ConfigError(f"{option} {str(path)!r}: cannot create {str(folder)!r}: {err.strerror or err}") from None
     if not folder.is_dir():
         raise ConfigError(f"{option} {str(path)!r}: directory {str(folder)!r} does not exist")
     why = _probe(folder)
@@ -132,8 +154,12 @@ def writable_file(path: str | os.PathLike[str], option: str, *, overwrite: bool 
     return p
 
 
-def writable_dir(path: str | os.PathLike[str], option: str) -> Path:
-    """Create ``path`` (and its parents) if needed and check that it takes a new file.
+def writable_dir(path: str | os.PathLike[str], option: str, *, create: bool = True) -> Path:
+    """Check that ``path`` is, or can become, a directory that takes a new file.
+
+    Args:
+        create: make the missing directories now (False: only check that the nearest existing
+            one above takes a new file, and leave creating them to the command).
 
     Raises:
         ConfigError: one line naming the option, the value and the reason.
@@ -141,6 +167,16 @@ def writable_dir(path: str | os.PathLike[str], option: str) -> Path:
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise ConfigError(f"{option} {str(path)!r}: is a file, not a directory")
+    if not create and not p.exists():
+        above = p.absolute().parent
+        while not above.exists():
+            above = above.parent
+        if not above.is_dir():
+            raise ConfigError(f"{option} {str(path)!r}: {str(above)!r} is a file, not a directory")
+        why = _probe(above)
+        if why is not None:
+            raise ConfigError(f"{option} {str(path)!r}: cannot create it in {str(above)!r}: {why}")
+        return p
     try:
         p.mkdir(parents=True, exist_ok=True)
     except OSError as err:

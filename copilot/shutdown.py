@@ -179,10 +179,25 @@ class Shutdown:
         for hook in reversed(self._force_hooks):
             with contextlib.suppress(Exception):
                 hook()
-        for child in multiprocessing.active_children():
-            with contextlib.suppress(Exception):
-                child.kill()
+        for pid in _children():
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
         os._exit(exit_code(signum))
+
+
+def _children() -> set[int]:
+    """This process's child processes (one being spawned included), less multiprocessing's
+    resource tracker: it outlives us to unlink the shared memory that the children held."""
+    pids = {p.pid for p in multiprocessing.active_children() if p.pid is not None}
+    with contextlib.suppress(OSError):
+        for task in os.scandir(f"/proc/{os.getpid()}/task"):
+            with contextlib.suppress(OSError), open(os.path.join(task.path, "children")) as f:
+                pids.update(int(p) for p in f.read().split())
+    with contextlib.suppress(Exception):
+        from multiprocessing import resource_tracker
+
+        pids.discard(resource_tracker._resource_tracker._pid)  # type: ignore[attr-defined]
+    return pids
 
 
 SHUTDOWN = Shutdown()

@@ -12,6 +12,9 @@ import json
 import sys
 from typing import Any
 
+from copilot.cliargs import fraction, int_range, non_negative_float, non_negative_int, positive_float, positive_int
+from copilot.jsonio import dumps
+
 __all__ = ["register"]
 
 
@@ -78,7 +81,7 @@ def _emulate_motors(args: argparse.Namespace) -> int:
     for mid in args.ids:
         m = emu.motor(mid)
         result["motors"][str(mid)] = {"enabled": m.enabled, "position_rad": m.position, "torque_nm": m.torque}
-    print(json.dumps(result))
+    print(dumps(result))
     return 0
 
 
@@ -87,15 +90,15 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     esub = _emulate_subparsers(sub)
     p = esub.add_parser("motors", help="MIT-mode CAN motors on a python-can bus (prints their counters at exit)")
     p.add_argument("--ids", type=_ids, required=True, help="motor CAN ids, e.g. 1,2,3")
-    p.add_argument("--interface", default="socketcan", help="python-can interface (default socketcan)")
-    p.add_argument("--channel", default="vcan0", help="interface channel (default vcan0)")
-    p.add_argument("--bitrate", type=int, default=1_000_000, help="bit rate [bit/s]")
+    p.add_argument("--interface", default="socketcan", help="python-can interface (default: socketcan)")
+    p.add_argument("--channel", default="vcan0", help="interface channel (default: vcan0)")
+    p.add_argument("--bitrate", type=positive_int, default=1_000_000, help="bit rate [bit/s]")
     p.add_argument("--motor", default="DM4310", help="motor model (sets the fixed-point ranges)")
-    p.add_argument("--host-id", type=int, default=0, help="arbitration id of the replies (the motors' master id)")
-    p.add_argument("--id-bits", type=int, default=8, help="bits of the reply's first byte holding the motor id")
-    p.add_argument("--inertia", type=float, default=0.005, help="inertia of each emulated joint [kg m^2]")
-    p.add_argument("--heartbeat-ms", type=float, default=100.0, help="torque off after this long without set-points [ms]")
-    p.add_argument("--drop", type=float, default=0.0, help="probability of dropping a reply (fault injection)")
-    p.add_argument("--corrupt", type=float, default=0.0, help="probability of a reply with a wrong motor id")
-    p.add_argument("--duration", type=float, default=0.0, help="stop after this long [s] (default: until Ctrl-C)")
+    p.add_argument("--host-id", type=non_negative_int, default=0, help="arbitration id of the replies (the motors' master id)")
+    p.add_argument("--id-bits", type=int_range(1, 8), default=8, help="bits of the reply's first byte holding the motor id")
+    p.add_argument("--inertia", type=positive_float, default=0.005, help="inertia of each emulated joint [kg m^2]")
+    p.add_argument("--heartbeat-ms", type=positive_float, default=100.0, help="torque off after this long without set-points [ms]")
+    p.add_argument("--drop", type=fraction, default=0.0, help="probability of dropping a reply (fault injection)")
+    p.add_argument("--corrupt", type=fraction, default=0.0, help="probability of a reply with a wrong motor id")
+    p.add_argument("--duration", type=non_negative_float, default=0.0, help="stop after this long [s] (default: 0, until Ctrl-C)")
     p.set_defaults(func=_emulate_motors)

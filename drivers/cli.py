@@ -21,6 +21,9 @@ from typing import Any
 
 import numpy as np
 
+from copilot.cliargs import fraction, non_negative_float, non_negative_int, positive_float, positive_int, writable_file
+from copilot.jsonio import dumps
+
 __all__ = ["register", "fuzz_decoder", "bench_leader"]
 
 
@@ -65,15 +68,18 @@ def _emulate_leader(args: argparse.Namespace) -> int:
         imu=ImuSimConfig(magnetometer=args.magnetometer),
     )
     emu = LeaderEmulator(_model(lc), _hand(args.hand), cfg, link=args.link)
+    from copilot.shutdown import SHUTDOWN
+
     done = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: done.set())
+    # SIGINT, SIGTERM, SIGHUP end the emulation the normal way (counters printed, exit 128 + N).
+    remove = SHUTDOWN.set_stop(lambda _: done.set())
     print(emu.start(), flush=True)  # the port path, first line: scripts read it
     try:
         done.wait(args.duration if args.duration > 0 else None)
     finally:
+        remove()
         emu.stop()
-    print(json.dumps({"emulator": emu.stats.__dict__, "last_error": emu.last_error}), flush=True)
+    print(dumps({"emulator": emu.stats.__dict__, "last_error": emu.last_error}), flush=True)
     return 0
 
 
@@ -86,7 +92,9 @@ def _calibrate_leader(args: argparse.Namespace) -> int:
     out = args.out or lc.calibration
     if not out:
         raise CalibrationError("calibrate leader: no output file: pass --out PATH or set [leader] calibration")
+    writable_file(out, "--out" if args.out else "[leader] calibration", parents=True)
     port = args.port or lc.port
+
     def say(text: str) -> None:
         print(f"{port}: {text}", file=sys.stderr, flush=True)
 
@@ -95,7 +103,7 @@ def _calibrate_leader(args: argparse.Namespace) -> int:
     cal = record_calibration(lc, port=port, duration_s=args.seconds, wait_button=args.wait_button,
                              button_timeout_s=args.button_timeout, prompt=say)
     path = save_calibration(cal, out)
-    print(json.dumps({"calibration": str(path), "device_id": cal.device_id, "joints": cal.joints,
+    print(dumps({"calibration": str(path), "device_id": cal.device_id, "joints": cal.joints,
                       "zero_counts": cal.zero_counts, "magnetometer": cal.mag_reference is not None}))
     return 0
 
@@ -180,7 +188,7 @@ def _same(a: Any, b: Any) -> bool:
 
 def _bench_fuzz(args: argparse.Namespace) -> int:
     result = fuzz_decoder(args.bytes, args.frames, args.flip, args.seed)
-    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+    print(dumps(result) if args.json else dumps(result, indent=2))
     return 0 if result["ok"] else 1
 
 
@@ -324,7 +332,7 @@ def bench_leader(
 
 def _bench_leader(args: argparse.Namespace) -> int:
     result = bench_leader(args.duration, args.rate, args.faults, args.inprocess, args.config)
-    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+    print(dumps(result) if args.json else dumps(result, indent=2))
     return 0
 
 
@@ -337,11 +345,11 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     p.add_argument("--faults", default="none", help="fault profile: none, noisy, disconnect")
     p.add_argument("--link", default=None, help="path of the port symlink (default: a temporary path)")
     p.add_argument("--hand", choices=("scripted", "still", "none"), default="scripted", help="the operator's hand")
-    p.add_argument("--rate", type=float, default=1000.0, help="state frame rate [Hz]")
+    p.add_argument("--rate", type=positive_float, default=1000.0, help="state frame rate [Hz]")
     p.add_argument("--magnetometer", action="store_true", help="the device has a magnetometer")
     p.add_argument("--undocked", action="store_true", help="start out of the reference cradle")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--duration", type=float, default=0.0, help="stop after this long [s] (default: until Ctrl-C)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed of the faults and the IMU noise")
+    p.add_argument("--duration", type=non_negative_float, default=0.0, help="stop after this long [s] (default: 0, until Ctrl-C)")
     p.set_defaults(func=_emulate_leader)
 
     cal = _group(sub, "calibrate", "record a device calibration", "calibrated")
@@ -349,25 +357,25 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     c.add_argument("--config", default=None, help="TOML configuration ([leader] port, calibration, reference_pose)")
     c.add_argument("--port", default=None, help="the device's port (default: [leader] port)")
     c.add_argument("--out", default=None, help="calibration file to write (default: [leader] calibration)")
-    c.add_argument("--seconds", type=float, default=1.0, help="how long to record [s]")
+    c.add_argument("--seconds", type=positive_float, default=1.0, help="how long to record [s]")
     c.add_argument("--wait-button", action="store_true",
                    help="start recording once the handle's button is pressed and released")
-    c.add_argument("--button-timeout", type=float, default=120.0, help="how long to wait for the button [s]")
+    c.add_argument("--button-timeout", type=positive_float, default=120.0, help="how long to wait for the button [s]")
     c.set_defaults(func=_calibrate_leader)
 
     b = bench.add_parser("leader", help="emulator to bus at 1 kHz: latency p50/p99 and the driver's CPU")
-    b.add_argument("--duration", type=float, default=5.0, help="measured run length [s]")
-    b.add_argument("--rate", type=float, default=1000.0, help="state and control rate [Hz]")
+    b.add_argument("--duration", type=positive_float, default=5.0, help="measured run length [s]")
+    b.add_argument("--rate", type=positive_float, default=1000.0, help="state and control rate [Hz]")
     b.add_argument("--faults", default="none", help="emulator fault profile")
     b.add_argument("--inprocess", action="store_true", help="run the emulator as a thread of this process")
-    b.add_argument("--config", default=None)
+    b.add_argument("--config", default=None, help="TOML configuration (default: the reference leader)")
     b.add_argument("--json", action="store_true", help="print compact JSON on one line")
     b.set_defaults(func=_bench_leader)
 
     f = bench.add_parser("leader-fuzz", help="decoder fuzz: 10^6 random bytes, 10^5 frames with 1 %% bit flips")
-    f.add_argument("--bytes", type=int, default=1_000_000)
-    f.add_argument("--frames", type=int, default=100_000)
-    f.add_argument("--flip", type=float, default=0.01, help="fraction of frames with a flipped bit")
-    f.add_argument("--seed", type=int, default=0)
-    f.add_argument("--json", action="store_true")
+    f.add_argument("--bytes", type=positive_int, default=1_000_000, help="random bytes fed to the decoder")
+    f.add_argument("--frames", type=positive_int, default=100_000, help="valid frames fed to the decoder")
+    f.add_argument("--flip", type=fraction, default=0.01, help="fraction of frames with a flipped bit")
+    f.add_argument("--seed", type=non_negative_int, default=0, help="random seed")
+    f.add_argument("--json", action="store_true", help="print compact JSON on one line")
     f.set_defaults(func=_bench_fuzz)

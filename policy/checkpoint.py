@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from copilot.errors import CheckpointError, ConfigError
+from copilot.jsonio import dumps
 from policy.act import ActConfig, ActModel
 from policy.normalize import Normalizer
 
@@ -153,8 +154,12 @@ def save_checkpoint(
         tensors[f"rng.{name}"] = t.detach().cpu().contiguous().clone()
     meta |= extra_meta or {}
     tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
-    save_file(tensors, str(tmp), metadata={"copilot": json.dumps(meta)})
-    os.replace(tmp, p)
+    try:
+        save_file(tensors, str(tmp), metadata={"copilot": dumps(meta)})  # strict: NaN figures as null
+        os.replace(tmp, p)
+    except BaseException:  # a full disk, or a stop by signal mid-write: no half file left behind
+        tmp.unlink(missing_ok=True)
+        raise
     return p
 
 

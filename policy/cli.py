@@ -6,13 +6,23 @@ Registering the parsers imports nothing heavy; torch is imported when a command 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
+
+from copilot.cliargs import (
+    float_in,
+    non_negative_float,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    writable_file,
+)
+from copilot.errors import ConfigError
+from copilot.jsonio import dumps
 
 __all__ = ["register", "run_policy_bench"]
 
@@ -42,7 +52,18 @@ def _report(result: Any, as_json: bool) -> None:
         "seconds": round(result.seconds, 2), "samples_per_s": round(result.samples_per_s, 1),
         "world_size": result.world_size, "demos": result.demos, "clips": result.clips,
     }
-    print(json.dumps(figures) if as_json else json.dumps(figures, indent=2))
+    print(dumps(figures) if as_json else dumps(figures, indent=2))
+
+
+def _check_paths(args: argparse.Namespace) -> None:
+    """Inputs that exist and an output that can be written, before any work."""
+    for d in args.data:
+        if not Path(d).exists():
+            raise ConfigError(f"--data {d!r}: no such file or directory")
+    for opt, value in (("--policy", getattr(args, "policy", None)), ("--resume", getattr(args, "resume", None))):
+        if value is not None and not Path(value).is_file():
+            raise ConfigError(f"{opt} {value!r}: no such checkpoint file")
+    writable_file(args.out, "--out", parents=True)
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -56,6 +77,7 @@ def _train(args: argparse.Namespace) -> int:
     if args.backbone_weights:
         sizes["backbone_weights"] = args.backbone_weights
     cfg = _train_settings(args)
+    _check_paths(args)
     result = train(args.data, args.out, cfg=cfg, sizes=sizes, resume=args.resume, progress=not args.no_progress)
     _report(result, args.json)
     return 0
@@ -65,6 +87,7 @@ def _finetune(args: argparse.Namespace) -> int:
     from policy.train import finetune
 
     cfg = _train_settings(args, steps=2000, val_every=250, keep_best=not args.last)
+    _check_paths(args)
     result = finetune(args.policy, args.data, args.out, cfg=cfg, progress=not args.no_progress)
     _report(result, args.json)
     return 0
@@ -72,7 +95,7 @@ def _finetune(args: argparse.Namespace) -> int:
 
 def _bench_policy(args: argparse.Namespace) -> int:
     result = run_policy_bench(train_steps=args.train_steps, infer_queries=args.queries, loop_s=args.loop_duration)
-    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+    print(dumps(result) if args.json else dumps(result, indent=2))
     return 0
 
 
@@ -81,19 +104,23 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="directories (searched recursively) of schema-v1 .hdf5 episodes, or LeRobot v3 datasets "
                         "(copilot dataset export --format lerobot)")
     p.add_argument("--out", required=True, metavar="CKPT", help="checkpoint to write (.safetensors)")
-    p.add_argument("--steps", type=int, default=None, help="optimiser steps in all")
-    p.add_argument("--batch-size", type=int, default=None, help="samples per step and process")
-    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--steps", type=positive_int, default=None,
+                   help="optimiser steps in all (default: 3000 for train, 2000 for finetune)")
+    p.add_argument("--batch-size", type=positive_int, default=None, help="samples per step and process (default: 64)")
+    p.add_argument("--lr", type=positive_float, default=None, help="learning rate (default: 3e-4)")
     p.add_argument("--backbone-lr", type=float, default=None,
                    help="the ResNet's learning rate (default: 1e-5 when it starts from --backbone-weights, else --lr)")
-    p.add_argument("--kl-weight", type=float, default=None)
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--val-fraction", type=float, default=None, help="share of episodes held out, per kind")
-    p.add_argument("--intervention-share", type=float, default=None, help="share of each batch drawn from clips (default 0.5)")
+    p.add_argument("--kl-weight", type=non_negative_float, default=None, help="weight of the CVAE's KL term (default: 10)")
+    p.add_argument("--seed", type=non_negative_int, default=None, help="random seed (default: 0)")
+    p.add_argument("--val-fraction", type=float_in(0.0, 1.0, hi_open=True), default=None,
+                   help="share of episodes held out, per kind (default: 0.1)")
+    p.add_argument("--intervention-share", type=float_in(0.0, 1.0, lo_open=True, hi_open=True), default=None,
+                   help="share of each batch drawn from clips (default: 0.5)")
     p.add_argument("--no-intervention-weighting", action="store_true", help="draw samples uniformly")
-    p.add_argument("--threads", type=int, default=None, help="torch threads per process (default: cores / processes)")
-    p.add_argument("--checkpoint-every", type=int, default=None, help="also write the checkpoint every N steps")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None)
+    p.add_argument("--threads", type=non_negative_int, default=None, help="torch threads per process (default: cores / processes)")
+    p.add_argument("--checkpoint-every", type=non_negative_int, default=None,
+                   help="also write the checkpoint every N steps (default: 0, only at the end)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None, help="where to train (default: auto)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the result as one line of JSON")
 
@@ -104,11 +131,15 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     _common(tr)
     tr.add_argument("--resume", default=None, metavar="CKPT", help="continue this checkpoint's run up to --steps")
     tr.add_argument("--cameras", nargs="*", default=None, help="camera names (none: the state-only policy)")
-    tr.add_argument("--image-hw", nargs=2, type=int, default=None, metavar=("H", "W"))
+    tr.add_argument("--image-hw", nargs=2, type=positive_int, default=None, metavar=("H", "W"),
+                    help="image size the backbone sees [px] (default: 96 128)")
     tr.add_argument("--backbone-weights", default=None, help="torchvision-format ResNet-18 state dict to start from")
-    for name in ("chunk", "d_model", "heads", "ff_dim", "enc_layers", "dec_layers", "cvae_layers", "latent_dim"):
-        tr.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=None)
-    tr.add_argument("--dropout", type=float, default=None)
+    for name, default in (("chunk", 20), ("d_model", 128), ("heads", 4), ("ff_dim", 512), ("enc_layers", 2),
+                          ("dec_layers", 2), ("cvae_layers", 2), ("latent_dim", 16)):
+        tr.add_argument(f"--{name.replace('_', '-')}", dest=name, type=positive_int, default=None,
+                        help=f"ACT size (default: {default})")
+    tr.add_argument("--dropout", type=float_in(0.0, 1.0, hi_open=True), default=None,
+                    help="dropout in the transformer layers (default: 0.1)")
     tr.set_defaults(func=_train)
 
     ft = sub.add_parser("finetune", help="fine-tune a policy on the base demos plus the clips")
@@ -118,10 +149,11 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     ft.set_defaults(func=_finetune)
 
     bp = bench.add_parser("policy", help="ACT inference latency, parameters and training throughput")
-    bp.add_argument("--train-steps", type=int, default=20, help="steps timed for samples_per_s")
-    bp.add_argument("--queries", type=int, default=300, help="inferences timed per configuration")
-    bp.add_argument("--loop-duration", type=float, default=0.0, help="also run the 1 kHz loop this long with replay and with ACT [s]")
-    bp.add_argument("--json", action="store_true")
+    bp.add_argument("--train-steps", type=positive_int, default=20, help="steps timed for samples_per_s")
+    bp.add_argument("--queries", type=positive_int, default=300, help="inferences timed per configuration")
+    bp.add_argument("--loop-duration", type=non_negative_float, default=0.0,
+                    help="also run the 1 kHz loop this long with replay and with ACT [s]")
+    bp.add_argument("--json", action="store_true", help="print compact JSON on one line")
     bp.set_defaults(func=_bench_policy)
 
 

@@ -8,11 +8,15 @@ that still leaves no file that looks valid and is not; no process of the run out
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
+import re
 import signal
+import struct
 import subprocess
 import sys
+import termios
 import threading
 import time
 from pathlib import Path
@@ -133,12 +137,31 @@ def running():
             c.kill()
 
 
+# Light devices (no MuJoCo) and a watchdog that a loaded test machine cannot trip: the scenario
+# must reach its take-over (at 6 s of 10; its clip stays open until the stop at 7.5 s).
+LIGHT = """
+[follower]
+driver = "kinematic"
+
+[safety]
+watchdog_ms = 2000.0
+
+[[recording.cameras]]
+name = "cam"
+source = "pattern"
+width = 64
+height = 48
+"""
+
+
 def _open_clip(tmp_path: Path, running) -> tuple[Copilot, Path, Path]:
-    """A recorded run, stopped at a moment when a takeover clip is open."""
+    """A recorded run, at a moment when a takeover clip is open."""
     rec, stats = tmp_path / "rec", tmp_path / "stats.json"
-    c = running("run", "--sim", "--headless", "--duration", "8", "--record", str(rec), "--stats-json", str(stats),
-                cwd=tmp_path)
+    (tmp_path / "light.toml").write_text(LIGHT)
+    c = running("run", "--sim", "--headless", "--duration", "10", "--config", "light.toml", "--record", str(rec),
+                "--stats-json", str(stats), cwd=tmp_path)
     c.wait_line("take over to TELEOP")
+    assert "refused" not in next(line for line in c.lines if "take over to TELEOP" in line), c.err
     clips = rec / "default" / "clips"
     c.wait_for(lambda: any(clips.glob("*.hdf5.tmp")), 10.0, "the clip's .tmp file")
     return c, rec, stats
@@ -168,7 +191,12 @@ def test_signal_while_a_clip_is_open_closes_it_and_writes_the_figures(tmp_path: 
 
 
 def test_a_second_signal_forces_the_exit_and_leaves_no_false_file(tmp_path: Path, running) -> None:
-    c, rec, stats = _open_clip(tmp_path, running)
+    # The MuJoCo follower: its physics process must not outlive the forced exit either.
+    rec, stats = tmp_path / "rec", tmp_path / "stats.json"
+    c = running("run", "--sim", "--headless", "--duration", "10", "--record", str(rec), "--stats-json", str(stats),
+                cwd=tmp_path)
+    c.wait_line("start recording a demo")
+    c.wait_for(lambda: any(rec.rglob("*.hdf5.tmp")), 10.0, "the demo's .tmp file")
     # Two different signals: two of the same kind sent at once would merge into one pending
     # signal. Whichever the process takes first starts the shutdown, the other one forces it.
     c.send(signal.SIGHUP)
@@ -193,3 +221,106 @@ def test_sighup_stops_an_unrecorded_run_with_its_figures(tmp_path: Path, running
     assert "Traceback" not in c.err
     assert json.loads(stats.read_text())["stopped_by"] == "SIGHUP"
     assert "control " in c.err  # the summary
+
+
+# --------------------------------------------------------------------------------- the console
+ANSI = re.compile(rb"\x1b\[[0-9;?<>=]*[ -/]*[@-~]|\x1b[()][A-Za-z0-9]|\x1b[=>]|\x1b\][^\x07]*\x07")
+
+
+class Console:
+    """``copilot tui`` on a pseudo-terminal of its own (80x24), as a person's terminal runs it."""
+
+    def __init__(self, *args: str, cwd: Path) -> None:
+        self.master, slave = os.openpty()
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 80, 0, 0))
+        self.cooked = termios.tcgetattr(slave)
+        env = {**os.environ, "TERM": "xterm-256color", "COLUMNS": "80", "LINES": "24"}
+        self.proc = subprocess.Popen([sys.executable, "-m", "copilot.cli", "tui", *args], cwd=cwd, env=env,
+                                     stdin=slave, stdout=slave, stderr=slave, start_new_session=True,
+                                     close_fds=True)
+        self.slave = slave
+        self.raw = b""
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        while True:
+            try:
+                chunk = os.read(self.master, 65536)
+            except OSError:  # EIO: the last holder of the terminal closed it
+                return
+            if not chunk:
+                return
+            self.raw += chunk
+
+    @property
+    def text(self) -> str:
+        return ANSI.sub(b"", self.raw).decode(errors="replace")
+
+    def wait_for(self, done: Callable[[], bool], timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        while not done():
+            if self.proc.poll() is not None:
+                raise AssertionError(f"the console exited ({self.proc.returncode}) before {what}:\n{self.text[-3000:]}")
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no {what} within {timeout} s:\n{self.text[-3000:]}")
+            time.sleep(0.05)
+
+    def press(self, key: str) -> None:
+        os.write(self.master, key.encode())
+
+    def finish(self, timeout: float = STOP_S) -> int:
+        try:
+            rc = self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise AssertionError(f"the console did not exit within {timeout} s:\n{self.text[-3000:]}") from None
+        assert_session_gone(self.proc.pid)
+        return rc
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            self.proc.wait(10)
+
+    def close(self) -> None:
+        self.kill()
+        for fd in (self.slave, self.master):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self._reader.join(5)
+
+
+def test_console_quits_safely_on_sigterm_and_gives_the_terminal_back(tmp_path: Path) -> None:
+    sig = signal.SIGTERM
+    (tmp_path / "setup.toml").write_text('[follower]\ndriver = "kinematic"\n')
+    rec = tmp_path / "rec"
+    con = Console("--config", "setup.toml", "--record", str(rec), cwd=tmp_path)
+    try:
+        con.wait_for(lambda: b"\x1b[?1049h" in con.raw, START_S, "the console's screen")
+        con.wait_for(lambda: "q quit" in con.text, START_S, "the footer's quit at 80x24")
+        con.wait_for(lambda: "controller running" in con.text, START_S, "the controller")
+        demos = rec / "default" / "demos"
+        con.press("r")
+        con.wait_for(lambda: any(demos.glob("*.hdf5.tmp")), 30.0, "a demo recording")
+        os.kill(con.proc.pid, sig)
+        rc = con.finish()
+        assert rc == 128 + sig, con.text[-3000:]
+        screen_off = con.raw.rfind(b"\x1b[?1049l")
+        assert screen_off > con.raw.rfind(b"\x1b[?1049h"), "the alternate screen was not left"
+        after = ANSI.sub(b"", con.raw[screen_off:]).decode(errors="replace")
+        assert "Traceback" not in con.text
+        assert f"stopped by {signal.Signals(sig).name}" in after
+        assert "recorded 1 demos" in after
+        lflag = termios.tcgetattr(con.slave)[3]
+        assert lflag & termios.ECHO and lflag & termios.ICANON, "the terminal was left raw"
+        assert not list(rec.rglob("*.tmp"))
+        files = list(rec.rglob("*.hdf5"))
+        assert len(files) == 1 and verify_file(files[0]) == []
+    finally:
+        con.close()

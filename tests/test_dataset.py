@@ -15,6 +15,7 @@ from copilot.cli import main
 from copilot.errors import SchemaVersionError
 from copilot.messages import MapState, Mode, OperatorAction, Source, vec
 from copilot.recording.dataset import export_robomimic, info, verify, verify_file
+from copilot.recording.schema import check_version
 from tests.test_recorder import Feeder, make_recorder, run_script, takeover_script
 
 
@@ -88,10 +89,13 @@ def test_a_newer_schema_version_is_refused_clearly(dataset: Path, capsys) -> Non
     with h5py.File(f, "a") as h:
         h.attrs["schema_version"] = 7
     assert verify_file(f) == ["schema version 7 is newer than this copilot reads (up to 1); upgrade copilot to read it"]
-    with pytest.raises(SchemaVersionError, match="demo_000002.hdf5: schema version 7 is newer"):
-        info(dataset)
-    assert main(["dataset", "info", str(dataset)]) == 2
-    assert "schema version 7 is newer" in capsys.readouterr().err
+    with h5py.File(f, "r") as h, pytest.raises(SchemaVersionError, match="demo_000002.hdf5: schema version 7 is newer"):
+        check_version(h.attrs, f)
+    # info names the file and carries on with the others; exit 1 says that one was left out.
+    damaged = info(dataset)["damaged"]
+    assert [d["path"] for d in damaged] == [str(f)] and "schema version 7 is newer" in damaged[0]["problem"]
+    assert main(["dataset", "info", str(dataset)]) == 1
+    assert f"damaged (left out): {f}: schema version 7 is newer" in capsys.readouterr().out
     assert main(["dataset", "verify", str(dataset)]) == 1
 
 
@@ -175,3 +179,40 @@ def test_files_of_the_act_trainers_synthetic_writer_verify(tmp_path: Path) -> No
     files, problems, _ = verify(tmp_path)
     assert len(files) == 3 and problems == []
     assert info(tmp_path)["clips"] == 1
+
+
+def test_info_names_a_damaged_file_and_sums_up_the_others(dataset: Path, capsys) -> None:
+    f = dataset / "pick/demos/demo_000001.hdf5"
+    whole = info(dataset)
+    with h5py.File(f, "a") as h:
+        steps = int(h["time_ns"].shape[0])
+        del h["time_ns"]
+    result = info(dataset)
+    assert result["damaged"] == [{"path": str(f), "problem": "dataset 'time_ns' missing"}]
+    assert result["files"] == whole["files"] and result["demos"] == whole["demos"] - 1
+    assert result["steps"] == whole["steps"] - steps
+    assert main(["dataset", "info", str(dataset)]) == 1
+    out = capsys.readouterr()
+    assert f"damaged (left out): {f}: dataset 'time_ns' missing" in out.out and "Traceback" not in out.err
+    assert main(["dataset", "info", str(dataset), "--json"]) == 1
+    assert json.loads(capsys.readouterr().out)["damaged"][0]["path"] == str(f)
+
+
+def test_verify_on_a_directory_without_episodes_says_so(tmp_path: Path, capsys) -> None:
+    assert main(["dataset", "verify", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert f"{tmp_path}: no episodes (*.hdf5) to verify" in err and "-1" not in err
+
+
+def test_export_refuses_to_overwrite_without_force(dataset: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "rm.hdf5"
+    out.write_bytes(b"precious")
+    assert main(["dataset", "export", str(dataset), "--format", "robomimic", str(out)]) == 2
+    assert "--force" in capsys.readouterr().err and out.read_bytes() == b"precious"
+    assert main(["dataset", "export", str(dataset), "--format", "robomimic", str(out), "--force", "--json"]) == 0
+    assert h5py.is_hdf5(out)
+    act = tmp_path / "act"
+    act.mkdir()
+    (act / "notes.txt").write_text("mine")
+    assert main(["dataset", "export", str(dataset), "--format", "act", str(act)]) == 2
+    assert main(["dataset", "export", str(dataset), "--format", "act", str(act), "--force"]) == 0

@@ -424,7 +424,7 @@ SNAPSHOT = """\
 │                                                                                                                      │
 │                                                                                                                      │
 ╰──────────────────────────────────────────────────────────────────────────────────────────────────────────────────────╯
- space take over / hand back  + α up  - α down  r record  f fine-tune  h HOLD  g resume  q quit  1 α 2  2 α 0.5"""
+ q quit  h HOLD  g resume  space take over / hand back  + α up  - α down  r record  f fine-tune  1 α 2  2 α 0.5"""
 
 
 def test_snapshot_of_the_main_screen(tmp_path: Path) -> None:

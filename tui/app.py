@@ -40,6 +40,7 @@ from copilot.bus import Subscription
 from copilot.config import CopilotConfig
 from copilot.controller import Controller
 from copilot.messages import Fault, Hold, LoopStats, Mode, ModeChange, OperatorAction
+from copilot.shutdown import SHUTDOWN, exit_code, signal_name
 from copilot.timing import PeriodicTimer, Ring
 from sim.headless import Session, SessionRecording, build_session
 from tui.widgets import ConfirmQuit, ConsoleView, Dashboard, DeviceView, LoopView
@@ -65,7 +66,7 @@ RECORD_START = ("RECORD_START",)
 RECORD_STOP = ("RECORD_STOP",)
 FINETUNE = ("FINETUNE",)
 _QUIT_HOLD_WAIT_S = 0.5  # longest wait for the HOLD to take effect before stopping [s]
-_QUIT_STOP_WAIT_S = 5.0  # longest wait for the controller to close the devices [s]
+_QUIT_STOP_WAIT_S = 35.0  # longest wait for the controller to close the devices and the recorder its files (its writer gets 30 s) [s]
 _KEY_DISPLAY = {"plus": "+", "minus": "-", "space": "space", "escape": "esc", "equals_sign": "="}
 
 
@@ -284,6 +285,8 @@ class CopilotApp(App[int]):
         self._figures_worker: Worker[None] | None = None
         self._subs: list[Subscription[Any]] = []
         self._quitting = False
+        self._signal_code: int | None = None
+        self._unsignal: Callable[[], None] | None = None
         self.dashboard = Dashboard(keep=self.cfg.tui.log_lines, id="dashboard")
         self._bind_keys()
 
@@ -303,7 +306,11 @@ class CopilotApp(App[int]):
         }
         for i, a in enumerate(presets):
             labels[f"preset_{i + 1}"] = (f"preset({i})", f"α {a:g}")
-        for name, spec in self.cfg.tui.keys.bindings():
+        # The stop, the quit and the resume first: on an 80-column terminal the footer cuts off
+        # the end of the line, and those must always be on screen.
+        first = ("quit", "hold", "resume")
+        ordered = sorted(self.cfg.tui.keys.bindings(), key=lambda nb: first.index(nb[0]) if nb[0] in first else len(first))
+        for name, spec in ordered:
             if name not in labels:
                 continue  # a preset key beyond the configured presets
             action, description = labels[name]
@@ -318,7 +325,8 @@ class CopilotApp(App[int]):
         yield Footer()
 
     def on_mount(self) -> None:
-        """Start the controller; draw the starting screen."""
+        """Start the controller; draw the starting screen; SIGINT, SIGTERM and SIGHUP quit safely."""
+        self._unsignal = SHUTDOWN.set_stop(self.quit_by_signal, asyncio.get_running_loop())
         self._refresh_now()
         self._worker = self.run_worker(self._run_controller(), name="controller", group="controller", exit_on_error=False)
 
@@ -336,8 +344,10 @@ class CopilotApp(App[int]):
         try:
             await session.controller.run()
         finally:
-            # The recorder closes the open files once the controller has stopped (its stopping
-            # event); wait for it so that quitting never leaves a clip half written.
+            # The recorder samples until cancelled, then closes the open files (its writer
+            # finishes its queue); wait for that so that quitting never leaves a clip half written.
+            for t in tasks:
+                t.cancel()
             if tasks:
                 await asyncio.gather(*tasks, return_exceptions=True)
 
@@ -536,8 +546,20 @@ class CopilotApp(App[int]):
         else:
             self.notice("quit cancelled")
 
+    def quit_by_signal(self, signum: int) -> None:
+        """What ``q`` does, without asking, for SIGINT, SIGTERM or SIGHUP; the exit status is
+        128 + ``signum``. (A second signal forces the exit: :mod:`copilot.shutdown`.)"""
+        self._signal_code = exit_code(signum)
+        if self._quitting:
+            return  # a quit is under way: it ends with the signal's status
+        self.notice(f"{signal_name(signum)}: quitting safely (a second signal forces the exit)", "bold yellow")
+        if isinstance(self.screen, ConfirmQuit):
+            self.pop_screen()
+        self._quitting = True
+        self.run_worker(self.quit_safely(), group="quit", exclusive=True)
+
     async def quit_safely(self) -> None:
-        """HOLD, close the open clip, stop the devices, then leave."""
+        """HOLD, close the open clip and demo, stop the devices, then leave."""
         self._quitting = True
         c = self.controller
         if c is not None and self.status == "running":
@@ -551,6 +573,8 @@ class CopilotApp(App[int]):
         if self._worker is not None and not self._worker.is_finished:
             await self._wait(lambda: self._worker is not None and self._worker.is_finished, _QUIT_STOP_WAIT_S)
         code = 1 if self._worker is not None and self._worker.error is not None else 0
+        if self._signal_code is not None:
+            code = self._signal_code
         self.exit(code, return_code=code)
 
     @staticmethod
@@ -564,6 +588,8 @@ class CopilotApp(App[int]):
 
     def on_unmount(self) -> None:
         """Release the subscriptions and the frozen heap (tests run many apps in one process)."""
+        if self._unsignal is not None:
+            self._unsignal()
         for sub in self._subs:
             sub.close()
         if self.sampler is not None:

@@ -17,29 +17,85 @@ import gc
 import sys
 import time
 from functools import partial
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
+
+from copilot.cliargs import non_negative_float, positive_float, positive_int, writable_dir
+from copilot.jsonio import dumps
 
 __all__ = ["register", "run_tui_bench"]
 
 
 def _tui(args: argparse.Namespace) -> int:
     from copilot.config import load_config
+    from copilot.shutdown import SHUTDOWN, signal_name
+    from sim.headless import build_session
+
+    cfg = load_config(args.config)
+    if args.record:
+        writable_dir(args.record, "--record")
+    # Built before the console opens: a configuration the devices or the policy refuse (a missing
+    # URDF, an unknown driver or checkpoint) is an error on stderr with exit status 2, not a
+    # console stuck at "connecting".
+    session = build_session(cfg)
     from tui.app import CopilotApp
 
-    app = CopilotApp(load_config(args.config), record=args.record)
-    app.run()
-    return int(app.return_code or 0)
+    app = CopilotApp(cfg, record=args.record, session_factory=lambda _cfg: session)
+    remove = SHUTDOWN.on_force(_terminal_restorer())
+    try:
+        app.run()
+    finally:
+        remove()
+    rec = app.recording
+    if rec is not None:
+        k = rec.recorder.counters
+        print(f"recorded {k.demos} demos, {k.clips} clips under {rec.recorder.root}"
+              + (f"; error: {rec.recorder.error}" if rec.recorder.error else ""), file=sys.stderr)
+    if SHUTDOWN.signum is not None:
+        print(f"copilot tui: stopped by {signal_name(SHUTDOWN.signum)}", file=sys.stderr)
+    code = int(app.return_code or 0)
+    if code == 0 and rec is not None and rec.recorder.error:
+        code = 1
+    return code
+
+
+def _terminal_restorer() -> Callable[[], None]:
+    """What puts the terminal back when a second signal forces the exit (Textual cannot then):
+    the line discipline saved now, and the alternate screen, mouse modes and cursor left."""
+    import os
+    import termios
+
+    saved: dict[int, Any] = {}
+    for fd in (0, 1, 2):
+        try:
+            saved[fd] = termios.tcgetattr(fd)
+        except (termios.error, OSError):
+            pass
+
+    def restore() -> None:
+        for fd, attrs in saved.items():
+            try:
+                termios.tcsetattr(fd, termios.TCSANOW, attrs)
+            except (termios.error, OSError):
+                pass
+        reset = b"\x1b[?1000l\x1b[?1002l\x1b[?1003l\x1b[?1006l\x1b[?1015l\x1b[?2004l\x1b[?25h\x1b[?1049l"
+        for fd in saved:
+            if fd != 0 and os.isatty(fd):
+                try:
+                    os.write(fd, reset)
+                except OSError:
+                    pass
+                break
+
+    return restore
 
 
 def _bench_tui(args: argparse.Namespace) -> int:
-    import json
-
     from copilot.config import load_config
 
     result = run_tui_bench(args.duration, args.warmup, load_config(args.config), rounds=args.rounds)
-    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+    print(dumps(result) if args.json else dumps(result, indent=2))
     return 0
 
 
@@ -48,13 +104,13 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     tui = sub.add_parser("tui", help="the operator's console (the controller runs inside it)")
     tui.add_argument("--config", default=None, help="TOML configuration (default: the simulated setup)")
     tui.add_argument("--record", metavar="DIR", default=None,
-                     help="record demos (the record key) and takeover clips under DIR")
+                     help="record demos (the record key) and takeover clips under DIR (created; default: no recording)")
     tui.set_defaults(func=_tui)
 
     bt = bench.add_parser("tui", help="control-loop p99 headless vs with the console; figure update rate")
-    bt.add_argument("--duration", type=float, default=5.0, help="measured seconds of each phase")
-    bt.add_argument("--warmup", type=float, default=2.0, help="seconds before measuring in each phase")
-    bt.add_argument("--rounds", type=int, default=2, help="alternations of the two phases")
+    bt.add_argument("--duration", type=positive_float, default=5.0, help="measured seconds of each phase")
+    bt.add_argument("--warmup", type=non_negative_float, default=2.0, help="seconds before measuring in each phase")
+    bt.add_argument("--rounds", type=positive_int, default=2, help="alternations of the two phases")
     bt.add_argument("--config", default=None, help="TOML configuration (default: the simulated setup)")
     bt.add_argument("--json", action="store_true", help="print compact JSON on one line")
     bt.set_defaults(func=_bench_tui)

@@ -12,12 +12,15 @@ alternates segments without and with the recorder active (two generated cameras 
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import sys
 import tempfile
 from pathlib import Path
 from typing import Any
+
+from copilot.cliargs import fraction, int_range, non_negative_int, positive_float, positive_int, writable_dir, writable_file
+from copilot.errors import ConfigError
+from copilot.jsonio import dumps
 
 __all__ = ["register", "run_record_bench"]
 
@@ -25,7 +28,7 @@ _SETTLE_S = 0.5  # after each switch of segment: connects, thread starts (not me
 
 
 def _emit(result: dict[str, Any], as_json: bool) -> None:
-    print(json.dumps(result) if as_json else json.dumps(result, indent=2))
+    print(dumps(result) if as_json else dumps(result, indent=2))
 
 
 # ------------------------------------------------------------------------------------- dataset
@@ -35,9 +38,11 @@ def _info(args: argparse.Namespace) -> int:
     from copilot.recording.dataset import info
 
     result = info(args.path)
+    # A damaged file is named with what is wrong, the others are summed up; exit 1 says so.
+    code = 1 if result["damaged"] else 0
     if args.json:
         _emit(result, True)
-        return 0
+        return code
     share = result["share"]
     cams = ", ".join(f"{k} {v['height']}x{v['width']}" for k, v in result["cameras"].items()) or "none"
     hist = ", ".join(f"{a}: {n}" for a, n in result["alpha_histogram"].items()) or "none"
@@ -49,13 +54,19 @@ def _info(args: argparse.Namespace) -> int:
           f"intervention steps {result['intervention_steps']}, pre-intervention {result['pre_intervention_steps']}")
     for p in result["incomplete"]:
         print(f"  incomplete (never closed, ignored): {p}")
-    return 0
+    for d in result["damaged"]:
+        print(f"  damaged (left out): {d['path']}: {d['problem']}")
+    return code
 
 
 def _verify(args: argparse.Namespace) -> int:
     from copilot.recording.dataset import verify
 
     files, problems, incomplete = verify(args.path)
+    if not files:
+        print(f"{args.path}: no episodes (*.hdf5) to verify" + (f"; {len(incomplete)} incomplete" if incomplete else ""),
+              file=sys.stderr)
+        return 1
     bad = {p.path for p in problems}
     for f in files:
         if f not in bad:
@@ -71,6 +82,13 @@ def _verify(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     from copilot.recording.dataset import export_act, export_robomimic
 
+    out = Path(args.out)
+    if args.format == "robomimic":
+        writable_file(out, "out", overwrite=args.force, parents=True)
+    elif out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.force:
+        raise ConfigError(f"out {str(out)!r}: exists and is not empty (add --force to write into it)")
+    elif not out.exists():
+        writable_dir(out, "out", create=False)
     if args.format == "robomimic":
         result = export_robomimic(args.path, args.out, valid_fraction=args.valid_fraction, seed=args.seed,
                                   next_obs=args.next_obs)
@@ -117,8 +135,9 @@ def _add_dataset(sub: argparse._SubParsersAction) -> None:
     p.add_argument("path")
     p.add_argument("--format", required=True, choices=("robomimic", "act", "lerobot"))
     p.add_argument("out", help="robomimic: the output .hdf5 file; act, lerobot: the output directory")
-    p.add_argument("--valid-fraction", type=float, default=0.1, help="robomimic: share of demos in mask/valid")
-    p.add_argument("--seed", type=int, default=0, help="robomimic: seed of the train/valid split")
+    p.add_argument("--valid-fraction", type=fraction, default=0.1, help="robomimic: share of demos in mask/valid")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="robomimic: seed of the train/valid split")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file (or write into a non-empty directory)")
     p.add_argument("--next-obs", action=argparse.BooleanOptionalAction, default=True,
                    help="robomimic: write next_obs/<key>, which robomimic's SequenceDataset loads by default "
                         "(--no-next-obs: half the size, load with load_next_obs=False)")
@@ -316,15 +335,15 @@ def _bench_record(args: argparse.Namespace) -> int:
 
 def _add_bench(bench: argparse._SubParsersAction) -> None:
     p = bench.add_parser("record", help="control-loop period p99 without and with the recorder, in one run")
-    p.add_argument("--duration", type=float, default=60.0,
+    p.add_argument("--duration", type=positive_float, default=60.0,
                    help="measured time, all segments together [s]; half of it records (1200: the 10 min soak)")
-    p.add_argument("--cycles", type=int, default=None, help="(without, with) segment pairs (default: one per 20 s)")
-    p.add_argument("--cameras", type=int, default=2)
-    p.add_argument("--width", type=int, default=320)
-    p.add_argument("--height", type=int, default=240)
-    p.add_argument("--fps", type=float, default=30.0)
-    p.add_argument("--rate", type=float, default=30.0, help="recording rate [Hz]")
-    p.add_argument("--noise", type=int, default=8, help="pixel noise of the generated images [0..255]")
+    p.add_argument("--cycles", type=positive_int, default=None, help="(without, with) segment pairs (default: one per 20 s)")
+    p.add_argument("--cameras", type=non_negative_int, default=2, help="generated cameras")
+    p.add_argument("--width", type=positive_int, default=320, help="camera image width [px]")
+    p.add_argument("--height", type=positive_int, default=240, help="camera image height [px]")
+    p.add_argument("--fps", type=positive_float, default=30.0, help="camera frame rate [Hz]")
+    p.add_argument("--rate", type=positive_float, default=30.0, help="recording rate [Hz]")
+    p.add_argument("--noise", type=int_range(0, 255), default=8, help="pixel noise of the generated images [0..255]")
     p.add_argument("--dir", default=None, help="keep the demo files here (default: a temporary directory)")
     p.add_argument("--json", action="store_true", help="print compact JSON on one line")
     p.set_defaults(func=_bench_record)

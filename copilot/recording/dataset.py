@@ -133,9 +133,11 @@ def _cameras(h: h5py.File) -> list[str]:
 def info(path: str | Path) -> dict[str, Any]:
     """Summary of a dataset: demos, clips, steps, duration, cameras, alpha histogram, shares.
 
+    A damaged file (not HDF5, a dataset missing, a corrupt chunk, a newer schema) is left out of
+    the figures and listed under ``"damaged"`` with what is wrong, as ``verify`` names it.
+
     Raises:
-        DatasetError: ``path`` is missing, holds no episode, or a file is not readable (the
-            message names it); :class:`~copilot.errors.SchemaVersionError` for a newer schema.
+        DatasetError: ``path`` is missing or holds no episode.
     """
     episodes, incomplete = find_episodes(path)
     if not episodes:
@@ -147,24 +149,22 @@ def info(path: str | Path) -> dict[str, Any]:
     tasks: set[str] = set()
     steps = intervention = pre = 0
     duration = 0.0
+    damaged: list[dict[str, str]] = []
     for f in episodes:
-        with _open(f) as h:
-            kinds[_attr_str(h, "kind")] += 1
-            tasks.add(_attr_str(h, "task"))
-            t = np.asarray(h["time_ns"])
-            n = int(t.size)
-            steps += n
-            rate = float(h.attrs.get("rate_hz", 0.0)) or 1.0
-            duration += ((int(t[-1]) - int(t[0])) * 1e-9 + 1.0 / rate) if n else 0.0
-            sources.update(np.asarray(h["source"]).tolist())
-            intervention += int(np.count_nonzero(h["intervention"]))
-            pre += int(np.count_nonzero(h["pre_intervention"])) if "pre_intervention" in h else 0
-            a = np.asarray(h["map/alpha"])
-            alphas.update(float(f"{v:.3g}") for v in a[np.isfinite(a)])
-            for cam in _cameras(h):
-                key = f"{IMAGE_GROUP}/{cam}"
-                if key in h:
-                    cameras[cam] = list(h[key].shape[1:3])
+        try:
+            one = _file_info(f)
+        except DatasetError as err:
+            damaged.append({"path": str(f), "problem": str(err).removeprefix(f"{f}: ")})
+            continue
+        kinds[one["kind"]] += 1
+        tasks.add(one["task"])
+        steps += one["steps"]
+        duration += one["duration_s"]
+        sources.update(one["sources"])
+        intervention += one["intervention"]
+        pre += one["pre"]
+        alphas.update(one["alphas"])
+        cameras.update(one["cameras"])
     total = max(1, steps)
     return {
         "path": str(path),
@@ -184,7 +184,48 @@ def info(path: str | Path) -> dict[str, Any]:
         "intervention_steps": intervention,
         "pre_intervention_steps": pre,
         "incomplete": [str(p) for p in incomplete],
+        "damaged": damaged,
     }
+
+
+_INFO_DATASETS = ("time_ns", "source", "intervention", "map/alpha")
+
+
+def _file_info(f: Path) -> dict[str, Any]:
+    """One file's figures for :func:`info`.
+
+    Raises:
+        DatasetError: the file is damaged (the message names it and what is wrong).
+    """
+    with _open(f) as h:
+        try:
+            for key in _INFO_DATASETS:
+                if key not in h:
+                    raise DatasetError(f"{f}: dataset {key!r} missing")
+            t = np.asarray(h["time_ns"])
+            n = int(t.size)
+            rate = float(h.attrs.get("rate_hz", 0.0)) or 1.0
+            a = np.asarray(h["map/alpha"], dtype=np.float64)
+            cameras = {}
+            for cam in _cameras(h):
+                key = f"{IMAGE_GROUP}/{cam}"
+                if key in h:
+                    cameras[cam] = list(h[key].shape[1:3])
+            return {
+                "kind": _attr_str(h, "kind"),
+                "task": _attr_str(h, "task"),
+                "steps": n,
+                "duration_s": ((int(t[-1]) - int(t[0])) * 1e-9 + 1.0 / rate) if n else 0.0,
+                "sources": np.asarray(h["source"]).tolist(),
+                "intervention": int(np.count_nonzero(h["intervention"])),
+                "pre": int(np.count_nonzero(h["pre_intervention"])) if "pre_intervention" in h else 0,
+                "alphas": [float(f"{v:.3g}") for v in a[np.isfinite(a)]],
+                "cameras": cameras,
+            }
+        except DatasetError:
+            raise
+        except (OSError, KeyError, ValueError, TypeError, RuntimeError) as err:  # a corrupt chunk, a bad type
+            raise DatasetError(f"{f}: unreadable: {type(err).__name__}: {err}") from err
 
 
 # -------------------------------------------------------------------------------------- verify
