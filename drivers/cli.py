@@ -85,6 +85,8 @@ def _emulate_leader(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------- calibrate
 def _calibrate_leader(args: argparse.Namespace) -> int:
+    if args.out:
+        writable_file(args.out, "--out", parents=True)  # before the drivers are imported
     from copilot.errors import CalibrationError
     from drivers.calibration import record_calibration, save_calibration
 

@@ -67,6 +67,7 @@ def _check_paths(args: argparse.Namespace) -> None:
 
 
 def _train(args: argparse.Namespace) -> int:
+    _check_paths(args)  # before torch is imported: a second or two
     from policy.train import train
 
     sizes = {k: getattr(args, k) for k in ("chunk", "d_model", "heads", "ff_dim", "enc_layers", "dec_layers", "cvae_layers", "latent_dim", "dropout") if getattr(args, k) is not None}
@@ -77,17 +78,16 @@ def _train(args: argparse.Namespace) -> int:
     if args.backbone_weights:
         sizes["backbone_weights"] = args.backbone_weights
     cfg = _train_settings(args)
-    _check_paths(args)
     result = train(args.data, args.out, cfg=cfg, sizes=sizes, resume=args.resume, progress=not args.no_progress)
     _report(result, args.json)
     return 0
 
 
 def _finetune(args: argparse.Namespace) -> int:
+    _check_paths(args)
     from policy.train import finetune
 
     cfg = _train_settings(args, steps=2000, val_every=250, keep_best=not args.last)
-    _check_paths(args)
     result = finetune(args.policy, args.data, args.out, cfg=cfg, progress=not args.no_progress)
     _report(result, args.json)
     return 0

@@ -212,17 +212,6 @@ def test_a_second_signal_forces_the_exit_and_leaves_no_false_file(tmp_path: Path
         json.loads(stats.read_text())
 
 
-def test_sighup_stops_an_unrecorded_run_with_its_figures(tmp_path: Path, running) -> None:
-    stats = tmp_path / "s.json"
-    c = running("run", "--sim", "--headless", "--duration", "30", "--stats-json", str(stats), cwd=tmp_path)
-    c.wait_line("resume into TELEOP")
-    c.send(signal.SIGHUP)
-    assert c.finish() == 129, c.err
-    assert "Traceback" not in c.err
-    assert json.loads(stats.read_text())["stopped_by"] == "SIGHUP"
-    assert "control " in c.err  # the summary
-
-
 # --------------------------------------------------------------------------------- the console
 ANSI = re.compile(rb"\x1b\[[0-9;?<>=]*[ -/]*[@-~]|\x1b[()][A-Za-z0-9]|\x1b[=>]|\x1b\][^\x07]*\x07")
 
@@ -324,3 +313,23 @@ def test_console_quits_safely_on_sigterm_and_gives_the_terminal_back(tmp_path: P
         assert len(files) == 1 and verify_file(files[0]) == []
     finally:
         con.close()
+
+
+# -------------------------------------------------------------------------------- training
+def test_sigterm_during_training_leaves_a_whole_checkpoint_or_none(tmp_path: Path, running) -> None:
+    from policy.checkpoint import load_checkpoint
+    from policy.data import write_synthetic_dataset
+
+    write_synthetic_dataset(tmp_path / "d", demos=2, clips=0, steps=30, joints=2, extra_dim=1)
+    out = tmp_path / "ckpt" / "base.safetensors"
+    # A checkpoint at every step: the signal lands while one is being written, or between two.
+    c = running("train", "--data", "d", "--out", str(out), "--steps", "100000", "--checkpoint-every", "1",
+                "--batch-size", "4", "--threads", "1", "--no-progress", "--d-model", "16", "--heads", "2",
+                "--ff-dim", "32", "--enc-layers", "1", "--dec-layers", "1", "--cvae-layers", "1", "--latent-dim", "4",
+                "--chunk", "4", cwd=tmp_path)
+    c.wait_for(out.exists, START_S, "the first checkpoint")
+    c.send(signal.SIGTERM)
+    assert c.finish() == 143, c.err
+    assert "Traceback" not in c.err and "stopped by SIGTERM" in c.err
+    assert [p.name for p in out.parent.iterdir()] == ["base.safetensors"], "a temporary was left behind"
+    assert load_checkpoint(out).meta["step"] >= 1

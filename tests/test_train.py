@@ -90,7 +90,9 @@ def test_cli_train_and_finetune(tmp_path: Path, capsys: pytest.CaptureFixture[st
     args = ["train", "--data", str(tmp_path / "d"), "--out", str(out), "--steps", "6", "--batch-size", "8",
             "--threads", "1", "--no-progress", "--json", *TINY_ARGS]
     assert main(args) == 0
-    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    # Strict JSON: a training has no "before" validation loss, which is null, not NaN.
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1], parse_constant=pytest.fail)
+    assert result["val_loss_before"] is None
     assert result["steps"] == 6 and result["samples_per_s"] > 0 and load_checkpoint(out).config.d_model == 32
     ft = tmp_path / "ft.safetensors"
     assert main(["finetune", "--policy", str(out), "--data", str(tmp_path / "d"), "--out", str(ft), "--steps", "4",
