@@ -27,6 +27,7 @@ from copilot.jsonio import dumps
 __all__ = ["register", "run_policy_bench"]
 
 BENCH_CAMERA = "agentview"
+BENCH_CAMERAS_2 = ("agentview", "wrist")  # the two-camera configuration
 BENCH_IMAGE_HW = (96, 128)
 
 
@@ -203,14 +204,15 @@ def _loop_compare(checkpoints: dict[str, Path], seconds: float) -> dict[str, Any
     frame.setflags(write=False)
 
     async def feed(session: Session) -> None:
-        # A camera at 30 Hz and the task state, as a simulated scene would provide them.
+        # The cameras at 30 Hz and the task state, as a simulated scene would provide them.
         bus = session.controller.bus
         policy = session.controller.runner.policy
         if hasattr(policy, "attach"):
             policy.attach(bus, extra=lambda: np.zeros(policy.info.config.extra_dim))
         seq = 0
         while True:
-            bus.camera.publish(CameraFrame(time.monotonic_ns(), BENCH_CAMERA, frame, seq))
+            for camera in BENCH_CAMERAS_2:
+                bus.camera.publish(CameraFrame(time.monotonic_ns(), camera, frame, seq))
             seq += 1
             await asyncio.sleep(1 / 30)
 
@@ -236,10 +238,12 @@ def _loop_compare(checkpoints: dict[str, Path], seconds: float) -> dict[str, Any
 
 
 def run_policy_bench(train_steps: int = 20, infer_queries: int = 300, loop_s: float = 0.0) -> dict[str, Any]:
-    """Parameters, inference latency and training throughput of the state-only and one-camera ACT.
+    """Parameters, inference latency and training throughput of the state-only, one-camera and
+    two-camera ACT.
 
     Each configuration trains ``train_steps`` steps on a synthetic data set of the same schema
-    (7 joints at the Panda's ready pose, 3 object-state values, one 96x128 camera for "image"),
+    (7 joints at the Panda's ready pose, 3 object-state values, one 96x128 camera for "image",
+    two for "image_2cam"),
     which gives ``samples_per_s``; inference is then timed through ``ActPolicy.act`` with one
     torch thread, as the controller runs it. With ``loop_s`` > 0 the 1 kHz loop also runs
     headless with the replay policy and with each ACT policy, for the period p99 comparison.
@@ -255,7 +259,7 @@ def run_policy_bench(train_steps: int = 20, infer_queries: int = 300, loop_s: fl
     result: dict[str, Any] = {"torch": torch.__version__, "cpu_cores": os.cpu_count()}
     checkpoints: dict[str, Path] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for key, cams, batch in (("state", (), 64), ("image", (BENCH_CAMERA,), 16)):
+        for key, cams, batch in (("state", (), 64), ("image", (BENCH_CAMERA,), 16), ("image_2cam", BENCH_CAMERAS_2, 16)):
             data = Path(tmp) / key
             write_synthetic_dataset(data, demos=3, clips=1, steps=60, cameras=cams, image_hw=BENCH_IMAGE_HW, home=PANDA_READY)
             ckpt = Path(tmp) / f"{key}.safetensors"

@@ -116,9 +116,17 @@ class Normalizer:
             raise CheckpointError(f"bad normalisation: {err}") from err
 
 
+# x / 255 normalised is x * _SCALE - _SHIFT, per channel: one multiply-subtract pass over the pixels.
+_SCALE = (1.0 / (255.0 * torch.tensor(IMAGENET_STD, dtype=torch.float64))).to(torch.float32).view(3, 1, 1)
+_SHIFT = (torch.tensor(IMAGENET_MEAN, dtype=torch.float64) / torch.tensor(IMAGENET_STD, dtype=torch.float64)).to(torch.float32).view(3, 1, 1)
+
+
 def normalize_images(images: Tensor) -> Tensor:
-    """(..., H, W, 3) uint8 RGB images -> (..., 3, H, W) float32, scaled and ImageNet-normalised."""
-    x = images.movedim(-1, -3).to(torch.float32).div_(255.0)
-    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32).view(3, 1, 1)
-    std = torch.tensor(IMAGENET_STD, dtype=torch.float32).view(3, 1, 1)
-    return (x - mean) / std
+    """(..., H, W, 3) uint8 RGB images -> (..., 3, H, W) float32, scaled and ImageNet-normalised.
+
+    The result is contiguous: the channel move is a view, and converting that view with the default
+    ``preserve_format`` would keep its channels-last strides, which makes every convolution of the
+    backbone copy or run its slow path (a two-camera batch-1 forward took 34-39 ms instead of 20 ms).
+    """
+    x = images.movedim(-1, -3).to(torch.float32, memory_format=torch.contiguous_format)
+    return x.mul_(_SCALE.to(x.device)).sub_(_SHIFT.to(x.device))

@@ -211,6 +211,21 @@ def test_images_are_scaled_and_imagenet_normalised() -> None:
     assert torch.allclose(out[:, 2], torch.tensor(-IMAGENET_MEAN[2] / IMAGENET_STD[2]))
 
 
+@pytest.mark.parametrize("shape", [(6, 7, 3), (2, 6, 7, 3), (4, 2, 6, 7, 3)])
+def test_normalized_images_are_contiguous_and_exact(shape: tuple[int, ...]) -> None:
+    """Any batch of cameras comes out contiguous (NCHW strides), with the reference values."""
+    gen = torch.Generator().manual_seed(0)
+    im = torch.randint(0, 256, shape, dtype=torch.uint8, generator=gen)
+    out = normalize_images(im)
+    assert out.dtype == torch.float32 and out.is_contiguous()
+    assert out.shape == (*shape[:-3], 3, shape[-3], shape[-2])
+    mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+    std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+    ref = (im.movedim(-1, -3).double() / 255.0 - mean.double()) / std.double()
+    assert torch.allclose(out.double(), ref, atol=1e-5, rtol=0)
+    assert im.dtype == torch.uint8 and im.shape == shape  # the input is left alone
+
+
 # ------------------------------------------------------------------------------------ data
 def test_dataset_reader_samples_chunks_and_padding(tmp_path: Path) -> None:
     write_synthetic_dataset(tmp_path, demos=3, clips=2, steps=30, clip_steps=12, pre_steps=4, joints=4, extra_dim=2)
