@@ -252,15 +252,47 @@ def test_lerobot_export_refuses_an_existing_output_and_a_broken_dataset(recordin
     assert "problems" in capsys.readouterr().err and not (tmp_path / "x").exists()
 
 
+_LEROBOT_CHECK = """
+import sys, json
+import numpy as np, h5py
+from lerobot.datasets import LeRobotDataset
+
+root, src = sys.argv[1], sys.argv[2]
+ds = LeRobotDataset("copilot/test", root=root)
+fps = ds.fps
+assert ds.num_episodes == 2 and fps == 30, (ds.num_episodes, fps)
+with h5py.File(src) as h:
+    for i in (0, 3, h["time_ns"].shape[0] - 1):
+        item = ds[i]
+        np.testing.assert_allclose(item["action"].numpy()[:7], h["action/q"][i], rtol=1e-6)
+        np.testing.assert_allclose(item["observation.state"].numpy()[7], h["obs/gripper"][i], rtol=1e-6)
+        frame = item["observation.images.wrist"].numpy().transpose(1, 2, 0) * 255
+        assert np.abs(frame - h["images/wrist"][i]).mean() < 3
+        assert item["task"] == "default" and item["source"] in ("human", "policy", "hold")
+# ACT-style windows: an action chunk and two frames, padded at the episode's end
+ds = LeRobotDataset("copilot/test", root=root, delta_timestamps={
+    "action": [k / fps for k in range(10)], "observation.images.agentview": [-1 / fps, 0.0]})
+last = ds.meta.episodes[0]["dataset_to_index"] - 1
+item = ds[last]
+assert tuple(item["action"].shape) == (10, 8) and item["action_is_pad"][1:].all()
+assert tuple(item["observation.images.agentview"].shape) == (2, 3, 240, 320)
+print("lerobot ok")
+"""
+
+
 def test_lerobot_dataset_loads_in_lerobot_when_installed(recording: Path, lerobot: Path) -> None:
-    datasets = pytest.importorskip("lerobot.datasets")  # needs Python >= 3.12: CI may not have it
-    ds = datasets.LeRobotDataset("copilot/test", root=lerobot)
+    """With ``lerobot`` itself (Python >= 3.12): importable here, or in the interpreter named by
+    COPILOT_LEROBOT_PYTHON (a venv with ``lerobot[dataset]``); skipped otherwise."""
+    import importlib.util
+    import os
+
+    python = sys.executable if importlib.util.find_spec("lerobot") else os.environ.get("COPILOT_LEROBOT_PYTHON")
+    if not python:
+        pytest.skip("lerobot is not installed (it needs Python >= 3.12); set COPILOT_LEROBOT_PYTHON to check with it")
     src = _sources(recording)[0]
-    with h5py.File(src) as h:
-        item = ds[3]
-        np.testing.assert_allclose(item["action"].numpy()[:7], h["action/q"][3], rtol=1e-6)
-        frame = (item[IMAGE_PREFIX + "wrist"].numpy().transpose(1, 2, 0) * 255).round()
-        assert np.abs(frame - h["images/wrist"][3]).mean() < 3
+    done = subprocess.run([python, "-c", _LEROBOT_CHECK, str(lerobot), str(src)], capture_output=True, text=True,
+                          timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    assert done.returncode == 0 and "lerobot ok" in done.stdout, done.stdout + done.stderr[-3000:]
 
 
 # ------------------------------------------------------------------------------------ robomimic
