@@ -63,3 +63,19 @@ def test_lockstep_run_is_reproducible() -> None:
         return np.array(c.bus.follower_command.latest().q)
 
     np.testing.assert_array_equal(once(), once())
+
+
+def test_a_refused_scenario_step_is_printed_as_refused_with_the_reason(monkeypatch) -> None:
+    import sim.headless as headless
+
+    def steps(duration_s: float, *, record: bool = False):
+        take_over = lambda s: s.controller.send(OperatorAction.TAKE_OVER, origin="scenario")  # noqa: E731
+        hold = lambda s: s.controller.send(OperatorAction.HOLD, origin="scenario")  # noqa: E731
+        return [(0.05, "take over to TELEOP", take_over), (0.1, "stop (HOLD)", hold)]
+
+    monkeypatch.setattr(headless, "scenario_steps", steps)
+    lines: list[str] = []
+    cfg = CopilotConfig(follower=FollowerConfig(driver="kinematic"))
+    asyncio.run(headless.run_headless(cfg, 0.5, log=lines.append))
+    assert "[  0.05 s] take over to TELEOP: refused: take over ignored in HOLD" in lines, lines
+    assert "[  0.10 s] stop (HOLD)" in lines, lines

@@ -157,6 +157,10 @@ def test_alpha_keys_change_alpha_without_a_jump() -> None:
         assert [round(a.alpha, 6) for a in c.metrics.alpha_changes] == [round(x, 6) for x in (2.5, 2.0, 0.5, 0.4, 2.0)]
         assert all(a.target_jump_mm <= 0.1 for a in c.metrics.alpha_changes)
         assert c.mode is Mode.TELEOP
+        # The log says each change, from -> to.
+        await shown(app, "log", "alpha 0.4 → 2")
+        alphas = [t.split("alpha ", 1)[1] for t in app.dashboard.events.texts() if " alpha " in t]
+        assert alphas[-5:] == ["2 → 2.5", "2.5 → 2", "2 → 0.5", "0.5 → 0.4", "0.4 → 2"]
 
     run_app(body)
 
@@ -180,12 +184,18 @@ class Sent:
 def test_finetune_key_sends_the_command_or_says_not_available(monkeypatch: pytest.MonkeyPatch) -> None:
     async def body(app: CopilotApp, pilot: Any) -> None:
         sent = Sent(app)
+        # The replay policy does not learn: the key says why and sends nothing.
+        await key(app, "f")
+        await shown(app, "log", "fine-tune: the replay policy does not learn")
+        assert sent.actions() == []
+        # A policy with a fine-tuner beside it gets the command.
+        monkeypatch.setattr(type(app.controller.runner.policy), "background", lambda self, bus, cfg: [])
         await key(app, "f")
         action = tui_app.operator_action(*tui_app.FINETUNE)
         if action is not None:
             await wait_for(lambda: action in sent.actions(), what="FINETUNE on the bus")
             assert sent.commands[-1].origin == "tui"
-            await shown(app, "log", "fine-tune: sent FINETUNE")
+            await shown(app, "log", "fine-tune: requested")
         # A build without the fine-tuner: the key says so and sends nothing.
         monkeypatch.setattr(tui_app, "FINETUNE", ("NO_SUCH_ACTION",))
         sent.clear()
@@ -257,8 +267,11 @@ def test_keys_come_from_the_config() -> None:
         await key(app, "t")
         await wait_mode(app, Mode.POLICY, "t")
         await pilot.pause()
-        footer = svg_text(app.export_screenshot())[-1]
-        assert "t take over / hand back" in footer and "u resume" in footer and "+ α up" in footer
+        screen = svg_text(app.export_screenshot())
+        assert "t take over / hand back" in screen[-1] and "u resume" in screen[-1] and "+ α up" in screen[-1]
+        # The texts name the configured keys, not the defaults.
+        assert "t takes over" in "\n".join(screen)
+        assert "press u to resume into TELEOP" in "\n".join(app.dashboard.events.texts())
 
     run_app(body, cfg)
 
@@ -520,3 +533,61 @@ def test_copilot_tui_in_tmux_as_a_person_would(tmp_path: Path) -> None:
         until("EXIT=0")
     finally:
         subprocess.run(["tmux", "-L", socket, "kill-server"], capture_output=True, timeout=10)
+
+
+def test_fine_tune_and_policy_swap_are_logged_in_time_order() -> None:
+    async def body(app: CopilotApp, pilot: Any) -> None:
+        bus = app.controller.bus
+        v0 = str(app.controller.runner.policy.version)
+        t = now_ns()
+        bus.finetune.publish(FinetuneStatus(t, "running", step=0, total=40, policy_version=v0))
+        bus.finetune.publish(FinetuneStatus(t + 1, "running", step=10, total=40, policy_version=v0))
+        bus.finetune.publish(FinetuneStatus(t + 2, "done", step=40, total=40, message="ft.ckpt in use; val 0.0123 (was 0.0456); 3 s",
+                                            policy_version="ft-1"))
+        bus.finetune.publish(FinetuneStatus(t + 3, "failed", message="validation loss 0.9 is worse", policy_version="ft-1"))
+        await shown(app, "log", "fine-tune failed: validation loss 0.9 is worse")
+        texts = app.dashboard.events.texts()
+        tune = [x.split("  tune  ", 1)[1] for x in texts if "  tune  " in x]
+        assert tune == ["fine-tune started (40 steps)", "fine-tune finished: ft.ckpt in use; val 0.0123 (was 0.0456); 3 s",
+                        "fine-tune failed: validation loss 0.9 is worse"]
+        assert any(f"policy swapped: version {v0} → ft-1" in x for x in texts)
+        times = [float(x.split(" s ", 1)[0]) for x in texts]
+        assert times == sorted(times)
+
+    run_app(body)
+
+
+def test_event_log_keeps_time_order_when_events_arrive_late() -> None:
+    from tui.widgets import EventLog
+
+    log = EventLog(keep=3)
+    for t, text in ((0.005, "b"), (0.0, "a"), (0.2, "d"), (0.1, "c")):
+        log.add(t, "info", text)
+    assert [x.rsplit(" ", 1)[-1] for x in log.texts()] == ["b", "c", "d"]  # oldest dropped, in order
+    log.add(0.001, "info", "too old")  # older than every kept event: not kept
+    assert [x.rsplit(" ", 1)[-1] for x in log.texts()] == ["b", "c", "d"]
+
+
+def test_footer_shows_quit_at_80x24() -> None:
+    async def body(app: CopilotApp, pilot: Any) -> None:
+        await pilot.pause()
+        assert svg_text(app.export_screenshot())[-1].lstrip().startswith("q quit  h HOLD  g resume")
+
+    async def main() -> None:
+        app = CopilotApp(KINEMATIC)
+        async with app.run_test(size=(80, 24)) as pilot:
+            await wait_for(lambda: app.status == "running", 60.0, "the controller")
+            await body(app, pilot)
+            await app.quit_safely()
+
+    asyncio.run(main())
+
+
+def test_config_error_before_the_console_opens_is_on_stderr_with_exit_2(tmp_path: Path, capsys) -> None:
+    from copilot.cli import main
+
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text('[follower]\ndriver = "kinematic"\nurdf = "no/such/robot.urdf"\n')
+    assert main(["tui", "--config", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert "no/such/robot.urdf" in err and "Traceback" not in err

@@ -39,7 +39,8 @@ from textual.worker import Worker, WorkerState
 from copilot.bus import Subscription
 from copilot.config import CopilotConfig
 from copilot.controller import Controller
-from copilot.messages import Fault, Hold, LoopStats, Mode, ModeChange, OperatorAction
+from copilot.messages import FinetuneStatus, Fault, Hold, LoopStats, MapState, Mode, ModeChange, OperatorAction
+from copilot.policy import Policy
 from copilot.shutdown import SHUTDOWN, exit_code, signal_name
 from copilot.timing import PeriodicTimer, Ring
 from sim.headless import Session, SessionRecording, build_session
@@ -287,10 +288,25 @@ class CopilotApp(App[int]):
         self._quitting = False
         self._signal_code: int | None = None
         self._unsignal: Callable[[], None] | None = None
-        self.dashboard = Dashboard(keep=self.cfg.tui.log_lines, id="dashboard")
+        self.dashboard = Dashboard(keep=self.cfg.tui.log_lines, keys=self._key_names(), id="dashboard")
+        self._alpha: float | None = None
+        self._finetune_state = ""
+        self._policy_version = ""
         self._bind_keys()
 
     # -------------------------------------------------------------------- set-up
+    def key_name(self, action: str) -> str:
+        """The first configured key of ``action`` as the footer shows it ("g", "space", "esc")."""
+        spec = dict(self.cfg.tui.keys.bindings()).get(action, "")
+        first = spec.split(",")[0].strip()
+        return _KEY_DISPLAY.get(first, first)
+
+    def _key_names(self) -> dict[str, str]:
+        keys = self.cfg.tui.keys
+        holds = [k.strip() for k in keys.hold.split(",") if k.strip()]
+        return {"resume": self.key_name("resume"), "toggle": self.key_name("toggle"),
+                "hold": " or ".join(_KEY_DISPLAY.get(k, k) for k in holds[:2])}
+
     def _bind_keys(self) -> None:
         """Bindings from ``cfg.tui.keys`` (only the first key of an action shows in the footer)."""
         presets = self.cfg.map.presets
@@ -353,14 +369,20 @@ class CopilotApp(App[int]):
 
     def _start_relays(self, session: Session) -> None:
         bus = session.controller.bus
-        for topic, fmt in ((bus.mode, self._fmt_mode), (bus.holds, self._fmt_hold), (bus.faults, self._fmt_fault)):
+        self._alpha = session.controller.mapping.position.alpha
+        self._policy_version = str(session.controller.runner.policy.version)
+        relays = ((bus.mode, self._fmt_mode), (bus.holds, self._fmt_hold), (bus.faults, self._fmt_fault),
+                  (bus.map_state, self._fmt_map), (bus.finetune, self._fmt_finetune))
+        for topic, fmt in relays:
             sub = topic.subscribe(maxsize=256)
             self._subs.append(sub)
             self.run_worker(self._relay(sub, fmt), group="relays", exit_on_error=False)
 
-    async def _relay(self, sub: Subscription[Any], fmt: Callable[[Any], BusEvent]) -> None:
+    async def _relay(self, sub: Subscription[Any], fmt: Callable[[Any], BusEvent | None]) -> None:
         async for msg in sub:
-            self.post_message(fmt(msg))
+            event = fmt(msg)
+            if event is not None:
+                self.post_message(event)
 
     # ------------------------------------------------------------------ events in
     def _ctl_t(self, t_ns: int) -> float:
@@ -382,6 +404,31 @@ class CopilotApp(App[int]):
     def _fmt_fault(self, f: Fault) -> BusEvent:
         return BusEvent(self._ctl_t(f.t_ns), "fault", f"[{f.source}] {f.reason}", "bold yellow")
 
+    def _fmt_map(self, m: MapState) -> BusEvent | None:
+        """An alpha change, from -> to (the map is also published for a re-centring)."""
+        before, self._alpha = self._alpha, m.alpha
+        if before is None or math.isclose(before, m.alpha, rel_tol=1e-9):
+            return None
+        return BusEvent(self._ctl_t(m.t_ns), "alpha", f"{before:.3g} → {m.alpha:.3g}", "bold magenta")
+
+    def _fmt_finetune(self, st: FinetuneStatus) -> BusEvent | None:
+        """Fine-tune started / finished (with its validation loss) / failed, and a policy swap."""
+        t = self._ctl_t(st.t_ns)
+        before_state, self._finetune_state = self._finetune_state, st.state
+        before_version, self._policy_version = self._policy_version, st.policy_version
+        if before_version and st.policy_version != before_version:
+            self.post_message(BusEvent(t, "policy", f"policy swapped: version {before_version} → {st.policy_version}",
+                                       "bold blue"))
+        if st.state == before_state:
+            return None
+        if st.state == "running":
+            return BusEvent(t, "tune", f"fine-tune started ({st.total} steps)", "bold cyan")
+        if st.state == "done":
+            return BusEvent(t, "tune", f"fine-tune finished: {st.message}", "bold green")
+        if st.state == "failed":
+            return BusEvent(t, "tune", f"fine-tune failed: {st.message}", "bold red")
+        return None
+
     @on(BusEvent)
     def _handle_bus_event(self, event: BusEvent) -> None:
         self.dashboard.add_event(event.t_s, event.kind, event.text, event.style)
@@ -395,7 +442,7 @@ class CopilotApp(App[int]):
     def _handle_ready(self, _: ControllerReady) -> None:
         self.status = "running"
         self._figures_worker = self.run_worker(self._figures(), name="figures", group="figures")
-        self.notice("controller running in HOLD: press g to resume into TELEOP")
+        self.notice(f"controller running in HOLD: press {self.key_name('resume')} to resume into TELEOP")
         # Freeze what set-up allocated: the collector's full passes are the largest pauses the
         # control loop would otherwise see (as in the headless run).
         gc.collect()
@@ -515,19 +562,25 @@ class CopilotApp(App[int]):
         if self._record is None:
             self.notice("record: no recorder runs; start the console with copilot tui --record DIR", "yellow")
             return
-        action = operator_action(*RECORD_TOGGLE) or operator_action(*(RECORD_STOP if self._recording() else RECORD_START))
+        recording = self._recording()
+        action = operator_action(*RECORD_TOGGLE) or operator_action(*(RECORD_STOP if recording else RECORD_START))
         if action is None:
             self.notice("record: not available (no recording actions in this build)", "yellow")
         elif self._send_op(action):
-            self.notice(f"record: sent {action.name}")
+            self.notice("record: stopping the demo" if recording else "record: starting a demo")
 
     def action_finetune(self) -> None:
         """Trigger a fine-tune (through the fine-tuner's operator action)."""
         action = operator_action(*FINETUNE)
+        c = self.controller
         if action is None:
             self.notice("fine-tune: not available (no fine-tune action in this build)", "yellow")
+        elif c is not None and type(c.runner.policy).background is Policy.background:
+            # Nothing would answer the command: say why instead of sending it.
+            self.notice(f"fine-tune: the {c.runner.policy.name} policy does not learn; "
+                        "fine-tuning needs a learned one ([policy] kind = \"act\")", "yellow")
         elif self._send_op(action):
-            self.notice(f"fine-tune: sent {action.name}")
+            self.notice("fine-tune: requested (it starts once the fine-tuner takes it)")
 
     # ----------------------------------------------------------------------- quit
     async def action_quit(self) -> None:

@@ -12,6 +12,8 @@ would show as late ticks. Tests render fixed views.
 
 from __future__ import annotations
 
+import bisect
+
 import functools
 import math
 from collections import deque
@@ -253,9 +255,17 @@ _IN_CONTROL = {
 
 
 class Banner(Section):
-    """The mode in large coloured letters, who is in control and why (three full-width rows)."""
+    """The mode in large coloured letters, who is in control and why (three full-width rows).
+
+    Args:
+        keys: the key shown for "resume", "toggle" and "hold" (the configured keymap's first key
+            of each; the defaults are those of :class:`~copilot.config.TuiKeys`).
+    """
 
     name = "banner"
+
+    def __init__(self, keys: dict[str, str] | None = None) -> None:
+        self.keys = {"resume": "g", "toggle": "space", "hold": "h or esc", **(keys or {})}
 
     @staticmethod
     def style(view: ConsoleView) -> str:
@@ -269,12 +279,13 @@ class Banner(Section):
             info = [view.status, "", ""]
         else:
             info = [_IN_CONTROL[mode], f"last switch: {view.mode_reason}", ""]
+            k = self.keys
             if mode is Mode.HOLD:
-                info[2] = "press g to resume (TELEOP)"
+                info[2] = f"press {k['resume']} to resume (TELEOP)"
             elif mode is Mode.POLICY:
-                info[2] = f"policy: {view.policy_name}; space takes over"
+                info[2] = f"policy: {view.policy_name}; {k['toggle']} takes over"
             else:
-                info[2] = "space hands back to the policy; h or esc holds"
+                info[2] = f"{k['toggle']} hands back to the policy; {k['hold']} holds"
         if view.status.startswith("stopped"):
             info[2] = view.status
         width = max(len(r) for r in rows)
@@ -434,11 +445,29 @@ class EventLog:
     """
 
     def __init__(self, keep: int = 200) -> None:
+        self.keep = keep
         self.events: deque[Line] = deque(maxlen=keep)
+        self._times: list[float] = []
 
     def add(self, t_s: float, kind: str, text: str, style: str = "") -> None:
-        """Append one event (``kind``: "mode", "hold", "fault", "info")."""
-        self.events.append(((f"{t_s:9.3f} s  ", "dim"), (f"{kind:<6}", style or "bold"), text))
+        """Add one event (``kind``: "mode", "hold", "fault", "info", ...) in time order: one that
+        arrives late (through another relay) goes before the later ones already shown."""
+        line: Line = ((f"{t_s:9.3f} s  ", "dim"), (f"{kind:<6}", style or "bold"), text)
+        at = bisect.bisect_right(self._times, t_s)
+        self._times.insert(at, t_s)
+        if len(self.events) < self.keep:
+            self.events.insert(at, line)
+        else:
+            self._insert_full(at, line)
+
+    def _insert_full(self, at: int, line: Line) -> None:
+        # Full: the oldest event goes; an event older than every kept one is not kept.
+        if at == 0:
+            self._times.pop(0)
+            return
+        self.events.popleft()
+        self._times.pop(0)
+        self.events.insert(at - 1, line)
 
     def tail(self, n: int) -> list[Line]:
         """The ``n`` newest events, oldest first."""
@@ -504,6 +533,7 @@ class Dashboard(Widget):
 
     Args:
         keep: events the log keeps.
+        keys: the keys the banner names, by action (see :class:`Banner`).
 
     Attributes:
         sections: the six panels, row by row.
@@ -518,9 +548,9 @@ class Dashboard(Widget):
     PANEL_ROWS = 6  # content lines of each panel
     BANNER_ROWS = 3
 
-    def __init__(self, keep: int = 200, **kwargs: Any) -> None:
+    def __init__(self, keep: int = 200, keys: dict[str, str] | None = None, **kwargs: Any) -> None:
         super().__init__(**kwargs)
-        self.banner = Banner()
+        self.banner = Banner(keys)
         self.sections: list[Section] = [cls() for cls in SECTIONS]
         self.events = EventLog(keep)
         self.updates: dict[str, int] = {s.name: 0 for s in (self.banner, *self.sections)}
