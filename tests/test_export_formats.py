@@ -239,6 +239,27 @@ def test_lerobot_trained_only_keeps_the_trained_steps_as_episodes(recording: Pat
         np.testing.assert_array_equal(got, h5py.File(src)["images/agentview"][a:b])
 
 
+def test_lerobot_files_roll_over_at_their_size_limit(recording: Path, tmp_path: Path, monkeypatch) -> None:
+    """Past data_files_size_in_mb / video_files_size_in_mb an episode starts the next file; the
+    episodes' indices point into the right one and the data reads back whole."""
+    import copilot.recording.lerobot as lr
+
+    monkeypatch.setattr(lr, "_MB", 1024)  # limits of 1 KiB: every episode after the first opens a new file
+    out = tmp_path / "rolled"
+    lr.export_lerobot(recording, out, lr.LeRobotExportConfig(data_files_size_in_mb=1, video_files_size_in_mb=1))
+    episodes = _episodes(out)
+    assert [(e["data/chunk_index"], e["data/file_index"]) for e in episodes] == [(0, 0), (0, 1)]
+    for cam in CAMERAS:
+        key = f"videos/{IMAGE_PREFIX}{cam}"
+        assert [(e[f"{key}/file_index"], e[f"{key}/from_timestamp"]) for e in episodes] == [(0, 0.0), (1, 0.0)]
+        assert (out / f"{key}/chunk-000/file-001.mp4").is_file()
+    back = list(lr.read_lerobot(out, cameras=CAMERAS))
+    for ep, src in zip(back, _sources(recording)):
+        with h5py.File(src) as h:
+            np.testing.assert_array_equal(ep.action[:, :7], h["action/q"][:].astype(np.float32))
+            assert np.abs(ep.images["wrist"].astype(int) - h["images/wrist"][:]).mean() < 2.0
+
+
 def test_lerobot_export_refuses_an_existing_output_and_a_broken_dataset(recording: Path, lerobot: Path, tmp_path: Path, capsys) -> None:
     assert main(["dataset", "export", str(recording), "--format", "lerobot", str(lerobot)]) != 0
     assert "exists" in capsys.readouterr().err

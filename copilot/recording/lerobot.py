@@ -258,6 +258,7 @@ class _VideoFile:
             opts["preset"] = "veryfast"
         self.stream.options = opts
         self.pts = 0
+        self.bytes = 0  # encoded so far (the file's size without the container's index) [B]
         self._frame = av.VideoFrame
 
     def write(self, frames: NDArray[np.uint8]) -> None:
@@ -266,6 +267,7 @@ class _VideoFile:
             frame.pts = self.pts
             self.pts += 1
             for packet in self.stream.encode(frame):
+                self.bytes += packet.size
                 self.container.mux(packet)
 
     def close(self) -> None:
@@ -493,7 +495,7 @@ def export_lerobot(path: str | Path, out: str | Path, cfg: LeRobotExportConfig =
                     start = roll.frames
                     videos[c].write(frames[c])
                     roll.frames += n
-                    roll.size = videos[c].path.stat().st_size if videos[c].path.exists() else 0
+                    roll.size = videos[c].bytes  # the encoder may hold frames back: a lower bound
                     row |= {
                         f"videos/{key}/chunk_index": roll.chunk, f"videos/{key}/file_index": roll.file,
                         f"videos/{key}/from_timestamp": start / fps, f"videos/{key}/to_timestamp": (start + n) / fps,
