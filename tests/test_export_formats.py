@@ -400,7 +400,9 @@ def test_plot_draws_frames_traces_and_shades_the_takeover(recording: Path, tmp_p
     png = tmp_path / "clip.png"
     assert main(["dataset", "plot", str(clip), "--png", str(png), "--frames", "5"]) == 0
     img = cv2.imread(str(png))
-    ep = load_episode(clip)
+    n = h5py.File(clip)["time_ns"].shape[0]
+    picks = np.round(np.linspace(0, n - 1, 5)).astype(int)
+    ep = load_episode(clip, frames=picks)
     lay = plot_layout(1200, 2, 5, (240, 320))
     assert img.shape == (lay["size"][1], 1200, 3)
     x0, y0, x1, y1 = lay["joints"]
@@ -413,10 +415,10 @@ def test_plot_draws_frames_traces_and_shades_the_takeover(recording: Path, tmp_p
         assert (np.abs(col.astype(int) - shade).sum(axis=1) == 0).mean() > 0.5
     # the contact sheet holds the recorded frames (resized), framed red where the person drove
     cell_w, cell_h = lay["cell"][:2]
-    picks = np.round(np.linspace(0, ep.t.size - 1, 5)).astype(int)
+    assert list(ep.frames) == list(picks)
     for col, i in enumerate(picks):
         tile = img[20 + 3 : 20 + cell_h - 3, col * cell_w + 3 : (col + 1) * cell_w - 3]
-        want = cv2.resize(np.ascontiguousarray(ep.images["agentview"][i][:, :, ::-1]), (cell_w - 6, cell_h - 6),
+        want = cv2.resize(np.ascontiguousarray(ep.images["agentview"][col][:, :, ::-1]), (cell_w - 6, cell_h - 6),
                           interpolation=cv2.INTER_AREA)
         inner = (slice(4, -4), slice(4, -4))  # inside the border
         np.testing.assert_array_equal(tile[inner], want[inner])

@@ -17,9 +17,9 @@ it the joint positions (lines) and commands (dots), then the gripper, over time,
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import h5py
 import numpy as np
@@ -53,7 +53,10 @@ class EpisodeView:
         mode, source: (N,) codes (``docs/dataset.md``).
         intervention, pre: (N,) bool flags.
         alpha: (N,) the map's alpha [-].
-        images: camera -> (N, H, W, 3) uint8 RGB.
+        cameras: the recorded cameras.
+        frame_hw: (H, W) of their frames [px] ((0, 0) without cameras).
+        images: camera -> (len(frames), H, W, 3) uint8 RGB: the frames asked of :func:`load_episode`.
+        frames: the steps whose frames ``images`` holds.
     """
 
     path: Path
@@ -71,11 +74,15 @@ class EpisodeView:
     intervention: NDArray[np.bool_]
     pre: NDArray[np.bool_]
     alpha: NDArray[np.float64]
+    cameras: tuple[str, ...]
+    frame_hw: tuple[int, int]
     images: dict[str, NDArray[np.uint8]]
+    frames: NDArray[np.int64]
 
 
-def load_episode(path: str | Path) -> EpisodeView:
-    """Read one episode file (checked against the schema first).
+def load_episode(path: str | Path, frames: Sequence[int] | None = None) -> EpisodeView:
+    """Read one episode file (checked against the schema first), with the camera frames of the
+    steps ``frames`` only (None: none), so that a long episode's video is never all in memory.
 
     Raises:
         DatasetError: the file has problems (``copilot dataset verify`` lists them) or no steps.
@@ -96,6 +103,9 @@ def load_episode(path: str | Path) -> EpisodeView:
         cams = json.loads(h.attrs.get("cameras", "[]") or "[]")
         names = json.loads(h.attrs.get("follower_joint_names", "[]") or "[]")
         q = np.asarray(h["obs/q"], dtype=np.float64)
+        picks = np.asarray(sorted(set(int(i) for i in (() if frames is None else frames))), dtype=np.int64)
+        if picks.size and (picks[0] < 0 or picks[-1] >= n):
+            raise DatasetError(f"{p}: frames {picks.tolist()} out of range 0 .. {n - 1}")
         return EpisodeView(
             path=p, kind=str(h.attrs.get("kind", "")), t=(t_ns - t_ns[0]) / 1e9,
             joints=tuple(names) or tuple(f"joint{i}" for i in range(q.shape[1])),
@@ -107,7 +117,11 @@ def load_episode(path: str | Path) -> EpisodeView:
             intervention=np.asarray(h["intervention"]).astype(bool),
             pre=np.asarray(h["pre_intervention"]).astype(bool) if "pre_intervention" in h else np.zeros(n, bool),
             alpha=np.asarray(h["map/alpha"], dtype=np.float64),
-            images={c: np.asarray(h[f"{IMAGE_GROUP}/{c}"]) for c in cams},
+            cameras=tuple(cams),
+            frame_hw=tuple(h[f"{IMAGE_GROUP}/{cams[0]}"].shape[1:3]) if cams else (0, 0),
+            images={c: np.stack([h[f"{IMAGE_GROUP}/{c}"][int(i)] for i in picks]) if picks.size
+                    else np.zeros((0, 0, 0, 3), np.uint8) for c in cams},
+            frames=picks,
         )
 
 
@@ -168,15 +182,16 @@ def view(path: str | Path, *, episode: int = 0, save: str | Path | None = None) 
     column("flags/intervention", ep.intervention)
     column("flags/pre_intervention", ep.pre)
     column("map/alpha", ep.alpha)
-    for i in range(n):
-        rec.set_time("time", duration=float(ep.t[i]))
-        rec.set_time("step", sequence=i)
-        for cam, frames in ep.images.items():
-            rec.log(f"cameras/{cam}", rr.Image(frames[i]).compress(jpeg_quality=90))
+    with h5py.File(f, "r") as h:  # frame by frame: a long episode's video never all in memory
+        for i in range(n):
+            rec.set_time("time", duration=float(ep.t[i]))
+            rec.set_time("step", sequence=i)
+            for cam in ep.cameras:
+                rec.log(f"cameras/{cam}", rr.Image(h[f"{IMAGE_GROUP}/{cam}"][i]).compress(jpeg_quality=90))
     rec.flush()
     if save is not None:
         rec.disconnect()
-    return {"episode": str(f), "steps": n, "cameras": list(ep.images), "saved": None if save is None else str(save)}
+    return {"episode": str(f), "steps": n, "cameras": list(ep.cameras), "saved": None if save is None else str(save)}
 
 
 # -------------------------------------------------------------------------------------- plot
@@ -261,19 +276,22 @@ def plot(path: str | Path, png: str | Path, *, frames: int = 6, width: int = 120
         raise DatasetError(f"plot: frames must be >= 1, got {frames}")
     ep = load_episode(path)
     n = ep.t.size
-    hw = next(iter(ep.images.values())).shape[1:3] if ep.images else (240, 320)
-    lay = plot_layout(width, len(ep.images), frames, hw)
+    picks = np.round(np.linspace(0, n - 1, min(frames, n))).astype(int)
+    with h5py.File(ep.path, "r") as h:
+        ep = replace(ep, frames=picks, images={c: np.stack([h[f"{IMAGE_GROUP}/{c}"][int(i)] for i in picks]) for c in ep.cameras})
+    hw = ep.frame_hw if ep.cameras else (240, 320)
+    lay = plot_layout(width, len(ep.cameras), frames, hw)
     w, h = lay["size"][:2]
     img = np.full((h, w, 3), 255, np.uint8)
     cell_w, cell_h = lay["cell"][:2]
-    picks = np.round(np.linspace(0, n - 1, min(frames, n))).astype(int)
+    picks = ep.frames
     font = cv2.FONT_HERSHEY_SIMPLEX
     for row, (cam, stack) in enumerate(ep.images.items()):
         y = row * (cell_h + 20)
         cv2.putText(img, cam, (4, y + 14), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
         for col, i in enumerate(picks):
             x = col * cell_w
-            tile = cv2.resize(np.ascontiguousarray(stack[i][:, :, ::-1]), (cell_w - 6, cell_h - 6), interpolation=cv2.INTER_AREA)
+            tile = cv2.resize(np.ascontiguousarray(stack[col][:, :, ::-1]), (cell_w - 6, cell_h - 6), interpolation=cv2.INTER_AREA)
             img[y + 20 + 3 : y + 20 + cell_h - 3, x + 3 : x + cell_w - 3] = tile
             flag = "intervention" if ep.intervention[i] else "pre" if ep.pre[i] else None
             if flag:
@@ -288,5 +306,5 @@ def plot(path: str | Path, png: str | Path, *, frames: int = 6, width: int = 120
     out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out), img):
         raise DatasetError(f"{out}: OpenCV could not write the PNG")
-    return {"png": str(out), "steps": n, "duration_s": round(float(ep.t[-1]), 3), "cameras": list(ep.images),
+    return {"png": str(out), "steps": n, "duration_s": round(float(ep.t[-1]), 3), "cameras": list(ep.cameras),
             "frames": len(picks), "intervention_steps": int(ep.intervention.sum()), "width": w, "height": h}
