@@ -11,7 +11,7 @@ The solver is the same algorithm as ``RobotModel._attempt_pin`` line by line: li
 iteration with the active set (a joint pinned at a limit rejoins once the error gradient points back
 inside), damping that fades in as the reciprocal condition number of J W J^T falls (Nakamura &
 Hanafusa), one bounded null-space posture pull per attempt on redundant arms, the step cap, the
-stall test, restarts from given random starts within an iteration budget. The reciprocal condition
+stall test, restarts within an iteration budget, each from the nearest of a few random candidates. The reciprocal condition
 number is the exact 1-norm one (Eigen's ``LDLT.rcond`` estimates the same quantity).
 
 The functions are compiled with explicit signatures when this module is first imported, and cached on
@@ -58,7 +58,7 @@ _REV_X, _REV_Y, _REV_Z, _REV_AXIS, _PRISMATIC = 0, 1, 2, 3, 4
 # chain row layout: rotation of the placement (row-major, 9), its translation (3), joint axis (3).
 CHAIN_COLS = 15
 # opt layout (see opt_vector).
-OPT_SIZE = 26
+OPT_SIZE = 27
 # state layout: converged, cost, e2 (6), iterations in all, attempts from starts, status, errors.
 STATE_SIZE = 13
 
@@ -458,6 +458,26 @@ def work_size(nj: int, n: int) -> int:
 
 
 @njit(**_INLINE)
+def _start_cost(chain, topo, opt, vec, full, q, w):  # pragma: no cover - compiled
+    """The weighted squared task error at ``q`` (the attempt's cost), from FK alone."""
+    rw, pw, r_ee, p_ee, r_err, rot = w[0], w[1], w[2], w[3], w[4], w[15]
+    _joints(chain, topo, q, rw, pw)
+    _frame(chain, topo, rw, pw, r_ee, p_ee)
+    cost = 0.0
+    for i in range(3):
+        d = vec[i] - p_ee[i]
+        cost += d * d * opt[6 + i]
+    if full:
+        for i in range(3):
+            for k in range(3):
+                r_err[i, k] = vec[3 + 3 * i] * r_ee[k, 0] + vec[4 + 3 * i] * r_ee[k, 1] + vec[5 + 3 * i] * r_ee[k, 2]
+        _log3(r_err, rot)
+        for i in range(3):
+            cost += rot[i] * rot[i] * opt[9 + i]
+    return cost
+
+
+@njit(**_INLINE)
 def _work(buf, nj, n):  # pragma: no cover - compiled
     """Views into ``buf`` (no allocation in a control tick)."""
     o = 0
@@ -506,7 +526,8 @@ def solve(chain, topo, lim, opt, vec, full, first, starts, budget, q_best, state
 
     Args:
         vec: (12 + 2 n) target position [m], target rotation (row-major), warm start, posture.
-        starts: (k, n) starts of further attempts (random draws within the sampling bounds).
+        starts: (k, n) candidate starts of further attempts (random draws within the sampling
+            bounds), ``restart_candidates`` rows per attempt: it starts from the one of lowest cost.
         q_best: (n,) the best solution so far (out; in as well when not ``first``).
         state: (13) converged, cost, e2 (6), iterations, attempts run from ``starts``, status
             (0 ok, 1 non-finite target, 2 non-finite warm start), position error [m], orientation
@@ -540,9 +561,18 @@ def solve(chain, topo, lim, opt, vec, full, first, starts, budget, q_best, state
             state[2 + i] = e2[i]
         state[8] = its
     used = 0
-    while state[0] == 0.0 and used < starts.shape[0] and state[8] < budget:
+    pick = int(opt[26])
+    row = 0
+    while state[0] == 0.0 and row + pick <= starts.shape[0] and state[8] < budget:
+        # Each restart starts from the candidate nearest the target (FK only, no iteration spent).
+        best_row, best_start = row, np.inf
+        for r in range(row, row + pick):
+            c = _start_cost(chain, topo, opt, vec, full, starts[r], w)
+            if c < best_start:
+                best_row, best_start = r, c
+        row += pick
         for k in range(n):
-            q[k] = starts[used, k]
+            q[k] = starts[best_row, k]
         used += 1
         conv, cost, its = _attempt(chain, topo, lim, opt, vec, full, q, budget - int(state[8]), q_try, e2, w)
         state[8] += its
@@ -602,12 +632,13 @@ def cache_hits() -> tuple[int, int]:
 
 def opt_vector(pos_weight: float, rot_weight: float, pos_tol: float, rot_tol: float, damping: float,
                singular_damping: float, singular_threshold: float, max_step: float, posture_gain: float,
-               posture_step: float, stall_iters: int, max_iters: int) -> NDArray[np.float64]:
+               posture_step: float, stall_iters: int, max_iters: int, restart_candidates: int) -> NDArray[np.float64]:
     """The IK settings as the compiled solver reads them (see ``IKOptions`` for units)."""
     v = np.zeros(OPT_SIZE)
     w = np.array([pos_weight] * 3 + [rot_weight] * 3)
     v[0:6] = w
     v[6:12] = w * w
     v[12:18] = [pos_tol**-2] * 3 + [rot_tol**-2] * 3
-    v[18:26] = (damping, singular_damping, singular_threshold, max_step, posture_gain, posture_step, stall_iters, max_iters)
+    v[18:27] = (damping, singular_damping, singular_threshold, max_step, posture_gain, posture_step, stall_iters, max_iters,
+                restart_candidates)
     return v

@@ -219,6 +219,9 @@ class IKOptions:
         posture_step: cap on the size of one posture pull [rad]; its second-order effect on the
             task (about length * step^2) stays far below ``pos_tol``.
         stall_iters: stop an attempt after this many iterations without 0.1 % progress.
+        restart_candidates: random configurations drawn for each restart; the restart starts from
+            the one whose end-effector pose is nearest the target (weighted task error, from FK
+            alone: no iteration is spent on the others).
     """
 
     pos_weight: float = 1.0
@@ -233,6 +236,7 @@ class IKOptions:
     posture_gain: float = 0.05
     posture_step: float = 2e-3
     stall_iters: int = 5
+    restart_candidates: int = 16
 
     def __post_init__(self) -> None:
         for name in ("pos_weight", "pos_tol", "rot_tol", "max_step", "posture_step"):
@@ -241,8 +245,8 @@ class IKOptions:
         for name in ("rot_weight", "damping", "singular_damping", "singular_threshold", "posture_gain"):
             if not getattr(self, name) >= 0.0:
                 raise KinematicsError(f"IKOptions.{name} must be >= 0, got {getattr(self, name)}")
-        if self.max_iters < 1 or self.stall_iters < 1:
-            raise KinematicsError("IKOptions.max_iters and stall_iters must be >= 1")
+        if self.max_iters < 1 or self.stall_iters < 1 or self.restart_candidates < 1:
+            raise KinematicsError("IKOptions.max_iters, stall_iters and restart_candidates must be >= 1")
 
 
 @dataclass(frozen=True, slots=True)
@@ -541,9 +545,10 @@ class RobotModel:
 
         Damped least squares, warm-started from ``q0``, limits enforced at every iteration, the
         posture kept in the null space. While the solve has not converged, up to ``restarts`` more
-        attempts start from random configurations (drawn with ``seed``), within ``iter_budget``
-        iterations in all when it is given. The best solution over all attempts is returned; it is
-        within limits even when the target is unreachable.
+        attempts start from random configurations (drawn with ``seed``; each from the nearest to
+        the target of ``options.restart_candidates`` draws), within ``iter_budget`` iterations in
+        all when it is given. The best solution over all attempts is returned; it is within limits
+        even when the target is unreachable.
         """
         return self._solve(target.position, target.rotation, q0, options or _DEFAULT, restarts, iter_budget, seed)
 
@@ -587,7 +592,9 @@ class RobotModel:
             if best.converged or total >= budget:
                 break
             rng = rng or np.random.default_rng(seed)
-            trial = self._attempt(p_t, r_t, self.random_q(rng), opts, budget - total)
+            candidates = [self.random_q(rng) for _ in range(opts.restart_candidates)]
+            start = candidates[int(np.argmin([self._start_cost(p_t, r_t, c, opts) for c in candidates]))]
+            trial = self._attempt(p_t, r_t, start, opts, budget - total)
             total += trial.iterations
             if trial.converged or trial.cost < best.cost:
                 best = trial
@@ -616,7 +623,7 @@ class RobotModel:
             o = opts
             vec_o = self._kc.opt_vector(o.pos_weight, o.rot_weight, o.pos_tol, o.rot_tol, o.damping, o.singular_damping,
                                         o.singular_threshold, o.max_step, o.posture_gain, o.posture_step,
-                                        o.stall_iters, o.max_iters)
+                                        o.stall_iters, o.max_iters, o.restart_candidates)
             cached = self._opt_cache[id(opts)] = (vec_o, opts)  # keeps opts alive: its id stays unique
         opt = cached[0]
         vec, state, chain = self._vec, self._state, self._chain
@@ -639,8 +646,9 @@ class RobotModel:
             lo, hi = self._sampling
             done = 0
             while not converged and done < restarts and iters < budget:
-                # Row by row the same draws as one random_q() per restart.
-                starts = rng.uniform(lo, hi, size=(min(restarts - done, _RESTART_BATCH), n))
+                # Row by row the same draws as one random_q() per candidate.
+                rows = min(restarts - done, _RESTART_BATCH) * opts.restart_candidates
+                starts = rng.uniform(lo, hi, size=(rows, n))
                 _, converged, pos_err, rot_err, iters, used = self._kc.solve(
                     chain.chain, chain.topo, chain.lim, opt, vec, full, False, starts, budget, q, state, self._work
                 )
@@ -710,6 +718,17 @@ class RobotModel:
         best.rot_err = float(np.sqrt(e2[3] + e2[4] + e2[5])) if full else 0.0
         return best
 
+    def _start_cost(self, p_t: FloatArray, r_t: FloatArray | None, q: FloatArray, o: IKOptions) -> float:
+        """The weighted squared task error at ``q`` (an attempt's cost), from FK alone."""
+        pin.forwardKinematics(self._model, self._data, self._space.to_pin(q))
+        frame = pin.updateFramePlacement(self._model, self._data, self._fid)
+        d = p_t - frame.translation
+        cost = float(d @ d) * o.pos_weight**2
+        if r_t is not None:
+            w = pin.log3(r_t @ frame.rotation.T)
+            cost += float(w @ w) * o.rot_weight**2
+        return cost
+
     def _weights(self, o: IKOptions, full: bool) -> tuple[object, ...]:
         key = (id(o), full)
         cached = self._weight_cache.get(key)
@@ -755,5 +774,5 @@ class RobotModel:
 
 
 _EYE6, _EYE3 = np.eye(6), np.eye(3)
-_RESTART_BATCH = 16  # random starts drawn per call of the compiled solver
+_RESTART_BATCH = 16  # restarts' candidates drawn per call of the compiled solver
 _DEFAULT = IKOptions()

@@ -229,6 +229,8 @@ def test_iteration_budget_and_options_are_honoured() -> None:
         (kin.IKOptions(max_iters=7), {}),
         (kin.IKOptions(), {"restarts": 10, "iter_budget": 33}),
         (kin.IKOptions(posture_gain=0.0, rot_weight=0.0, stall_iters=2), {"restarts": 3}),
+        (kin.IKOptions(restart_candidates=1), {"restarts": 20, "iter_budget": 200, "seed": 4}),
+        (kin.IKOptions(restart_candidates=5), {"restarts": 40, "iter_budget": 300, "seed": 5}),
     ]:
         a, b = fast.ik(far, fast.limits.middle(), opts, **kwargs), ref.ik(far, ref.limits.middle(), opts, **kwargs)
         assert a.iterations == b.iterations
@@ -236,6 +238,22 @@ def test_iteration_budget_and_options_are_honoured() -> None:
         np.testing.assert_allclose(a.q, b.q, atol=1e-8)
     assert fast.ik(far, fast.limits.middle(), kin.IKOptions(max_iters=7)).iterations == 7
     assert fast.ik(far, fast.limits.middle(), restarts=10, iter_budget=33).iterations <= 33
+    with pytest.raises(KinematicsError, match="restart_candidates"):
+        kin.IKOptions(restart_candidates=0)
+
+
+def test_restarts_start_from_the_nearest_candidate() -> None:
+    """Each restart starts from the draw nearest the target: with more candidates, cold solves
+    need fewer restarts (the same draws; 1 candidate is a plain random restart)."""
+    ur10 = _model("ur10", "compiled")
+    rng = np.random.default_rng(11)
+    iters = {1: 0, 16: 0}
+    for i in range(60):
+        target = ur10.fk(ur10.random_q(rng))
+        for k in iters:
+            res = ur10.ik(target, ur10.limits.middle(), kin.IKOptions(restart_candidates=k), restarts=300, iter_budget=300, seed=i)
+            iters[k] += res.iterations
+    assert iters[16] < iters[1]
 
 
 def test_posture_drives_the_compiled_null_space_pull() -> None:
