@@ -45,6 +45,7 @@ computed over the whole data (for images: over the frames sampled in every episo
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 from dataclasses import dataclass, field
@@ -379,11 +380,17 @@ def _arrow_column(pa: Any, a: NDArray, ft: dict[str, Any]) -> Any:
     return pa.FixedSizeListArray.from_arrays(flat, ft["shape"][0])
 
 
-def _png_column(pa: Any, frames: NDArray[np.uint8]) -> Any:
+def _blocks(ds: h5py.Dataset, start: int, stop: int, size: int = 64) -> Iterator[NDArray[np.uint8]]:
+    """Frames [start, stop) of an image dataset, ``size`` at a time (a long episode never all in memory)."""
+    for i in range(start, stop, size):
+        yield np.asarray(ds[i : min(i + size, stop)])
+
+
+def _png_column(pa: Any, blocks: Iterator[NDArray[np.uint8]]) -> Any:
     import cv2
 
     blobs = []
-    for img in frames:
+    for img in (im for block in blocks for im in block):
         ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[:, :, ::-1]))
         if not ok:
             raise DatasetError("OpenCV could not encode a frame as PNG")
@@ -440,12 +447,13 @@ def export_lerobot(path: str | Path, out: str | Path, cfg: LeRobotExportConfig =
     all_cols: dict[str, list[NDArray]] = {}
     image_samples: dict[str, list[NDArray]] = {c: [] for c in cams}
     total = 0
+    stack = contextlib.ExitStack()  # the open episode file
     try:
         for ep, seg in enumerate(segments):
             n = seg.stop - seg.start
-            with h5py.File(seg.file, "r") as h:
-                cols = _episode_columns(h, seg, layout)
-                frames = {c: np.asarray(h[f"{IMAGE_GROUP}/{c}"][seg.start:seg.stop]) for c in cams}
+            h = stack.enter_context(h5py.File(seg.file, "r"))
+            cols = _episode_columns(h, seg, layout)
+            images = {c: h[f"{IMAGE_GROUP}/{c}"] for c in cams}  # read a block at a time, never whole
             fi = np.arange(n, dtype=np.int64)
             cols |= {
                 "timestamp": (fi / fps).astype(np.float32), "frame_index": fi,
@@ -455,7 +463,7 @@ def export_lerobot(path: str | Path, out: str | Path, cfg: LeRobotExportConfig =
             # per-episode stats
             ep_stats = {k: feature_stats(v.reshape(n, -1)) for k, v in cols.items() if feats[k]["dtype"] != "string"}
             for c in cams:
-                sample = _downsample(frames[c][_sample_frames(n)])
+                sample = _downsample(images[c][seg.start + np.unique(_sample_frames(n))])
                 image_samples[c].append(sample)
                 ep_stats[IMAGE_PREFIX + c] = feature_stats(sample, image=True)
             for k, v in cols.items():
@@ -463,7 +471,7 @@ def export_lerobot(path: str | Path, out: str | Path, cfg: LeRobotExportConfig =
             # data
             arrays = {k: _arrow_column(pa, cols[k], feats[k]) for k in cols}
             if not cfg.video:
-                arrays |= {IMAGE_PREFIX + c: _png_column(pa, frames[c]) for c in cams}
+                arrays |= {IMAGE_PREFIX + c: _png_column(pa, _blocks(images[c], seg.start, seg.stop)) for c in cams}
             order = [k for k in feats if k in arrays]
             table = pa.table({k: arrays[k] for k in order})
             if writer is not None and data_roll.advance_if_full():
@@ -493,7 +501,8 @@ def export_lerobot(path: str | Path, out: str | Path, cfg: LeRobotExportConfig =
                         p = tmp / VIDEO_PATH.format(video_key=key, chunk_index=roll.chunk, file_index=roll.file)
                         videos[c] = _VideoFile(p, fps, layout["cameras"][c], cfg)
                     start = roll.frames
-                    videos[c].write(frames[c])
+                    for block in _blocks(images[c], seg.start, seg.stop):
+                        videos[c].write(block)
                     roll.frames += n
                     roll.size = videos[c].bytes  # the encoder may hold frames back: a lower bound
                     row |= {
@@ -507,7 +516,9 @@ def export_lerobot(path: str | Path, out: str | Path, cfg: LeRobotExportConfig =
             row |= {"copilot/kind": seg.kind, "copilot/source_file": str(seg.file), "copilot/first_step": seg.start}
             rows.append(row)
             total += n
+            stack.close()
     finally:
+        stack.close()
         if writer is not None:
             writer.close()
         for v in videos.values():
