@@ -439,3 +439,17 @@ def test_view_saves_an_rrd_with_cameras_joints_and_flags(recording: Path, tmp_pa
                    "/gripper/command", "/flags/intervention", "/flags/mode", "/map/alpha"):
         assert entity in printed, entity
     assert main(["dataset", "view", str(recording), "--episode", "9", "--save", str(rrd)]) != 0
+
+
+def test_image_stats_from_pixel_histograms_equal_numpys() -> None:
+    """The global image stats come from per-channel histograms (constant memory); they are numpy's numbers."""
+    from copilot.recording.lerobot import feature_stats, histogram_stats, pixel_histogram
+
+    rng = np.random.default_rng(0)
+    for shape in [(5, 20, 30, 3), (1, 1, 1, 3), (3, 7, 9, 3)]:
+        x = rng.integers(0, 256, shape, dtype=np.uint8)
+        x[..., 1] = 7  # a constant channel
+        want, got = feature_stats(x, image=True), histogram_stats(pixel_histogram(x), shape[0])
+        assert set(got) == set(want) == set(STATS)
+        for k in want:
+            np.testing.assert_allclose(got[k], want[k], atol=1e-12, err_msg=k)

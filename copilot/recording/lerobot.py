@@ -186,6 +186,36 @@ def feature_stats(x: NDArray, *, image: bool = False) -> dict[str, NDArray]:
     return out
 
 
+def pixel_histogram(frames: NDArray[np.uint8]) -> NDArray[np.int64]:
+    """(3, 256) counts of each value per channel of (N, H, W, 3) uint8 frames."""
+    flat = np.asarray(frames, dtype=np.uint8).reshape(-1, 3)
+    return np.stack([np.bincount(flat[:, ch], minlength=256) for ch in range(3)]).astype(np.int64)
+
+
+def histogram_stats(hist: NDArray[np.int64], frames: int) -> dict[str, NDArray]:
+    """:func:`feature_stats` of images from their :func:`pixel_histogram` (exactly the same
+    numbers, np.quantile's linear interpolation included), with ``count`` = ``frames``."""
+    v = np.arange(256, dtype=np.float64) / 255.0
+    out: dict[str, list[float]] = {k: [] for k in ("min", "max", "mean", "std", *(f"q{round(q * 100):02d}" for q in QUANTILES))}
+    for h in hist:
+        total = int(h.sum())
+        cum = np.cumsum(h)
+        nz = np.flatnonzero(h)
+        mean = float((h * v).sum() / total)
+        out["min"].append(float(v[nz[0]]))
+        out["max"].append(float(v[nz[-1]]))
+        out["mean"].append(mean)
+        out["std"].append(float(np.sqrt((h * (v - mean) ** 2).sum() / total)))
+        for q in QUANTILES:
+            pos = q * (total - 1)  # np.quantile's "linear": between the order statistics floor(pos), ceil(pos)
+            lo, hi = int(np.floor(pos)), int(np.ceil(pos))
+            a, b = v[np.searchsorted(cum, lo, side="right")], v[np.searchsorted(cum, hi, side="right")]
+            out[f"q{round(q * 100):02d}"].append(float(a + (b - a) * (pos - lo)))
+    res = {k: np.asarray(x).reshape(-1, 1, 1) for k, x in out.items()}
+    res["count"] = np.array([frames], dtype=np.int64)
+    return res
+
+
 def _sample_frames(n: int) -> NDArray[np.int64]:
     """LeRobot's choice of frames for image statistics: n ** 0.75 of them, 100 at least, evenly spread."""
     k = n if n < 100 else max(100, min(int(n**0.75), 10_000))
@@ -445,7 +475,8 @@ def export_lerobot(path: str | Path, out: str | Path, cfg: LeRobotExportConfig =
     schema = None
     rows: list[dict[str, Any]] = []
     all_cols: dict[str, list[NDArray]] = {}
-    image_samples: dict[str, list[NDArray]] = {c: [] for c in cams}
+    image_hist = {c: np.zeros((3, 256), np.int64) for c in cams}  # exact global image stats in constant memory
+    image_count = {c: 0 for c in cams}
     total = 0
     stack = contextlib.ExitStack()  # the open episode file
     try:
@@ -464,8 +495,10 @@ def export_lerobot(path: str | Path, out: str | Path, cfg: LeRobotExportConfig =
             ep_stats = {k: feature_stats(v.reshape(n, -1)) for k, v in cols.items() if feats[k]["dtype"] != "string"}
             for c in cams:
                 sample = _downsample(images[c][seg.start + np.unique(_sample_frames(n))])
-                image_samples[c].append(sample)
-                ep_stats[IMAGE_PREFIX + c] = feature_stats(sample, image=True)
+                hist = pixel_histogram(sample)
+                image_hist[c] += hist
+                image_count[c] += sample.shape[0]
+                ep_stats[IMAGE_PREFIX + c] = histogram_stats(hist, sample.shape[0])
             for k, v in cols.items():
                 all_cols.setdefault(k, []).append(v)
             # data
@@ -528,7 +561,7 @@ def export_lerobot(path: str | Path, out: str | Path, cfg: LeRobotExportConfig =
     stats = {k: feature_stats(np.concatenate(v).reshape(total, -1)) for k, v in all_cols.items()
              if feats[k]["dtype"] != "string"}
     for c in cams:
-        stats[IMAGE_PREFIX + c] = feature_stats(np.concatenate(image_samples[c]), image=True)
+        stats[IMAGE_PREFIX + c] = histogram_stats(image_hist[c], image_count[c])
     (tmp / STATS_PATH).write_text(json.dumps(_jsonable(stats), indent=2))
     ep_path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
     ep_path.parent.mkdir(parents=True, exist_ok=True)
