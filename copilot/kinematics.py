@@ -550,6 +550,8 @@ class RobotModel:
         all when it is given. The best solution over all attempts is returned; it is within limits
         even when the target is unreachable.
         """
+        if self._chain is not None:
+            return self._solve_compiled(target.position, target.rotation, q0, options or _DEFAULT, restarts, iter_budget, seed)
         return self._solve(target.position, target.rotation, q0, options or _DEFAULT, restarts, iter_budget, seed)
 
     def ik_position(
@@ -564,6 +566,8 @@ class RobotModel:
     ) -> IKResult:
         """Joints that put the end-effector origin at ``position`` [m]; orientation is free."""
         p = np.asarray(position, dtype=np.float64)
+        if self._chain is not None:
+            return self._solve_compiled(p, None, q0, options or _DEFAULT, restarts, iter_budget, seed)
         return self._solve(p, None, q0, options or _DEFAULT, restarts, iter_budget, seed)
 
     def _solve(
@@ -577,8 +581,6 @@ class RobotModel:
         seed: int,
     ) -> IKResult:
         q0a = self._q(q0)
-        if self._chain is not None:
-            return self._solve_compiled(p_t, r_t, q0a, opts, restarts, iter_budget, seed)
         # One sum per input: NaN or inf anywhere makes it non-finite (cheaper than isfinite().all()).
         if p_t.shape != (3,) or not math.isfinite(p_t.sum()) or (r_t is not None and not math.isfinite(r_t.sum())):
             raise KinematicsError(f"{self.name}: IK target must be finite, got {p_t} / {r_t}")
@@ -605,7 +607,7 @@ class RobotModel:
         self,
         p_t: FloatArray,
         r_t: FloatArray | None,
-        q0a: FloatArray,
+        q0: ArrayLike,
         opts: IKOptions,
         restarts: int,
         iter_budget: int | None,
@@ -614,6 +616,9 @@ class RobotModel:
         """:meth:`_solve` in compiled code: one call for the warm-started attempt and each batch of
         restarts (their random starts are drawn here, the same stream as the Pinocchio solver's)."""
         n = self.dof
+        q0a = np.asarray(q0, dtype=np.float64)
+        if q0a.shape != (n,):
+            raise KinematicsError(f"{self.name}: expected {n} joint values, got shape {q0a.shape}")
         if p_t.shape != (3,) or (r_t is not None and r_t.shape != (3, 3)):
             raise KinematicsError(f"{self.name}: IK target must be a finite (3,) position and (3, 3) rotation, got {p_t} / {r_t}")
         cached = self._opt_cache.get(id(opts))
