@@ -29,7 +29,7 @@ import signal
 import threading
 from typing import Callable, Iterator
 
-__all__ = ["SIGNALS", "Interrupted", "Shutdown", "SHUTDOWN", "exit_code", "signal_name"]
+__all__ = ["SIGNALS", "TERMINAL_SIGNALS", "Interrupted", "Shutdown", "SHUTDOWN", "exit_code", "shield_children", "signal_name"]
 
 SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
@@ -76,9 +76,11 @@ class Shutdown:
 
     # ------------------------------------------------------------------ life
     def install(self) -> None:
-        """Take over SIGINT, SIGTERM and SIGHUP (main thread only; a no-op elsewhere)."""
+        """Take over SIGINT, SIGTERM and SIGHUP (main thread only; a no-op elsewhere), and shield
+        the child processes started from now on from the terminal's signals (:func:`shield_children`)."""
         if threading.current_thread() is not threading.main_thread():
             return
+        shield_children()
         self.signum = None
         for s in SIGNALS:
             self._previous[s] = signal.getsignal(s)
@@ -183,6 +185,37 @@ class Shutdown:
             with contextlib.suppress(OSError):
                 os.kill(pid, signal.SIGKILL)
         os._exit(exit_code(signum))
+
+
+TERMINAL_SIGNALS = frozenset({signal.SIGINT, signal.SIGHUP})
+
+
+def shield_children() -> None:
+    """Child processes that multiprocessing starts (spawn, forkserver; the resource tracker too)
+    start with SIGINT and SIGHUP blocked.
+
+    A terminal sends Ctrl-C's SIGINT, and SIGHUP when it closes, to the whole foreground process
+    group: a MuJoCo or camera child would die of it mid-start (a traceback, a hung start-up) or
+    mid-run, while its owner's safe shutdown still needs it. The owner stops its children through
+    their pipe (:mod:`copilot.child`), so they need neither signal. A blocked mask is inherited
+    through fork and exec; the owner's thread blocks them only while it starts the child (a signal
+    meanwhile goes to another thread, or waits the few milliseconds).
+    """
+    from multiprocessing import util
+
+    if getattr(util.spawnv_passfds, "copilot_shielded", False):
+        return
+    original = util.spawnv_passfds
+
+    def spawnv_passfds(path: str, args: list[str], passfds: object) -> int:
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, TERMINAL_SIGNALS)
+        try:
+            return original(path, args, passfds)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+    spawnv_passfds.copilot_shielded = True  # type: ignore[attr-defined]
+    util.spawnv_passfds = spawnv_passfds
 
 
 def _children() -> set[int]:

@@ -170,7 +170,10 @@ def _open_clip(tmp_path: Path, running) -> tuple[Copilot, Path, Path]:
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_signal_while_a_clip_is_open_closes_it_and_writes_the_figures(tmp_path: Path, running, sig: int) -> None:
     c, rec, stats = _open_clip(tmp_path, running)
-    c.send(sig)
+    if sig == signal.SIGINT:
+        os.killpg(c.proc.pid, sig)  # Ctrl-C: the terminal signals the whole process group
+    else:
+        c.send(sig)
     rc = c.finish()
     assert rc == 128 + sig, c.err
     assert "Traceback" not in c.err
@@ -212,6 +215,24 @@ def test_a_second_signal_forces_the_exit_and_leaves_no_false_file(tmp_path: Path
         json.loads(stats.read_text())
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGHUP], ids=["Ctrl-C", "hang-up"])
+def test_the_terminals_signal_to_the_whole_group_is_one_safe_stop(tmp_path: Path, running, sig: int) -> None:
+    """Ctrl-C, or the terminal closing, signals every process of the foreground group: the MuJoCo
+    and camera processes too, one of them perhaps still starting. They must not die of it: their
+    owner's shutdown still needs them, and stops them itself."""
+    rec, stats = tmp_path / "rec", tmp_path / "stats.json"
+    c = running("run", "--sim", "--headless", "--duration", "10", "--record", str(rec), "--stats-json", str(stats),
+                cwd=tmp_path)
+    c.wait_line("start recording a demo")
+    c.wait_for(lambda: any(rec.rglob("*.hdf5.tmp")), 10.0, "the demo's .tmp file")
+    os.killpg(c.proc.pid, sig)
+    assert c.finish() == 128 + sig, c.err
+    assert "Traceback" not in c.err and "died unexpectedly" not in c.err
+    assert json.loads(stats.read_text())["stopped_by"] == signal.Signals(sig).name
+    assert not list(rec.rglob("*.tmp"))
+    assert all(verify_file(f) == [] for f in rec.rglob("*.hdf5"))
+
+
 # --------------------------------------------------------------------------------- the console
 ANSI = re.compile(rb"\x1b\[[0-9;?<>=]*[ -/]*[@-~]|\x1b[()][A-Za-z0-9]|\x1b[=>]|\x1b\][^\x07]*\x07")
 
@@ -221,7 +242,8 @@ class Console:
 
     def __init__(self, *args: str, cwd: Path) -> None:
         self.master, slave = os.openpty()
-        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 80, 0, 0))
+        # 80x24 cells of 8x16 pixels, as a terminal emulator reports them.
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 80, 80 * 8, 24 * 16))
         self.cooked = termios.tcgetattr(slave)
         env = {**os.environ, "TERM": "xterm-256color", "COLUMNS": "80", "LINES": "24"}
         self.proc = subprocess.Popen([sys.executable, "-m", "copilot.cli", "tui", *args], cwd=cwd, env=env,
