@@ -237,6 +237,13 @@ def test_lerobot_trained_only_keeps_the_trained_steps_as_episodes(recording: Pat
         cells = table.slice(ep["dataset_from_index"], ep["length"]).column(IMAGE_PREFIX + "agentview").to_pylist()
         got = np.stack([cv2.imdecode(np.frombuffer(c["bytes"], np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1] for c in cells])
         np.testing.assert_array_equal(got, h5py.File(src)["images/agentview"][a:b])
+    # read back for training: every frame is a sample, the PNGs decode to the recorded frames
+    from policy.data import read_lerobot_episodes
+
+    back = read_lerobot_episodes(out, cameras=("agentview",), image_hw=(240, 320))
+    assert len(back) == len(expected_runs) and all(e.sample.all() for e in back)
+    for ep, (src, a, b) in zip(back, expected_runs):
+        np.testing.assert_array_equal(ep.images["agentview"], h5py.File(src)["images/agentview"][a:b])
 
 
 def test_lerobot_files_roll_over_at_their_size_limit(recording: Path, tmp_path: Path, monkeypatch) -> None:
