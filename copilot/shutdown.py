@@ -91,6 +91,7 @@ class Shutdown:
         for s, h in self._previous.items():
             signal.signal(s, h)  # type: ignore[arg-type]
         self._previous.clear()
+        self.signum = None
         self._stop = None
         self._defer = 0
         self._force_hooks.clear()

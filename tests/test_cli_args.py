@@ -163,3 +163,44 @@ def test_version_and_help_read_as_plain_text() -> None:
     assert p.returncode == 0 and p.stdout.startswith("copilot ")
     text = build_parser().format_help()
     assert "``" not in text and "exit status" in text
+
+
+def test_json_output_is_strict(tmp_path: Path) -> None:
+    import math
+
+    import numpy as np
+
+    from copilot.jsonio import dumps, strict, write_json
+
+    obj = {"a": float("nan"), "b": [1.0, float("inf"), -math.inf], "c": np.float32(2.5), "d": np.array([1, 2]),
+           "e": (np.nan, "x"), "f": {"g": np.float64("nan")}}
+    assert strict(obj) == {"a": None, "b": [1.0, None, None], "c": 2.5, "d": [1, 2], "e": [None, "x"], "f": {"g": None}}
+    text = dumps(obj)
+    assert json.loads(text, parse_constant=pytest.fail)["b"] == [1.0, None, None]
+    out = tmp_path / "s.json"
+    write_json(out, {"x": float("nan")})
+    assert json.loads(out.read_text()) == {"x": None}
+    with pytest.raises(TypeError):
+        write_json(out, {"x": object()})  # not JSON at all: the old file stays whole, no temporary left
+    assert json.loads(out.read_text()) == {"x": None} and [p.name for p in tmp_path.iterdir()] == ["s.json"]
+
+
+def test_a_signal_interrupts_a_command_that_cannot_stop_gracefully_and_not_one_that_can() -> None:
+    import os
+    import signal
+
+    from copilot.shutdown import SHUTDOWN, Interrupted
+
+    with SHUTDOWN.installed():
+        with pytest.raises(Interrupted) as err:
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(1000):  # the handler runs between two bytecodes, at once
+                pass
+        assert err.value.signum == signal.SIGTERM and SHUTDOWN.exit_code(0) == 143
+    assert SHUTDOWN.signum is None and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    stops: list[int] = []
+    with SHUTDOWN.installed(), SHUTDOWN.stopping_with(stops.append):
+        os.kill(os.getpid(), signal.SIGHUP)
+        for _ in range(1000):
+            pass
+        assert stops == [signal.SIGHUP] and SHUTDOWN.exit_code(0) == 129
