@@ -445,6 +445,20 @@ class RobotModel:
             q[jm.idx_q] = value
         return q
 
+    # The compiled solver's buffers (views into one another) and module are rebuilt on unpickling.
+    _TRANSIENT = ("_kc", "_chain", "_vec", "_vec_p", "_vec_r", "_vec_q", "_vec_posture", "_state", "_work",
+                  "_no_starts", "_fk_q", "_sampling", "_opt_cache")
+
+    def __getstate__(self) -> dict[str, object]:
+        return {k: v for k, v in self.__dict__.items() if k not in self._TRANSIENT}
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        reason = self.ik_backend_reason
+        self._setup_backend("pinocchio" if self.ik_backend == "pinocchio" else "compiled")
+        self.ik_backend_reason = reason
+        self.posture = self._posture
+
     def copy(self) -> "RobotModel":
         """An independent model with its own Pinocchio buffer (for use from another thread)."""
         twin = object.__new__(RobotModel)

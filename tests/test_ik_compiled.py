@@ -307,6 +307,24 @@ def test_inputs_of_any_layout_and_flags(rng: np.random.Generator) -> None:
     assert leader.ik_position([0, 0, 0], np.array([0, 0, 0])).q.shape == (3,)
 
 
+def test_a_pickled_model_solves_the_same(rng: np.random.Generator) -> None:
+    """Models travel to other processes: the compiled buffers are rebuilt, the posture kept."""
+    import pickle
+
+    for backend in ("compiled", "pinocchio"):
+        panda = _model("panda", backend)
+        panda.posture = panda.limits.middle() + 0.1
+        twin = pickle.loads(pickle.dumps(panda))
+        assert twin.ik_backend == backend
+        np.testing.assert_array_equal(twin.posture, panda.posture)
+        for _ in range(5):
+            q = panda.random_q(rng)
+            target = panda.fk(q)
+            a, b = panda.ik(target, q + 0.03), twin.ik(target, q + 0.03)
+            np.testing.assert_array_equal(a.q, b.q)
+            assert a.iterations == b.iterations
+
+
 # -------------------------------------------------------------------------------- backend selection
 def test_backend_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
     urdf, ee = ARMS["so101"]
