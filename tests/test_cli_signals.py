@@ -137,14 +137,17 @@ def running():
             c.kill()
 
 
-# Light devices (no MuJoCo) and a watchdog that a loaded test machine cannot trip: the scenario
+# Both set-ups raise the watchdog, which a loaded test machine would otherwise trip: the scenario
 # must reach its take-over (at 6 s of 10; its clip stays open until the stop at 7.5 s).
-LIGHT = """
-[follower]
-driver = "kinematic"
-
+# The default devices: MuJoCo follower and cameras, each a process of its own.
+MUJOCO = """
 [safety]
 watchdog_ms = 2000.0
+"""
+# Light devices, no child process: quicker to start.
+LIGHT = MUJOCO + """
+[follower]
+driver = "kinematic"
 
 [[recording.cameras]]
 name = "cam"
@@ -154,11 +157,11 @@ height = 48
 """
 
 
-def _open_clip(tmp_path: Path, running) -> tuple[Copilot, Path, Path]:
+def _open_clip(tmp_path: Path, running, setup: str) -> tuple[Copilot, Path, Path]:
     """A recorded run, at a moment when a takeover clip is open."""
     rec, stats = tmp_path / "rec", tmp_path / "stats.json"
-    (tmp_path / "light.toml").write_text(LIGHT)
-    c = running("run", "--sim", "--headless", "--duration", "10", "--config", "light.toml", "--record", str(rec),
+    (tmp_path / "setup.toml").write_text(setup)
+    c = running("run", "--sim", "--headless", "--duration", "10", "--config", "setup.toml", "--record", str(rec),
                 "--stats-json", str(stats), cwd=tmp_path)
     c.wait_line("take over to TELEOP")
     assert "refused" not in next(line for line in c.lines if "take over to TELEOP" in line), c.err
@@ -167,16 +170,18 @@ def _open_clip(tmp_path: Path, running) -> tuple[Copilot, Path, Path]:
     return c, rec, stats
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "Ctrl-C"])
 def test_signal_while_a_clip_is_open_closes_it_and_writes_the_figures(tmp_path: Path, running, sig: int) -> None:
-    c, rec, stats = _open_clip(tmp_path, running)
+    c, rec, stats = _open_clip(tmp_path, running, MUJOCO if sig == signal.SIGINT else LIGHT)
     if sig == signal.SIGINT:
-        os.killpg(c.proc.pid, sig)  # Ctrl-C: the terminal signals the whole process group
+        # Ctrl-C: the terminal signals the whole process group, the MuJoCo and camera processes
+        # too; they must not die of it (their owner's shutdown still needs them, and stops them).
+        os.killpg(c.proc.pid, sig)
     else:
-        c.send(sig)
+        c.send(sig)  # kill PID, systemd, docker stop, timeout
     rc = c.finish()
     assert rc == 128 + sig, c.err
-    assert "Traceback" not in c.err
+    assert "Traceback" not in c.err and "died unexpectedly" not in c.err
     assert f"stopped by {signal.Signals(sig).name}" in c.err
     assert "recorded 1 demos, 1 clips" in c.err  # the summary
     assert not list(rec.rglob("*.tmp")), "an open file was left unclosed"
@@ -202,7 +207,8 @@ def test_a_second_signal_forces_the_exit_and_leaves_no_false_file(tmp_path: Path
     c.wait_for(lambda: any(rec.rglob("*.hdf5.tmp")), 10.0, "the demo's .tmp file")
     # Two different signals: two of the same kind sent at once would merge into one pending
     # signal. Whichever the process takes first starts the shutdown, the other one forces it.
-    c.send(signal.SIGHUP)
+    # The hang-up goes to the whole group, as a closing terminal sends it.
+    os.killpg(c.proc.pid, signal.SIGHUP)
     c.send(signal.SIGTERM)
     rc = c.finish()
     assert rc == 143, c.err
@@ -213,24 +219,6 @@ def test_a_second_signal_forces_the_exit_and_leaves_no_false_file(tmp_path: Path
         assert verify_file(f) == [], f
     if stats.exists():  # written atomically: whole or absent
         json.loads(stats.read_text())
-
-
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGHUP], ids=["Ctrl-C", "hang-up"])
-def test_the_terminals_signal_to_the_whole_group_is_one_safe_stop(tmp_path: Path, running, sig: int) -> None:
-    """Ctrl-C, or the terminal closing, signals every process of the foreground group: the MuJoCo
-    and camera processes too, one of them perhaps still starting. They must not die of it: their
-    owner's shutdown still needs them, and stops them itself."""
-    rec, stats = tmp_path / "rec", tmp_path / "stats.json"
-    c = running("run", "--sim", "--headless", "--duration", "10", "--record", str(rec), "--stats-json", str(stats),
-                cwd=tmp_path)
-    c.wait_line("start recording a demo")
-    c.wait_for(lambda: any(rec.rglob("*.hdf5.tmp")), 10.0, "the demo's .tmp file")
-    os.killpg(c.proc.pid, sig)
-    assert c.finish() == 128 + sig, c.err
-    assert "Traceback" not in c.err and "died unexpectedly" not in c.err
-    assert json.loads(stats.read_text())["stopped_by"] == signal.Signals(sig).name
-    assert not list(rec.rglob("*.tmp"))
-    assert all(verify_file(f) == [] for f in rec.rglob("*.hdf5"))
 
 
 # --------------------------------------------------------------------------------- the console
