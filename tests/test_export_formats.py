@@ -267,7 +267,9 @@ def test_lerobot_files_roll_over_at_their_size_limit(recording: Path, tmp_path: 
             assert np.abs(ep.images["wrist"].astype(int) - h["images/wrist"][:]).mean() < 2.0
 
 
-def test_lerobot_export_refuses_an_existing_output_and_a_broken_dataset(recording: Path, lerobot: Path, tmp_path: Path, capsys) -> None:
+def test_lerobot_export_refuses_an_existing_output_and_a_broken_dataset(
+    recording: Path, lerobot: Path, tmp_path: Path, capsys, monkeypatch
+) -> None:
     assert main(["dataset", "export", str(recording), "--format", "lerobot", str(lerobot)]) != 0
     assert "exists" in capsys.readouterr().err
     assert (lerobot / "meta/info.json").is_file()  # untouched
@@ -278,6 +280,34 @@ def test_lerobot_export_refuses_an_existing_output_and_a_broken_dataset(recordin
         del h["action/q"]
     assert main(["dataset", "export", str(broken), "--format", "lerobot", str(tmp_path / "x")]) != 0
     assert "problems" in capsys.readouterr().err and not (tmp_path / "x").exists()
+    # a failure half-way leaves nothing behind
+    import copilot.recording.lerobot as lr
+
+    def fail(self, frames):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(lr._VideoFile, "write", fail)
+    with pytest.raises(OSError, match="disk full"):
+        lr.export_lerobot(recording, tmp_path / "y")
+    assert not (tmp_path / "y").exists() and not (tmp_path / "y.tmp").exists()
+
+
+def test_lerobot_export_of_an_odd_sized_camera_needs_images(recording: Path, tmp_path: Path) -> None:
+    from copilot.errors import DatasetError
+    from copilot.recording.lerobot import LeRobotExportConfig, export_lerobot, read_lerobot
+
+    odd = tmp_path / "odd"
+    shutil.copytree(recording, odd)
+    for f in odd.rglob("*.hdf5"):
+        with h5py.File(f, "r+") as h:
+            frames = h["images/wrist"][:, :5, :7]
+            del h["images/wrist"]
+            h.create_dataset("images/wrist", data=frames, chunks=(1, 5, 7, 3), compression="gzip")
+    with pytest.raises(DatasetError, match="odd height or width"):
+        export_lerobot(odd, tmp_path / "v")
+    export_lerobot(odd, tmp_path / "i", LeRobotExportConfig(video=False))
+    back = list(read_lerobot(tmp_path / "i", cameras=["wrist"]))
+    np.testing.assert_array_equal(back[0].images["wrist"], h5py.File(_sources(odd)[0])["images/wrist"][:])
 
 
 _LEROBOT_CHECK = """

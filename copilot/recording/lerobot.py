@@ -128,13 +128,14 @@ class LeRobotExportConfig:
 # ------------------------------------------------------------------------------------ helpers
 
 
-def _require() -> tuple[Any, Any]:
+def _require() -> tuple[Any, Any, Any]:
     try:
+        import pandas as pd
         import pyarrow as pa
         import pyarrow.parquet as pq
     except ImportError as err:
-        raise DatasetError("the LeRobot format needs pyarrow: pip install 'copilot[lerobot]'") from err
-    return pa, pq
+        raise DatasetError(f"the LeRobot format needs pyarrow and pandas ({err}): pip install 'copilot[lerobot]'") from err
+    return pa, pq, pd
 
 
 def _require_av() -> Any:
@@ -444,14 +445,22 @@ def export_lerobot(path: str | Path, out: str | Path, cfg: LeRobotExportConfig =
         DatasetError: a dataset with problems, episodes of different layouts, a non-integer rate,
             nothing to export, an existing ``out`` without ``overwrite``, pyarrow or PyAV missing.
     """
+    out = Path(out)
+    tmp = out.with_name(out.name + ".tmp")
+    try:
+        return _export(path, out, tmp, cfg)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)  # never a half-written dataset left behind
+        raise
+
+
+def _export(path: str | Path, out: Path, tmp: Path, cfg: LeRobotExportConfig) -> dict[str, Any]:
     from copilot.recording.dataset import _episodes_for_export
 
-    pa, pq = _require()
+    pa, pq, pd = _require()
     if cfg.video:
         _require_av()
-    import pandas as pd
 
-    out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not cfg.overwrite:
         raise DatasetError(f"{out}: exists and is not empty; remove it first, or export with overwrite")
     files = _episodes_for_export(path)
@@ -460,12 +469,15 @@ def export_lerobot(path: str | Path, out: str | Path, cfg: LeRobotExportConfig =
     if not segments:
         raise DatasetError(f"{path}: no steps to export" + (" (no trained-on steps)" if cfg.trained_only else ""))
     fps = layout["fps"]
+    odd = {c: hw for c, hw in layout["cameras"].items() if hw[0] % 2 or hw[1] % 2}
+    if cfg.video and odd:
+        raise DatasetError(f"cameras {odd} have an odd height or width, which yuv420p video cannot hold; "
+                           "export them as images (--images)")
     feats = _features(layout, cfg)
     cams = list(layout["cameras"])
     tasks = list(dict.fromkeys(s.task for s in segments))
     task_index = {t: i for i, t in enumerate(tasks)}
 
-    tmp = out.with_name(out.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "meta").mkdir(parents=True)
     data_roll = _Rolling(cfg.data_files_size_in_mb * _MB, cfg.chunks_size)
@@ -694,8 +706,7 @@ def read_lerobot(root: str | Path, *, cameras: Sequence[str] = ()) -> Iterator[L
     Raises:
         DatasetError: not v3, a missing feature, file or camera, a frame the video lacks.
     """
-    pa, pq = _require()
-    import pandas as pd
+    pa, pq, pd = _require()
 
     root = Path(root)
     info = _load_info(root)
