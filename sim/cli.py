@@ -53,7 +53,7 @@ def _experiment(args: argparse.Namespace) -> int:
 
     rig = RigConfig(control_hz=args.control_hz, record_hz=args.record_hz,
                     policy_hz=max(args.record_hz, min(50.0, args.control_hz)),
-                    stage_limits_s=tuple(args.stage_limits) if args.stage_limits else None)
+                    stage_limits_s=tuple(args.stage_limits) if args.stage_limits else None).with_operator(args.operator)
     echo = lambda s: print(s)  # noqa: E731 - the tables go to stdout, the progress to stderr
     if args.study == "alpha":
         cfg = AlphaConfig(trials=args.trials, seed=args.seed, rig=rig, out=args.out or "runs/alpha")
@@ -114,6 +114,10 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     ex.add_argument("--train-steps", type=int, default=2000, help="optimiser steps of a from-scratch training")
     ex.add_argument("--finetune-steps", type=int, default=1000, help="optimiser steps of a fine-tune")
     ex.add_argument("--batch-size", type=int, default=64)
+    ex.add_argument("--operator", choices=["fast", "human"], default="fast",
+                    help="the scripted operator: fast (a deft hand, ~8 s a can demo) or human (calibrated to the "
+                         "paper's people: ~25 s a can demo, a reaction delay before each takeover; docs/experiment.md) "
+                         "(default: %(default)s)")
     ex.add_argument("--clip-share-mode", choices=["fixed", "proportional", "loss_weight"], default="fixed",
                     help="the fine-tune's clip weighting (default: %(default)s)")
     ex.add_argument("--holdout-check", action="store_true",

@@ -62,8 +62,8 @@ from copilot.messages import Mode, OperatorAction
 from copilot.policy import Policy
 from sim.leader import SimLeader
 from sim.mujoco_scene import SceneConfig
+from sim.operator import Gate, GateConfig, HandConfig, ScriptedOperator, Takeover, operator_profile
 from sim.progress import Progress
-from sim.operator import Gate, GateConfig, HandConfig, ScriptedOperator, Takeover
 from sim.tasks import TASKS, make_task
 from sim.tasks.base import Plan, Task, Waypoint
 
@@ -122,7 +122,11 @@ class RigConfig:
         image_size: (width, height) of recorded images [px].
         settle_s: a goal counts once it has held this long [s].
         stage_limits_s: (stage 1, stage 2) time a policy gets in an evaluation [s]; None: the
-            task's own.
+            task's own, times ``time_scale``.
+        operator: the name of the operator profile ``hand`` and ``gate`` come from (a record;
+            :meth:`with_operator` sets all three).
+        time_scale: the task's time limits are multiplied by this (a slower operator's policy
+            is slower too) [-].
     """
 
     control_hz: float = 250.0
@@ -139,11 +143,29 @@ class RigConfig:
     image_size: tuple[int, int] = (128, 96)
     settle_s: float = 0.3
     stage_limits_s: tuple[float, float] | None = None
+    operator: str = "fast"
+    time_scale: float = 1.0
+
+    def with_operator(self, name: str) -> "RigConfig":
+        """This rig with the named operator profile (``sim.operator.OPERATOR_PROFILES``)."""
+        p = operator_profile(name)
+        return replace(self, hand=p.hand, gate=p.gate, operator=p.name, time_scale=p.time_scale)
+
+    def demo_limit_s(self, task: Task) -> float:
+        """The longest a demonstration of ``task`` may take [s]."""
+        return task.demo_limit_s * self.time_scale
+
+    def stage_limits(self, task: Task) -> tuple[float, float]:
+        """(stage 1, stage 2) time a policy gets in an evaluation of ``task`` [s]."""
+        if self.stage_limits_s is not None:
+            return self.stage_limits_s
+        a, b = task.stage_limits_s
+        return a * self.time_scale, b * self.time_scale
 
     def __post_init__(self) -> None:
         if self.stage_limits_s is not None and not (len(self.stage_limits_s) == 2 and all(v > 0 for v in self.stage_limits_s)):
             raise ConfigError(f"RigConfig.stage_limits_s must be two times > 0 [s], got {self.stage_limits_s!r}")
-        for name in ("control_hz", "policy_hz", "record_hz", "settle_s"):
+        for name in ("control_hz", "policy_hz", "record_hz", "settle_s", "time_scale"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"RigConfig.{name} must be a finite number > 0, got {v!r}")
@@ -606,7 +628,7 @@ async def _demo(rig: Rig, seed: int, root: Path | None) -> EpisodeResult:
             ep.stop()
 
     ep.logic = logic
-    await ep.run(ep.task.demo_limit_s)
+    await ep.run(rig.cfg.demo_limit_s(ep.task))
     files = await ep.finish()
     if not out["done"]:
         _remove(files)  # a failed demonstration is thrown away, as a person would
@@ -719,7 +741,7 @@ async def _demo_realtime(rig: Rig, seed: int, root: Path | None) -> EpisodeResul
     # The episode's logic failing must end the run, not leave the controller going on alone.
     runner.add_done_callback(lambda t: controller.stop() if not t.cancelled() and t.exception() else None)
     try:
-        await controller.run(task.demo_limit_s)
+        await controller.run(rig.cfg.demo_limit_s(task))
     finally:
         runner.cancel()
         (err,) = await asyncio.gather(runner, return_exceptions=True)
@@ -746,9 +768,9 @@ async def _rollout(rig: Rig, policy: Policy, seed: int, mode: str, root: Path | 
     await ep.setup()
     task, gate, op = ep.task, ep.gate, ep.operator
     goal = _Goal(task, ep.follower.data, rig.cfg.settle_s)
-    t1, t2 = rig.cfg.stage_limits_s or task.stage_limits_s
+    t1, t2 = rig.cfg.stage_limits(task)
     st: dict[str, Any] = {"phase": "start", "s1": False, "s2": False, "t2": 0.0, "done": False, "notes": ""}
-    reset_limit = task.demo_limit_s
+    reset_limit = rig.cfg.demo_limit_s(task)
 
     def logic(t: float) -> None:
         if st["phase"] == "start":
@@ -791,7 +813,7 @@ async def _rollout(rig: Rig, policy: Policy, seed: int, mode: str, root: Path | 
                 ep.stop()
 
     ep.logic = logic
-    horizon = t1 + t2 + reset_limit + 1.0 if mode == "eval" else t1 + t2 + 2 * task.demo_limit_s
+    horizon = t1 + t2 + reset_limit + 1.0 if mode == "eval" else t1 + t2 + 2 * reset_limit
     await ep.run(horizon)
     files = await ep.finish()
     if gate.gave_up_mid_takeover and files and "clips" in Path(files[-1]).parts:
@@ -986,6 +1008,9 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
         "added": cfg.added,
         "seed": cfg.seed,
         "obs": cfg.obs,
+        "operator": cfg.rig.operator,
+        "recipe": cfg.train.recipe,
+        **provenance(),
         "base_warmup": _scores(evals["base_warmup"]),
         "base_full": _scores(evals["base_full"]),
         "copilot": _scores(evals["copilot"]),
@@ -1007,11 +1032,32 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
             "config": _plain(asdict(cfg)),
         },
     }
-    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    (out / "results.json").write_text(json.dumps(_plain(results), indent=2, allow_nan=False) + "\n")
     (out / "episodes.jsonl").write_text("".join(json.dumps(_plain(e)) + "\n" for e in log))
     if echo is not None:
         echo(format_tables(results))
     return results
+
+
+def provenance() -> dict[str, Any]:
+    """``command``: the command line that runs this; ``commit``: the source tree's git commit
+    (with ``-dirty`` when it has uncommitted changes; None outside a git checkout)."""
+    import shlex
+    import subprocess
+    import sys
+
+    argv = ["copilot", *sys.argv[1:]] if Path(sys.argv[0]).name in ("copilot", "cli.py") else sys.argv
+    root = Path(__file__).resolve().parents[1]
+    commit: str | None = None
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
+        if head.returncode == 0:
+            dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                                   capture_output=True, text=True, timeout=10).stdout.strip()
+            commit = head.stdout.strip() + ("-dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    return {"command": shlex.join(argv), "commit": commit}
 
 
 def _reasons(results: Sequence[EpisodeResult]) -> dict[str, int]:
@@ -1193,6 +1239,7 @@ def run_recipe_study(cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIP
         jobs.close()
     result = {
         "task": cfg.task, "seed": cfg.seed, "rollouts": cfg.rollouts, "warmup": cfg.warmup, "added": cfg.added,
+        "operator": cfg.rig.operator, **provenance(),
         "clips": sum(len(r.files) for r in copilot_res),
         "corrected": sum(1 for r in copilot_res if r.files),
         "copilot_rollouts": len(copilot_res),

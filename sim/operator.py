@@ -38,7 +38,8 @@ from copilot.messages import OperatorAction
 from sim.leader import HandSample, OperatorModel
 from sim.tasks.base import Plan, Task, Waypoint, wrap_angle
 
-__all__ = ["HandConfig", "GateConfig", "Percept", "ScriptedOperator", "Gate", "Takeover", "path_distance"]
+__all__ = ["HandConfig", "GateConfig", "OperatorProfile", "operator_profile", "OPERATOR_PROFILES", "Percept",
+           "ScriptedOperator", "Gate", "Takeover", "path_distance"]
 
 FloatArray = NDArray[np.float64]
 Send = Callable[[OperatorAction, float | None], None]
@@ -77,6 +78,10 @@ class HandConfig:
         fine_range: fine work farther than this from its goal starts the phase over [m].
         resume_range: a takeover starts from the earliest step of the phase within this of where
             the scene is (a local correction), when the scene is at none of them [m].
+        dwell_s: a person's pause at each waypoint reached, to check it before the next step [s]
+            (added to the waypoint's own dwell).
+        grab_s: after taking hold of the handle (a takeover, the start of a demo) the hand stays
+            still this long: the time a person spends getting a grip and their bearings [s].
     """
 
     reaction_s: float = 0.15
@@ -101,6 +106,8 @@ class HandConfig:
     coarse_alpha: float = 2.0
     fine_range: float = 0.08
     resume_range: float = 0.04
+    dwell_s: float = 0.0
+    grab_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("decision_hz", "gain", "max_speed", "max_accel", "tremor_hz", "wander_s", "misjudge_s",
@@ -109,10 +116,66 @@ class HandConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"HandConfig.{name} must be a finite number > 0, got {v!r}")
-        for name in ("reaction_s", "tremor_m", "wander_m", "motor_noise", "misjudge_m", "misjudge_rel", "foresight"):
+        for name in ("reaction_s", "tremor_m", "wander_m", "motor_noise", "misjudge_m", "misjudge_rel", "foresight",
+                     "dwell_s", "grab_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"HandConfig.{name} must be a finite number >= 0, got {v!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class OperatorProfile:
+    """A kind of operator: the hand, the takeover decision and how long a task's steps take.
+
+    Attributes:
+        name: what it is called (``copilot experiment --operator NAME``).
+        hand: the hand model.
+        gate: the takeover decision.
+        time_scale: the task's time limits (demonstration, evaluation stages) are multiplied by
+            this, since a policy imitating a slower operator is slower too [-].
+        source: where its figures come from.
+    """
+
+    name: str
+    hand: HandConfig
+    gate: "GateConfig"
+    time_scale: float = 1.0
+    source: str = ""
+
+
+def _profiles() -> dict[str, OperatorProfile]:
+    fast = OperatorProfile(name="fast", hand=HandConfig(), gate=GateConfig(), time_scale=1.0,
+                           source="a deft scripted hand: a can demonstration in about 8 s")
+    # A person on the small leader, calibrated to the paper's collection times (can: 501.7 s for
+    # 20 demonstrations, 25 s each; square: 713.7 s, 36 s each; docs/experiment.md): reaching at a
+    # third of the scripted hand's speed and acceleration, a teleoperation reaction of 0.35 s, a
+    # pause to check each step, 0.8 s to get a grip on the handle after taking over, and 0.6 s
+    # from seeing that the policy is going wrong to pressing the key.
+    human = OperatorProfile(
+        name="human",
+        hand=HandConfig(reaction_s=0.35, gain=1.6, max_speed=0.05, max_accel=0.6, yaw_gain=1.5, max_yaw_rate=0.6,
+                        grip_s=0.8, retry_s=10.0, dwell_s=0.5, grab_s=0.8),
+        gate=GateConfig(phase_s=24.0, idle_s=4.0, idle_speed=0.003, grace_s=1.5, settle_s=0.5, give_up_s=45.0,
+                        notice_s=0.6),
+        time_scale=3.0,
+        source="the paper's per-demonstration times (can 25.1 s, square 35.7 s) and a 0.35 s teleoperation reaction",
+    )
+    return {p.name: p for p in (fast, human)}
+
+
+def operator_profile(name: str) -> OperatorProfile:
+    """The named operator profile (``OPERATOR_PROFILES``).
+
+    Raises:
+        ConfigError: an unknown name (the message lists the known ones).
+    """
+    profiles = _profiles()
+    if name not in profiles:
+        raise ConfigError(f"operator: unknown profile {name!r}; known: {', '.join(profiles)}")
+    return profiles[name]
+
+
+OPERATOR_PROFILES = ("fast", "human")
 
 
 @dataclass(frozen=True, slots=True)
@@ -276,6 +339,7 @@ class ScriptedOperator(OperatorModel):
         self._last_t: float | None = None
         self._next_decision = 0.0
         self._grab: FloatArray | None = None  # handle position to grab at the next sample
+        self._still_until = 0.0  # the hand holds still until then, getting a grip [s]
         self._target_vel = np.zeros(3)  # hand velocity the person means [m/s]
         self._motions: deque[tuple[float, FloatArray]] = deque()  # (t, intent): the efference copy
         self._target_omega = 0.0  # wrist yaw rate meant [rad/s]
@@ -326,6 +390,7 @@ class ScriptedOperator(OperatorModel):
         if self._grab is None:
             self._grab = np.array(handle, dtype=np.float64)
             self._intent = self._grab - noise  # the hand closes on the handle without moving it
+            self._still_until = t_s + self.cfg.grab_s
         if t_s + 1e-12 >= self._next_decision:
             self._decide(t_s)
             self._next_decision = t_s + 1.0 / self.cfg.decision_hz
@@ -342,6 +407,12 @@ class ScriptedOperator(OperatorModel):
     # ------------------------------------------------------------------ the person's loop
     def _decide(self, t_s: float) -> None:
         p = self.perceive(t_s)
+        if t_s < self._still_until:
+            # Still getting a grip: the hand holds (and keeps the trigger where it is).
+            self._target_vel = np.zeros(3)
+            self._target_omega = 0.0
+            self._gripper_goal = self.trigger
+            return
         plan = p.plan
         if plan.key != self.key:
             # Taking over in the middle of a phase, a person carries on from where the follower
@@ -400,7 +471,7 @@ class ScriptedOperator(OperatorModel):
         if reached:
             if self._reached_at is None:
                 self._reached_at = t_s
-            if t_s - self._reached_at >= wp.dwell_s and self.cursor < n - 1:
+            if t_s - self._reached_at >= wp.dwell_s + c.dwell_s and self.cursor < n - 1:
                 self.cursor += 1
                 self._reached_at, self._wp_since = None, t_s
                 self.trace.append((t_s, plan.key, self.cursor))
@@ -454,6 +525,8 @@ class GateConfig:
             scene is beyond what the operator can mend): a person would reset the scene, and
             the rollout ends [s]. An object the task needs upright lying tipped over is given
             up at once.
+        notice_s: from seeing that a takeover is needed to pressing the key [s]: a person
+            watching the policy decides, then acts; the policy goes on meanwhile.
     """
 
     phase_s: float = 8.0
@@ -467,6 +540,7 @@ class GateConfig:
     settle_s: float = 0.3
     policy_alpha: float = 2.0
     give_up_s: float = 15.0
+    notice_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("phase_s", "idle_s", "idle_speed", "stray_m", "grasp_tol", "grasp_height_tol", "release_tol",
@@ -474,7 +548,7 @@ class GateConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"GateConfig.{name} must be a finite number > 0, got {v!r}")
-        for name in ("grace_s", "settle_s"):
+        for name in ("grace_s", "settle_s", "notice_s"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"GateConfig.{name} must be >= 0, got {getattr(self, name)!r}")
 
@@ -536,6 +610,7 @@ class Gate:
     gave_up_s: float | None = None  # when the operator gave up a takeover (None: never)
     gave_up_why: str = ""
     gave_up_mid_takeover: bool = False  # the operator was in control then (its clip is no mend)
+    _pending: tuple[float, str] | None = None  # (when it was seen, why): a takeover decided, not yet made
 
     @property
     def in_control(self) -> bool:
@@ -578,9 +653,15 @@ class Gate:
                 return None
         p = op.perceive(t_s)
         reason = self._judge(t_s, p)
-        if reason is not None and t_s - self._since_s >= self.config.grace_s and not p.plan.done:
-            self._take_over(t_s, p, reason)
-            return reason
+        if self._pending is None and reason is not None and t_s - self._since_s >= self.config.grace_s and not p.plan.done:
+            self._pending = (t_s, reason)  # decided: the key is pressed notice_s later, whatever happens
+        if self._pending is not None and t_s - self._pending[0] >= self.config.notice_s - 1e-9:
+            why = self._pending[1]
+            self._pending = None
+            if p.plan.done:
+                return None  # the policy finished the task meanwhile: nothing left to take over
+            self._take_over(t_s, p, why)
+            return why
         return None
 
     def _judge(self, t_s: float, p: Percept) -> str | None:
@@ -646,6 +727,7 @@ class Gate:
         self.takeovers.append(Takeover(t_s, reason, p.plan.key))
 
     def _hand_back(self, t_s: float) -> None:
+        self._pending = None
         op = self.operator
         if op.alpha != self.config.policy_alpha:
             # Back to the coarse scale first: the leader then mirrors the policy over its widest

@@ -1,0 +1,112 @@
+"""Operator profiles: the human-speed operator's calibration, its reaction delay before a takeover
+and the time it takes to get a grip on the handle."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from copilot.clock import SimClock
+from copilot.errors import ConfigError
+from copilot.messages import OperatorAction
+from sim.experiment import Rig, RigConfig, collect_demo, episode_seed
+from sim.mujoco_follower import MujocoFollower
+from sim.mujoco_scene import SceneConfig
+from sim.operator import Gate, GateConfig, HandConfig, ScriptedOperator, operator_profile
+from sim.tasks import make_task
+from tests.conftest import robot
+
+PAPER_CAN_DEMO_S = 501.7 / 20  # the paper's people: 20 can demonstrations in 501.7 s
+
+
+def test_profiles_are_known_by_name_and_scale_the_task_limits() -> None:
+    fast, human = operator_profile("fast"), operator_profile("human")
+    assert fast.hand == HandConfig() and fast.gate == GateConfig() and fast.time_scale == 1.0
+    assert human.hand.max_speed < fast.hand.max_speed and human.hand.reaction_s > fast.hand.reaction_s
+    assert human.gate.notice_s > 0 and human.hand.grab_s > 0
+    rig = RigConfig().with_operator("human")
+    task = make_task("can")
+    assert rig.operator == "human" and rig.hand == human.hand and rig.gate == human.gate
+    assert rig.demo_limit_s(task) == pytest.approx(task.demo_limit_s * human.time_scale)
+    assert rig.stage_limits(task) == pytest.approx(tuple(v * human.time_scale for v in task.stage_limits_s))
+    assert RigConfig(stage_limits_s=(2.0, 3.0)).with_operator("human").stage_limits(task) == (2.0, 3.0)
+    with pytest.raises(ConfigError, match="known: fast, human"):
+        operator_profile("robot")
+
+
+def test_the_human_operator_demonstrates_a_can_at_the_papers_pace() -> None:
+    rig = Rig("can", RigConfig(control_hz=125.0, policy_hz=25.0, record_hz=25.0).with_operator("human"))
+    r = collect_demo(rig, episode_seed(0, "demo", 0), None)
+    assert r.done
+    # Calibrated on can (docs/experiment.md); the fast operator takes about 8 s.
+    assert 0.75 * PAPER_CAN_DEMO_S < r.sim_s < 1.25 * PAPER_CAN_DEMO_S
+
+
+def _scene(gate_cfg: GateConfig, hand: HandConfig | None = None) -> tuple[object, MujocoFollower, ScriptedOperator, Gate, list]:
+    task = make_task("can")
+    f = MujocoFollower(robot("panda"), scene=SceneConfig(extend=task), realtime=False, clock=SimClock(start_ns=0))
+    asyncio.run(f.connect())
+    task.attach(f.model, f.layout)
+    task.reset(f.data, np.random.default_rng(0))
+    sent: list = []
+    op = ScriptedOperator(task, f.data, lambda a, v: sent.append((a, v)), alignment=np.eye(3),
+                          gripper_cmd=lambda: 0.0, alpha=2.0, config=hand)
+    return task, f, op, Gate(op, lambda a, v: sent.append((a, v)), gate_cfg), sent
+
+
+def _stray(f: MujocoFollower) -> None:
+    far = Rig("can", RigConfig(start_tcp=(0.3, -0.35, 0.12))).start_q  # far to the other side of the can
+    f.set_state(far, 0.0)
+
+
+def _takeover_time(notice_s: float) -> tuple[float, str]:
+    _, f, op, gate, sent = _scene(GateConfig(grace_s=0.0, notice_s=notice_s))
+    try:
+        gate.start(0.0)
+        t = 0.0
+        while t < 0.5:  # at the start pose: on the path to the can
+            assert gate.update(t) is None
+            t = round(t + 0.02, 6)
+        _stray(f)
+        while t < 3.0:
+            reason = gate.update(t)
+            if reason is not None:
+                assert sent[-1] == (OperatorAction.TAKE_OVER, None) and op.driving
+                return t, reason
+            t = round(t + 0.02, 6)
+        raise AssertionError("no takeover")
+    finally:
+        asyncio.run(f.close())
+
+
+def test_the_takeover_key_is_pressed_notice_s_after_the_person_sees_the_need() -> None:
+    t0, why0 = _takeover_time(0.0)
+    t1, why1 = _takeover_time(0.6)
+    assert why0.startswith("stray") and why1 == why0  # the reason seen, not a later one
+    assert t1 - t0 == pytest.approx(0.6, abs=0.021)
+
+
+def _reach(grab_s: float) -> float:
+    """How far the hand has moved 0.7 s after taking hold of the handle [m]."""
+    _, f, op, gate, _ = _scene(GateConfig(grace_s=0.0), HandConfig(grab_s=grab_s))
+    try:
+        _stray(f)  # the operator will want to move at once
+        op.engage()
+        handle = np.array([0.2, 0.0, 0.2])
+        start = op.sample(0.0, handle).position.copy()
+        t = 0.0
+        while t < 0.7:
+            t = round(t + 0.004, 6)
+            pos = op.sample(t, handle).position
+        return float(np.linalg.norm(pos - start))
+    finally:
+        asyncio.run(f.close())
+
+
+def test_after_taking_hold_of_the_handle_the_hand_stays_still_for_grab_s() -> None:
+    # The same hand and noise: without a grip time it is well on its way; with 0.8 s it has only trembled.
+    free, held = _reach(0.0), _reach(0.8)
+    assert free > 0.01
+    assert held < 0.25 * free
