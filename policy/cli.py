@@ -130,11 +130,11 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     """Add ``train``, ``finetune`` and ``bench policy`` to the ``copilot`` parser."""
     tr = sub.add_parser("train", help="train an ACT policy from scratch on recorded demos")
     _common(tr)
-    tr.add_argument("--resume", default=None, metavar="CKPT", help="continue this checkpoint's run up to --steps")
-    tr.add_argument("--cameras", nargs="*", default=None, help="camera names (none: the state-only policy)")
+    tr.add_argument("--resume", default=None, metavar="CKPT", help="continue this checkpoint's run up to --steps (default: start afresh)")
+    tr.add_argument("--cameras", nargs="*", default=None, help="camera names (default: none, the state-only policy)")
     tr.add_argument("--image-hw", nargs=2, type=positive_int, default=None, metavar=("H", "W"),
                     help="image size the backbone sees [px] (default: 96 128)")
-    tr.add_argument("--backbone-weights", default=None, help="torchvision-format ResNet-18 state dict to start from")
+    tr.add_argument("--backbone-weights", default=None, help="torchvision-format ResNet-18 state dict to start from (default: random weights)")
     for name, default in (("chunk", 20), ("d_model", 128), ("heads", 4), ("ff_dim", 512), ("enc_layers", 2),
                           ("dec_layers", 2), ("cvae_layers", 2), ("latent_dim", 16)):
         tr.add_argument(f"--{name.replace('_', '-')}", dest=name, type=positive_int, default=None,
