@@ -142,7 +142,7 @@ def _add_dataset(sub: argparse._SubParsersAction) -> None:
                    help="robomimic: write next_obs/<key>, which robomimic's SequenceDataset loads by default "
                         "(--no-next-obs: half the size, load with load_next_obs=False)")
     p.add_argument("--codec", choices=("h264", "av1"), default="h264", help="lerobot: video codec (PyAV)")
-    p.add_argument("--crf", type=int, default=18, help="lerobot: video quality, lower is closer to the frames")
+    p.add_argument("--crf", type=int_range(0, 63), default=18, help="lerobot: video quality, lower is closer to the frames")
     p.add_argument("--images", action="store_true", help="lerobot: cameras as PNG images in the parquet files, not videos")
     p.add_argument("--trained-only", action="store_true",
                    help="lerobot: keep only the steps copilot trains on (demo: human; clip: intervention), "
@@ -153,14 +153,14 @@ def _add_dataset(sub: argparse._SubParsersAction) -> None:
 
     p = dsub.add_parser("view", help="open one episode in rerun: cameras, joints, commands, mode, flags, alpha")
     p.add_argument("path", help="an episode file or a directory of them")
-    p.add_argument("--episode", type=int, default=0, help="which episode: demos first, then clips, in name order")
+    p.add_argument("--episode", type=non_negative_int, default=0, help="which episode: demos first, then clips, in name order")
     p.add_argument("--save", default=None, metavar="FILE.rrd", help="write a .rrd recording instead of opening the viewer")
     p.set_defaults(func=_view)
 
     p = dsub.add_parser("plot", help="a picture of one episode: camera contact sheet, joint and gripper traces")
     p.add_argument("episode", help="an episode .hdf5 file")
     p.add_argument("--png", required=True, metavar="FILE", help="the PNG to write")
-    p.add_argument("--frames", type=int, default=6, help="camera frames per row of the contact sheet")
+    p.add_argument("--frames", type=positive_int, default=6, help="camera frames per row of the contact sheet")
     p.set_defaults(func=_plot)
 
 
