@@ -109,7 +109,7 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="optimiser steps in all (default: 3000 for train, 2000 for finetune)")
     p.add_argument("--batch-size", type=positive_int, default=None, help="samples per step and process (default: 64)")
     p.add_argument("--lr", type=positive_float, default=None, help="learning rate (default: 3e-4)")
-    p.add_argument("--backbone-lr", type=float, default=None,
+    p.add_argument("--backbone-lr", type=positive_float, default=None,
                    help="the ResNet's learning rate (default: 1e-5 when it starts from --backbone-weights, else --lr)")
     p.add_argument("--kl-weight", type=non_negative_float, default=None, help="weight of the CVAE's KL term (default: 10)")
     p.add_argument("--seed", type=non_negative_int, default=None, help="random seed (default: 0)")
