@@ -588,6 +588,8 @@ class TuiKeys:
         hold: the stop (HOLD).
         resume: leave HOLD into TELEOP.
         quit: quit safely (asks first while a recording is open).
+        camera: the camera panel: the next camera, then hidden (``tui.view``).
+        plots: the plot panel: plots or the same figures as numbers.
     """
 
     toggle: str = "space"
@@ -599,6 +601,8 @@ class TuiKeys:
     hold: str = "h,escape"
     resume: str = "g"
     quit: str = "q"
+    camera: str = "c"
+    plots: str = "p"
 
     def __post_init__(self) -> None:
         seen: dict[str, str] = {}

@@ -44,6 +44,7 @@ from sim.mujoco_scene import SceneConfig, SceneLayout
 from sim.physics_server import PhysicsClient, ServerSpec
 
 if TYPE_CHECKING:
+    from copilot.seqlock import BlockLayout
     from sim.mujoco_camera import RenderProcess
 
 __all__ = ["MujocoFollower", "MAX_CATCHUP"]
@@ -314,6 +315,18 @@ class MujocoFollower(Follower):
             return state.t_ns, physics.sim_time, physics.data.qpos.copy()
 
     # --------------------------------------------------------------------------- cameras
+    def state_source(self) -> tuple[str, "BlockLayout"]:
+        """The physics process's state block (name, layout), for another process that follows the
+        simulation (the MuJoCo viewer of ``copilot tui --viewer``). Realtime mode, once connected.
+
+        Raises:
+            DeviceError: not a connected realtime follower.
+        """
+        client = self._client
+        if client is None or not self._connected:
+            raise DeviceError(f"{self.name}: the state block exists only for a connected realtime follower")
+        return client.state_source()
+
     def render_process(self) -> "RenderProcess":
         """The process that renders this follower's cameras (realtime mode), started on first use
         and closed with the follower. Blocking (a process start): call it off the event loop.

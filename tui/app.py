@@ -44,6 +44,7 @@ from copilot.policy import Policy
 from copilot.shutdown import SHUTDOWN, exit_code, signal_name
 from copilot.timing import PeriodicTimer, Ring
 from sim.headless import Session, SessionRecording, build_session
+from tui.view import ConsoleBody, ViewColumn
 from tui.widgets import ConfirmQuit, ConsoleView, Dashboard, DeviceView, LoopView
 
 __all__ = [
@@ -289,6 +290,7 @@ class CopilotApp(App[int]):
         self._signal_code: int | None = None
         self._unsignal: Callable[[], None] | None = None
         self.dashboard = Dashboard(keep=self.cfg.tui.log_lines, keys=self._key_names(), id="dashboard")
+        self.view_column = ViewColumn(tuple(c.name for c in self.cfg.recording.cameras), id="view")
         self._alpha: float | None = None
         self._finetune_state = ""
         self._policy_version = ""
@@ -334,10 +336,15 @@ class CopilotApp(App[int]):
                 # Per-instance bindings: Textual's BINDINGS are per class, and its keymap can only
                 # re-key bindings that exist, while these (and their labels) come from the config.
                 self._bindings.bind(key, action, description, show=j == 0, key_display=_KEY_DISPLAY.get(key))
+        # The view column's keys are named in its own titles, not in the (full) footer.
+        keys = self.cfg.tui.keys
+        for spec, action, description in ((keys.camera, "view_camera", "camera"), (keys.plots, "view_plots", "plots")):
+            for key in (k.strip() for k in spec.split(",")):
+                self._bindings.bind(key, action, description, show=False)
 
     def compose(self) -> ComposeResult:
         """The console (banner, panels, event log) and the footer with the keys."""
-        yield self.dashboard
+        yield ConsoleBody(self.dashboard, self.view_column)
         yield Footer()
 
     def on_mount(self) -> None:
@@ -525,6 +532,14 @@ class CopilotApp(App[int]):
             return False
         c.send(action, value, origin="tui")
         return True
+
+    def action_view_camera(self) -> None:
+        """Show the next camera in the view column, then hide the camera panel."""
+        self.view_column.cycle_camera()
+
+    def action_view_plots(self) -> None:
+        """Switch the view column between the plots and their figures as numbers."""
+        self.view_column.toggle_plots()
 
     def action_switch(self) -> None:
         """Take over (POLICY -> TELEOP) or hand back (TELEOP -> POLICY)."""

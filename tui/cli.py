@@ -1,8 +1,9 @@
 """``copilot tui`` and ``copilot bench tui``: parsers here, implementations imported when they run.
 
 ``copilot bench tui --json`` measures, in one process, the control loop's period p99 running
-headless and with the console on the same event loop (alternating the two, ``--rounds`` times),
-and how often the console's figures reach the screen. The console renders through a driver that
+headless, with the console on the same event loop, and with the console's view column on (the
+camera panel drawing the simulation's render cameras, and the live plots), alternating the three
+``--rounds`` times, and how often the console's figures, camera frames and plots reach the screen. The console renders through a driver that
 builds every frame's terminal output exactly as on a real terminal (Textual's headless driver
 skips that step) and counts it instead of writing it, so Textual's whole rendering cost is in the
 figure. Other busy processes on the machine blur both phases alike; ``chrt -r 10 copilot bench
@@ -42,6 +43,13 @@ def _tui(args: argparse.Namespace) -> int:
     from tui.app import CopilotApp
 
     app = CopilotApp(cfg, record=args.record, session_factory=lambda _cfg: session)
+    if args.viewer:
+        from tui.viewer import display_missing
+
+        missing = display_missing()
+        if missing is not None:
+            print(f"copilot tui {missing}", file=sys.stderr)  # one line; the console still opens
+        app.view_column.viewer_wanted = True  # the console logs why it did not open, or that it did
     remove = SHUTDOWN.on_force(_terminal_restorer())
     try:
         app.run()
@@ -105,9 +113,11 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     tui.add_argument("--config", default=None, help="TOML configuration (default: the simulated setup)")
     tui.add_argument("--record", metavar="DIR", default=None,
                      help="record demos (the record key) and takeover clips under DIR (created; default: no recording)")
+    tui.add_argument("--viewer", action="store_true",
+                     help="also open MuJoCo's passive viewer window (needs a display; default: off)")
     tui.set_defaults(func=_tui)
 
-    bt = bench.add_parser("tui", help="control-loop p99 headless vs with the console; figure update rate")
+    bt = bench.add_parser("tui", help="control-loop p99 headless vs with the console vs with its camera panel and plots; update rates")
     bt.add_argument("--duration", type=positive_float, default=5.0, help="measured seconds of each phase")
     bt.add_argument("--warmup", type=non_negative_float, default=2.0, help="seconds before measuring in each phase")
     bt.add_argument("--rounds", type=positive_int, default=2, help="alternations of the two phases")
@@ -183,8 +193,16 @@ def _sink_driver() -> type:
     return SinkDriver
 
 
-async def _ui_phase(cfg: Any, duration_s: float, warmup_s: float, size: tuple[int, int]) -> tuple[dict[str, Any], np.ndarray]:
-    """The console with the controller on its loop; resumes into TELEOP with its own key (g)."""
+_VIEW_READY_S = 60.0  # longest wait for the first camera frame and plot of the view phase [s]
+
+
+async def _ui_phase(cfg: Any, duration_s: float, warmup_s: float, size: tuple[int, int],
+                    view: bool = False) -> tuple[dict[str, Any], np.ndarray]:
+    """The console with the controller on its loop; resumes into TELEOP with its own key (g).
+
+    With ``view``, the camera key then shows the view column (the camera panel and the plots),
+    and the warm-up starts once a camera frame and the plots are on screen (the render and draw
+    processes take seconds to start on a loaded machine)."""
     from sim.headless import build_session
     from tui.app import CopilotApp
 
@@ -199,10 +217,21 @@ async def _ui_phase(cfg: Any, duration_s: float, warmup_s: float, size: tuple[in
             await asyncio.sleep(0.05)
         await asyncio.sleep(0.5)  # as a person would: the first frames are drawn before the first key
         app.simulate_key(cfg.tui.keys.resume.split(",")[0].strip())
+        col = app.view_column
+        if view:
+            app.simulate_key(cfg.tui.keys.camera.split(",")[0].strip())
+            deadline = time.monotonic() + _VIEW_READY_S
+            def ready() -> bool:  # a frame from each configured camera's first, and the plots
+                cams = col.camera_panel
+                return (cams.frames_drawn >= 1 or not cams.names) and col.plots.drawn >= 1
+
+            while not ready() and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
         await asyncio.sleep(warmup_s)
         c = app.controller
         assert c is not None
         meter, board = c.meters["control"], app.dashboard
+        shown = (col.camera_panel.frames_drawn, col.camera_panel.bands_drawn, col.plots.drawn, col.slots, col.busy)
         before = (meter.ticks, meter.overruns, app.refreshes, driver.frames, driver.bytes)
         updates, cpu = dict(board.updates), time.thread_time()
         await asyncio.sleep(duration_s)
@@ -222,6 +251,14 @@ async def _ui_phase(cfg: Any, duration_s: float, warmup_s: float, size: tuple[in
             "screen_frames_hz": round((driver.frames - before[3]) / duration_s, 2),
             "screen_kib_per_s": round((driver.bytes - before[4]) / duration_s / 1024, 1),
             "part_updates_hz": {k: round((n - updates[k]) / duration_s, 2) for k, n in board.updates.items()},
+            "view_shown": bool(col.display),
+            "camera": col.camera_panel.camera if col.display else None,
+            "camera_frames_hz": round((col.camera_panel.frames_drawn - shown[0]) / duration_s, 2),
+            "camera_bands_hz": round((col.camera_panel.bands_drawn - shown[1]) / duration_s, 2),
+            "plots_hz": round((col.plots.drawn - shown[2]) / duration_s, 2),
+            "view_slots_hz": round((col.slots - shown[3]) / duration_s, 2),
+            "view_busy_slots_hz": round((col.busy - shown[4]) / duration_s, 2),
+            "view_error": col.draw_error,
         })
         await app.quit_safely()
 
@@ -236,29 +273,35 @@ def run_tui_bench(
     size: tuple[int, int] = (120, 36),
     rounds: int = 2,
 ) -> dict[str, Any]:
-    """Control-loop period p99 headless and with the console, and the console's update rates.
+    """Control-loop period p99 headless, with the console, and with the console's view column
+    on (camera panel and plots), and the console's update rates.
 
-    Both phases run the same configuration in TELEOP (the scripted hand moving the leader) in
-    this process, alternating (headless, console) ``rounds`` times so that a change in the
-    machine's load hits both alike; each phase is measured over ``duration_s`` after
-    ``warmup_s``. The p99 figures pool every round's periods.
+    The three phases run the same configuration in TELEOP (the scripted hand moving the leader)
+    in this process, alternating (headless, console, console with the view) ``rounds`` times so
+    that a change in the machine's load hits them alike; each phase is measured over
+    ``duration_s`` after ``warmup_s``. The p99 figures pool every round's periods.
     """
     from copilot.config import CopilotConfig
 
     cfg = cfg or CopilotConfig()
-    runs: dict[str, list[dict[str, Any]]] = {"headless": [], "tui": []}
-    pooled: dict[str, list[np.ndarray]] = {"headless": [], "tui": []}
+    names = ("headless", "tui", "tui_view")
+    runs: dict[str, list[dict[str, Any]]] = {n: [] for n in names}
+    pooled: dict[str, list[np.ndarray]] = {n: [] for n in names}
+    phases = (("headless", _headless_phase), ("tui", partial(_ui_phase, size=size)),
+              ("tui_view", partial(_ui_phase, size=size, view=True)))
     for _ in range(max(1, rounds)):
-        for name, phase in (("headless", _headless_phase), ("tui", partial(_ui_phase, size=size))):
+        for name, phase in phases:
             out, periods = asyncio.run(phase(cfg, duration_s, warmup_s))
             runs[name].append(out)
             pooled[name].append(periods)
     total_s = duration_s * max(1, rounds)
     headless = _summary(np.concatenate(pooled["headless"]), total_s)
     tui = _summary(np.concatenate(pooled["tui"]), total_s)
-    for name, summary in (("headless", headless), ("tui", tui)):
+    tui_view = _summary(np.concatenate(pooled["tui_view"]), total_s)
+    for name, summary in (("headless", headless), ("tui", tui), ("tui_view", tui_view)):
         summary["loop_cpu_ms_per_s"] = round(float(np.mean([r["loop_cpu_ms_per_s"] for r in runs[name]])), 1)
     ratio = tui["period_ms_p99"] / headless["period_ms_p99"] if headless["period_ms_p99"] > 0 else float("inf")
+    view_ratio = tui_view["period_ms_p99"] / tui["period_ms_p99"] if tui["period_ms_p99"] > 0 else float("inf")
     # Frames that reached the terminal: one per refresh whose figures changed (the loop figures
     # change at 10 Hz, the positions on every refresh while the arm moves).
     figures_hz = min(r["screen_frames_hz"] for r in runs["tui"])
@@ -271,8 +314,13 @@ def run_tui_bench(
         "follower": cfg.follower.driver,
         "headless": headless,
         "tui": tui,
+        "tui_view": tui_view,
         "p99_ratio": round(ratio, 3),
         "p99_within_20pct": bool(ratio <= 1.2),
+        "view_p99_ratio": round(view_ratio, 3),
+        "view_within_10pct": bool(view_ratio <= 1.1),
+        "camera_frames_hz": min(r["camera_frames_hz"] for r in runs["tui_view"]),
+        "plots_hz": min(r["plots_hz"] for r in runs["tui_view"]),
         "figures_update_hz": figures_hz,
         "figures_at_least_10hz": bool(figures_hz >= 10.0),
         "tracking_repaint_hz": tracking_hz,
