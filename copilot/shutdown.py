@@ -29,7 +29,8 @@ import signal
 import threading
 from typing import Callable, Iterator
 
-__all__ = ["SIGNALS", "TERMINAL_SIGNALS", "Interrupted", "Shutdown", "SHUTDOWN", "exit_code", "shield_children", "signal_name"]
+__all__ = ["SIGNALS", "TERMINAL_SIGNALS", "Interrupted", "Shutdown", "SHUTDOWN", "exit_code", "shield_children", "signal_name",
+           "unshield_children"]
 
 SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
@@ -91,6 +92,7 @@ class Shutdown:
         for s, h in self._previous.items():
             signal.signal(s, h)  # type: ignore[arg-type]
         self._previous.clear()
+        unshield_children()
         self.signum = None
         self._stop = None
         self._defer = 0
@@ -216,7 +218,17 @@ def shield_children() -> None:
             signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
     spawnv_passfds.copilot_shielded = True  # type: ignore[attr-defined]
+    spawnv_passfds.original = original  # type: ignore[attr-defined]
     util.spawnv_passfds = spawnv_passfds
+
+
+def unshield_children() -> None:
+    """Undo :func:`shield_children` (when ``copilot.cli.main`` returns inside a longer process)."""
+    from multiprocessing import util
+
+    original = getattr(util.spawnv_passfds, "original", None)
+    if original is not None:
+        util.spawnv_passfds = original
 
 
 def _children() -> set[int]:

@@ -198,6 +198,9 @@ def test_a_signal_interrupts_a_command_that_cannot_stop_gracefully_and_not_one_t
                 pass
         assert err.value.signum == signal.SIGTERM and SHUTDOWN.exit_code(0) == 143
     assert SHUTDOWN.signum is None and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    from multiprocessing import util
+
+    assert not getattr(util.spawnv_passfds, "copilot_shielded", False)  # children shielded only inside main()
     stops: list[int] = []
     with SHUTDOWN.installed(), SHUTDOWN.stopping_with(stops.append):
         os.kill(os.getpid(), signal.SIGHUP)
