@@ -422,7 +422,7 @@ SNAPSHOT = """\
 │                                      ││                                      ││ arm, error: follower frame           │
 ╰──────────────────────────────────────╯╰──────────────────────────────────────╯╰──────────────────────────────────────╯
 ╭─ events ─────────────────────────────────────────────────────────────────────────────────────────────────────────────╮
-│     0.000 s  info  controller stopped: CopilotError: no devices in the snapshot                                      │
+│     0.000 s  info  controller stopped: no devices in the snapshot                                                    │
 │    11.000 s  mode  POLICY → TELEOP: take over (tui)                                                                  │
 │    12.000 s  fault [operator] hand back ignored in HOLD                                                              │
 │                                                                                                                      │

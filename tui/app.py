@@ -41,6 +41,7 @@ from copilot.config import CopilotConfig
 from copilot.controller import Controller
 from copilot.messages import FinetuneStatus, Fault, Hold, LoopStats, MapState, Mode, ModeChange, OperatorAction
 from copilot.policy import Policy
+from copilot.errors import CopilotError
 from copilot.shutdown import SHUTDOWN, exit_code, signal_name
 from copilot.timing import PeriodicTimer, Ring
 from sim.headless import Session, SessionRecording, build_session
@@ -461,7 +462,9 @@ class CopilotApp(App[int]):
         if event.worker is not self._worker or event.state not in ended:
             return
         err = event.worker.error
-        self.post_message(ControllerStopped("stopped" if err is None else f"{type(err).__name__}: {err}"))
+        # copilot's own errors say what went wrong in words; anything else also names its type.
+        why = "stopped" if err is None else str(err) if isinstance(err, CopilotError) else f"{type(err).__name__}: {err}"
+        self.post_message(ControllerStopped(why))
 
     @on(ControllerStopped)
     def _handle_stopped(self, event: ControllerStopped) -> None:
