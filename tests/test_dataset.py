@@ -201,7 +201,8 @@ def test_info_names_a_damaged_file_and_sums_up_the_others(dataset: Path, capsys)
 def test_verify_on_a_directory_without_episodes_says_so(tmp_path: Path, capsys) -> None:
     assert main(["dataset", "verify", str(tmp_path)]) == 1
     err = capsys.readouterr().err
-    assert f"{tmp_path}: no episodes (*.hdf5) to verify" in err and "-1" not in err
+    assert f"{tmp_path}: no episodes (*.hdf5) to verify" in err
+    assert "-1" not in err.replace(str(tmp_path), "DIR")  # no negative count (the path may hold "-1")
 
 
 def test_export_refuses_to_overwrite_without_force(dataset: Path, tmp_path: Path, capsys) -> None:
