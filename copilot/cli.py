@@ -77,6 +77,9 @@ def _run(args: argparse.Namespace) -> int:
         if cfg.leader.driver != "emulated":
             raise CopilotError("--leader-faults injects faults into the emulated device: add --leader emulated")
         leader_options = {"faults": args.leader_faults}
+    if cfg.leader.driver == "emulated":
+        # The firmware is a microcontroller of its own: its emulator runs in a process of its own.
+        leader_options = (leader_options or {}) | {"process": True}
     if args.stats_json:
         writable_file(args.stats_json, "--stats-json")
     if args.record:
@@ -131,9 +134,15 @@ def _run_summary(stats: dict[str, Any]) -> None:
 
 
 def _bench_loop(args: argparse.Namespace) -> int:
-    from sim.bench_loop import run_loop_bench
+    from dataclasses import replace
 
-    _emit(run_loop_bench(duration_s=args.duration), args.json)
+    from copilot.config import CopilotConfig, load_config
+    from sim.bench_loop import run_loop_bench_pair
+
+    cfg = load_config(args.config) if args.config else CopilotConfig()
+    if args.realtime is not None:
+        cfg = replace(cfg, loops=replace(cfg.loops, realtime=args.realtime))
+    _emit(run_loop_bench_pair(args.duration, load=args.load, during_finetune=args.during_finetune, cfg=cfg), args.json)
     return 0
 
 
@@ -178,7 +187,15 @@ def _add_bench(sub: argparse._SubParsersAction) -> argparse._SubParsersAction:
     mp.set_defaults(func=_bench_mapping)
 
     lp = bsub.add_parser("loop", help="the 1 kHz control loop on the simulated devices")
-    lp.add_argument("--duration", type=positive_float, default=10.0, help="measured time [s]")
+    lp.add_argument("--duration", type=positive_float, default=10.0, help="measured time [s], per run")
+    lp.add_argument("--load", type=non_negative_int, default=0,
+                    help="also run beside this many CPU-hog processes; both runs in one JSON (quiet, loaded) "
+                         "(default: 0, the quiet run only)")
+    lp.add_argument("--during-finetune", action="store_true",
+                    help="the second run beside a real fine-tune instead of hogs (default: off)")
+    lp.add_argument("--realtime", choices=("auto", "off", "required"), default=None,
+                    help="override [loops] realtime (default: the config's, auto)")
+    lp.add_argument("--config", default=None, help="TOML configuration (default: the simulated setup)")
     lp.add_argument("--json", action="store_true", help="print compact JSON on one line")
     lp.set_defaults(func=_bench_loop)
     return bsub

@@ -442,23 +442,45 @@ class MapConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class LoopConfig:
-    """Loop rates.
+    """Loop rates and how the control loop is scheduled by the OS (``copilot.realtime``).
 
     Attributes:
         control_hz: the control loop (mapping, arbiter, safety) [Hz].
         policy_hz: how often the policy is queried [Hz].
         stats_hz: how often loop statistics are published [Hz].
+        realtime: "auto": the control loop's thread and the simulated physics process ask for
+            SCHED_FIFO and carry on at normal priority (one warning line) when refused; "off":
+            never ask; "required": a refusal is an error.
+        priority: SCHED_FIFO priority of the control loop [1-99]; the physics process takes
+            the same (a PREEMPT_RT kernel runs its interrupt threads at 50).
+        mlockall: also lock the control process's memory (no page faults in a tick); needs
+            CAP_IPC_LOCK or a memlock limit, refused like ``realtime``.
+        affinity: "auto": with 4 or more CPUs the control loop gets the last CPU, the physics
+            the one before, background work (fine-tune, inference) the rest; with fewer CPUs
+            nothing is pinned. "off": never pin.
     """
 
     control_hz: float = 1000.0
     policy_hz: float = 100.0
     stats_hz: float = 10.0
+    realtime: str = "auto"
+    priority: int = 50
+    mlockall: bool = False
+    affinity: str = "auto"
 
     def __post_init__(self) -> None:
         for name in ("control_hz", "policy_hz", "stats_hz"):
             _positive(name, getattr(self, name))
         if self.policy_hz > self.control_hz:
             raise ConfigError(f"policy_hz: must not exceed control_hz ({self.control_hz}), got {self.policy_hz}")
+        if self.realtime not in ("auto", "off", "required"):
+            raise ConfigError(f"realtime: must be auto, off or required, got {self.realtime!r}")
+        if isinstance(self.priority, bool) or not isinstance(self.priority, int) or not 1 <= self.priority <= 99:
+            raise ConfigError(f"priority: must be an integer in [1, 99], got {self.priority!r}")
+        if not isinstance(self.mlockall, bool):
+            raise ConfigError(f"mlockall: must be true or false, got {self.mlockall!r}")
+        if self.affinity not in ("auto", "off"):
+            raise ConfigError(f"affinity: must be auto or off, got {self.affinity!r}")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -53,6 +53,7 @@ from copilot.messages import (
 )
 from copilot.pipeline import KinematicPipeline
 from copilot.policy import Observation, Policy, PolicyRunner
+from copilot.realtime import RealtimeSection, RealtimeStatus, SlackCollector, cpu_plan
 from copilot.timing import LoopMeter, PeriodicTimer, Ring
 
 __all__ = ["Controller", "SwitchRecord", "AlphaRecord", "build_mapping"]
@@ -208,6 +209,8 @@ class Controller:
             "policy": LoopMeter("policy", cfg.loops.policy_hz, window=stats_window),
         }
         self.stopping = asyncio.Event()
+        self.realtime: RealtimeStatus | None = None  # what the control loop's thread got (run)
+        self.gc = SlackCollector()
         kp = np.full(leader_model.dof, 1.0)
         self._gains = {
             Mode.TELEOP: (vec(kp * cfg.gains.teleop_kp), vec(kp * cfg.gains.teleop_kd)),
@@ -229,9 +232,31 @@ class Controller:
         self.bus.operator.publish(OperatorCommand(self.clock.now_ns(), action, value, origin))
 
     async def run(self, duration_s: float | None = None) -> None:
-        """Connect the devices and run every loop until ``stop()`` or ``duration_s`` elapses."""
+        """Connect the devices and run every loop until ``stop()`` or ``duration_s`` elapses.
+
+        While the loops run, the event loop's thread is SCHED_FIFO as ``[loops] realtime`` asks
+        (:mod:`copilot.realtime`; restored afterwards) and the collector runs only in the
+        control loop's slack.
+
+        Raises:
+            RealtimeRefused: ``realtime = "required"`` and the system refused.
+        """
         await self.leader.connect()
         await self.follower.connect()
+        lc = self.cfg.loops
+        section = RealtimeSection(lc.realtime, lc.priority, mlock=lc.mlockall,
+                                  cpus=cpu_plan(lc.affinity).control, what="control loop")
+        try:
+            self.realtime = section.__enter__()
+        except BaseException:
+            await self.shutdown()
+            raise
+        try:
+            await self._run_loops(duration_s)
+        finally:
+            section.__exit__(None, None, None)
+
+    async def _run_loops(self, duration_s: float | None) -> None:
         self._start_ns = self.clock.now_ns()
         self._seed_from_follower(await self.follower.read())
         self._publish_map()
@@ -313,13 +338,22 @@ class Controller:
     # ------------------------------------------------------------------ loops
     async def _control_loop(self) -> None:
         meter = self.meters["control"]
-        with PeriodicTimer(self._dt) as timer:
-            while not self.stopping.is_set():
-                elapsed = await timer.tick()
-                t0 = self.clock.now_ns()
-                meter.tick(t0, elapsed)
-                await self.tick(t0)
-                meter.work(self.clock.now_ns() - t0)
+        collector = self.gc
+        collector.start()
+        try:
+            with PeriodicTimer(self._dt) as timer:
+                start, period = timer.start_ns, timer.period_ns
+                while not self.stopping.is_set():
+                    elapsed = await timer.tick()
+                    t0 = self.clock.now_ns()
+                    meter.tick(t0, elapsed)
+                    await self.tick(t0)
+                    t1 = self.clock.now_ns()
+                    meter.work(t1 - t0)
+                    # The collector's turn, in the slack before the next deadline.
+                    collector.after(t1, start + ((t1 - start) // period + 1) * period)
+        finally:
+            collector.stop()
 
     async def _policy_loop(self) -> None:
         meter = self.meters["policy"]

@@ -1,15 +1,20 @@
 """Factories of the leader device drivers, referenced by name from ``copilot.registry``.
 
 ``serial``: the real device on ``[leader] port`` with the calibration the config names.
-``emulated``: the same driver against the firmware emulator on a pseudo-terminal, in this process,
-so that ``copilot run --sim --headless --leader emulated`` runs the real serial stack in simulation.
+``emulated``: the same driver against the firmware emulator on a pseudo-terminal, so that
+``copilot run --sim --headless --leader emulated`` runs the real serial stack in simulation. With
+``process=True`` (what ``copilot run`` asks for) the emulator runs in a process of its own
+(:class:`drivers.emulator_process.EmulatorProcess`), as the firmware runs on a microcontroller of its
+own; by default in this process's threads (tests and the experiment, which reach into it).
 """
 
 from __future__ import annotations
 
 import asyncio
 import os
-from typing import Any
+from typing import Any, Union
+
+from copilot.child import start_off_loop
 
 from copilot.config import CopilotConfig, LeaderConfig
 from copilot.devices import Leader
@@ -17,6 +22,7 @@ from copilot.kinematics import RobotModel
 from copilot.messages import LeaderCommand, LeaderState
 from drivers.calibration import Calibration, load_calibration, record_calibration
 from drivers.emulator import EmulatorConfig, LeaderEmulator, fault_profile
+from drivers.emulator_process import EmulatorProcess
 from drivers.serial_leader import SerialLeader
 from sim.leader import OperatorModel, ScriptedHand
 
@@ -40,7 +46,7 @@ class EmulatedLeader(Leader):
     Args:
         model: the leader's model.
         config: the ``[leader]`` section (the emulator is built to match it).
-        emulator: the emulated device (not started).
+        emulator: the emulated device (not started): in this process, or in a process of its own.
         calibration: the device's calibration; None records one against the emulator at connect,
             while it sits in its cradle, exactly as ``copilot calibrate leader`` does.
 
@@ -51,7 +57,8 @@ class EmulatedLeader(Leader):
     name = "emulated-leader"
 
     def __init__(
-        self, model: RobotModel, config: LeaderConfig, emulator: LeaderEmulator, calibration: Calibration | None = None
+        self, model: RobotModel, config: LeaderConfig, emulator: Union[LeaderEmulator, EmulatorProcess],
+        calibration: Calibration | None = None,
     ) -> None:
         super().__init__()
         self.model = model
@@ -62,25 +69,39 @@ class EmulatedLeader(Leader):
         self.driver: SerialLeader | None = None
 
     async def _connect(self) -> None:
-        port = self.emulator.start()
+        emu = self.emulator
+        if isinstance(emu, EmulatorProcess):
+            await start_off_loop(emu.start, emu.stop)  # spawning takes seconds: off the loop
+            port = emu.port
+        else:
+            port = emu.start()
         try:
             if self.calibration is None:
                 self.calibration = await asyncio.to_thread(record_calibration, self.cfg, port=port, duration_s=0.5)
             self.driver = SerialLeader(self.model, self.cfg, self.calibration, port=port)
             await self.driver.connect()
         except BaseException:
-            self.emulator.stop()
+            await self._stop_emulator()
             raise
+
+    async def _stop_emulator(self) -> None:
+        if isinstance(self.emulator, EmulatorProcess):
+            await asyncio.shield(asyncio.to_thread(self.emulator.stop))  # joins a process: off the loop
+        else:
+            self.emulator.stop()
 
     async def _close(self) -> None:
         try:
             if self.driver is not None:
                 await self.driver.close()
         finally:
-            self.emulator.stop()
+            await self._stop_emulator()
 
     async def _read(self) -> LeaderState:
         assert self.driver is not None
+        emu = self.emulator
+        if isinstance(emu, EmulatorProcess):
+            emu.sync_operator()  # the scenario's engage / let go reaches the hand in the device
         return await self.driver.read()
 
     async def _command(self, cmd: LeaderCommand) -> None:
@@ -102,6 +123,7 @@ def emulated_leader(
     calibration: Calibration | None = None,
     link: str | os.PathLike[str] | None = None,
     seed: int = 0,
+    process: bool = False,
     **_: Any,
 ) -> EmulatedLeader:
     """The serial leader on an emulated device moved by ``operator`` (a scripted hand by default).
@@ -111,10 +133,18 @@ def emulated_leader(
         calibration: skip recording one at connect (the emulator with the same seed is the same device).
         link: the emulated port's path (default: a temporary one).
         seed: the emulator's random seed.
+        process: run the emulator in a process of its own (the operator is pickled into it and
+            kept in step with this one's ``engaged`` and ``gripper``).
     """
     lc = cfg.leader
     if lc.calibration and calibration is None:
         calibration = load_calibration(lc.calibration, joints=model.dof)
     emu_cfg = EmulatorConfig.for_leader(lc, faults=fault_profile(faults), seed=seed)
-    emulator = LeaderEmulator(model, operator or ScriptedHand(), emu_cfg, link=link)
+    hand = operator or ScriptedHand()
+    emulator: Union[LeaderEmulator, EmulatorProcess]
+    if process:
+        emulator = EmulatorProcess(model, hand, emu_cfg, link=None if link is None else str(link),
+                                   realtime=cfg.loops.realtime, priority=cfg.loops.priority)
+    else:
+        emulator = LeaderEmulator(model, hand, emu_cfg, link=link)
     return EmulatedLeader(model, lc, emulator, calibration)

@@ -31,6 +31,7 @@ from copilot.devices import Leader
 from copilot.errors import ConfigError, ConnectionLost, CopilotError, DeviceError, DeviceTimeout, ProtocolError
 from copilot.kinematics import RobotModel
 from copilot.messages import LeaderCommand, LeaderState
+from copilot.realtime import helper_thread
 from drivers.calibration import Calibration, EncoderMap, check_calibration
 from drivers.imu import ImuNoise, OrientationEKF, yaw_of
 from drivers.protocol import (
@@ -533,8 +534,11 @@ class SerialLeader(Leader):
         except (AttributeError, OSError):
             self._cpu_clock = None
         try:
-            while not self._stop.is_set():
-                self._run_once()
+            # The control loop reads what this thread publishes, under the GIL: while the loop runs
+            # SCHED_FIFO so does this thread, one priority below (copilot.realtime.helper_thread).
+            with helper_thread():
+                while not self._stop.is_set():
+                    self._run_once()
         finally:
             self._reader_cpu_final = time.thread_time()
             self._cpu_clock = None

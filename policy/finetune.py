@@ -35,7 +35,7 @@ from copilot.config import CopilotConfig
 from copilot.errors import ConfigError, CopilotError
 from copilot.messages import FinetuneStatus, OperatorAction, OperatorCommand, RecorderStatus
 
-__all__ = ["FinetuneSettings", "Finetuner"]
+__all__ = ["FinetuneSettings", "Finetuner", "BackgroundFinetune"]
 
 POLL_S = 0.2  # how often the supervisor looks at the worker's queue [s]
 TAKEOVER_WAIT_S = 5.0  # how long "done" waits for the policy to start using the new weights [s]
@@ -54,9 +54,13 @@ class FinetuneSettings:
         intervention_weighting: clip samples get ``intervention_share`` of every batch.
         intervention_share: that share (0, 1) [-].
         max_regression: largest allowed rise of the validation loss over the running policy's [-].
-        threads: torch threads of the fine-tune process.
-        nice: niceness added to the fine-tune process (the control loop comes first).
+        threads: torch threads of the fine-tune process (at most the CPUs it may use minus one:
+            a core stays free for the control loop; ``copilot.realtime.background_threads``).
+        nice: niceness added to the fine-tune process (the control loop comes first); it also
+            runs SCHED_BATCH (``copilot.realtime.yield_background``).
         seed: training seed.
+        cpus: CPUs the fine-tune process may use (CPU ids; empty: not pinned; from
+            ``[loops] affinity``).
     """
 
     data: tuple[str, ...]
@@ -70,6 +74,7 @@ class FinetuneSettings:
     threads: int = 1
     nice: int = 10
     seed: int = 0
+    cpus: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.data or not all(isinstance(d, str) and d for d in self.data):
@@ -88,21 +93,32 @@ class FinetuneSettings:
     @staticmethod
     def from_config(cfg: CopilotConfig) -> "FinetuneSettings":
         """From ``[policy]`` (and ``[recording]`` for the default data directory)."""
+        from copilot.realtime import cpu_plan
+
         p = cfg.policy
         data = p.finetune_data or (str(Path(cfg.recording.dir) / cfg.recording.task),)
         out = p.finetune_dir or str(Path(p.checkpoint).parent if p.checkpoint else Path(cfg.recording.dir) / "policies")
         return FinetuneSettings(
             data=data, out_dir=out, k=p.finetune_k, steps=p.finetune_steps, intervention_weighting=p.intervention_weighting,
             intervention_share=p.intervention_share, max_regression=p.finetune_max_regression,
+            cpus=cpu_plan(cfg.loops.affinity).background,
         )
+
+
+def _yield(job: dict[str, Any]) -> None:
+    """Make this process yield to the control loop: SCHED_BATCH, niced, pinned to the
+    background CPUs, and at most one torch thread fewer than the CPUs it may use."""
+    from copilot.realtime import background_threads, yield_background
+
+    yield_background(job["nice"], policy="batch", cpus=tuple(job.get("cpus", ())))
+    train = job.get("train")
+    if train is not None:
+        train["threads"] = background_threads(train.get("threads") or None)
 
 
 def _worker(job: dict[str, Any], queue: Any) -> None:
     """The fine-tune process: train, reporting progress and the result through ``queue``."""
-    try:
-        os.nice(job["nice"])
-    except OSError:
-        pass  # not allowed here: run at the normal priority
+    _yield(job)
     os.environ.pop("WORLD_SIZE", None)  # never join a process group the controller might be in
     from policy.train import TrainConfig, finetune
 
@@ -191,7 +207,8 @@ class Finetuner:
             "val_every": max(1, s.steps // 8), "keep_best": True,
             "log_every": max(1, min(50, s.steps // 20)), "device": "cpu",
         }
-        job = {"policy": base, "data": list(s.data), "out": str(out), "train": train, "nice": s.nice}
+        job = {"policy": base, "data": list(s.data), "out": str(out), "train": train, "nice": s.nice,
+               "cpus": list(s.cpus)}
         self._publish("running", total=s.steps, message=f"started: {reason}")
         try:
             result = await self._supervise(job)
@@ -271,3 +288,131 @@ class Finetuner:
         self.history.append(st)
         self.bus.finetune.publish(st)
         return st
+
+
+def _bench_worker(job: dict[str, Any], queue: Any) -> None:
+    """A fine-tune to run beside a benchmark: a small base policy trained on synthetic demos, then
+    fine-tuned on them and their clips for ``job["train"]["steps"]`` steps, in this process
+    yielding as a live fine-tune does. Reports ("started",) when the fine-tune begins, then
+    ("progress", step, ...) and ("done", ...) or ("failed", reason).
+
+    The preparation (imports, data, the base policy) runs at the normal priority so that it ends
+    on a busy machine; the fine-tune proper, the part measured, yields as a live one does."""
+    os.environ.pop("WORLD_SIZE", None)
+    try:
+        from copilot.config import PANDA_READY
+        from policy.data import write_synthetic_dataset
+        from policy.train import TrainConfig, finetune, train
+
+        root = Path(job["dir"])
+        write_synthetic_dataset(root / "data", demos=4, clips=2, steps=80, home=PANDA_READY)
+        base = root / "base.safetensors"
+        train([root / "data"], base, cfg=TrainConfig(steps=5, batch_size=16, val_fraction=0.0,
+                                                     threads=job["train"]["threads"], log_every=5, device="cpu"))
+        _yield(job)
+        queue.put(("started",))
+
+        def progress(p: Any) -> None:
+            queue.put(("progress", p.step, p.total, p.loss, p.eta_s))
+
+        r = finetune(base, [root / "data"], root / "ft.safetensors", cfg=TrainConfig(**job["train"]),
+                     on_progress=progress)
+        queue.put(("done", str(r.path), r.val_loss, r.val_loss_before, r.train_loss, r.seconds))
+    except Exception as err:  # the benchmark reports it rather than measuring an idle machine
+        queue.put(("failed", f"{type(err).__name__}: {err}"))
+
+
+class BackgroundFinetune:
+    """A real fine-tune in a process beside the caller, for ``copilot bench loop --during-finetune``.
+
+    ``start()`` spawns it and blocks until the fine-tune proper has made its first steps (the base
+    policy it starts from is trained first, a few seconds); ``steps_done()`` says how far it got;
+    ``close()`` ends the process. It yields exactly as a live :class:`Finetuner`'s does.
+
+    Args:
+        workdir: a directory for its synthetic data and checkpoints.
+        steps: fine-tune steps (more than the benchmark can finish, so it trains throughout).
+        threads: torch threads requested (clamped as the live fine-tune clamps them).
+        nice: niceness added.
+        cpus: CPUs it may use (CPU ids; empty: not pinned).
+    """
+
+    def __init__(self, workdir: str | Path, *, steps: int = 100_000, threads: int = 1, nice: int = 10,
+                 cpus: tuple[int, ...] = ()) -> None:
+        train = {"steps": steps, "batch_size": 64, "threads": threads, "val_fraction": 0.0, "log_every": 2,
+                 "device": "cpu", "seed": 0}
+        self._job = {"dir": str(workdir), "train": train, "nice": nice, "cpus": list(cpus)}
+        self._proc: Any = None
+        self._queue: Any = None
+        self._last_step = 0
+        self.error: str | None = None
+
+    def start(self, timeout: float = 300.0) -> None:
+        """Spawn and wait for the fine-tune's first reported steps.
+
+        Raises:
+            PolicyError: it failed or did not begin within ``timeout`` [s].
+        """
+        from copilot.errors import PolicyError
+
+        ctx = mp.get_context("spawn")
+        self._queue = ctx.Queue()
+        self._proc = ctx.Process(target=_bench_worker, args=(self._job, self._queue), name="copilot-bench-finetune",
+                                 daemon=True)
+        self._proc.start()
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or not self._proc.is_alive():
+                self.close()
+                raise PolicyError(f"the benchmark's fine-tune did not start within {timeout:.0f} s"
+                                  if left <= 0 else "the benchmark's fine-tune process exited during start-up")
+            try:
+                msg = self._queue.get(timeout=min(left, 0.5))
+            except Empty:
+                continue
+            if msg[0] == "progress":
+                self._last_step = int(msg[1])
+                return
+            if msg[0] == "failed":
+                self.close()
+                raise PolicyError(f"the benchmark's fine-tune failed: {msg[1]}")
+
+    def steps_done(self) -> int:
+        """The last fine-tune step it reported (drains its queue)."""
+        while self._queue is not None:
+            try:
+                msg = self._queue.get_nowait()
+            except (Empty, OSError, ValueError):
+                break
+            if msg[0] == "progress":
+                self._last_step = int(msg[1])
+            elif msg[0] == "failed":
+                self.error = str(msg[1])
+        return self._last_step
+
+    @property
+    def pid(self) -> int | None:
+        """The fine-tune process's id while it runs."""
+        return None if self._proc is None else self._proc.pid
+
+    def close(self) -> None:
+        proc, self._proc = self._proc, None
+        if proc is not None:
+            if proc.is_alive():
+                proc.terminate()
+            proc.join(10.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(5.0)
+        if self._queue is not None:
+            self._queue.close()
+            self._queue.join_thread()
+            self._queue = None
+
+    def __enter__(self) -> "BackgroundFinetune":
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -165,6 +165,9 @@ class _Backend(Protocol):
     def close(self) -> None: ...
 
 
+INFERENCE_NICE = 5  # niceness of the inference process: below the loop, above a fine-tune (10)
+
+
 class _ThreadBackend:
     """The model in this process (runs in the caller's thread)."""
 
@@ -181,8 +184,14 @@ class _ThreadBackend:
 
 
 def _serve(conn: Any, path: str, threads: int) -> None:
-    """The inference process: load, report, then answer predict requests until told to stop."""
-    torch.set_num_threads(threads)
+    """The inference process: load, report, then answer predict requests until told to stop.
+
+    It yields to the control loop (niced by ``INFERENCE_NICE``, never an RT policy) with at
+    most one torch thread fewer than the CPUs it may use."""
+    from copilot.realtime import background_threads, yield_background
+
+    yield_background(INFERENCE_NICE, policy="other")
+    torch.set_num_threads(background_threads(threads))
     try:
         loaded = load_policy(path)
     except CopilotError as err:

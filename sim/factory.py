@@ -27,8 +27,12 @@ def mujoco_follower(
     """The MuJoCo follower built from the follower's URDF."""
     from sim.mujoco_follower import MujocoFollower
 
+    from copilot.realtime import cpu_plan
+
     q0 = np.asarray(cfg.follower.home, dtype=np.float64)
-    return MujocoFollower(model, q0=q0, realtime=realtime, clock=clock)
+    lc = cfg.loops
+    return MujocoFollower(model, q0=q0, realtime=realtime, clock=clock, scheduling=lc.realtime,
+                          priority=lc.priority, cpus=cpu_plan(lc.affinity).physics)
 
 
 def kinematic_follower(cfg: CopilotConfig, model: RobotModel, *, clock: Clock = MONOTONIC, **_: Any) -> Any:

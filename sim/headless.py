@@ -168,11 +168,21 @@ def run_stats(controller: Controller) -> dict[str, Any]:
             "ticks": st.ticks,
             "work_ms_p99": round(st.work_ms_p99, 4),
         }
+    rt = controller.realtime
+    physics = getattr(controller.follower, "realtime_status", None)
+    loops["control"]["realtime"] = bool(rt is not None and rt.realtime)
     mapping = m.mapping_ns.values()
     latency = m.latency_ns.values()
     tracking = m.tracking_m.values()
     return {
         "loops": loops,
+        # How the OS schedules the loop and the physics it reads (copilot.realtime); gc: the
+        # collections made in the control loop's slack.
+        "realtime": {
+            "control": None if rt is None else rt.as_dict(),
+            "physics": None if physics is None else physics.as_dict(),
+            "gc": controller.gc.as_dict(),
+        },
         "mapping_us_p50": _pct(mapping, 50, 1e-3),
         "mapping_us_p99": _pct(mapping, 99, 1e-3),
         "latency_ms_p99": _pct(latency, 99, 1e-6),

@@ -39,6 +39,7 @@ from copilot.errors import ConfigError, DeviceError
 from copilot.geometry import Pose
 from copilot.kinematics import RobotModel
 from copilot.messages import FollowerCommand, FollowerState, vec
+from copilot.realtime import RealtimeStatus, warn_refused
 from sim.mujoco_physics import MAX_CATCHUP, FollowerPhysics
 from sim.mujoco_scene import SceneConfig, SceneLayout
 from sim.physics_server import PhysicsClient, ServerSpec
@@ -64,6 +65,10 @@ class MujocoFollower(Follower):
         realtime: step in a physics process at wall-clock rate; False: advance with :meth:`step`.
         clock: the time source of state stamps in non-realtime mode (a SimClock in lockstep
             runs). Realtime states are stamped by the physics process with ``time.monotonic_ns``.
+        scheduling: the physics process's SCHED_FIFO request ("auto", "off", "required"; as
+            ``[loops] realtime``, :mod:`copilot.realtime`); a refusal prints one warning line here.
+        priority: its SCHED_FIFO priority [1-99].
+        cpus: CPUs to pin the physics process's stepping thread to (CPU ids; empty: not pinned).
 
     Raises:
         ConfigError: ``q0`` does not hold ``robot.dof`` finite values, or a simulated clock was
@@ -84,6 +89,9 @@ class MujocoFollower(Follower):
         q0: ArrayLike | None = None,
         realtime: bool = True,
         clock: Clock = MONOTONIC,
+        scheduling: str = "auto",
+        priority: int = 50,
+        cpus: tuple[int, ...] = (),
     ) -> None:
         super().__init__()
         if realtime and getattr(clock, "simulated", False):
@@ -97,6 +105,7 @@ class MujocoFollower(Follower):
         self.dof = robot.dof
         self.joint_names = robot.joint_names
         self.realtime = realtime
+        self._sched = (scheduling, priority, tuple(cpus))
         self._q0 = None if q0 is None else self._check_q(q0, "q0")
         self._physics: FollowerPhysics | None = None  # realtime=False
         self._client: PhysicsClient | None = None  # realtime=True
@@ -156,6 +165,11 @@ class MujocoFollower(Follower):
         return {"steps": 0, "overruns": 0, "dropped_steps": 0, "faults": 0}
 
     @property
+    def realtime_status(self) -> RealtimeStatus | None:
+        """How the physics process's stepping thread is scheduled (realtime mode, once connected)."""
+        return None if self._client is None else self._client.realtime
+
+    @property
     def process(self) -> BaseProcess | None:
         """The physics process (a ``multiprocessing`` process; realtime mode, once connected)."""
         return None if self._client is None else self._client.process
@@ -167,10 +181,13 @@ class MujocoFollower(Follower):
                 name=self.name, urdf=str(self.robot.urdf_path), ee_frame=self.robot.ee_frame,
                 joint_names=tuple(self.joint_names), posture=tuple(float(v) for v in self.robot.posture),
                 scene=self.scene, q0=None if self._q0 is None else tuple(float(v) for v in self._q0),
+                realtime=self._sched[0], priority=self._sched[1], cpus=self._sched[2],
             )
             client = PhysicsClient(spec)
             await start_off_loop(client.start, client.shutdown_quietly)
             self._client = client
+            if client.realtime is not None:
+                warn_refused(client.realtime, f"{self.name}: physics process")
         else:
             self._physics = await asyncio.to_thread(
                 FollowerPhysics, self.robot, self.scene, self._q0, self.clock.now_ns(), self.name

@@ -32,7 +32,6 @@ starts a realtime follower must guard its entry point with ``if __name__ == "__m
 
 from __future__ import annotations
 
-import gc
 import itertools
 import multiprocessing as mp
 import pickle
@@ -51,6 +50,7 @@ from copilot.errors import ConfigError, ConnectionLost, DeviceError, DeviceTimeo
 from copilot.geometry import Pose, readonly
 from copilot.kinematics import RobotModel
 from copilot.messages import FollowerState
+from copilot.realtime import RealtimeStatus, SlackCollector, request_realtime
 from copilot.seqlock import BlockLayout, SharedBlock
 from copilot.timing import LoopMeter, PeriodicTimer
 from sim.mujoco_physics import MAX_CATCHUP, FollowerPhysics
@@ -113,6 +113,10 @@ class ServerSpec:
         posture: (n,) the model's posture [rad] (the default start pose is found near it).
         scene: the scene configuration.
         q0: (n,) initial joint positions [rad], or None for the default.
+        realtime: the stepping thread's SCHED_FIFO request, as ``[loops] realtime`` ("auto",
+            "off", "required"; :func:`copilot.realtime.request_realtime`).
+        priority: its SCHED_FIFO priority [1-99].
+        cpus: CPUs to pin the stepping thread to (CPU ids; empty: not pinned).
     """
 
     name: str
@@ -122,6 +126,9 @@ class ServerSpec:
     posture: tuple[float, ...]
     scene: SceneConfig
     q0: tuple[float, ...] | None
+    realtime: str = "off"
+    priority: int = 50
+    cpus: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -134,6 +141,7 @@ class _Ready:
     command_layout: BlockLayout
     model: bytes  # the compiled MjModel, pickled
     layout: SceneLayout
+    realtime: RealtimeStatus  # what the stepping thread got
 
 
 # ------------------------------------------------------------------------------------- server
@@ -212,6 +220,10 @@ class _Server:
         """The stepping loop; calls ``started`` after the first wake, returns once told to stop."""
         p, meter = self.physics, self.meter
         timer = PeriodicTimer(self.spec.scene.timestep, phase=0.5)
+        start, period = timer.start_ns, timer.period_ns
+        # What set-up allocated stays frozen; the collector runs only in the slack after a wake.
+        collector = SlackCollector(margin_ns=min(300_000, period // 3))
+        collector.start()
         try:
             while not self.stop.is_set():
                 elapsed = timer.wait()
@@ -227,7 +239,9 @@ class _Server:
                     self.poll_command()
                     p.step(n)
                     self.publish()
-                meter.work(time.monotonic_ns() - t0)
+                t1 = time.monotonic_ns()
+                meter.work(t1 - t0)
+                collector.after(t1, start + ((t1 - start) // period + 1) * period)
                 if started is not None:
                     # The handshake goes out only now: the client's first read is then a live
                     # state, not the set-up snapshot that start-up has made stale.
@@ -243,6 +257,7 @@ class _Server:
                 started()  # the client then reads the fault
         finally:
             timer.close()
+            collector.stop()
         self.stop.wait()
 
     def serve_requests(self) -> None:
@@ -308,6 +323,10 @@ def serve(conn: Connection, spec: ServerSpec) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         server = _Server(conn, spec)
+        # After the build (which may take seconds) and before the first tick. The refusal's
+        # warning is the parent's to print: the status travels in the handshake.
+        status = request_realtime(spec.realtime, spec.priority, cpus=spec.cpus,
+                                  what="physics process", warn=None)
     except BaseException as err:  # noqa: BLE001 - the parent must learn why, whatever it was
         conn.send(("error", portable(err)))
         conn.close()
@@ -317,7 +336,7 @@ def serve(conn: Connection, spec: ServerSpec) -> None:
         ready = _Ready(
             state=server.state.name, command=server.command.name,
             state_layout=server.state.layout, command_layout=server.command.layout,
-            model=pickle.dumps(p.model), layout=p.layout,
+            model=pickle.dumps(p.model), layout=p.layout, realtime=status,
         )
         requests = threading.Thread(target=server.serve_requests, name="physics-requests", daemon=True)
 
@@ -325,9 +344,6 @@ def serve(conn: Connection, spec: ServerSpec) -> None:
             conn.send(("ready", ready))
             requests.start()  # the only user of the pipe from now on
 
-        # What set-up allocated stays: the collector then has little to scan at 1 kHz.
-        gc.collect()
-        gc.freeze()
         server.run(started)
         if requests.is_alive():
             requests.join(JOIN_TIMEOUT_S)
@@ -434,6 +450,7 @@ class PhysicsClient:
         self.process: mp.process.BaseProcess | None = None
         self.model: Any = None  # the compiled MjModel (a copy of the server's)
         self.layout: SceneLayout | None = None
+        self.realtime: RealtimeStatus | None = None  # what the stepping thread got (once started)
         self._pipe: RequestPipe | None = None
         self._state: SharedBlock | None = None
         self._command: SharedBlock | None = None
@@ -480,6 +497,7 @@ class PhysicsClient:
             self._command = SharedBlock(ready.command_layout, ready.command)
             self.model = pickle.loads(ready.model)
             self.layout = ready.layout
+            self.realtime = ready.realtime
             self._snap = self._state.snapshot()
             self._info = self._state.snapshot()  # for counters and sim_time, apart from read()'s
             f = self._snap.fields
