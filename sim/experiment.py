@@ -56,6 +56,7 @@ from copilot.clock import SimClock
 from copilot.config import CopilotConfig, LoopConfig, RecordingConfig
 from copilot.controller import Controller
 from copilot.errors import ConfigError, CopilotError, DeviceError
+from copilot.jsonio import write_json
 from copilot.geometry import Pose
 from copilot.kinematics import RobotModel, reference_leader_urdf
 from copilot.messages import Mode, OperatorAction
@@ -908,7 +909,15 @@ class _Jobs:
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> Future:
         if self.pool is not None:
-            return self.pool.submit(fn, *args)
+            from copilot.shutdown import SHUTDOWN, Interrupted
+
+            # A stop signal inside submit() could leave the pool's manager thread created but
+            # not started, and the shutdown after it would fail: the signal waits for the block.
+            with SHUTDOWN.deferring():
+                fut = self.pool.submit(fn, *args)
+            if SHUTDOWN.signum is not None:
+                raise Interrupted(SHUTDOWN.signum)
+            return fut
         f: Future = Future()
         try:
             f.set_result(fn(*args))
@@ -919,6 +928,20 @@ class _Jobs:
     def close(self) -> None:
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
+
+    def abort(self) -> None:
+        """End the workers now (a stop signal, a failure): a running training or evaluation job
+        is not waited for. Its checkpoint is written to a temporary and renamed when whole, so
+        nothing half-written is left under a checkpoint's name."""
+        if self.pool is not None:
+            for proc in list((getattr(self.pool, "_processes", None) or {}).values()):
+                if proc.is_alive():
+                    proc.terminate()
+            try:
+                self.pool.shutdown(wait=True, cancel_futures=True)
+            except RuntimeError:
+                pass  # a pool stopped half-way through its start: its workers are ended above
+            self.pool = None
 
 
 def _collect_demos(rig: Rig, cfg: ExperimentConfig, count: int, start: int, root: Path, progress: Progress, key: str,
@@ -996,6 +1019,9 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
                               jobs, bar)
             timings["evaluation_s"] = time.perf_counter() - t
             bar.done("eval", f"{timings['evaluation_s']:.0f} s wall")
+    except BaseException:
+        jobs.abort()  # a signal or a failure: do not wait for a job that is running
+        raise
     finally:
         jobs.close()
     for name, results in evals.items():
@@ -1032,7 +1058,7 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
             "config": _plain(asdict(cfg)),
         },
     }
-    (out / "results.json").write_text(json.dumps(_plain(results), indent=2, allow_nan=False) + "\n")
+    write_json(out / "results.json", _plain(results))
     (out / "episodes.jsonl").write_text("".join(json.dumps(_plain(e)) + "\n" for e in log))
     if echo is not None:
         echo(format_tables(results))
@@ -1235,6 +1261,9 @@ def run_recipe_study(cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIP
             bar.start("eval")
             evals = _evaluate(cfg, {"base_warmup": base["path"]} | {n: fts[n]["deployed"] for n in recipes}, jobs, bar)
             bar.done("eval")
+    except BaseException:
+        jobs.abort()  # a signal or a failure: do not wait for a job that is running
+        raise
     finally:
         jobs.close()
     result = {
@@ -1248,7 +1277,7 @@ def run_recipe_study(cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIP
                                              "val_loss_before": fts[n]["val_loss_before"]} for n in recipes},
         "seconds": round(time.perf_counter() - t_start, 1),
     }
-    (out / "recipes.json").write_text(json.dumps(_plain(result), indent=2, allow_nan=False) + "\n")
+    write_json(out / "recipes.json", _plain(result))
     return result
 
 
