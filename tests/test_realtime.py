@@ -251,3 +251,25 @@ def test_the_collector_runs_only_in_the_slack() -> None:
     finally:
         c.stop()
     assert gc.isenabled() == enabled
+
+
+# ------------------------------------------------------------------------------ the benchmark
+def test_bench_loop_reports_quiet_and_loaded_in_one_object() -> None:
+    from sim.bench_loop import CpuHogs, process_cpu_s, run_loop_bench_pair
+
+    base = CopilotConfig()
+    cfg = replace(base, follower=replace(base.follower, driver="kinematic"))
+    out = run_loop_bench_pair(0.5, load=1, cfg=cfg)
+    keys = {"hz", "period_ms_p50", "period_ms_p99", "period_ms_max", "overruns", "realtime"}
+    assert keys <= set(out["quiet"]) and keys <= set(out["loaded"])
+    assert out["loaded"]["load"]["kind"] == "cpu_hogs" and out["loaded"]["load"]["processes"] == 1
+    assert out["quiet"]["hz"] > 0 and out["loaded"]["hz"] > 0
+    assert isinstance(out["loaded"]["realtime"], bool)
+    # The hogs really spin, and are gone afterwards (the conftest checks for leaked children too).
+    with CpuHogs(1) as hogs:
+        deadline = time.monotonic() + 30.0
+        while hogs.cpu_s() < 0.05 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert hogs.cpu_s() >= 0.05
+        pid = hogs._procs[0].pid
+    assert process_cpu_s(pid) == 0.0  # no such process any more
