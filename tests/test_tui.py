@@ -481,15 +481,22 @@ def test_cli_registers_tui_and_its_bench() -> None:
 
 
 def test_bench_tui_measures_both_phases() -> None:
+    """... and the third: the console with its view column on (a pattern camera, the plots)."""
+    from copilot.config import CameraConfig, RecordingConfig
     from tui.cli import run_tui_bench
 
-    result = run_tui_bench(duration_s=1.0, warmup_s=0.5, cfg=KINEMATIC, rounds=1)
-    for phase in ("headless", "tui"):
+    cfg = dataclasses.replace(KINEMATIC, recording=RecordingConfig(cameras=(CameraConfig(name="front", source="pattern"),)))
+    result = run_tui_bench(duration_s=1.0, warmup_s=0.5, cfg=cfg, rounds=1)
+    for phase in ("headless", "tui", "tui_view"):
         assert result[phase]["ticks"] > 300 and result[phase]["period_ms_p99"] > 0.9
         assert result["runs"][phase][0]["mode"] == "TELEOP"
     ui = result["runs"]["tui"][0]
     assert ui["screen_frames_hz"] > 5 and result["figures_update_hz"] > 5 and ui["refresh_hz"] > 5
     assert result["p99_ratio"] == pytest.approx(result["tui"]["period_ms_p99"] / result["headless"]["period_ms_p99"], rel=1e-2)
+    view = result["runs"]["tui_view"][0]
+    assert not ui["view_shown"] and view["view_shown"] and view["camera"] == "front"
+    assert view["camera_frames_drawn"] >= 1 and view["plots_drawn"] >= 1 and view["view_error"] == ""
+    assert result["view_p99_ratio"] == pytest.approx(result["tui_view"]["period_ms_p99"] / result["tui"]["period_ms_p99"], rel=1e-2)
 
 
 def _tmux(socket: str, *args: str) -> str:

@@ -16,25 +16,28 @@ import os
 import re
 import shutil
 import time
+import types
 from pathlib import Path
 from typing import Any, Awaitable, Callable
 
 import numpy as np
 import pytest
 
-from copilot.config import CopilotConfig, FollowerConfig, TuiConfig, TuiKeys
+from copilot.config import CameraConfig, CopilotConfig, FollowerConfig, RecordingConfig, TuiConfig, TuiKeys
+from copilot.errors import CopilotError
 from copilot.messages import CameraFrame, Mode, now_ns
 from tui.app import CopilotApp
 from tui.plots import PlotFigures, PlotSample, PlotSampler, draw_plots
 from tui.view import AUTO_MIN_WIDTH, COLUMN_WIDTH
-from tui.viewer import display_missing
+from tui.viewer import ViewerProcess, display_missing
 
 WIDE = (160, 44)
 KINEMATIC = CopilotConfig(follower=FollowerConfig(driver="kinematic"))
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
-# The synthetic frame's quadrants: top-left, top-right, bottom-left, bottom-right (RGB).
-QUADRANTS = ((250, 10, 130), (10, 200, 240), (240, 230, 20), (30, 30, 200))
+# The synthetic frame's quadrants: top-left, top-right, bottom-left, bottom-right (RGB). Each
+# channel is one of the half-cell blocks' 32 levels (round(level * 255 / 31)), so it is drawn exactly.
+QUADRANTS = ((255, 0, 132), (0, 197, 255), (230, 230, 33), (33, 33, 197))
 
 
 def pattern(h: int = 120, w: int = 160) -> np.ndarray:
@@ -105,7 +108,7 @@ def test_camera_panel_draws_a_bus_frame_plots_update_and_the_keys_work(tmp_path:
         for seq in (1, 2):  # as a camera feed publishes: the panel draws the newest
             bus.camera.publish(CameraFrame(now_ns(), "front", img, seq))
         await wait_for(lambda: panel.shown_seq.get("front") == 2, 10.0, "the frame to be drawn")
-        assert panel.camera == "front" and "front" in panel.title.text and "160x120 #2" in panel.title.text
+        assert panel.camera == "front" and "front" in panel.title.text and "160x120" in panel.title.text
         await pilot.pause()
         svg = Path(app.save_screenshot(path=str(tmp_path), filename="frame.svg")).read_text()
         cells = fills(svg)
@@ -115,7 +118,7 @@ def test_camera_panel_draws_a_bus_frame_plots_update_and_the_keys_work(tmp_path:
         mean = {q: np.mean(v, axis=0) for q, v in at.items()}
         tl, tr, bl, br = (mean[q] for q in QUADRANTS)
         assert tl[0] < tr[0] and bl[0] < br[0] and tl[1] < bl[1] and tr[1] < br[1]
-        column_x = (WIDE[0] - COLUMN_WIDTH) * 12.2  # Rich draws a cell 12.2 px wide
+        column_x = (WIDE[0] - COLUMN_WIDTH) * 12.2 - 0.5  # Rich draws a cell 12.2 px wide
         assert all(x >= column_x for v in at.values() for x, _ in v)  # in the view column, right of the dashboard
 
         # The plots update: new rows from the draw process while the arm moves.
@@ -158,7 +161,9 @@ def test_camera_panel_draws_a_bus_frame_plots_update_and_the_keys_work(tmp_path:
 
 
 def test_the_column_hides_on_a_narrow_terminal_until_a_key_shows_it() -> None:
-    cfg = CopilotConfig(follower=FollowerConfig(driver="kinematic"), tui=TuiConfig(keys=TuiKeys(camera="v", plots="o")))
+    """... and then feeds the configured camera itself (no --record: no recorder publishes)."""
+    cfg = CopilotConfig(follower=FollowerConfig(driver="kinematic"), tui=TuiConfig(keys=TuiKeys(camera="v", plots="o")),
+                        recording=RecordingConfig(cameras=(CameraConfig(name="front", source="pattern"),)))
 
     async def body(app: CopilotApp, pilot: Any) -> None:
         col = app.view_column
@@ -170,6 +175,9 @@ def test_the_column_hides_on_a_narrow_terminal_until_a_key_shows_it() -> None:
         assert col.display and col.forced
         await wait_for(lambda: col.started, 5.0, "the column to start")
         assert "o: numbers" in col.plots_title.text and "v: next camera" in col.plots_title.text
+        assert col.camera_panel.camera == "front" and app.recording is None
+        await wait_for(lambda: col.camera_panel.frames_drawn >= 1, 20.0, "the configured camera's frame")
+        assert col.feed is not None and col.feed.published["front"] >= 1
         await wait_for(lambda: col.plots.drawn >= 1, 20.0, "the plots")
         await key(app, "o")
         await wait_for(lambda: "as numbers" in col.plots.text(), 5.0, "the numbers")
@@ -226,6 +234,8 @@ def test_viewer_says_plainly_when_there_is_no_display() -> None:
     line = display_missing({})
     assert line is not None and "\n" not in line and "DISPLAY" in line and "console runs" in line
     assert display_missing({"DISPLAY": ":0"}) is None and display_missing({"WAYLAND_DISPLAY": "wayland-0"}) is None
+    with pytest.raises(CopilotError, match="not one"):  # a follower that is not simulated: said, no process started
+        ViewerProcess(types.SimpleNamespace(name="kinematic_follower", realtime=False)).start()
 
 
 def test_tui_viewer_without_a_display_logs_one_line_and_the_console_runs(monkeypatch: pytest.MonkeyPatch) -> None:

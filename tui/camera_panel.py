@@ -1,25 +1,29 @@
-"""The console's camera panel: the latest frame of one camera, drawn with ``textual-image``.
+"""The console's camera panel: the latest frame of one camera, in terminal graphics or blocks.
 
 Frames come from ``bus.camera`` exactly as the recorder gets them (the MuJoCo render cameras in
 simulation, OpenCV cameras on hardware). The panel draws the selected camera's newest frame a few
-times a second: Kitty's graphics protocol or Sixel where the terminal answers for them, half-cell
-blocks (two pixels a cell) otherwise.
+times a second: through ``textual-image``'s widgets with Kitty's graphics protocol or Sixel where
+the terminal answers for them (``textual-image`` asks it), half-cell blocks (two pixels a cell)
+otherwise.
 
-Drawing shares the event loop with the 1 kHz control loop, and a half-cell image costs Textual
-one styled segment per cell. So the frame is shrunk to the panel's cells first (OpenCV, a few
-microseconds) and the image is drawn as horizontal bands of :data:`BAND_ROWS` rows, each its own
-``textual-image`` widget, one band per slot of the console's view timer: each piece fits in the
-gap after a control tick, and a whole frame is on screen about a tenth of a second after it came.
+Drawing shares the event loop with the 1 kHz control loop, and a half-cell image costs one styled
+segment per cell. So the frame is shrunk to the panel's cells first (OpenCV, a few microseconds),
+the half-cell blocks reuse cached styles (:class:`_HalfcellBand`), and the image is drawn as
+horizontal bands of :data:`BAND_ROWS` rows, each its own widget, a frame in one slot of the
+console's view timer (:mod:`tui.view`, on the dashboard's refresh grid), so that it shares the
+refresh's frame and makes no late control tick of its own.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
 import cv2
 import numpy as np
 from PIL import Image as PILImage
+from rich.color import Color
 from rich.segment import Segment
 from rich.style import Style
 from textual.containers import Vertical
@@ -30,7 +34,6 @@ from textual.widget import Widget
 # size of a cell) on import, which it cannot do once Textual reads the terminal.
 import textual_image.renderable as _renderable
 from textual_image._terminal import get_cell_size
-from textual_image.widget import HalfcellImage
 from textual_image.widget import Image as AutoImage
 
 from copilot.messages import CameraFrame
@@ -44,9 +47,9 @@ __all__ = [
     "CameraPanel",
 ]
 
-CAMERA_HZ = 4.0  # frames drawn per second, at most [Hz]
+CAMERA_HZ = 3.0  # frames drawn per second, at most [Hz]
 IMAGE_ROWS = 12  # the image's height [cells]
-BAND_ROWS = 2  # rows of each band widget [cells]
+BAND_ROWS = 6  # rows of each band widget [cells]
 
 
 def image_kind() -> str:
@@ -59,6 +62,11 @@ def image_kind() -> str:
     return "halfcell"  # also where stdout is no terminal (tests, the bench): the blocks render anywhere
 
 
+@functools.lru_cache(maxsize=256)
+def _parsed(spec: str) -> Style:
+    return Style.parse(spec) if spec else Style.null()
+
+
 class TextLine(Widget):
     """One row of styled text (a panel's title), repainted only when it changes."""
 
@@ -69,11 +77,13 @@ class TextLine(Widget):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
         self._runs: tuple[tuple[str, str], ...] = ()
+        self._strip: Strip | None = None
 
     def set(self, *runs: tuple[str, str]) -> None:
         """Show ``runs`` of (text, style)."""
         if runs != self._runs:
             self._runs = runs
+            self._strip = None
             self.refresh()
 
     @property
@@ -83,8 +93,107 @@ class TextLine(Widget):
 
     def render_line(self, y: int) -> Strip:
         """Textual's line API."""
-        segs = [Segment(t, Style.parse(s) if s else Style.null()) for t, s in self._runs]
-        return Strip(segs).adjust_cell_length(self.size.width)
+        width = self.size.width
+        if self._strip is None or self._strip.cell_length != width:
+            segs = [Segment(" ")] + [Segment(t, _parsed(s)) for t, s in self._runs]  # a cell of margin
+            self._strip = Strip(segs).adjust_cell_length(width)
+        return self._strip
+
+
+class _Band:
+    """A band of the image whose size its styles fix: a new image repaints the band only.
+
+    ``textual-image`` lays the whole screen out again for every new image (its size may have
+    changed), and a layout repaints and re-sends every widget on the screen: about ten
+    milliseconds of the shared loop per band. A band's width and height are set in cells
+    (:meth:`CameraPanel.step` sets the width before the image when it changes), so the new image
+    only needs its own cells drawn.
+    """
+
+    fixed = False
+
+    def refresh(self, *regions: Any, repaint: bool = True, layout: bool = False, recompose: bool = False) -> Any:
+        return super().refresh(*regions, repaint=repaint, layout=layout and not self.fixed, recompose=recompose)  # type: ignore[misc]
+
+
+_LEVEL_BITS = 5  # colour bits per channel of the half-cell blocks (32 levels)
+_CACHE_MAX = 32768  # cached (upper, lower) colour pairs
+
+
+@functools.lru_cache(maxsize=1 << (3 * _LEVEL_BITS))
+def _color(key: int) -> Color:
+    """The colour of a quantised (r, g, b) key: each level scaled back to 0..255."""
+    top = (1 << _LEVEL_BITS) - 1
+    r, g, b = (key >> (2 * _LEVEL_BITS)) & top, (key >> _LEVEL_BITS) & top, key & top
+    return Color.from_rgb(round(r * 255 / top), round(g * 255 / top), round(b * 255 / top))
+
+
+class _HalfcellBand(Widget):
+    """A band drawn in half-cell blocks: each cell an upper half block whose foreground is the
+    upper pixel and whose background is the lower one, as ``textual-image``'s half-cell renderable
+    draws them.
+
+    That renderable makes a new colour for every pixel and a new style for every cell: about
+    10 microseconds a cell here, 2 ms for a band, all of it on the loop the control loop shares.
+    Here the colours are quantised to :data:`_LEVEL_BITS` bits a channel (numpy, for the whole band
+    at once) and each (upper, lower) pair's segment is made once and cached, so a band of a camera
+    looking at a scene costs a dictionary look-up a cell; its strips are cut when the image is set
+    (in the view timer's slot) and the frame only copies them.
+    """
+
+    _segments: dict[int, Segment] = {}
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self._strips: list[Strip] = []
+        self._padded: dict[tuple[int, int], Strip] = {}
+        self.fixed = False
+
+    @property
+    def image(self) -> np.ndarray | None:
+        """The band's pixels, (2 rows, cols, 3) uint8 (write: draw them)."""
+        return self._pixels if self._strips else None
+
+    @image.setter
+    def image(self, pixels: np.ndarray) -> None:
+        self._pixels = pixels
+        q = (pixels >> (8 - _LEVEL_BITS)).astype(np.int64)
+        key = (q[..., 0] << (2 * _LEVEL_BITS)) | (q[..., 1] << _LEVEL_BITS) | q[..., 2]
+        pairs = (key[0::2] << (3 * _LEVEL_BITS)) | key[1::2]  # (rows, cols): upper pixel, lower pixel
+        cache = _HalfcellBand._segments
+        if len(cache) > _CACHE_MAX:
+            cache.clear()
+        strips = []
+        cols = pairs.shape[1]
+        for row in pairs.tolist():
+            segs = []
+            for pair in row:
+                seg = cache.get(pair)
+                if seg is None:
+                    upper, lower = pair >> (3 * _LEVEL_BITS), pair & ((1 << (3 * _LEVEL_BITS)) - 1)
+                    seg = cache[pair] = Segment("▀", Style(color=_color(upper), bgcolor=_color(lower)))
+                segs.append(seg)
+            strips.append(Strip(segs, cols))
+        self._strips = strips
+        self._padded: dict[tuple[int, int], Strip] = {}
+        self.refresh(layout=not self.fixed)
+
+    def render_line(self, y: int) -> Strip:
+        """Textual's line API: the image's row, centred in the band's width."""
+        width = self.size.width
+        if y >= len(self._strips):
+            return Strip.blank(width)
+        key = (y, width)
+        strip = self._padded.get(key)
+        if strip is None:
+            row = self._strips[y]
+            left = max(0, (width - row.cell_length) // 2)
+            strip = self._padded[key] = Strip.join([Strip.blank(left), row]).extend_cell_length(width).crop(0, width)
+        return strip
+
+
+class _AutoBand(_Band, AutoImage, Renderable=AutoImage._Renderable):  # type: ignore[misc,call-arg]
+    pass
 
 
 class CameraPanel(Vertical):
@@ -102,9 +211,9 @@ class CameraPanel(Vertical):
         frames_drawn: whole frames on screen since start.
     """
 
-    DEFAULT_CSS = """
-    CameraPanel { height: auto; }
-    CameraPanel > .band { height: 2; width: auto; }
+    DEFAULT_CSS = f"""
+    CameraPanel {{ height: auto; }}
+    CameraPanel > .band {{ height: {BAND_ROWS}; width: 1fr; }}
     """
 
     def __init__(self, cameras: tuple[str, ...] = (), kind: str | None = None, **kwargs: Any) -> None:
@@ -118,10 +227,8 @@ class CameraPanel(Vertical):
         self.frames_drawn = 0
         self.faults: dict[str, str] = {}
         self.title = TextLine(classes="camera-title")
-        cls = HalfcellImage if self.kind == "halfcell" else AutoImage
+        cls = _HalfcellBand if self.kind == "halfcell" else _AutoBand
         self.bands = [cls(classes="band") for _ in range(IMAGE_ROWS // BAND_ROWS)]
-        self._pending: list[tuple[int, PILImage.Image]] = []
-        self._pending_for: tuple[str, int] | None = None
         self._last_draw_s = -math.inf
         self._cols = 0
         self._widths = [0] * len(self.bands)
@@ -153,14 +260,12 @@ class CameraPanel(Vertical):
         else:
             self.selected = -1
         self.display = self.selected >= 0
-        self._pending.clear()
-        self._pending_for = None
         self._last_draw_s = -math.inf
         self.update_title()
         return self.camera
 
     # ----------------------------------------------------------------------------- drawing
-    def update_title(self, extra: str = "") -> None:
+    def update_title(self) -> None:
         """The title row: the camera, which of how many, the key."""
         cam = self.camera
         if cam is None:
@@ -173,9 +278,9 @@ class CameraPanel(Vertical):
             self.title.set(("camera: ", "bold"), (cam, "bold cyan"), (n, ""), (f"  {why}", "dim"))
             return
         h, w = frame.image.shape[:2]
-        self.title.set(("camera: ", "bold"), (cam, "bold cyan"), (n, ""), (f"  {w}x{h} #{frame.seq}{extra}", "dim"))
+        self.title.set(("camera: ", "bold"), (cam, "bold cyan"), (n, ""), (f"  {w}x{h}", "dim"))
 
-    def _split(self, frame: CameraFrame) -> list[tuple[int, PILImage.Image]]:
+    def _split(self, frame: CameraFrame) -> list[tuple[int, Any]]:
         """The frame shrunk to the panel's cells, cut into one image per band."""
         img = np.asarray(frame.image)
         h, w = img.shape[:2]
@@ -190,24 +295,14 @@ class CameraPanel(Vertical):
         small = cv2.resize(img, (px_w, px_h), interpolation=cv2.INTER_AREA)
         self._cols = cols
         per = px_h // len(self.bands)
-        return [(i, PILImage.fromarray(np.ascontiguousarray(small[i * per:(i + 1) * per]))) for i in range(len(self.bands))]
+        bands = [np.ascontiguousarray(small[i * per:(i + 1) * per]) for i in range(len(self.bands))]
+        if self.kind == "halfcell":
+            return list(enumerate(bands))
+        return [(i, PILImage.fromarray(b)) for i, b in enumerate(bands)]
 
     def step(self, now_s: float) -> bool:
-        """Do at most one piece of drawing: the next band of the frame being drawn, else cut the
-        selected camera's newest frame into bands when one is due. True when it drew or cut."""
-        if self._pending:
-            i, band = self._pending.pop(0)
-            widget = self.bands[i]
-            if self._widths[i] != self._cols:
-                widget.styles.width = self._widths[i] = self._cols
-            widget.image = band
-            self.bands_drawn += 1
-            if not self._pending and self._pending_for is not None:
-                cam, seq = self._pending_for
-                self.shown_seq[cam] = seq
-                self.frames_drawn += 1
-                self._pending_for = None
-            return True
+        """Draw the selected camera's newest frame when one is due (at most :data:`CAMERA_HZ`
+        frames a second): shrunk, cut into bands, every band set. True when it drew."""
         cam = self.camera
         if cam is None or not self.display:
             return False
@@ -215,7 +310,19 @@ class CameraPanel(Vertical):
         if frame is None or self.shown_seq.get(cam) == frame.seq or now_s - self._last_draw_s < 1.0 / CAMERA_HZ:
             return False
         self._last_draw_s = now_s
-        self._pending = self._split(frame)
-        self._pending_for = (cam, frame.seq)
-        self.update_title()
+        first = cam not in self.shown_seq
+        for i, band in self._split(frame):
+            widget = self.bands[i]
+            if self._widths[i] != self._cols:  # a new size: this once, the layout changes
+                widget.fixed = False
+                if self.kind != "halfcell":  # the half-cell bands span the panel and centre the image
+                    widget.styles.width = self._cols
+                self._widths[i] = self._cols
+            widget.image = band
+            widget.fixed = True
+            self.bands_drawn += 1
+        self.shown_seq[cam] = frame.seq
+        self.frames_drawn += 1
+        if first:
+            self.update_title()
         return True

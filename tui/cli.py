@@ -259,6 +259,8 @@ async def _ui_phase(cfg: Any, duration_s: float, warmup_s: float, size: tuple[in
             "view_slots_hz": round((col.slots - shown[3]) / duration_s, 2),
             "view_busy_slots_hz": round((col.busy - shown[4]) / duration_s, 2),
             "view_error": col.draw_error,
+            "camera_frames_drawn": col.camera_panel.frames_drawn,  # since the phase began (it waits for the first)
+            "plots_drawn": col.plots.drawn,
         })
         await app.quit_safely()
 

@@ -324,14 +324,18 @@ class DrawProcess:
 
 
 # ------------------------------------------------------------------------------- the panel
+_MARGIN = Segment(" ")
+
+
 @functools.lru_cache(maxsize=1024)
 def _style(spec: str) -> Style:
     return Style.parse(spec) if spec else Style.null()
 
 
 def strip_of_runs(runs: Sequence[tuple[str, str]], width: int) -> Strip:
-    """One screen row from (text, style) runs, cropped or padded to ``width`` cells."""
-    return Strip([Segment(text, _style(style)) for text, style in runs]).adjust_cell_length(width)
+    """One screen row from (text, style) runs after a one-cell margin, cropped or padded to
+    ``width`` cells."""
+    return Strip([_MARGIN] + [Segment(text, _style(style)) for text, style in runs]).adjust_cell_length(width)
 
 
 def numbers_rows(fig: PlotFigures) -> Rows:
@@ -377,13 +381,13 @@ class PlotPanel(Widget):
         super().__init__(**kwargs)
         self.mode = "plots"
         self.drawn = 0
-        self._rows: list[Strip] = []
+        self._rows: list[Strip | None] = []
         self._source: list[list[tuple[str, str]]] = []
 
     @property
     def sizes(self) -> dict[str, tuple[int, int]]:
         """(width, height) of each plot: the xy plot above, the period below, a row between."""
-        w, h = self.size.width, self.size.height
+        w, h = self.size.width - 1, self.size.height  # a cell of margin on the left
         top = max(0, (h - 1) * 3 // 5)
         return {"xy": (w, top), "period": (w, max(0, h - 1 - top))}
 
@@ -404,10 +408,12 @@ class PlotPanel(Widget):
         self._set(numbers_rows(fig))
 
     def _set(self, rows: Rows) -> None:
-        old = self._source
+        old, strips = self._source, self._rows
         self._source = rows
-        self._rows = []
         changed = [y for y in range(max(len(old), len(rows))) if (old[y] if y < len(old) else None) != (rows[y] if y < len(rows) else None)]
+        # Only the rows that changed are built again (when Textual asks for them).
+        keep = set(range(len(rows))) - set(changed)
+        self._rows = [strips[y] if y in keep and y < len(strips) else None for y in range(len(rows))]
         if changed:
             from textual.geometry import Region
 
@@ -424,9 +430,14 @@ class PlotPanel(Widget):
     def render_line(self, y: int) -> Strip:
         """Textual's line API."""
         width = self.size.width
-        if len(self._rows) != len(self._source) or (self._rows and self._rows[0].cell_length != width):
-            self._rows = [strip_of_runs(r, width) for r in self._source]
-        return self._rows[y] if y < len(self._rows) else Strip.blank(width)
+        if len(self._rows) != len(self._source):
+            self._rows = [None] * len(self._source)
+        if y >= len(self._rows):
+            return Strip.blank(width)
+        strip = self._rows[y]
+        if strip is None or strip.cell_length != width:
+            strip = self._rows[y] = strip_of_runs(self._source[y], width)
+        return strip
 
     def on_resize(self) -> None:
         """Rebuild the rows at the new width."""

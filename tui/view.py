@@ -1,9 +1,10 @@
 """The console's view column: the camera panel above the live plots, right of the dashboard.
 
-:class:`ViewColumn` runs one worker on a kernel timer locked to the control loop's grid (slots of
-:data:`SLOT_S`, two control periods after a deadline, away from the dashboard's refresh), and each
-slot does at most one piece of drawing: a band of a camera frame, or a plot's rows. Everything
-else it does is cheap: draining the camera and mode subscriptions, one plot sample every
+:class:`ViewColumn` runs one worker on a kernel timer on the dashboard's refresh grid (locked to
+the control loop's deadlines: each slot lands in the same gap after a tick as a refresh, and
+Textual draws both in one frame, so the column makes no late tick of its own), and each slot does
+at most one piece of drawing: a band of a camera frame, or a plot's rows. Everything else it does
+is cheap: draining the camera and mode subscriptions, one plot sample every
 :data:`SAMPLE_S` from what the dashboard already sampled (no forward kinematics of its own) and the
 control loop's periods since the last sample. The plots are built in a separate process
 (:mod:`tui.plots`); the cameras render in the simulation's render process (:mod:`sim.mujoco_camera`)
@@ -39,11 +40,10 @@ from tui.plots import DrawProcess, PlotPanel, PlotSample, PlotSampler
 if TYPE_CHECKING:
     from tui.app import CopilotApp
 
-__all__ = ["SLOT_S", "SAMPLE_S", "PLOT_HZ", "AUTO_MIN_WIDTH", "COLUMN_WIDTH", "panel_cameras", "ViewColumn", "ConsoleBody"]
+__all__ = ["SAMPLE_S", "PLOT_HZ", "AUTO_MIN_WIDTH", "COLUMN_WIDTH", "panel_cameras", "ViewColumn", "ConsoleBody"]
 
-SLOT_S = 0.02  # one piece of drawing per slot; longer than a terminal frame (60 Hz) [s]
 SAMPLE_S = 0.1  # plot sample interval [s]
-PLOT_HZ = 2.0  # plot redraws per second [Hz]
+PLOT_HZ = 1.0  # plot redraws per second [Hz]
 AUTO_MIN_WIDTH = 150  # the column shows by itself from this terminal width [cells]
 COLUMN_WIDTH = 46  # [cells]
 
@@ -79,7 +79,7 @@ class ViewColumn(Vertical):
     """
 
     DEFAULT_CSS = f"""
-    ViewColumn {{ width: {COLUMN_WIDTH}; height: 1fr; padding: 0 1 0 1; }}
+    ViewColumn {{ width: {COLUMN_WIDTH}; height: 1fr; }}
     ViewColumn > .plots-title {{ margin-top: 1; }}
     """
 
@@ -182,9 +182,12 @@ class ViewColumn(Vertical):
         self._subs += [frames, modes, faults]
         if self.viewer_wanted:
             self._viewer_task = asyncio.create_task(self._run_viewer(app))
+        # The dashboard's refresh grid exactly (tui.app.CopilotApp._figures): each slot lands in
+        # the same gap after a control tick as a refresh, and Textual draws both in one frame,
+        # so the column adds no late tick of its own, only length to the refresh's.
         control_ns = round(1e9 / c.cfg.loops.control_hz)
-        period_ns = max(1, round(SLOT_S * 1e9 / control_ns)) * control_ns
-        phase = ((2 * control_ns + control_ns // 4) % period_ns) / period_ns
+        period_ns = max(2, round(1e9 / c.cfg.tui.refresh_hz / control_ns)) * control_ns
+        phase = (control_ns // 4) / period_ns
         try:
             with PeriodicTimer(period_ns * 1e-9, phase=phase) as timer:
                 while not c.stopping.is_set():
