@@ -253,3 +253,38 @@ def test_tui_viewer_without_a_display_logs_one_line_and_the_console_runs(monkeyp
             await app.quit_safely()
 
     asyncio.run(main())
+
+
+@pytest.mark.parametrize("kind", ["tgp", "sixel"])
+def test_terminal_graphics_bands_get_the_frame_at_the_cells_pixel_size(kind: str) -> None:
+    """Kitty's protocol and Sixel (textual-image's widgets): each band gets its part of the frame
+    at the terminal's pixel size of its cells, and the screen renders with it."""
+    from textual.app import App
+
+    from textual_image._terminal import get_cell_size
+    from tui.camera_panel import BAND_ROWS, CameraPanel
+
+    panel = CameraPanel(("front",), kind=kind)
+
+    class One(App[None]):
+        def compose(self) -> Any:
+            yield panel
+
+    async def main() -> None:
+        app = One()
+        async with app.run_test(size=(60, 20)) as pilot:
+            await pilot.pause()
+            panel.offer(CameraFrame(now_ns(), "front", pattern(), 7))
+            assert panel.step(time.monotonic()) and panel.shown_seq["front"] == 7
+            cell = get_cell_size()
+            cols = panel._cols
+            assert cols == 32  # 12 rows of a 4:3 frame, a cell two pixels high
+            for band in panel.bands:
+                assert band.image.size == (cols * cell.width, BAND_ROWS * cell.height)
+            top = np.asarray(panel.bands[0].image)
+            assert tuple(top[2, 2]) == QUADRANTS[0] and tuple(top[2, -3]) == QUADRANTS[1]
+            await pilot.pause()
+            app.export_screenshot()  # the frame renders with the new images
+            assert not panel.step(time.monotonic())  # the same frame is not drawn twice
+
+    asyncio.run(main())

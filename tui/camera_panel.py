@@ -34,8 +34,9 @@ from textual.widget import Widget
 # size of a cell) on import, which it cannot do once Textual reads the terminal.
 import textual_image.renderable as _renderable
 from textual_image._terminal import get_cell_size
-from textual_image.widget import Image as AutoImage
+from textual_image.widget import SixelImage, TGPImage
 
+from copilot.errors import ConfigError
 from copilot.messages import CameraFrame
 
 __all__ = [
@@ -192,8 +193,15 @@ class _HalfcellBand(Widget):
         return strip
 
 
-class _AutoBand(_Band, AutoImage, Renderable=AutoImage._Renderable):  # type: ignore[misc,call-arg]
-    pass
+class _TGPBand(_Band, TGPImage, Renderable=TGPImage._Renderable):  # type: ignore[misc,call-arg]
+    """A band in Kitty's terminal graphics protocol (``textual-image``)."""
+
+
+class _SixelBand(_Band, SixelImage, Renderable=SixelImage._Renderable):  # type: ignore[misc,call-arg]
+    """A band in Sixel graphics (``textual-image``)."""
+
+
+_BANDS: dict[str, type[Widget]] = {"halfcell": _HalfcellBand, "tgp": _TGPBand, "sixel": _SixelBand}
 
 
 class CameraPanel(Vertical):
@@ -227,7 +235,9 @@ class CameraPanel(Vertical):
         self.frames_drawn = 0
         self.faults: dict[str, str] = {}
         self.title = TextLine(classes="camera-title")
-        cls = _HalfcellBand if self.kind == "halfcell" else _AutoBand
+        if self.kind not in _BANDS:
+            raise ConfigError(f"camera panel: kind must be one of {', '.join(_BANDS)}, got {self.kind!r}")
+        cls = _BANDS[self.kind]
         self.bands = [cls(classes="band") for _ in range(IMAGE_ROWS // BAND_ROWS)]
         self._last_draw_s = -math.inf
         self._cols = 0
