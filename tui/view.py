@@ -21,6 +21,7 @@ its three panels readable); the camera and plot keys show it on a narrower one.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import time
 from typing import TYPE_CHECKING, Any
@@ -34,7 +35,7 @@ from copilot.bus import Subscription
 from copilot.errors import CopilotError
 from copilot.messages import CameraFrame, Fault, ModeChange
 from copilot.timing import PeriodicTimer
-from tui.camera_panel import CameraPanel, TextLine
+from tui.camera_panel import CAMERA_HZ, CameraPanel, TextLine
 from tui.plots import DrawProcess, PlotPanel, PlotSample, PlotSampler
 
 if TYPE_CHECKING:
@@ -44,6 +45,7 @@ __all__ = ["SAMPLE_S", "PLOT_HZ", "AUTO_MIN_WIDTH", "COLUMN_WIDTH", "panel_camer
 
 SAMPLE_S = 0.1  # plot sample interval [s]
 PLOT_HZ = 1.0  # plot redraws per second [Hz]
+FEED_FPS = 2 * CAMERA_HZ  # the rate the column's own camera feed asks of its cameras (twice what it draws) [Hz]
 AUTO_MIN_WIDTH = 150  # the column shows by itself from this terminal width [cells]
 COLUMN_WIDTH = 46  # [cells]
 
@@ -245,8 +247,10 @@ class ViewColumn(Vertical):
         c = app.controller
         assert c is not None
         try:
-            cams = panel_cameras(app.cfg, c.follower)
-            feed = CameraFeed(c.bus, [make_camera(cam, follower=c.follower) for cam in cams])
+            # Only for the screen: a frame a little faster than the panel draws them, each read
+            # once (the render process renders less, the loop copies fewer frames).
+            cams = tuple(dataclasses.replace(cam, fps=min(cam.fps, FEED_FPS)) for cam in panel_cameras(app.cfg, c.follower))
+            feed = CameraFeed(c.bus, [make_camera(cam, follower=c.follower) for cam in cams], poll_factor=1.0)
         except CopilotError as err:
             app.notice(f"camera panel: {err}", "yellow")
             return
