@@ -11,7 +11,7 @@ segment per cell. So the frame is shrunk to the panel's cells first (OpenCV, a f
 the half-cell blocks reuse cached styles (:class:`_HalfcellBand`), and the image is drawn as
 horizontal bands of :data:`BAND_ROWS` rows, each its own widget, a frame in one slot of the
 console's view timer (:mod:`tui.view`, on the dashboard's refresh grid), so that it shares the
-refresh's frame and makes no late control tick of its own.
+refresh's frame and adds no wake-up of its own between control ticks.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 :class:`ViewColumn` runs one worker on a kernel timer on the dashboard's refresh grid (locked to
 the control loop's deadlines: each slot lands in the same gap after a tick as a refresh, and
-Textual draws both in one frame, so the column makes no late tick of its own), and each slot does
+Textual draws both in one frame, so the column adds no wake-up of its own), and each slot does
 at most one piece of drawing: a band of a camera frame, or a plot's rows. Everything else it does
 is cheap: draining the camera and mode subscriptions, one plot sample every
 :data:`SAMPLE_S` from what the dashboard already sampled (no forward kinematics of its own) and the
@@ -186,7 +186,7 @@ class ViewColumn(Vertical):
             self._viewer_task = asyncio.create_task(self._run_viewer(app))
         # The dashboard's refresh grid exactly (tui.app.CopilotApp._figures): each slot lands in
         # the same gap after a control tick as a refresh, and Textual draws both in one frame,
-        # so the column adds no late tick of its own, only length to the refresh's.
+        # so the column adds no wake-up of its own, only length to the refresh's.
         control_ns = round(1e9 / c.cfg.loops.control_hz)
         period_ns = max(2, round(1e9 / c.cfg.tui.refresh_hz / control_ns)) * control_ns
         phase = (control_ns // 4) / period_ns
