@@ -38,7 +38,7 @@ from copilot.errors import ConfigError
 __all__ = [
     "RealtimeStatus", "RealtimeRefused", "RealtimeSection", "request_realtime", "restore",
     "yield_background", "background_threads", "cpu_plan", "CpuPlan", "SlackCollector", "HOW_TO_GRANT",
-    "current_policy", "refusal_text", "warn_refused", "helper_thread",
+    "current_policy", "refusal_text", "warn_refused", "helper_thread", "as_helper",
 ]
 
 HOW_TO_GRANT = (
@@ -318,6 +318,16 @@ class helper_thread:
     def __exit__(self, *exc: object) -> None:
         saved = _HELPERS.pop(self._tid, None)
         _lower_helper(self._tid, saved)
+
+
+def as_helper(fn: Callable[[], None]) -> Callable[[], None]:
+    """``fn`` run inside :class:`helper_thread` (a thread target the control loop waits on)."""
+
+    def run() -> None:
+        with helper_thread():
+            fn()
+
+    return run
 
 
 class RealtimeSection:

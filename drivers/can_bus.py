@@ -31,6 +31,7 @@ import can
 
 from copilot.clock import MONOTONIC, Clock
 from copilot.errors import ConfigError, ConnectionLost, DeviceError, DeviceTimeout, DriverUnavailable
+from copilot.realtime import as_helper
 from copilot.timing import PeriodicTimer
 from drivers.mit_motor import (
     DISABLE,
@@ -285,7 +286,10 @@ class MotorBus:
                     f"cannot open CAN interface {s.interface!r} channel {s.channel!r}: {err}"
                 ) from err
         self._stop.clear()
-        self._thread = threading.Thread(target=self._rx_loop, name=f"can-rx-{self.settings.channel}", daemon=True)
+        # The control loop reads what this thread receives: while the loop runs SCHED_FIFO, so does
+        # this thread, one priority below (copilot.realtime.helper_thread).
+        self._thread = threading.Thread(target=as_helper(self._rx_loop), name=f"can-rx-{self.settings.channel}",
+                                        daemon=True)
         self._thread.start()
 
     def close(self) -> None:

@@ -35,6 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 from copilot.clock import MONOTONIC, Clock
 from copilot.errors import ConfigError
 from copilot.kinematics import RobotModel
+from copilot.realtime import as_helper
 from drivers.can_bus import CanSettings, JointMotor
 from drivers.mit_motor import MitCodecError, MitCommand, MotorReply, Special, pack_reply, special_kind, unpack_command
 
@@ -251,7 +252,8 @@ class MotorEmulator:
         with self._lock:
             self._t_ns = self._t0_ns = self.clock.now_ns()
         self._stop.clear()
-        self._thread = threading.Thread(target=self._loop, name="can-motor-emulator", daemon=True)
+        # Beside a SCHED_FIFO control loop in this process the emulated motors follow it one priority below.
+        self._thread = threading.Thread(target=as_helper(self._loop), name="can-motor-emulator", daemon=True)
         self._thread.start()
         return self
 

@@ -46,6 +46,7 @@ from numpy.typing import ArrayLike, NDArray
 from copilot.config import LeaderConfig
 from copilot.errors import ConfigError, DeviceError
 from copilot.kinematics import RobotModel
+from copilot.realtime import as_helper
 from copilot.timing import PeriodicTimer
 from drivers.imu import GRAVITY
 from drivers.protocol import (
@@ -503,7 +504,9 @@ class LeaderEmulator:
         self._open_port()
         self._t0_ns = time.monotonic_ns()
         self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="leader-emulator", daemon=True)
+        # In the controller's process (tests, the experiment) the firmware thread keeps its place
+        # beside a SCHED_FIFO control loop: it follows the loop one priority below.
+        self._thread = threading.Thread(target=as_helper(self._run), name="leader-emulator", daemon=True)
         self._thread.start()
         return self.port
 

@@ -610,7 +610,8 @@ class SerialLeader(Leader):
             a.setflags(write=False)  # fresh arrays: freezing them is the read-only copy
         self._state = LeaderState(t, q, dq, rot, float(f.gripper), int(f.buttons), int(f.seq))
         self.device_fault = ""
-        self._ready.set()
+        if not self._ready.is_set():  # Event.set takes a lock: once per connect, not per frame
+            self._ready.set()
         if self._probe is not None:
             self._probe(f.seq, f.t_us, t, time.monotonic_ns())
 
