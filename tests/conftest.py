@@ -106,3 +106,38 @@ def no_leaked_children():
     multiprocessing.active_children()
     pytest.fail("the test left child processes running (killed now): "
                 + "; ".join(f"{pid}: {cmd}" for pid, cmd in leaked.items()), pytrace=False)
+
+
+# ------------------------------------------------------------------ leaked real-time scheduling
+def _rt_threads() -> dict[int, tuple[int, int]]:
+    """tid -> (policy, priority) of this process's threads that are not SCHED_OTHER."""
+    out: dict[int, tuple[int, int]] = {}
+    for task in Path(f"/proc/{os.getpid()}/task").iterdir():
+        tid = int(task.name)
+        try:
+            pol = os.sched_getscheduler(tid) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+            prio = os.sched_getparam(tid).sched_priority
+        except OSError:
+            continue  # the thread ended meanwhile
+        if pol in (getattr(os, "SCHED_FIFO", -1), getattr(os, "SCHED_RR", -1)):
+            out[tid] = (pol, prio)
+    return out
+
+
+@pytest.fixture(autouse=True)
+def no_leaked_realtime():
+    """Fail the test that leaves a thread of the test process on a real-time policy, and put it
+    back on SCHED_OTHER: a leaked SCHED_FIFO thread (and every process it forks without
+    SCHED_RESET_ON_FORK) would starve the tests after it on a 2-core machine."""
+    before = set(_rt_threads())
+    yield
+    leaked = {t: v for t, v in _rt_threads().items() if t not in before}
+    if not leaked:
+        return
+    for tid in leaked:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
+    pytest.fail("the test left threads on a real-time policy (reset now): "
+                + ", ".join(f"{tid}: policy {p} priority {q}" for tid, (p, q) in leaked.items()), pytrace=False)

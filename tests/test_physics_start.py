@@ -118,10 +118,16 @@ def test_a_cancelled_connect_leaves_no_physics_process() -> None:
     assert _physics_children() == []
 
 
+def _ordinary() -> None:
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 @pytest.fixture
 def cpu_hogs() -> Iterator[None]:
     """Two busy processes beside the test, as a live fine-tune loads a 2-core machine."""
-    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    # Ordinary processes whatever the test process runs at: a hog that inherited a real-time
+    # policy would starve the machine instead of loading it.
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=_ordinary) for _ in range(2)]
     try:
         yield
     finally:
