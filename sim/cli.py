@@ -84,7 +84,18 @@ def _experiment(args: argparse.Namespace) -> int:
         print(f"{'base (warm-up)':>22}: total {res['base_warmup']['total']:5.1f} %; {res['clips']} clips")
         print(f"wrote {cfg.out}/recipes.json", file=sys.stderr)
         return 0
-    run_experiment(cfg, progress=not args.quiet, echo=echo)
+    from copilot.shutdown import Interrupted, exit_code, signal_name
+
+    try:
+        run_experiment(cfg, progress=not args.quiet, echo=echo)
+    except Interrupted as stop:
+        # The workers are ended and every file is closed or under its temporary name by now. The
+        # interpreter's own teardown after an episode cut short has crashed (SIGSEGV, in the
+        # native libraries' finalisers), which would hide the exit status: leave at once.
+        print(f"copilot: stopped by {signal_name(stop.signum)}", file=sys.stderr)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(exit_code(stop.signum))
     print(f"wrote {cfg.out}/results.json", file=sys.stderr)
     return 0
 

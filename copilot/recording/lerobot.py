@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import shutil
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -431,7 +432,32 @@ def _png_column(pa: Any, blocks: Iterator[NDArray[np.uint8]]) -> Any:
     )
 
 
+@contextlib.contextmanager
+def _keep_scheduling() -> Iterator[None]:
+    """Put the calling thread back on the scheduling policy it had: SVT-AV1 puts the thread that
+    drives its encoder on SCHED_FIFO 99, and an export must not leave the caller's process on a
+    real-time policy (a control loop beside it, or a busy process it forks, would starve the
+    machine)."""
+    try:
+        policy, priority = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    except (AttributeError, OSError):
+        yield
+        return
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, policy, os.sched_param(priority))
+
+
 def export_lerobot(path: str | Path, out: str | Path, cfg: LeRobotExportConfig = LeRobotExportConfig()) -> dict[str, Any]:
+    """Export the episodes under ``path`` as a LeRobotDataset v3.0 at ``out`` (see :func:`_export_lerobot`);
+    the calling thread's scheduling policy is kept whatever the video encoder does to it."""
+    with _keep_scheduling():
+        return _export_lerobot(path, out, cfg)
+
+
+def _export_lerobot(path: str | Path, out: str | Path, cfg: LeRobotExportConfig) -> dict[str, Any]:
     """Write the episodes under ``path`` as a LeRobotDataset v3.0 at ``out`` (a directory).
 
     Demos come first, then clips (each in name order); the dataset is checked first
