@@ -21,7 +21,7 @@ from typing import Any, Callable
 
 from copilot.errors import DeviceError, DeviceTimeout
 
-__all__ = ["portable", "listen_for_shutdown", "await_start", "await_reply", "end_process", "start_off_loop"]
+__all__ = ["portable", "listen_for_shutdown", "await_start", "await_reply", "end_process", "start_off_loop", "shut_down"]
 
 
 def portable(err: BaseException) -> BaseException:
@@ -132,3 +132,18 @@ async def start_off_loop(start: Callable[[], None], stop: Callable[[], None]) ->
     except BaseException:
         await asyncio.shield(loop.run_in_executor(None, stop_when_finished))
         raise
+
+
+def shut_down(conn: Connection | None, proc: mp.process.BaseProcess | None, join_s: float) -> bool:
+    """Ask a child to stop (``"shutdown"`` on its pipe), join it (terminated, then killed, if it
+    will not go: :func:`end_process`), and close the pipe. Either may be None (never started or
+    already gone). Returns True when the child had to be forced."""
+    if conn is not None:
+        try:
+            conn.send("shutdown")
+        except (OSError, ValueError):
+            pass  # it is gone, or the pipe is closed: the join decides
+    forced = end_process(proc, join_s, join_s) if proc is not None else False
+    if conn is not None:
+        conn.close()
+    return forced

@@ -30,7 +30,7 @@ from rich.style import Style
 from textual.strip import Strip
 from textual.widget import Widget
 
-from copilot.child import end_process
+from copilot.child import shut_down
 from copilot.errors import DeviceError
 from copilot.messages import Mode, ModeChange
 
@@ -310,17 +310,8 @@ class DrawProcess:
         self.closed = True
         self.ready = False
         conn, proc = self._conn, self._proc
-        self._conn = None
-        if conn is not None:
-            try:
-                conn.send("shutdown")
-            except (OSError, ValueError):
-                pass
-        if proc is not None:
-            end_process(proc, _JOIN_S, _JOIN_S)
-            self._proc = None
-        if conn is not None:
-            conn.close()
+        self._conn, self._proc = None, None
+        shut_down(conn, proc, _JOIN_S)
 
 
 # ------------------------------------------------------------------------------- the panel

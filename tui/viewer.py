@@ -19,7 +19,7 @@ import time
 from multiprocessing.connection import Connection
 from typing import Any
 
-from copilot.child import end_process, listen_for_shutdown, portable
+from copilot.child import listen_for_shutdown, portable, shut_down
 from copilot.errors import DeviceError
 
 __all__ = ["display_missing", "viewer_main", "ViewerProcess", "VIEWER_HZ"]
@@ -134,12 +134,4 @@ class ViewerProcess:
         """Close the window and end the process."""
         conn, proc = self._conn, self._proc
         self._conn, self._proc = None, None
-        if conn is not None:
-            try:
-                conn.send("shutdown")
-            except (OSError, ValueError):
-                pass
-        if proc is not None:
-            end_process(proc, _JOIN_S, _JOIN_S)
-        if conn is not None:
-            conn.close()
+        shut_down(conn, proc, _JOIN_S)
