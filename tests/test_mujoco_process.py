@@ -361,13 +361,16 @@ def test_realtime_cameras_render_the_moving_arm_without_slowing_the_physics(
         dropped = stats1["dropped_steps"] - stats0["dropped_steps"]
         assert steps == pytest.approx(2000, rel=0.1), (stats0, stats1)
         assert dropped < 0.05 * steps, (stats0, stats1)
-        reads = []
+        # A read hands over the newest frame; it never waits for a render (10-60 ms a frame
+        # here). Reads 2 ms apart therefore see the same frame again and again: a read that
+        # waited for a render would see a new one every time. (Counting frames, not timing
+        # reads, holds on a loaded machine too.)
+        seqs = []
         for _ in range(100):
-            t = time.perf_counter_ns()
-            await cams[0].read()
-            reads.append(time.perf_counter_ns() - t)
+            seqs.append((await cams[0].read()).seq)
             await asyncio.sleep(0.002)
-        assert np.percentile(reads, 99) < 1e6
+        assert len(set(seqs)) < 0.5 * len(seqs), seqs
+        assert seqs == sorted(seqs)  # never an older frame after a newer one
         for cam in cams:
             await cam.close()
 
