@@ -26,6 +26,7 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from copilot import jsonio
 from copilot.config import LeaderConfig
 from copilot.errors import CalibrationError
 from copilot.geometry import is_rotation
@@ -222,7 +223,7 @@ def save_calibration(cal: Calibration, path: str | os.PathLike[str]) -> Path:
     fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
     try:
         with os.fdopen(fd, "w") as fh:
-            json.dump(doc, fh, indent=2)
+            fh.write(jsonio.dumps(doc, indent=2))
             fh.write("\n")
         os.replace(tmp, p)
     except BaseException:

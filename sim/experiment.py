@@ -38,7 +38,6 @@ lateral velocity.
 from __future__ import annotations
 
 import asyncio
-import json
 import math
 import os
 import time
@@ -52,6 +51,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
+from copilot import jsonio
 from copilot.clock import SimClock
 from copilot.config import CopilotConfig, LoopConfig, RecordingConfig
 from copilot.controller import Controller
@@ -1059,7 +1059,7 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
         },
     }
     write_json(out / "results.json", _plain(results))
-    (out / "episodes.jsonl").write_text("".join(json.dumps(_plain(e)) + "\n" for e in log))
+    (out / "episodes.jsonl").write_text("".join(jsonio.dumps(_plain(e)) + "\n" for e in log))
     if echo is not None:
         echo(format_tables(results))
     return results
@@ -1444,7 +1444,7 @@ def run_alpha_study(cfg: AlphaConfig, *, progress: bool = True, echo: Callable[[
             "forward_rms_mm_trials": [round(1000 * v, 2) for v in fwd],
             "alignment_starts_s": [round(v, 2) for v in arrive],
         }
-    (out / "alpha.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_json(out / "alpha.json", summary)
     _plot_alpha(runs, cfg, out / "alpha.png")
     if echo is not None:
         lines = [f"alpha study, {cfg.trials} trials, alignment window {cfg.window_s:.1f} s after the first zero crossing"]

@@ -26,6 +26,7 @@ import h5py
 import numpy as np
 from numpy.typing import NDArray
 
+from copilot import jsonio
 from copilot.errors import DatasetError
 from copilot.recording.schema import (
     EXTENSION,
@@ -464,7 +465,7 @@ def export_robomimic(
                 names.append(name)
                 env_meta = env_meta or _env_args(src)
         data.attrs["total"] = total
-        data.attrs["env_args"] = json.dumps(env_meta)
+        data.attrs["env_args"] = jsonio.dumps(env_meta)
         train, valid = _split(names, valid_fraction, seed)
         dst.create_dataset("mask/train", data=np.array(train, dtype="S"))
         dst.create_dataset("mask/valid", data=np.array(valid, dtype="S"))

@@ -58,6 +58,7 @@ import h5py
 import numpy as np
 from numpy.typing import NDArray
 
+from copilot import jsonio
 from copilot.errors import DatasetError
 from copilot.messages import Source
 from copilot.recording.schema import IMAGE_GROUP, SOURCE_CODES
@@ -600,7 +601,7 @@ def _export(path: str | Path, out: Path, tmp: Path, cfg: LeRobotExportConfig) ->
              if feats[k]["dtype"] != "string"}
     for c in cams:
         stats[IMAGE_PREFIX + c] = histogram_stats(image_hist[c], image_count[c])
-    (tmp / STATS_PATH).write_text(json.dumps(_jsonable(stats), indent=2))
+    (tmp / STATS_PATH).write_text(jsonio.dumps(_jsonable(stats), indent=2))
     ep_path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
     ep_path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.Table.from_pylist(rows), ep_path, compression="snappy")
@@ -620,7 +621,7 @@ def _export(path: str | Path, out: Path, tmp: Path, cfg: LeRobotExportConfig) ->
         "video_path": VIDEO_PATH if cfg.video and cams else None,
         "features": feats,
     }
-    (tmp / INFO_PATH).write_text(json.dumps(info, indent=4))
+    (tmp / INFO_PATH).write_text(jsonio.dumps(info, indent=4))
     if out.exists():
         shutil.rmtree(out) if out.is_dir() else out.unlink()
     tmp.rename(out)
