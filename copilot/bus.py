@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import asyncio
 from collections import deque
+from collections.abc import AsyncIterator
 from dataclasses import dataclass, field, fields
-from typing import AsyncIterator, Generic, TypeVar
+from typing import Generic, TypeVar
 
 from copilot.messages import (
     CameraFrame,
@@ -41,7 +42,7 @@ class Subscription(Generic[T]):
         dropped: messages discarded because this subscriber fell behind.
     """
 
-    def __init__(self, topic: "Topic[T]", maxsize: int) -> None:
+    def __init__(self, topic: Topic[T], maxsize: int) -> None:
         self._topic = topic
         self._items: deque[T] = deque()
         self._maxsize = maxsize
@@ -94,7 +95,7 @@ class Subscription(Generic[T]):
         if w is not None and not w.done():
             w.set_result(None)
 
-    def __enter__(self) -> "Subscription[T]":
+    def __enter__(self) -> Subscription[T]:
         return self
 
     def __exit__(self, *exc: object) -> None:

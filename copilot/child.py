@@ -16,8 +16,9 @@ import multiprocessing as mp
 import pickle
 import threading
 import time
+from collections.abc import Callable
 from multiprocessing.connection import Connection
-from typing import Any, Callable
+from typing import Any
 
 from copilot.errors import DeviceError, DeviceTimeout
 
@@ -50,8 +51,9 @@ def listen_for_shutdown(conn: Connection, on_stop: Callable[[], None], name: str
     return t
 
 
-def await_start(conn: Connection, proc: mp.process.BaseProcess, what: str, *, timeout: float,
-                join_s: float, doing: str = "start") -> Any:
+def await_start(
+    conn: Connection, proc: mp.process.BaseProcess, what: str, *, timeout: float, join_s: float, doing: str = "start"
+) -> Any:
     """The child's start-up reply: the value of its ``(status, value)`` message, after which the
     owner may use it; an ``("error", exc)`` message re-raises ``exc``.
 

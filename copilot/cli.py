@@ -15,7 +15,8 @@ import argparse
 import dataclasses
 import importlib
 import sys
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 from copilot.cliargs import Parser, non_negative_int, positive_float, positive_int, writable_dir, writable_file
 from copilot.errors import CopilotError
@@ -90,13 +91,14 @@ def _run(args: argparse.Namespace) -> int:
         stop = asyncio.Event()
 
         def on_signal(signum: int) -> None:
-            log(f"copilot run: {signal_name(signum)}: stopping (HOLD, closing the open files, stopping the devices); "
-                "a second signal forces the exit")
+            log(
+                f"copilot run: {signal_name(signum)}: stopping (HOLD, closing the open files, stopping the devices); "
+                "a second signal forces the exit"
+            )
             stop.set()
 
         with SHUTDOWN.stopping_with(on_signal, asyncio.get_running_loop()):
-            return await run_headless(cfg, args.duration, log=log, record=args.record,
-                                      leader_options=leader_options, stop=stop)
+            return await run_headless(cfg, args.duration, log=log, record=args.record, leader_options=leader_options, stop=stop)
 
     # A signal while the figures are written is noted; the shutdown is under way already.
     with SHUTDOWN.deferring():
@@ -129,8 +131,11 @@ def _run_summary(stats: dict[str, Any]) -> None:
         )
     if "recording" in stats:
         r = stats["recording"]
-        print(f"recorded {r['demos']} demos, {r['clips']} clips, {r['steps']} steps, {r['dropped']} dropped "
-              f"under {r['dir']}" + (f"; error: {r['error']}" if r["error"] else ""), file=sys.stderr)
+        print(
+            f"recorded {r['demos']} demos, {r['clips']} clips, {r['steps']} steps, {r['dropped']} dropped "
+            f"under {r['dir']}" + (f"; error: {r['error']}" if r["error"] else ""),
+            file=sys.stderr,
+        )
 
 
 def _bench_loop(args: argparse.Namespace) -> int:
@@ -151,19 +156,28 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--sim", action="store_true", help="simulated leader and MuJoCo follower")
     run.add_argument("--headless", action="store_true", help="no console: run the scenario and exit")
     run.add_argument("--duration", type=positive_float, default=10.0, help="run length [s]")
-    run.add_argument("--stats-json", default=None, metavar="FILE",
-                     help="write the run statistics to this file (checked writable before the run; default: none)")
-    run.add_argument("--config", default=None, help="TOML configuration (default: the simulated setup)")
-    run.add_argument("--record", default=None, metavar="DIR", help="record demos and takeover clips under DIR (created; default: no recording)")
     run.add_argument(
-        "--leader", default=None, metavar="DRIVER",
-        help="leader driver, overriding the config (sim, emulated: the real serial driver on the firmware emulator; "
-             "default: the config's)",
+        "--stats-json",
+        default=None,
+        metavar="FILE",
+        help="write the run statistics to this file (checked writable before the run; default: none)",
+    )
+    run.add_argument("--config", default=None, help="TOML configuration (default: the simulated setup)")
+    run.add_argument(
+        "--record", default=None, metavar="DIR", help="record demos and takeover clips under DIR (created; default: no recording)"
     )
     run.add_argument(
-        "--leader-faults", default=None, metavar="PROFILE",
-        help="faults of the emulated leader: noisy (bit flips, garbage) or disconnect (port away at 5 s for 2 s; "
-             "default: none)",
+        "--leader",
+        default=None,
+        metavar="DRIVER",
+        help="leader driver, overriding the config (sim, emulated: the real serial driver on the firmware emulator; "
+        "default: the config's)",
+    )
+    run.add_argument(
+        "--leader-faults",
+        default=None,
+        metavar="PROFILE",
+        help="faults of the emulated leader: noisy (bit flips, garbage) or disconnect (port away at 5 s for 2 s; default: none)",
     )
     run.set_defaults(func=_run)
 
@@ -188,13 +202,22 @@ def _add_bench(sub: argparse._SubParsersAction) -> argparse._SubParsersAction:
 
     lp = bsub.add_parser("loop", help="the 1 kHz control loop on the simulated devices")
     lp.add_argument("--duration", type=positive_float, default=10.0, help="measured time [s], per run")
-    lp.add_argument("--load", type=non_negative_int, default=0,
-                    help="also run beside this many CPU-hog processes; both runs in one JSON (quiet, loaded) "
-                         "(default: 0, the quiet run only)")
-    lp.add_argument("--during-finetune", action="store_true",
-                    help="the second run beside a real fine-tune instead of hogs (default: off)")
-    lp.add_argument("--realtime", choices=("auto", "off", "required"), default=None,
-                    help="override [loops] realtime (default: the config's, auto)")
+    lp.add_argument(
+        "--load",
+        type=non_negative_int,
+        default=0,
+        help="also run beside this many CPU-hog processes; both runs in one JSON (quiet, loaded) "
+        "(default: 0, the quiet run only)",
+    )
+    lp.add_argument(
+        "--during-finetune", action="store_true", help="the second run beside a real fine-tune instead of hogs (default: off)"
+    )
+    lp.add_argument(
+        "--realtime",
+        choices=("auto", "off", "required"),
+        default=None,
+        help="override [loops] realtime (default: the config's, auto)",
+    )
     lp.add_argument("--config", default=None, help="TOML configuration (default: the simulated setup)")
     lp.add_argument("--json", action="store_true", help="print compact JSON on one line")
     lp.set_defaults(func=_bench_loop)
@@ -209,9 +232,12 @@ EXTENSIONS: tuple[str, ...] = ("drivers.cli", "drivers.can_cli", "copilot.record
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser (also used by the tests)."""
-    parser = Parser(prog="copilot", description=DESCRIPTION,
-                    epilog="exit status: 0 done, 1 failed, 2 bad argument or configuration, "
-                           "128+N stopped by signal N (130 Ctrl-C, 143 SIGTERM) after a safe shutdown")
+    parser = Parser(
+        prog="copilot",
+        description=DESCRIPTION,
+        epilog="exit status: 0 done, 1 failed, 2 bad argument or configuration, "
+        "128+N stopped by signal N (130 Ctrl-C, 143 SIGTERM) after a safe shutdown",
+    )
     parser.add_argument("--version", action="version", version=f"copilot {version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_run(sub)

@@ -16,8 +16,9 @@ import math
 import os
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, NoReturn
+from typing import Any, NoReturn
 
 from copilot.errors import ConfigError
 
@@ -195,8 +196,14 @@ class _Formatter(argparse.HelpFormatter):
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
         d = action.default
-        if (not action.option_strings or d is None or d is False or d is argparse.SUPPRESS
-                or "default" in text.lower() or isinstance(action, argparse._HelpAction)):
+        if (
+            not action.option_strings
+            or d is None
+            or d is False
+            or d is argparse.SUPPRESS
+            or "default" in text.lower()
+            or isinstance(action, argparse._HelpAction)
+        ):
             return text
         shown = " ".join(map(str, d)) if isinstance(d, (list, tuple)) else "%(default)s"
         return f"{text} (default: {shown})" if text else f"default: {shown}"

@@ -12,9 +12,10 @@ import copy
 import dataclasses
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, get_args, get_origin, get_type_hints
+from typing import Any, get_args, get_origin, get_type_hints
 
 import numpy as np
 
@@ -218,8 +219,15 @@ class LeaderConfig:
         _positive("friction_smoothing", self.friction_smoothing)
         _positive("connect_timeout_s", self.connect_timeout_s)
         _positive("reconnect_interval_s", self.reconnect_interval_s)
-        for name in ("imu_gyro_noise", "imu_gyro_bias_init", "imu_accel_noise", "imu_accel_gate", "imu_mag_noise",
-                     "imu_update_hz", "imu_rest_gyro"):
+        for name in (
+            "imu_gyro_noise",
+            "imu_gyro_bias_init",
+            "imu_accel_noise",
+            "imu_accel_gate",
+            "imu_mag_noise",
+            "imu_update_hz",
+            "imu_rest_gyro",
+        ):
             _positive(name, getattr(self, name))
         _nonneg("imu_gyro_bias_walk", self.imu_gyro_bias_walk)
         _nonneg("imu_rest_s", self.imu_rest_s)
@@ -318,9 +326,16 @@ class FrankaConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name}: must be true or false, got {getattr(self, name)!r}")
         for name, n in (
-            ("lower_torque_thresholds", 7), ("upper_torque_thresholds", 7), ("lower_force_thresholds", 6),
-            ("upper_force_thresholds", 6), ("joint_impedance", 7), ("kp", 7), ("kd", 7), ("max_velocity", 7),
-            ("max_acceleration", 7), ("max_jerk", 7),
+            ("lower_torque_thresholds", 7),
+            ("upper_torque_thresholds", 7),
+            ("lower_force_thresholds", 6),
+            ("upper_force_thresholds", 6),
+            ("joint_impedance", 7),
+            ("kp", 7),
+            ("kd", 7),
+            ("max_velocity", 7),
+            ("max_acceleration", 7),
+            ("max_jerk", 7),
         ):
             value = getattr(self, name)
             _vector(name, value, n)
@@ -678,8 +693,13 @@ def _count(name: str, value: int, lo: int, hi: int) -> None:
 
 def _plain_name(name: str, value: str) -> None:
     # These names become directory and HDF5 dataset names: no separators, nothing hidden.
-    if not (isinstance(value, str) and value and value.strip() == value and not value.startswith(".")
-            and not any(c in value for c in '/\\:*?"<>|')):
+    if not (
+        isinstance(value, str)
+        and value
+        and value.strip() == value
+        and not value.startswith(".")
+        and not any(c in value for c in '/\\:*?"<>|')
+    ):
         raise ConfigError(f"{name}: must be a plain name (no '/', '\\', ':' or leading '.'), got {value!r}")
 
 
@@ -706,7 +726,9 @@ class CameraConfig:
     def __post_init__(self) -> None:
         _plain_name("name", self.name)
         if not (isinstance(self.source, str) and self.source.strip()):
-            raise ConfigError(f"source: must name a camera source (pattern, mujoco:<camera>, opencv:<index|path>), got {self.source!r}")
+            raise ConfigError(
+                f"source: must name a camera source (pattern, mujoco:<camera>, opencv:<index|path>), got {self.source!r}"
+            )
         _count("width", self.width, 8, 8192)
         _count("height", self.height, 8, 8192)
         _positive("fps", self.fps)

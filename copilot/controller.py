@@ -22,8 +22,9 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Any, Awaitable, Callable
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,8 +32,8 @@ from numpy.typing import NDArray
 from copilot.bus import Bus
 from copilot.clock import MONOTONIC, Clock, SimClock
 from copilot.config import CopilotConfig
-from copilot.errors import CopilotError, DeviceError
 from copilot.devices import Follower, Leader
+from copilot.errors import CopilotError, DeviceError
 from copilot.geometry import Pose, readonly
 from copilot.kinematics import RobotModel
 from copilot.mapping import LeaderFollowerMap, OrientationMap, WorkspaceBox, WorkspaceMap
@@ -244,8 +245,9 @@ class Controller:
         await self.leader.connect()
         await self.follower.connect()
         lc = self.cfg.loops
-        section = RealtimeSection(lc.realtime, lc.priority, mlock=lc.mlockall,
-                                  cpus=cpu_plan(lc.affinity).control, what="control loop")
+        section = RealtimeSection(
+            lc.realtime, lc.priority, mlock=lc.mlockall, cpus=cpu_plan(lc.affinity).control, what="control loop"
+        )
         try:
             self.realtime = section.__enter__()
         except BaseException:
@@ -272,7 +274,7 @@ class Controller:
             if duration_s is not None:
                 try:
                     await asyncio.wait_for(self.stopping.wait(), duration_s)
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     pass
             else:
                 await self.stopping.wait()
@@ -283,9 +285,7 @@ class Controller:
             await asyncio.gather(*tasks, return_exceptions=True)
             await self.shutdown()
 
-    async def run_lockstep(
-        self, duration_s: float, advance: Callable[[float], Awaitable[None]] | None = None
-    ) -> None:
+    async def run_lockstep(self, duration_s: float, advance: Callable[[float], Awaitable[None]] | None = None) -> None:
         """Run in simulated time: each tick first advances the simulation by one period.
 
         The clock must be a :class:`~copilot.clock.SimClock` shared with the simulated devices;
@@ -330,7 +330,7 @@ class Controller:
             self._enter_hold(self.clock.now_ns(), "shutdown")
         try:
             await self.follower.command(FollowerCommand(self.clock.now_ns(), self._held, self._last_gripper, Source.HOLD))
-        except Exception:  # the device may already be gone; closing still matters
+        except Exception:  # noqa: BLE001 - the device may already be gone; closing still matters
             pass
         await self.leader.close()
         await self.follower.close()

@@ -77,13 +77,11 @@ class Device(DeviceInfo, Generic[StateT, CommandT]):
             raise DeviceError(f"{self.name}: command() before connect()")
         await self._command(cmd)
 
-    async def __aenter__(self) -> "Device[StateT, CommandT]":
+    async def __aenter__(self) -> Device[StateT, CommandT]:
         await self.connect()
         return self
 
-    async def __aexit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
+    async def __aexit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
         await self.close()
 
     @abc.abstractmethod

@@ -51,9 +51,7 @@ class FrameNotFoundError(KinematicsError, LookupError):
         self.frame = frame
         self.available = list(available)
         where = f" in {urdf}" if urdf else ""
-        super().__init__(
-            f"unknown frame {frame!r}{where}; frames that exist: {', '.join(self.available)}"
-        )
+        super().__init__(f"unknown frame {frame!r}{where}; frames that exist: {', '.join(self.available)}")
 
     def __str__(self) -> str:  # LookupError would otherwise repr() the message
         return str(self.args[0])

@@ -66,7 +66,7 @@ class Pose:
     rotation: FloatArray
 
     @staticmethod
-    def of(position: ArrayLike, rotation: ArrayLike | None = None) -> "Pose":
+    def of(position: ArrayLike, rotation: ArrayLike | None = None) -> Pose:
         """Build a read-only pose; ``rotation`` defaults to identity."""
         rot = np.eye(3) if rotation is None else rotation
         return Pose(readonly(position, (3,)), readonly(rot, (3, 3)))

@@ -86,7 +86,7 @@ class CompiledChain:
     lim: NDArray[np.float64]
 
     @staticmethod
-    def of(model: pin.Model, frame_id: int, lower: NDArray[np.float64], upper: NDArray[np.float64]) -> "CompiledChain":
+    def of(model: pin.Model, frame_id: int, lower: NDArray[np.float64], upper: NDArray[np.float64]) -> CompiledChain:
         """The chain of a Pinocchio model whose joints each have one degree of freedom.
 
         Raises:
@@ -630,15 +630,36 @@ def cache_hits() -> tuple[int, int]:
     return hits, misses
 
 
-def opt_vector(pos_weight: float, rot_weight: float, pos_tol: float, rot_tol: float, damping: float,
-               singular_damping: float, singular_threshold: float, max_step: float, posture_gain: float,
-               posture_step: float, stall_iters: int, max_iters: int, restart_candidates: int) -> NDArray[np.float64]:
+def opt_vector(
+    pos_weight: float,
+    rot_weight: float,
+    pos_tol: float,
+    rot_tol: float,
+    damping: float,
+    singular_damping: float,
+    singular_threshold: float,
+    max_step: float,
+    posture_gain: float,
+    posture_step: float,
+    stall_iters: int,
+    max_iters: int,
+    restart_candidates: int,
+) -> NDArray[np.float64]:
     """The IK settings as the compiled solver reads them (see ``IKOptions`` for units)."""
     v = np.zeros(OPT_SIZE)
     w = np.array([pos_weight] * 3 + [rot_weight] * 3)
     v[0:6] = w
     v[6:12] = w * w
     v[12:18] = [pos_tol**-2] * 3 + [rot_tol**-2] * 3
-    v[18:27] = (damping, singular_damping, singular_threshold, max_step, posture_gain, posture_step, stall_iters, max_iters,
-                restart_candidates)
+    v[18:27] = (
+        damping,
+        singular_damping,
+        singular_threshold,
+        max_step,
+        posture_gain,
+        posture_step,
+        stall_iters,
+        max_iters,
+        restart_candidates,
+    )
     return v

@@ -26,10 +26,10 @@ import os
 import tempfile
 import warnings
 import xml.etree.ElementTree as ET
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
-from typing import Iterator
 
 import eigenpy
 import numpy as np
@@ -69,6 +69,7 @@ def example_robot_data_dir() -> Path:
 def reference_leader_urdf() -> Path:
     """The URDF of the paper's 3-DoF tabletop leader shipped with copilot (handle frame ``handle``)."""
     return Path(__file__).with_name("robots") / "reference_leader.urdf"
+
 
 _COMPILED: ModuleType | None = None
 _COMPILED_FAILURE: str = ""
@@ -299,7 +300,7 @@ class _JointSpace:
     circ_q: NDArray[np.intp] = field(default_factory=lambda: np.zeros(0, np.intp))
 
     @staticmethod
-    def of(model: pin.Model) -> "_JointSpace":
+    def of(model: pin.Model) -> _JointSpace:
         space = _JointSpace(nq=model.nq, trivial=model.nq == model.nv)
         plain_v, plain_q, circ_v, circ_q = [], [], [], []
         for j in range(1, model.njoints):
@@ -353,9 +354,7 @@ class RobotModel:
         KinematicsError: no joint moves the frame, or a joint type is not supported.
     """
 
-    def __init__(
-        self, urdf: str | os.PathLike[str], ee_frame: str, *, locked: dict[str, float] | None = None
-    ) -> None:
+    def __init__(self, urdf: str | os.PathLike[str], ee_frame: str, *, locked: dict[str, float] | None = None) -> None:
         self.urdf_path = resolve_urdf(urdf)
         full = _load_urdf(self.urdf_path)
         self.name: str = full.name
@@ -389,9 +388,7 @@ class RobotModel:
         # URDFs without a <limit> give +-max float; treat those as unbounded.
         lower[lower < -1e10] = -np.inf
         upper[upper > 1e10] = np.inf
-        self.limits = JointLimits(
-            readonly(lower), readonly(upper), readonly(m.velocityLimit), readonly(m.effortLimit)
-        )
+        self.limits = JointLimits(readonly(lower), readonly(upper), readonly(m.velocityLimit), readonly(m.effortLimit))
         self._lo, self._hi = self.limits.lower, self.limits.upper
         self._weight_cache: dict[tuple[int, bool], tuple[object, ...]] = {}
         self._chain = None
@@ -446,8 +443,21 @@ class RobotModel:
         return q
 
     # The compiled solver's buffers (views into one another) and module are rebuilt on unpickling.
-    _TRANSIENT = ("_kc", "_chain", "_vec", "_vec_p", "_vec_r", "_vec_q", "_vec_posture", "_state", "_work",
-                  "_no_starts", "_fk_q", "_sampling", "_opt_cache")
+    _TRANSIENT = (
+        "_kc",
+        "_chain",
+        "_vec",
+        "_vec_p",
+        "_vec_r",
+        "_vec_q",
+        "_vec_posture",
+        "_state",
+        "_work",
+        "_no_starts",
+        "_fk_q",
+        "_sampling",
+        "_opt_cache",
+    )
 
     def __getstate__(self) -> dict[str, object]:
         return {k: v for k, v in self.__dict__.items() if k not in self._TRANSIENT}
@@ -459,7 +469,7 @@ class RobotModel:
         self.ik_backend_reason = reason
         self.posture = self._posture
 
-    def copy(self) -> "RobotModel":
+    def copy(self) -> RobotModel:
         """An independent model with its own Pinocchio buffer (for use from another thread)."""
         twin = object.__new__(RobotModel)
         twin.urdf_path, twin.name, twin.gripper_joints = self.urdf_path, self.name, self.gripper_joints
@@ -640,9 +650,21 @@ class RobotModel:
             if len(self._opt_cache) > 16:
                 self._opt_cache.clear()
             o = opts
-            vec_o = self._kc.opt_vector(o.pos_weight, o.rot_weight, o.pos_tol, o.rot_tol, o.damping, o.singular_damping,
-                                        o.singular_threshold, o.max_step, o.posture_gain, o.posture_step,
-                                        o.stall_iters, o.max_iters, o.restart_candidates)
+            vec_o = self._kc.opt_vector(
+                o.pos_weight,
+                o.rot_weight,
+                o.pos_tol,
+                o.rot_tol,
+                o.damping,
+                o.singular_damping,
+                o.singular_threshold,
+                o.max_step,
+                o.posture_gain,
+                o.posture_step,
+                o.stall_iters,
+                o.max_iters,
+                o.restart_candidates,
+            )
             cached = self._opt_cache[id(opts)] = (vec_o, opts)  # keeps opts alive: its id stays unique
         opt = cached[0]
         vec, state, chain = self._vec, self._state, self._chain
@@ -675,9 +697,7 @@ class RobotModel:
         q.setflags(write=False)
         return IKResult(q, converged, pos_err, rot_err, iters)
 
-    def _attempt(
-        self, p_t: FloatArray, r_t: FloatArray | None, q: FloatArray, o: IKOptions, budget: int
-    ) -> _Attempt:
+    def _attempt(self, p_t: FloatArray, r_t: FloatArray | None, q: FloatArray, o: IKOptions, budget: int) -> _Attempt:
         # The hot path of every control tick: few numpy calls, squared norms, in-place updates.
         model, data, fid, space = self._model, self._data, self._fid, self._space
         lo, hi = self._lo, self._hi

@@ -154,9 +154,7 @@ class WorkspaceMap:
         rot = _rotation("WorkspaceMap.alignment", self.alignment)
         if self.box is not None and not isinstance(self.box, WorkspaceBox):
             raise MappingError(f"WorkspaceMap.box must be a WorkspaceBox or None, got {self.box!r}")
-        c_t_config = (
-            c_t if self.c_t_config is None else _array("WorkspaceMap.c_t_config", self.c_t_config, (3,))
-        )
+        c_t_config = c_t if self.c_t_config is None else _array("WorkspaceMap.c_t_config", self.c_t_config, (3,))
         object.__setattr__(self, "alpha", alpha)
         object.__setattr__(self, "c_l", _array("WorkspaceMap.c_l", self.c_l, (3,)))
         object.__setattr__(self, "c_t", c_t)
@@ -274,9 +272,7 @@ class LeaderFollowerMap:
         if not isinstance(self.position, WorkspaceMap):
             raise MappingError(f"LeaderFollowerMap.position must be a WorkspaceMap, got {self.position!r}")
         if not isinstance(self.orientation, OrientationMap):
-            raise MappingError(
-                f"LeaderFollowerMap.orientation must be an OrientationMap, got {self.orientation!r}"
-            )
+            raise MappingError(f"LeaderFollowerMap.orientation must be an OrientationMap, got {self.orientation!r}")
         diff = float(np.max(np.abs(self.position.alignment - self.orientation.alignment)))
         if diff > _ALIGNMENT_MATCH_TOL:
             raise MappingError(

@@ -94,7 +94,7 @@ class KinematicPipeline:
             res = self.leader.ik_position(handle.position, q_l_warm, self.leader_ik)
         return MirrorResult(res, handle)
 
-    def with_mapping(self, mapping: LeaderFollowerMap) -> "KinematicPipeline":
+    def with_mapping(self, mapping: LeaderFollowerMap) -> KinematicPipeline:
         """The same pipeline with a new map (after an alpha change or a re-anchor)."""
         twin = object.__new__(KinematicPipeline)
         twin.__dict__.update(self.__dict__)

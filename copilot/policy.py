@@ -11,14 +11,15 @@ from __future__ import annotations
 import abc
 import asyncio
 import importlib
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
-from typing import Any, Callable, Coroutine
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from copilot.errors import ConfigError
 from copilot.clock import MONOTONIC, Clock
+from copilot.errors import ConfigError
 from copilot.messages import FollowerCommand, FollowerState, Source, vec
 
 __all__ = ["Observation", "PolicyOutput", "Policy", "POLICIES", "make_policy", "policy_from_config", "PolicyRunner"]
@@ -47,7 +48,7 @@ class Observation:
     extra: FloatArray = field(default_factory=lambda: vec(np.zeros(0)))
 
     @staticmethod
-    def of(state: FollowerState) -> "Observation":
+    def of(state: FollowerState) -> Observation:
         """The observation of a follower state alone."""
         return Observation(state.t_ns, state.q, state.dq, state.gripper)
 
@@ -155,7 +156,7 @@ class PolicyRunner:
         policy = self.policy
         try:
             out = await asyncio.to_thread(policy.act, obs) if policy.blocking and not inline else policy.act(obs)
-        except Exception as err:  # a failing policy must not take the controller down
+        except Exception as err:  # noqa: BLE001 - a failing policy must not take the controller down
             self.errors += 1
             self.last_error = f"{type(err).__name__}: {err}"
             return None

@@ -30,15 +30,28 @@ import gc
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 from copilot.errors import ConfigError
 
 __all__ = [
-    "RealtimeStatus", "RealtimeRefused", "RealtimeSection", "request_realtime", "restore",
-    "yield_background", "background_threads", "cpu_plan", "CpuPlan", "SlackCollector", "HOW_TO_GRANT",
-    "current_policy", "refusal_text", "warn_refused", "helper_thread", "as_helper",
+    "RealtimeStatus",
+    "RealtimeRefused",
+    "RealtimeSection",
+    "request_realtime",
+    "restore",
+    "yield_background",
+    "background_threads",
+    "cpu_plan",
+    "CpuPlan",
+    "SlackCollector",
+    "HOW_TO_GRANT",
+    "current_policy",
+    "refusal_text",
+    "warn_refused",
+    "helper_thread",
+    "as_helper",
 ]
 
 HOW_TO_GRANT = (
@@ -82,8 +95,14 @@ class RealtimeStatus:
     reason: str | None = None
 
     def as_dict(self) -> dict[str, object]:
-        return {"realtime": self.realtime, "policy": self.policy, "priority": self.priority,
-                "cpus": list(self.cpus), "mlocked": self.mlocked, "reason": self.reason}
+        return {
+            "realtime": self.realtime,
+            "policy": self.policy,
+            "priority": self.priority,
+            "cpus": list(self.cpus),
+            "mlocked": self.mlocked,
+            "reason": self.reason,
+        }
 
 
 @dataclass(frozen=True, slots=True)
@@ -230,7 +249,7 @@ def request_realtime(
     pol, prio = current_policy()
     if reason is not None:
         if mode == "required":
-            raise RealtimeRefused(f"[loops] realtime = \"required\": {refusal_text(what, reason)}")
+            raise RealtimeRefused(f'[loops] realtime = "required": {refusal_text(what, reason)}')
         if warn is not None:
             _warn_once(warn, refusal_text(what, reason))
     return RealtimeStatus(pol == "fifo", pol, prio, _available_cpus(), mlocked, reason)
@@ -308,7 +327,7 @@ class helper_thread:
     reader): while the loop runs SCHED_FIFO (a :class:`RealtimeSection` is active, now or later)
     the thread runs SCHED_FIFO one priority below it, and back at its own policy afterwards."""
 
-    def __enter__(self) -> "helper_thread":
+    def __enter__(self) -> helper_thread:
         import threading
 
         self._tid = threading.get_native_id()
@@ -376,8 +395,11 @@ def yield_background(nice: int = 10, *, policy: str = "batch", cpus: tuple[int, 
     Raises:
         ConfigError: ``policy`` is not one of the three.
     """
-    names = {"batch": getattr(os, "SCHED_BATCH", None), "idle": getattr(os, "SCHED_IDLE", None),
-             "other": getattr(os, "SCHED_OTHER", None)}
+    names = {
+        "batch": getattr(os, "SCHED_BATCH", None),
+        "idle": getattr(os, "SCHED_IDLE", None),
+        "other": getattr(os, "SCHED_OTHER", None),
+    }
     if policy not in names:
         raise ConfigError(f"policy: must be batch, idle or other, got {policy!r}")
     got: dict[str, object] = {"policy": "other", "nice": 0}

@@ -7,7 +7,8 @@ kinematic model and keyword options, and returns an unconnected device.
 from __future__ import annotations
 
 import importlib
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from copilot.config import CopilotConfig
 from copilot.devices import Follower, Leader

@@ -76,7 +76,7 @@ class BlockLayout:
                 raise ValueError(f"bad field {f}")
 
     @classmethod
-    def of(cls, fields: Iterable[tuple[str, str, int] | tuple[str, str]]) -> "BlockLayout":
+    def of(cls, fields: Iterable[tuple[str, str, int] | tuple[str, str]]) -> BlockLayout:
         """A layout from ``(name, kind[, count])`` tuples."""
         return cls(tuple(Field(*f) for f in fields))
 
@@ -100,10 +100,7 @@ class BlockLayout:
 
 def _views(buf: memoryview | np.ndarray, layout: BlockLayout) -> dict[str, np.ndarray]:
     offsets = layout.offsets()
-    return {
-        f.name: np.ndarray((f.count,), dtype=_DTYPES[f.kind], buffer=buf, offset=offsets[f.name])
-        for f in layout.fields
-    }
+    return {f.name: np.ndarray((f.count,), dtype=_DTYPES[f.kind], buffer=buf, offset=offsets[f.name]) for f in layout.fields}
 
 
 class Snapshot:

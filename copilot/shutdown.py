@@ -27,10 +27,19 @@ import multiprocessing
 import os
 import signal
 import threading
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
-__all__ = ["SIGNALS", "TERMINAL_SIGNALS", "Interrupted", "Shutdown", "SHUTDOWN", "exit_code", "shield_children", "signal_name",
-           "unshield_children"]
+__all__ = [
+    "SIGNALS",
+    "TERMINAL_SIGNALS",
+    "Interrupted",
+    "Shutdown",
+    "SHUTDOWN",
+    "exit_code",
+    "shield_children",
+    "signal_name",
+    "unshield_children",
+]
 
 SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
@@ -99,7 +108,7 @@ class Shutdown:
         self._force_hooks.clear()
 
     @contextlib.contextmanager
-    def installed(self) -> Iterator["Shutdown"]:
+    def installed(self) -> Iterator[Shutdown]:
         """:meth:`install` for the block, :meth:`uninstall` after it."""
         self.install()
         try:
@@ -114,6 +123,7 @@ class Shutdown:
 
         A signal that came before (during start-up) calls ``stop`` at once.
         """
+
         def call(signum: int) -> None:
             if loop is None:
                 stop(signum)

@@ -188,7 +188,7 @@ class PeriodicTimer:
             os.close(self._fd)
             self._fd = -1
 
-    def __enter__(self) -> "PeriodicTimer":
+    def __enter__(self) -> PeriodicTimer:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -19,9 +19,10 @@ import math
 import os
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -124,7 +125,7 @@ class EncoderMap:
     reference: FloatArray
 
     @staticmethod
-    def of(cfg: LeaderConfig, cal: Calibration) -> "EncoderMap":
+    def of(cfg: LeaderConfig, cal: Calibration) -> EncoderMap:
         """The map for a configured device and its calibration."""
         cpr = np.asarray(cfg.counts_per_rev, dtype=np.float64)
         gear = np.asarray(cfg.gear_ratio, dtype=np.float64)
@@ -236,9 +237,7 @@ def _tuples(v: Any) -> Any:
     return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
 
 
-def load_calibration(
-    path: str | os.PathLike[str], *, joints: int | None = None, device_id: int | None = None
-) -> Calibration:
+def load_calibration(path: str | os.PathLike[str], *, joints: int | None = None, device_id: int | None = None) -> Calibration:
     """Read a calibration file and check it against the device when ``joints`` / ``device_id`` are given.
 
     Raises:
@@ -246,8 +245,7 @@ def load_calibration(
     """
     if not str(path):
         raise CalibrationError(
-            "no leader calibration configured: set [leader] calibration = \"PATH\" and record it with "
-            "`copilot calibrate leader`"
+            'no leader calibration configured: set [leader] calibration = "PATH" and record it with `copilot calibrate leader`'
         )
     p = Path(path)
     try:

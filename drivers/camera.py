@@ -139,8 +139,14 @@ class PatternCamera(_ThreadedCamera):
     """
 
     def __init__(
-        self, name: str = "pattern", *, width: int = 320, height: int = 240, fps: float = 30.0,
-        noise: int = 8, clock: Clock = MONOTONIC,
+        self,
+        name: str = "pattern",
+        *,
+        width: int = 320,
+        height: int = 240,
+        fps: float = 30.0,
+        noise: int = 8,
+        clock: Clock = MONOTONIC,
     ) -> None:
         super().__init__(name, width, height, fps, clock)
         if not 0 <= noise <= 255:
@@ -197,8 +203,15 @@ class OpenCVCamera(_ThreadedCamera):
     """
 
     def __init__(
-        self, name: str, source: int | str, *, width: int = 320, height: int = 240, fps: float = 30.0,
-        loop: bool = True, clock: Clock = MONOTONIC,
+        self,
+        name: str,
+        source: int | str,
+        *,
+        width: int = 320,
+        height: int = 240,
+        fps: float = 30.0,
+        loop: bool = True,
+        clock: Clock = MONOTONIC,
     ) -> None:
         super().__init__(name, width, height, fps, clock)
         if isinstance(source, str) and source.strip().isdigit():

@@ -19,8 +19,9 @@ from __future__ import annotations
 
 import asyncio
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -82,8 +83,12 @@ class CanArmJoint:
     def motor_map(self) -> JointMotor:
         """The joint-to-motor map the motor layer uses."""
         return JointMotor(
-            motor_id=self.motor_id, limits=motor_limits(self.motor, f"joints.{self.joint}.motor"),
-            sign=self.sign, offset=self.offset, gear=self.gear, name=self.joint,
+            motor_id=self.motor_id,
+            limits=motor_limits(self.motor, f"joints.{self.joint}.motor"),
+            sign=self.sign,
+            offset=self.offset,
+            gear=self.gear,
+            name=self.joint,
         )
 
 
@@ -124,7 +129,7 @@ class CanArmConfig:
     max_rate_hz: float = 500.0
 
     def __post_init__(self) -> None:
-        self.settings  # validates interface, channel, bitrate and the id convention
+        _ = self.settings  # validates interface, channel, bitrate and the id convention
         _number("stale_ms", self.stale_ms, positive=True)
         _number("enable_timeout_s", self.enable_timeout_s, positive=True)
         _number("limit_tolerance", self.limit_tolerance, nonneg=True)
@@ -145,12 +150,16 @@ class CanArmConfig:
     def settings(self) -> CanSettings:
         """The bus settings."""
         return CanSettings(
-            interface=self.interface, channel=self.channel, bitrate=self.bitrate,
-            host_id=self.host_id, id_bits=self.id_bits, max_rate_hz=self.max_rate_hz,
+            interface=self.interface,
+            channel=self.channel,
+            bitrate=self.bitrate,
+            host_id=self.host_id,
+            id_bits=self.id_bits,
+            max_rate_hz=self.max_rate_hz,
         )
 
     @classmethod
-    def from_table(cls, table: Mapping[str, Any], where: str = "[follower.can]") -> "CanArmConfig":
+    def from_table(cls, table: Mapping[str, Any], where: str = "[follower.can]") -> CanArmConfig:
         """Validate the parsed ``[follower.can]`` TOML table; every error names the key.
 
         Top-level keys are those of this class, plus ``motor``, ``kp`` and ``kd``: the defaults of
@@ -181,7 +190,9 @@ class CanArmConfig:
                     raise ConfigError(f"{jw}.motor: must be a motor model name, got {m!r}")
                 joints.append(
                     CanArmJoint(
-                        joint=name, motor_id=jt["id"], motor=m,
+                        joint=name,
+                        motor_id=jt["id"],
+                        motor=m,
                         sign=_number(f"{jw}.sign", jt.get("sign", 1.0)),
                         offset=_number(f"{jw}.offset", jt.get("offset", 0.0)),
                         gear=_number(f"{jw}.gear", jt.get("gear", 1.0), positive=True),

@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Callable, Iterable, Mapping, Sequence
 
 import can
 
@@ -45,7 +45,18 @@ from drivers.mit_motor import (
     unpack_reply,
 )
 
-__all__ = ["CanSettings", "JointMotor", "StampedReply", "MotorBus", "COUNTERS", "joint_motors", "check_ranges", "frame_bits", "bus_load", "check_bus_load"]
+__all__ = [
+    "CanSettings",
+    "JointMotor",
+    "StampedReply",
+    "MotorBus",
+    "COUNTERS",
+    "joint_motors",
+    "check_ranges",
+    "frame_bits",
+    "bus_load",
+    "check_bus_load",
+]
 
 COUNTERS = (
     "frames_ok",  # replies decoded and stored
@@ -176,9 +187,7 @@ class JointMotor:
         """The motor set-point for a joint target ``q`` [rad], ``dq`` [rad/s], joint gains
         ``kp`` [N m/rad] and ``kd`` [N m s/rad] and a joint feed-forward ``tau`` [N m]."""
         g, s = self.gear, self.sign
-        return MitCommand(
-            p_des=s * g * (q - self.offset), v_des=s * g * dq, kp=kp / (g * g), kd=kd / (g * g), t_ff=s * tau / g
-        )
+        return MitCommand(p_des=s * g * (q - self.offset), v_des=s * g * dq, kp=kp / (g * g), kd=kd / (g * g), t_ff=s * tau / g)
 
 
 @dataclass(frozen=True, slots=True)
@@ -272,8 +281,7 @@ class MotorBus:
             s = self.settings
             if s.interface not in can.VALID_INTERFACES:
                 raise ConfigError(
-                    f"interface: unknown python-can interface {s.interface!r}; valid: "
-                    f"{', '.join(sorted(can.VALID_INTERFACES))}"
+                    f"interface: unknown python-can interface {s.interface!r}; valid: {', '.join(sorted(can.VALID_INTERFACES))}"
                 )
             try:
                 self._bus = can.Bus(interface=s.interface, channel=s.channel, bitrate=s.bitrate)
@@ -282,14 +290,11 @@ class MotorBus:
                     f"python-can's {s.interface!r} interface needs a package that is not installed: {err}"
                 ) from err
             except (can.CanError, OSError, ValueError) as err:
-                raise ConnectionLost(
-                    f"cannot open CAN interface {s.interface!r} channel {s.channel!r}: {err}"
-                ) from err
+                raise ConnectionLost(f"cannot open CAN interface {s.interface!r} channel {s.channel!r}: {err}") from err
         self._stop.clear()
         # The control loop reads what this thread receives: while the loop runs SCHED_FIFO, so does
         # this thread, one priority below (copilot.realtime.helper_thread).
-        self._thread = threading.Thread(target=as_helper(self._rx_loop), name=f"can-rx-{self.settings.channel}",
-                                        daemon=True)
+        self._thread = threading.Thread(target=as_helper(self._rx_loop), name=f"can-rx-{self.settings.channel}", daemon=True)
         self._thread.start()
 
     def close(self) -> None:
@@ -306,7 +311,7 @@ class MotorBus:
         if self._injected is None:
             bus.shutdown()
 
-    def __enter__(self) -> "MotorBus":
+    def __enter__(self) -> MotorBus:
         self.open()
         return self
 
@@ -431,7 +436,7 @@ class MotorBus:
                     cmds = commands()
                     if cmds and self.send_commands(cmds):
                         self._count["idle_rounds"] += 1
-                except Exception as err:  # a bad value, a motor not heard from: try again next period
+                except Exception as err:  # noqa: BLE001 - a bad value, a motor not heard from: try again next period
                     self.last_error = f"idle round: {type(err).__name__}: {err}"
 
     # ------------------------------------------------------------------ receiving
@@ -488,7 +493,7 @@ class MotorBus:
             if msg is not None:
                 try:
                     self._on_frame(msg)
-                except Exception as err:  # a bug in decoding must not end the thread: count it, go on
+                except Exception as err:  # noqa: BLE001 - a bug in decoding must not end the thread: count it, go on
                     self._count["rx_errors"] += 1
                     self.last_error = f"decode: {type(err).__name__}: {err}"
 
@@ -556,10 +561,7 @@ def joint_motors(
     )
 
 
-
-def check_ranges(
-    joints: Sequence[JointMotor], names: Sequence[str], lower: Sequence[float], upper: Sequence[float]
-) -> None:
+def check_ranges(joints: Sequence[JointMotor], names: Sequence[str], lower: Sequence[float], upper: Sequence[float]) -> None:
     """Every joint's position range [rad] must fit inside what its motor can report, else it wraps.
 
     Raises:

@@ -8,7 +8,6 @@ vcan0``) the emulator answers the real drivers of another process, exactly as mo
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
 
@@ -97,7 +96,9 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     p.add_argument("--host-id", type=non_negative_int, default=0, help="arbitration id of the replies (the motors' master id)")
     p.add_argument("--id-bits", type=int_range(1, 8), default=8, help="bits of the reply's first byte holding the motor id")
     p.add_argument("--inertia", type=positive_float, default=0.005, help="inertia of each emulated joint [kg m^2]")
-    p.add_argument("--heartbeat-ms", type=positive_float, default=100.0, help="torque off after this long without set-points [ms]")
+    p.add_argument(
+        "--heartbeat-ms", type=positive_float, default=100.0, help="torque off after this long without set-points [ms]"
+    )
     p.add_argument("--drop", type=fraction, default=0.0, help="probability of dropping a reply (fault injection)")
     p.add_argument("--corrupt", type=fraction, default=0.0, help="probability of a reply with a wrong motor id")
     p.add_argument("--duration", type=non_negative_float, default=0.0, help="stop after this long [s] (default: 0, until Ctrl-C)")

@@ -25,8 +25,8 @@ from __future__ import annotations
 import math
 import random
 import threading
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import can
 import numpy as np
@@ -240,7 +240,7 @@ class MotorEmulator:
         self.last_error = ""
 
     # ------------------------------------------------------------------ life cycle
-    def start(self) -> "MotorEmulator":
+    def start(self) -> MotorEmulator:
         """Open the bus (unless injected) and start answering frames. Returns self."""
         if self._thread is not None:
             return self
@@ -268,7 +268,7 @@ class MotorEmulator:
             self._bus.shutdown()
         self._bus = None
 
-    def __enter__(self) -> "MotorEmulator":
+    def __enter__(self) -> MotorEmulator:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
@@ -305,12 +305,22 @@ class MotorEmulator:
             sp = None
             if self._commanded[i]:
                 sp = MitCommand(
-                    p_des=float(self._p_des[i]), v_des=float(self._v_des[i]), kp=float(self._kp[i]),
-                    kd=float(self._kd[i]), t_ff=float(self._tff[i]),
+                    p_des=float(self._p_des[i]),
+                    v_des=float(self._v_des[i]),
+                    kp=float(self._kp[i]),
+                    kd=float(self._kd[i]),
+                    t_ff=float(self._tff[i]),
                 )
             return MotorSnapshot(
-                motor_id, bool(self._enabled[i]), on, float(self._q[i]), float(self._dq[i]),
-                float(self._reported_p(i)), float(self._tau[i]), bool(self._muted[i]), sp,
+                motor_id,
+                bool(self._enabled[i]),
+                on,
+                float(self._q[i]),
+                float(self._dq[i]),
+                float(self._reported_p(i)),
+                float(self._tau[i]),
+                bool(self._muted[i]),
+                sp,
             )
 
     @property
@@ -336,13 +346,13 @@ class MotorEmulator:
                 now = self.clock.now_ns()
                 try:
                     self._integrate_to(now)
-                except Exception as err:  # a failing external-torque function: skip the interval, answer on
+                except Exception as err:  # noqa: BLE001 - a failing external-torque function: skip the interval, answer on
                     self._error(err)
                     self._t_ns = now
                 if msg is not None:
                     try:
                         out = self._handle(msg)
-                    except Exception as err:
+                    except Exception as err:  # noqa: BLE001
                         self._error(err)
             if out is not None:
                 try:

@@ -29,8 +29,11 @@ def leader_settings(cfg: CopilotConfig) -> CanSettings:
     lc = cfg.leader
     try:
         return CanSettings(
-            interface=lc.can_interface, channel=lc.can_channel, bitrate=lc.can_bitrate,
-            host_id=lc.can_host_id, id_bits=lc.can_id_bits,
+            interface=lc.can_interface,
+            channel=lc.can_channel,
+            bitrate=lc.can_bitrate,
+            host_id=lc.can_host_id,
+            id_bits=lc.can_id_bits,
         )
     except ConfigError as err:
         raise ConfigError(f"[leader] can_{err}") from err
@@ -50,7 +53,11 @@ def leader_joint_motors(cfg: CopilotConfig, model: RobotModel) -> tuple:
     offsets = lc.can_offsets or lc.reference_pose or lc.home
     try:
         return joint_motors(
-            lc.can_motor_ids, limits, signs=lc.joint_signs, offsets=offsets, gears=lc.gear_ratio,
+            lc.can_motor_ids,
+            limits,
+            signs=lc.joint_signs,
+            offsets=offsets,
+            gears=lc.gear_ratio,
             names=model.joint_names,
         )
     except ConfigError as err:
@@ -71,14 +78,17 @@ def can_leader(
     joints = leader_joint_motors(cfg, model)
     check_bus_load(len(joints), cfg.loops.control_hz, lc.can_bitrate, "[leader] can_motor_ids / [loops] control_hz")
     motors = MotorBus({j.motor_id: j.limits for j in joints}, leader_settings(cfg), bus=can_bus, clock=clock)
-    friction = FrictionModel(
-        coulomb=lc.friction_coulomb, viscous=lc.friction_viscous, velocity_eps=lc.friction_smoothing
-    )
+    friction = FrictionModel(coulomb=lc.friction_coulomb, viscous=lc.friction_viscous, velocity_eps=lc.friction_smoothing)
     if orientation is None and lc.port:
         orientation = handle_board(cfg, model)
     return CanLeader(
-        motors, joints, model, orientation=orientation, friction=friction,
-        torque_limits=lc.torque_limits, clock=clock,
+        motors,
+        joints,
+        model,
+        orientation=orientation,
+        friction=friction,
+        torque_limits=lc.torque_limits,
+        clock=clock,
     )
 
 

@@ -22,8 +22,8 @@ from __future__ import annotations
 import abc
 import asyncio
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -35,7 +35,7 @@ from copilot.geometry import readonly
 from copilot.kinematics import RobotModel
 from copilot.messages import LeaderCommand, LeaderState, vec
 from drivers.can_bus import JointMotor, MotorBus, check_ranges
-from drivers.mit_motor import MitCommand, MitCodecError
+from drivers.mit_motor import MitCodecError, MitCommand
 
 __all__ = ["HandleSample", "OrientationSource", "FixedOrientation", "DeviceOrientation", "FrictionModel", "CanLeader"]
 
@@ -147,7 +147,7 @@ class FrictionModel:
             raise ConfigError(f"velocity_eps: must be a finite number > 0 [rad/s], got {self.velocity_eps!r}")
 
     @classmethod
-    def from_model(cls, model: RobotModel) -> "FrictionModel":
+    def from_model(cls, model: RobotModel) -> FrictionModel:
         """The URDF's ``<dynamics friction= damping=>`` values."""
         m = model.pin_model
         return cls(coulomb=tuple(float(v) for v in m.friction), viscous=tuple(float(v) for v in m.damping))
@@ -318,9 +318,7 @@ class CanLeader(Leader):
             return None
         q = np.array([j.joint_position(r.reply.position) for j, r in zip(self.joints, reps)])
         tau = np.clip(self._idle_model.gravity(q), -self.torque_limits, self.torque_limits)
-        return {
-            j.motor_id: j.command(float(q[i]), 0.0, 0.0, self.idle_kd, float(tau[i])) for i, j in enumerate(self.joints)
-        }
+        return {j.motor_id: j.command(float(q[i]), 0.0, 0.0, self.idle_kd, float(tau[i])) for i, j in enumerate(self.joints)}
 
     # ------------------------------------------------------------------ extras
     async def set_zero(self) -> None:
@@ -339,4 +337,3 @@ class CanLeader(Leader):
         out["bad_commands"] = self._bad_commands
         out.update({f"imu_{k}": v for k, v in self.orientation.counters.items()})
         return out
-

@@ -64,7 +64,11 @@ def _emulate_leader(args: argparse.Namespace) -> int:
 
     lc = _leader_config(args.config)
     cfg = EmulatorConfig.for_leader(
-        lc, faults=fault_profile(args.faults), rate_hz=args.rate, docked=not args.undocked, seed=args.seed,
+        lc,
+        faults=fault_profile(args.faults),
+        rate_hz=args.rate,
+        docked=not args.undocked,
+        seed=args.seed,
         imu=ImuSimConfig(magnetometer=args.magnetometer),
     )
     emu = LeaderEmulator(_model(lc), _hand(args.hand), cfg, link=args.link)
@@ -102,11 +106,21 @@ def _calibrate_leader(args: argparse.Namespace) -> int:
 
     if not args.wait_button:
         say(f"recording {args.seconds:.1f} s: keep the handle still in its reference pose")
-    cal = record_calibration(lc, port=port, duration_s=args.seconds, wait_button=args.wait_button,
-                             button_timeout_s=args.button_timeout, prompt=say)
+    cal = record_calibration(
+        lc, port=port, duration_s=args.seconds, wait_button=args.wait_button, button_timeout_s=args.button_timeout, prompt=say
+    )
     path = save_calibration(cal, out)
-    print(dumps({"calibration": str(path), "device_id": cal.device_id, "joints": cal.joints,
-                      "zero_counts": cal.zero_counts, "magnetometer": cal.mag_reference is not None}))
+    print(
+        dumps(
+            {
+                "calibration": str(path),
+                "device_id": cal.device_id,
+                "joints": cal.joints,
+                "zero_counts": cal.zero_counts,
+                "magnetometer": cal.mag_reference is not None,
+            }
+        )
+    )
     return 0
 
 
@@ -131,7 +145,7 @@ def fuzz_decoder(
         k = int(rng.integers(1, 4097))
         try:
             accepted_junk += len(dec.feed(junk[i : i + k]))
-        except Exception:  # the property under test: this must never happen
+        except Exception:  # noqa: BLE001 - the property under test: this must never happen
             exceptions += 1
         i += k
     out["random_frames_accepted"] = accepted_junk
@@ -141,9 +155,15 @@ def fuzz_decoder(
     frames, corrupted, wire = [], set(), bytearray()
     for seq in range(1, n_frames + 1):
         f = StateFrame(
-            seq=seq, t_us=seq * 1000, counts=tuple(int(c) for c in rng.integers(-(2**31), 2**31, joints)),
-            gripper=float(rng.random()), buttons=int(rng.integers(0, 4)), gyro=tuple(rng.normal(0, 1, 3).tolist()),
-            accel=tuple(rng.normal(0, 10, 3).tolist()), mag=tuple(rng.normal(0, 40, 3).tolist()), status=5,
+            seq=seq,
+            t_us=seq * 1000,
+            counts=tuple(int(c) for c in rng.integers(-(2**31), 2**31, joints)),
+            gripper=float(rng.random()),
+            buttons=int(rng.integers(0, 4)),
+            gyro=tuple(rng.normal(0, 1, 3).tolist()),
+            accel=tuple(rng.normal(0, 10, 3).tolist()),
+            mag=tuple(rng.normal(0, 40, 3).tolist()),
+            status=5,
         )
         w = bytearray(encode_frame(f))
         if rng.random() < flip:
@@ -161,7 +181,7 @@ def fuzz_decoder(
         try:
             for f in dec.feed(data[i : i + k]):
                 decoded[f.seq] = f
-        except Exception:
+        except Exception:  # noqa: BLE001
             exceptions += 1
         i += k
     out["frames_s"] = round(time.perf_counter() - t0, 3)
@@ -173,8 +193,11 @@ def fuzz_decoder(
     out["decoder"] = dec.stats.as_dict()
     out["exceptions"] = exceptions
     out["ok"] = (
-        exceptions == 0 and accepted_junk == 0 and out["corrupted_accepted"] == 0
-        and out["intact_lost"] == 0 and out["intact_mismatched"] == 0
+        exceptions == 0
+        and accepted_junk == 0
+        and out["corrupted_accepted"] == 0
+        and out["intact_lost"] == 0
+        and out["intact_mismatched"] == 0
     )
     return out
 
@@ -182,9 +205,14 @@ def fuzz_decoder(
 def _same(a: Any, b: Any) -> bool:
     """Equal up to the wire's float32 fields and 16-bit gripper."""
     return (
-        a.seq == b.seq and a.t_us == b.t_us and a.counts == b.counts and a.buttons == b.buttons
-        and abs(a.gripper - b.gripper) <= 1.0 / 65535 and np.allclose(a.gyro, b.gyro, rtol=1e-6, atol=1e-30)
-        and np.allclose(a.accel, b.accel, rtol=1e-6, atol=1e-30) and np.allclose(a.mag, b.mag, rtol=1e-6, atol=1e-30)
+        a.seq == b.seq
+        and a.t_us == b.t_us
+        and a.counts == b.counts
+        and a.buttons == b.buttons
+        and abs(a.gripper - b.gripper) <= 1.0 / 65535
+        and np.allclose(a.gyro, b.gyro, rtol=1e-6, atol=1e-30)
+        and np.allclose(a.accel, b.accel, rtol=1e-6, atol=1e-30)
+        and np.allclose(a.mag, b.mag, rtol=1e-6, atol=1e-30)
     )
 
 
@@ -216,8 +244,21 @@ class _Probe:
 
 
 def _start_emulator_process(link: Path, rate: float, faults: str, config: str | None) -> subprocess.Popen[str]:
-    cmd = [sys.executable, "-m", "copilot.cli", "emulate", "leader", "--link", str(link), "--hand", "still",
-           "--rate", str(rate), "--faults", faults]
+    cmd = [
+        sys.executable,
+        "-m",
+        "copilot.cli",
+        "emulate",
+        "leader",
+        "--link",
+        str(link),
+        "--hand",
+        "still",
+        "--rate",
+        str(rate),
+        "--faults",
+        faults,
+    ]
     if config:
         cmd += ["--config", config]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -230,7 +271,10 @@ def _start_emulator_process(link: Path, rate: float, faults: str, config: str | 
 
 
 def bench_leader(
-    duration_s: float = 5.0, rate_hz: float = 1000.0, faults: str = "none", inprocess: bool = False,
+    duration_s: float = 5.0,
+    rate_hz: float = 1000.0,
+    faults: str = "none",
+    inprocess: bool = False,
     config: str | None = None,
 ) -> dict[str, Any]:
     """Emulator to bus at ``rate_hz``: latency of each frame from its write to the leader state being
@@ -343,7 +387,11 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     """Add ``emulate leader``, ``calibrate leader``, ``bench leader`` and ``bench leader-fuzz``."""
     em = _group(sub, "emulate", "device emulators that the real drivers can talk to", "emulated")
     p = em.add_parser("leader", help="the leader's firmware on a pseudo-terminal: prints the port path")
-    p.add_argument("--config", default=None, help="TOML configuration (the [leader] section shapes the device; default: the reference leader)")
+    p.add_argument(
+        "--config",
+        default=None,
+        help="TOML configuration (the [leader] section shapes the device; default: the reference leader)",
+    )
     p.add_argument("--faults", default="none", help="fault profile: none, noisy, disconnect")
     p.add_argument("--link", default=None, help="path of the port symlink (default: a temporary path)")
     p.add_argument("--hand", choices=("scripted", "still", "none"), default="scripted", help="the operator's hand")
@@ -356,12 +404,15 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
 
     cal = _group(sub, "calibrate", "record a device calibration", "calibrated")
     c = cal.add_parser("leader", help="encoder zeros, IMU gravity alignment and yaw reference, at the reference pose")
-    c.add_argument("--config", default=None, help="TOML configuration ([leader] port, calibration, reference_pose; default: the built-in [leader] settings)")
+    c.add_argument(
+        "--config",
+        default=None,
+        help="TOML configuration ([leader] port, calibration, reference_pose; default: the built-in [leader] settings)",
+    )
     c.add_argument("--port", default=None, help="the device's port (default: [leader] port)")
     c.add_argument("--out", default=None, help="calibration file to write (default: [leader] calibration)")
     c.add_argument("--seconds", type=positive_float, default=1.0, help="how long to record [s]")
-    c.add_argument("--wait-button", action="store_true",
-                   help="start recording once the handle's button is pressed and released")
+    c.add_argument("--wait-button", action="store_true", help="start recording once the handle's button is pressed and released")
     c.add_argument("--button-timeout", type=positive_float, default=120.0, help="how long to wait for the button [s]")
     c.set_defaults(func=_calibrate_leader)
 

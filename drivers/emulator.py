@@ -35,9 +35,9 @@ import tempfile
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import pinocchio as pin
@@ -277,7 +277,7 @@ class EmulatorConfig:
             raise ConfigError("heartbeat_ms must be >= 1 and substep_s > 0")
 
     @staticmethod
-    def for_leader(cfg: LeaderConfig, **overrides: object) -> "EmulatorConfig":
+    def for_leader(cfg: LeaderConfig, **overrides: object) -> EmulatorConfig:
         """The device that ``cfg`` describes: same encoders, friction, and reference pose."""
         base: dict[str, object] = {
             "counts_per_rev": cfg.counts_per_rev,
@@ -523,7 +523,7 @@ class LeaderEmulator:
             except OSError:
                 pass
 
-    def __enter__(self) -> "LeaderEmulator":
+    def __enter__(self) -> LeaderEmulator:
         self.start()
         return self
 
@@ -617,7 +617,7 @@ class LeaderEmulator:
                 self.stats.overruns += n - 1
                 try:
                     self._tick(min(n, 20) * period)
-                except Exception as err:  # the firmware must keep running; record, do not die
+                except Exception as err:  # noqa: BLE001 - the firmware must keep running; record, do not die
                     self.last_error = f"{type(err).__name__}: {err}"
 
     def _tick(self, dt: float) -> None:
@@ -668,11 +668,7 @@ class LeaderEmulator:
         assert cmd is not None
         theta = self._scale * self.counts(q)
         dtheta = self._sign * dq
-        tau = (
-            np.asarray(cmd.tau_ff)
-            + np.asarray(cmd.kp) * (np.asarray(cmd.q_target) - theta)
-            - np.asarray(cmd.kd) * dtheta
-        )
+        tau = np.asarray(cmd.tau_ff) + np.asarray(cmd.kp) * (np.asarray(cmd.q_target) - theta) - np.asarray(cmd.kd) * dtheta
         lim = np.asarray(cmd.tau_max)
         if cmd.mode == CommandMode.DAMP:
             tau = -np.asarray(cmd.kd) * dtheta
@@ -704,8 +700,13 @@ class LeaderEmulator:
         self.stats.hellos += 1
         features = Feature.GRIPPER | (Feature.MAGNETOMETER if self.cfg.imu.magnetometer else 0)
         info = Info(
-            nonce=hello.nonce, device_id=self.cfg.device_id, joints=self.n, firmware=self.cfg.firmware,
-            features=int(features), rate_hz=int(self.cfg.rate_hz), heartbeat_ms=self.cfg.heartbeat_ms,
+            nonce=hello.nonce,
+            device_id=self.cfg.device_id,
+            joints=self.n,
+            firmware=self.cfg.firmware,
+            features=int(features),
+            rate_hz=int(self.cfg.rate_hz),
+            heartbeat_ms=self.cfg.heartbeat_ms,
         )
         if self._write(encode_frame(info)):
             self.stats.info_frames += 1

@@ -33,8 +33,16 @@ REQUEST_TIMEOUT_S = 5.0  # [s]
 JOIN_S, KILL_S = 3.0, 2.0  # [s]
 
 
-def _serve(conn: Connection, urdf: str, ee_frame: str, operator: Any, config: EmulatorConfig, link: str | None,
-           realtime: str, priority: int) -> None:
+def _serve(
+    conn: Connection,
+    urdf: str,
+    ee_frame: str,
+    operator: Any,
+    config: EmulatorConfig,
+    link: str | None,
+    realtime: str,
+    priority: int,
+) -> None:
     """The emulator process: build, start, answer the parent's requests until told to stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when the device goes away
     try:
@@ -107,12 +115,27 @@ class EmulatorProcess:
         priority: the control loop's SCHED_FIFO priority [1-99].
     """
 
-    def __init__(self, model: RobotModel, operator: Any = None, config: EmulatorConfig | None = None, *,
-                 link: str | None = None, realtime: str = "auto", priority: int = 50) -> None:
+    def __init__(
+        self,
+        model: RobotModel,
+        operator: Any = None,
+        config: EmulatorConfig | None = None,
+        *,
+        link: str | None = None,
+        realtime: str = "auto",
+        priority: int = 50,
+    ) -> None:
         self.cfg = config or EmulatorConfig()
         self.operator = operator
-        self._args = (str(model.urdf_path), model.ee_frame, operator, self.cfg, None if link is None else str(link),
-                      realtime, priority)
+        self._args = (
+            str(model.urdf_path),
+            model.ee_frame,
+            operator,
+            self.cfg,
+            None if link is None else str(link),
+            realtime,
+            priority,
+        )
         self._proc: mp.process.BaseProcess | None = None
         self._conn: Connection | None = None
         self._lock = threading.Lock()
@@ -223,7 +246,7 @@ class EmulatorProcess:
         if proc is not None:
             end_process(proc, JOIN_S, KILL_S)
 
-    def __enter__(self) -> "EmulatorProcess":
+    def __enter__(self) -> EmulatorProcess:
         self.start()
         return self
 

@@ -12,10 +12,9 @@ from __future__ import annotations
 
 import asyncio
 import os
-from typing import Any, Union
+from typing import Any
 
 from copilot.child import start_off_loop
-
 from copilot.config import CopilotConfig, LeaderConfig
 from copilot.devices import Leader
 from copilot.kinematics import RobotModel
@@ -57,7 +56,10 @@ class EmulatedLeader(Leader):
     name = "emulated-leader"
 
     def __init__(
-        self, model: RobotModel, config: LeaderConfig, emulator: Union[LeaderEmulator, EmulatorProcess],
+        self,
+        model: RobotModel,
+        config: LeaderConfig,
+        emulator: LeaderEmulator | EmulatorProcess,
         calibration: Calibration | None = None,
     ) -> None:
         super().__init__()
@@ -141,10 +143,16 @@ def emulated_leader(
         calibration = load_calibration(lc.calibration, joints=model.dof)
     emu_cfg = EmulatorConfig.for_leader(lc, faults=fault_profile(faults), seed=seed)
     hand = operator or ScriptedHand()
-    emulator: Union[LeaderEmulator, EmulatorProcess]
+    emulator: LeaderEmulator | EmulatorProcess
     if process:
-        emulator = EmulatorProcess(model, hand, emu_cfg, link=None if link is None else str(link),
-                                   realtime=cfg.loops.realtime, priority=cfg.loops.priority)
+        emulator = EmulatorProcess(
+            model,
+            hand,
+            emu_cfg,
+            link=None if link is None else str(link),
+            realtime=cfg.loops.realtime,
+            priority=cfg.loops.priority,
+        )
     else:
         emulator = LeaderEmulator(model, hand, emu_cfg, link=link)
     return EmulatedLeader(model, lc, emulator, calibration)

@@ -232,9 +232,7 @@ def check_arm(model: RobotModel, watchdog_s: float) -> None:
         ConfigError: the model does not have 7 joints, or ``watchdog_s`` is not a finite number > 0.
     """
     if model.dof != DOF:
-        raise ConfigError(
-            f"franka: the arm has {DOF} joints, but the model has {model.dof} ({', '.join(model.joint_names)})"
-        )
+        raise ConfigError(f"franka: the arm has {DOF} joints, but the model has {model.dof} ({', '.join(model.joint_names)})")
     if not (watchdog_s > 0 and math.isfinite(watchdog_s)):
         raise ConfigError(f"franka: watchdog_s must be a finite number > 0, got {watchdog_s!r}")
 
@@ -407,16 +405,16 @@ class FrankaFollower(Follower):
             raise DeviceError(f"{self.name}: cannot connect to {cfg.ip!r}: {err}") from err
         try:
             robot.set_collision_behavior(
-                list(cfg.lower_torque_thresholds), list(cfg.upper_torque_thresholds),
-                list(cfg.lower_force_thresholds), list(cfg.upper_force_thresholds),
+                list(cfg.lower_torque_thresholds),
+                list(cfg.upper_torque_thresholds),
+                list(cfg.lower_force_thresholds),
+                list(cfg.upper_force_thresholds),
             )
             robot.set_joint_impedance(list(cfg.joint_impedance))
             state = robot.read_once()
             if state.current_errors:
                 if not cfg.auto_recovery:
-                    raise DeviceError(
-                        f"{self.name}: the robot reports errors {state.current_errors} and auto_recovery is off"
-                    )
+                    raise DeviceError(f"{self.name}: the robot reports errors {state.current_errors} and auto_recovery is off")
                 robot.automatic_error_recovery()
                 state = robot.read_once()
             self._dyn = robot.load_model() if cfg.control_mode == "impedance" else None
@@ -533,9 +531,7 @@ class FrankaFollower(Follower):
                         hold_q = ref.q.copy()
                     target = hold_q
             q_d = ref.step(target, target_v, dt)
-            finish = stopping_since is not None and (
-                ref.at_rest() or t0 - stopping_since > int(_STOP_TIMEOUT_S * 1e9)
-            )
+            finish = stopping_since is not None and (ref.at_rest() or t0 - stopping_since > int(_STOP_TIMEOUT_S * 1e9))
             # ---- the command
             if impedance:
                 assert tau_prev is not None
@@ -589,9 +585,7 @@ class FrankaFollower(Follower):
             self._set_permanent(f"{text}; automatic recovery is off: reconnect")
             return False
         if len(recent) >= cfg.max_recoveries:
-            self._set_permanent(
-                f"{text}; {len(recent)} recoveries within {cfg.recovery_window_s:g} s already: reconnect"
-            )
+            self._set_permanent(f"{text}; {len(recent)} recoveries within {cfg.recovery_window_s:g} s already: reconnect")
             return False
         try:
             self._robot.automatic_error_recovery()
@@ -618,9 +612,9 @@ class FrankaFollower(Follower):
         """The last state again (same measurement time) with the fault as it stands now."""
         state = self._state
         if state is not None:
-            self._store(FollowerState(
-                state.t_ns, state.q, state.dq, state.gripper, state.ee_force, self._fault_now(time.monotonic_ns())
-            ))
+            self._store(
+                FollowerState(state.t_ns, state.q, state.dq, state.gripper, state.ee_force, self._fault_now(time.monotonic_ns()))
+            )
 
     def _fault_now(self, now: int) -> str | None:
         if self._permanent is not None:
@@ -635,10 +629,16 @@ class FrankaFollower(Follower):
         f = external_force(state.O_F_ext_hat_K, sign=cfg.wrench_sign, deadband=cfg.force_deadband)
         worker = self._gripper
         g = worker.opening if worker is not None else (self._cmd.gripper if self._cmd is not None else 0.0)
-        self._store(FollowerState(
-            t_ns=self.clock.now_ns(), q=vec(state.q), dq=vec(state.dq), gripper=g, ee_force=vec(f),
-            fault=self._fault_now(time.monotonic_ns()),
-        ))
+        self._store(
+            FollowerState(
+                t_ns=self.clock.now_ns(),
+                q=vec(state.q),
+                dq=vec(state.dq),
+                gripper=g,
+                ee_force=vec(f),
+                fault=self._fault_now(time.monotonic_ns()),
+            )
+        )
 
     # --------------------------------------------------- where commands come from, states go
     # The RT loop takes its command and hands over its state only through these two methods, so

@@ -11,9 +11,7 @@ from copilot.kinematics import RobotModel
 __all__ = ["franka_follower"]
 
 
-def franka_follower(
-    cfg: CopilotConfig, model: RobotModel, *, backend: Any = None, clock: Clock = MONOTONIC, **_: Any
-) -> Any:
+def franka_follower(cfg: CopilotConfig, model: RobotModel, *, backend: Any = None, clock: Clock = MONOTONIC, **_: Any) -> Any:
     """A Franka arm from ``[follower.franka]``; it holds when a command is older than ``[safety] watchdog_ms``.
 
     With ``rt_process = true`` (the default) the RT loop runs in a process of its own

@@ -54,8 +54,8 @@ import enum
 import math
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -387,7 +387,7 @@ class FakeFranka:
         self.gripper: FakeGripper | None = None
         self._arm: _Arm | None = None
 
-    def Robot(self, robot_ip_address: str, realtime_config: RealtimeConfig = RealtimeConfig.kEnforce) -> "FakeRobot":  # noqa: N802
+    def Robot(self, robot_ip_address: str, realtime_config: RealtimeConfig = RealtimeConfig.kEnforce) -> FakeRobot:  # noqa: N802
         """Connect to the (fake) robot; the arm's state persists across connections."""
         if not self.reachable:
             raise NetworkException(f"libfranka: Connection to FCI refused ({robot_ip_address})")
@@ -399,7 +399,7 @@ class FakeFranka:
         self.robot = FakeRobot(self, self._arm, robot_ip_address)
         return self.robot
 
-    def Gripper(self, franka_address: str) -> "FakeGripper":  # noqa: N802
+    def Gripper(self, franka_address: str) -> FakeGripper:  # noqa: N802
         """Connect to the (fake) Hand."""
         if not self.reachable:
             raise NetworkException(f"libfranka gripper: Connection refused ({franka_address})")
@@ -444,7 +444,12 @@ class FakeRobot:
         lower_force_thresholds: Sequence[float],
         upper_force_thresholds: Sequence[float],
     ) -> None:
-        sizes = [len(lower_torque_thresholds), len(upper_torque_thresholds), len(lower_force_thresholds), len(upper_force_thresholds)]
+        sizes = [
+            len(lower_torque_thresholds),
+            len(upper_torque_thresholds),
+            len(lower_force_thresholds),
+            len(upper_force_thresholds),
+        ]
         if sizes != [7, 7, 6, 6]:
             raise TypeError(f"set_collision_behavior: expected 7, 7, 6 and 6 values, got {sizes}")
         self._require_idle("set_collision_behavior")
@@ -471,12 +476,12 @@ class FakeRobot:
     def load_model(self) -> FakeModel:
         return FakeModel(self._sim)
 
-    def start_joint_position_control(self, control_type: ControllerMode) -> "FakeActiveControl":
+    def start_joint_position_control(self, control_type: ControllerMode) -> FakeActiveControl:
         if control_type != ControllerMode.JointImpedance:
             raise CommandException("fake: only ControllerMode.JointImpedance is simulated")
         return self._start("position")
 
-    def start_torque_control(self) -> "FakeActiveControl":
+    def start_torque_control(self) -> FakeActiveControl:
         return self._start("torque")
 
     def automatic_error_recovery(self) -> None:
@@ -489,7 +494,9 @@ class FakeRobot:
             if self._sim.recovery_failures > 0:
                 self._sim.recovery_failures -= 1
                 arm.mode = RobotMode.Reflex
-                raise CommandException("libfranka: Automatic Error Recovery command rejected: command not possible in the current mode")
+                raise CommandException(
+                    "libfranka: Automatic Error Recovery command rejected: command not possible in the current mode"
+                )
             arm.current = ()
             arm.mode = RobotMode.Idle
             self.recoveries += 1
@@ -523,7 +530,7 @@ class FakeRobot:
         if self.active is not None:
             raise InvalidOperationException(f"libfranka: {what} not allowed while a motion is running")
 
-    def _start(self, kind: str) -> "FakeActiveControl":
+    def _start(self, kind: str) -> FakeActiveControl:
         arm = self._arm
         if self.active is not None:
             raise InvalidOperationException("libfranka: a motion is already running")
@@ -541,7 +548,7 @@ class FakeRobot:
         self.active = FakeActiveControl(self, kind)
         return self.active
 
-    def _finish(self, control: "FakeActiveControl", errors: tuple[str, ...]) -> None:
+    def _finish(self, control: FakeActiveControl, errors: tuple[str, ...]) -> None:
         arm = self._arm
         with self._lock:
             arm.dq = np.zeros(7)  # the brakes (a reflex) or the idle controller hold the arm
@@ -566,11 +573,20 @@ class FakeRobot:
         wrench_k = np.concatenate([R.T @ wrench_o[:3], R.T @ wrench_o[3:]])
         success = 1.0 - min(1.0, arm.missed / max(1, arm.cycles))
         return FakeRobotState(
-            q=[float(v) for v in arm.q], dq=[float(v) for v in arm.dq], q_d=[float(v) for v in arm.q_d],
-            dq_d=[float(v) for v in arm.dq_d], tau_J=[float(v) for v in arm.tau], O_T_EE=_column_major(T),
-            EE_T_K=_column_major(np.eye(4)), O_F_ext_hat_K=[float(v) for v in wrench_o],
-            K_F_ext_hat_K=[float(v) for v in wrench_k], robot_mode=arm.mode, current_errors=Errors(arm.current),
-            last_motion_errors=Errors(arm.last_motion), time=Duration(arm.t_s), control_command_success_rate=success,
+            q=[float(v) for v in arm.q],
+            dq=[float(v) for v in arm.dq],
+            q_d=[float(v) for v in arm.q_d],
+            dq_d=[float(v) for v in arm.dq_d],
+            tau_J=[float(v) for v in arm.tau],
+            O_T_EE=_column_major(T),
+            EE_T_K=_column_major(np.eye(4)),
+            O_F_ext_hat_K=[float(v) for v in wrench_o],
+            K_F_ext_hat_K=[float(v) for v in wrench_k],
+            robot_mode=arm.mode,
+            current_errors=Errors(arm.current),
+            last_motion_errors=Errors(arm.last_motion),
+            time=Duration(arm.t_s),
+            control_command_success_rate=success,
         )
 
 
@@ -776,9 +792,7 @@ class FakeGripper:
         self.calls.append(("move", float(width)))
         return self._travel(float(width), float(speed), grasp=None)
 
-    def grasp(
-        self, width: float, speed: float, force: float, epsilon_inner: float = 0.005, epsilon_outer: float = 0.005
-    ) -> bool:
+    def grasp(self, width: float, speed: float, force: float, epsilon_inner: float = 0.005, epsilon_outer: float = 0.005) -> bool:
         self._check(width, speed)
         if not force > 0:
             raise CommandException(f"libfranka gripper: grasp force must be > 0, got {force}")

@@ -58,8 +58,16 @@ from copilot.errors import ConfigError, DeviceError, DriverUnavailable
 from copilot.seqlock import BlockLayout, SharedBlock
 
 __all__ = [
-    "BackendSpec", "GripperProcess", "GripperStatus", "load_pylibfranka", "open_hand", "serve",
-    "goal_layout", "status_layout", "GOAL_POLL_S", "EXIT_CHECK_S",
+    "BackendSpec",
+    "GripperProcess",
+    "GripperStatus",
+    "load_pylibfranka",
+    "open_hand",
+    "serve",
+    "goal_layout",
+    "status_layout",
+    "GOAL_POLL_S",
+    "EXIT_CHECK_S",
 ]
 
 GRIPPER_POLL_S = 0.05  # how often the idle worker reads the Hand's width [s]
@@ -104,9 +112,7 @@ class BackendSpec:
 
     def __post_init__(self) -> None:
         if self.target != "pylibfranka" and not _TARGET.match(self.target):
-            raise ConfigError(
-                f"franka: backend must be 'pylibfranka' or 'package.module:factory', got {self.target!r}"
-            )
+            raise ConfigError(f"franka: backend must be 'pylibfranka' or 'package.module:factory', got {self.target!r}")
         try:
             kwargs = json.loads(self.kwargs_json)
         except ValueError as err:
@@ -117,7 +123,7 @@ class BackendSpec:
             raise ConfigError("franka: the pylibfranka backend takes no arguments")
 
     @classmethod
-    def of(cls, target: str, kwargs: dict[str, Any] | None = None) -> "BackendSpec":
+    def of(cls, target: str, kwargs: dict[str, Any] | None = None) -> BackendSpec:
         """A spec from a target and keyword arguments that JSON can carry."""
         try:
             text = json.dumps(kwargs or {}, sort_keys=True, allow_nan=False)
@@ -200,7 +206,9 @@ class _GripperWorker:
     The thread starts on construction (it polls the Hand's width from then on).
     """
 
-    def __init__(self, gripper: Any, cfg: FrankaConfig, max_width: float, name: str, state: Any = None, *, thread: bool = True) -> None:
+    def __init__(
+        self, gripper: Any, cfg: FrankaConfig, max_width: float, name: str, state: Any = None, *, thread: bool = True
+    ) -> None:
         self._gripper = gripper
         self._cfg = cfg
         self.max_width = max_width
@@ -304,20 +312,24 @@ _H = {name: i for i, name in enumerate(HEAD)}
 
 def goal_layout() -> BlockLayout:
     """The goal block: the newest gripper goal."""
-    return BlockLayout.of([
-        ("head", "i", 1),  # [count]: a new goal when it changes
-        ("goal", "f"),  # 0 open .. 1 closed [-]
-    ])
+    return BlockLayout.of(
+        [
+            ("head", "i", 1),  # [count]: a new goal when it changes
+            ("goal", "f"),  # 0 open .. 1 closed [-]
+        ]
+    )
 
 
 def status_layout() -> BlockLayout:
     """The status block: the Hand as the gripper process last saw it."""
-    return BlockLayout.of([
-        ("head", "i", len(HEAD)),
-        ("width", "f", 2),  # [measured, max] finger width [m]
-        ("opening", "f"),  # 0 open .. 1 closed, from the measured width [-]
-        ("error", "b", ERROR_BYTES),  # the Hand's last error
-    ])
+    return BlockLayout.of(
+        [
+            ("head", "i", len(HEAD)),
+            ("width", "f", 2),  # [measured, max] finger width [m]
+            ("opening", "f"),  # 0 open .. 1 closed, from the measured width [-]
+            ("error", "b", ERROR_BYTES),  # the Hand's last error
+        ]
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -369,7 +381,9 @@ class _HandSpec:
 class _PublishingWorker(_GripperWorker):
     """The worker's loop on the gripper process's main thread, on the two blocks."""
 
-    def __init__(self, gripper: Any, spec: _HandSpec, max_width: float, state: Any, goal: SharedBlock, status: SharedBlock) -> None:
+    def __init__(
+        self, gripper: Any, spec: _HandSpec, max_width: float, state: Any, goal: SharedBlock, status: SharedBlock
+    ) -> None:
         super().__init__(gripper, spec.config, max_width, spec.name, state, thread=False)
         self._gblock, self._gsnap = goal, goal.snapshot()
         self._gseq = 0
@@ -407,7 +421,12 @@ class _PublishingWorker(_GripperWorker):
             self._error_seq += 1
             self._error_len = write_text(f["error"], self.last_error)
         f["head"][:] = (
-            self.commands, self.errors, int(self.busy), int(self.grasped), self._error_seq, self._error_len,
+            self.commands,
+            self.errors,
+            int(self.busy),
+            int(self.grasped),
+            self._error_seq,
+            self._error_len,
         )
         f["width"][:] = (self.width, self.max_width)
         f["opening"][0] = self.opening
@@ -510,8 +529,14 @@ class GripperProcess:
         conn, proc = self._conn, self._process
         assert conn is not None and proc is not None  # launched
         try:
-            await_start(conn, proc, f"{self.name}: the gripper process", timeout=START_TIMEOUT_S,
-                        join_s=KILL_TIMEOUT_S, doing="connect the Hand")
+            await_start(
+                conn,
+                proc,
+                f"{self.name}: the gripper process",
+                timeout=START_TIMEOUT_S,
+                join_s=KILL_TIMEOUT_S,
+                doing="connect the Hand",
+            )
         except BaseException:
             self.stop(KILL_TIMEOUT_S)
             raise
@@ -621,9 +646,15 @@ class GripperProcess:
             self._error = read_text(snap["error"], int(head[_H["error_len"]]))
         width = snap["width"]
         return GripperStatus(
-            opening=float(snap["opening"][0]), width=float(width[0]), max_width=float(width[1]),
-            grasped=bool(head[_H["grasped"]]), busy=bool(head[_H["busy"]]), commands=int(head[_H["commands"]]),
-            errors=int(head[_H["errors"]]), last_error=self._error, alive=True,
+            opening=float(snap["opening"][0]),
+            width=float(width[0]),
+            max_width=float(width[1]),
+            grasped=bool(head[_H["grasped"]]),
+            busy=bool(head[_H["busy"]]),
+            commands=int(head[_H["commands"]]),
+            errors=int(head[_H["errors"]]),
+            last_error=self._error,
+            alive=True,
         )
 
     def _check_exit(self) -> None:
@@ -639,6 +670,9 @@ class GripperProcess:
         if code is not None:
             live = self._live
             self._dead = replace(
-                live, busy=False, alive=False, errors=live.errors + 1,
+                live,
+                busy=False,
+                alive=False,
+                errors=live.errors + 1,
                 last_error=f"{self.name}: the gripper process exited (code {code}); the Hand no longer follows the gripper command",
             )

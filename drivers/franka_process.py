@@ -88,8 +88,14 @@ from drivers.franka import (
 from drivers.franka_gripper import BackendSpec, GripperProcess, GripperStatus, read_text, write_text
 
 __all__ = [
-    "FrankaProcessFollower", "BackendSpec", "serve", "command_layout", "state_layout",
-    "SILENT_S", "LOST_AFTER_S", "START_TIMEOUT_S",
+    "FrankaProcessFollower",
+    "BackendSpec",
+    "serve",
+    "command_layout",
+    "state_layout",
+    "SILENT_S",
+    "LOST_AFTER_S",
+    "START_TIMEOUT_S",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -110,9 +116,22 @@ STARTING, RUNNING, RECOVERING, ENDED = range(4)
 
 # The state block's int64 head, one store per publish.
 HEAD = (
-    "t_ns", "phase", "cycles", "missed_cycles", "stale_holds", "reflexes", "recoveries", "recovery_failures",
-    "gripper_commands", "gripper_errors", "permanent_fault", "finished_cleanly", "fault_seq", "fault_len",
-    "error_seq", "error_len",
+    "t_ns",
+    "phase",
+    "cycles",
+    "missed_cycles",
+    "stale_holds",
+    "reflexes",
+    "recoveries",
+    "recovery_failures",
+    "gripper_commands",
+    "gripper_errors",
+    "permanent_fault",
+    "finished_cleanly",
+    "fault_seq",
+    "fault_len",
+    "error_seq",
+    "error_len",
 )
 _H = {name: i for i, name in enumerate(HEAD)}
 # The counters the child counts, in the order FrankaFollower.counters lists them ("commands" and
@@ -125,27 +144,32 @@ C_COUNT, C_T_NS, C_ARRIVAL_NS, C_SOURCE = range(4)
 _SOURCES = tuple(Source)
 _SOURCE_CODE = {s: i for i, s in enumerate(_SOURCES)}
 
+
 def command_layout() -> BlockLayout:
     """The command block: the latest command, as the RT loop acts on it."""
-    return BlockLayout.of([
-        ("head", "i", 4),  # [count, t_ns (the command's stamp) [ns], arrival_ns (monotonic) [ns], source]
-        ("gripper", "f"),  # 0 open .. 1 closed [-]
-        ("q", "f", DOF),  # joint targets, clamped [rad]
-        ("dq", "f", DOF),  # the stream's velocity [rad/s]
-    ])
+    return BlockLayout.of(
+        [
+            ("head", "i", 4),  # [count, t_ns (the command's stamp) [ns], arrival_ns (monotonic) [ns], source]
+            ("gripper", "f"),  # 0 open .. 1 closed [-]
+            ("q", "f", DOF),  # joint targets, clamped [rad]
+            ("dq", "f", DOF),  # the stream's velocity [rad/s]
+        ]
+    )
 
 
 def state_layout() -> BlockLayout:
     """The state block: the RT loop's latest published state and its counters."""
-    return BlockLayout.of([
-        ("head", "i", len(HEAD)),  # t_ns (time.monotonic_ns of the state) [ns], phase, counters, text lengths
-        ("gripper", "f"),  # 0 open .. 1 closed [-]
-        ("q", "f", DOF),  # [rad]
-        ("dq", "f", DOF),  # [rad/s]
-        ("ee_force", "f", 3),  # force on the hand, base frame [N]
-        ("fault", "b", FAULT_BYTES),
-        ("error", "b", ERROR_BYTES),  # the Hand's last error
-    ])
+    return BlockLayout.of(
+        [
+            ("head", "i", len(HEAD)),  # t_ns (time.monotonic_ns of the state) [ns], phase, counters, text lengths
+            ("gripper", "f"),  # 0 open .. 1 closed [-]
+            ("q", "f", DOF),  # [rad]
+            ("dq", "f", DOF),  # [rad/s]
+            ("ee_force", "f", 3),  # force on the hand, base frame [N]
+            ("fault", "b", FAULT_BYTES),
+            ("error", "b", ERROR_BYTES),  # the Hand's last error
+        ]
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -225,8 +249,12 @@ class _RTFollower(FrankaFollower):
         self._ccount = n
         g = float(snap["gripper"][0])
         self._cmd = _Command(
-            readonly(snap["q"]), readonly(snap["dq"]), g, _SOURCES[int(head[C_SOURCE])],
-            int(head[C_T_NS]), int(head[C_ARRIVAL_NS]),
+            readonly(snap["q"]),
+            readonly(snap["dq"]),
+            g,
+            _SOURCES[int(head[C_SOURCE])],
+            int(head[C_T_NS]),
+            int(head[C_ARRIVAL_NS]),
         )
         worker = self._gripper
         if worker is not None and g != self._gripper_sent:
@@ -249,10 +277,22 @@ class _RTFollower(FrankaFollower):
             self._error_seq += 1
             self._error_len = write_text(self._error_text, error)
         head[:] = (
-            state.t_ns, self.phase, c["cycles"], c["missed_cycles"], c["stale_holds"], c["reflexes"], c["recoveries"],
-            c["recovery_failures"], worker.commands if worker else 0, worker.errors if worker else 0,
-            int(self._permanent is not None), int(self._finished_cleanly), self._fault_seq, self._fault_len,
-            self._error_seq, self._error_len,
+            state.t_ns,
+            self.phase,
+            c["cycles"],
+            c["missed_cycles"],
+            c["stale_holds"],
+            c["reflexes"],
+            c["recoveries"],
+            c["recovery_failures"],
+            worker.commands if worker else 0,
+            worker.errors if worker else 0,
+            int(self._permanent is not None),
+            int(self._finished_cleanly),
+            self._fault_seq,
+            self._fault_len,
+            self._error_seq,
+            self._error_len,
         )
         grip[0] = state.gripper
         q[:] = state.q
@@ -281,8 +321,7 @@ def _build(spec: _ChildSpec, command: SharedBlock, state: SharedBlock) -> _RTFol
     model = RobotModel(spec.urdf, spec.ee_frame)
     if model.joint_names != spec.joint_names:
         raise DeviceError(
-            f"{spec.name}: the RT process rebuilt joints {model.joint_names} from {spec.urdf}, "
-            f"expected {spec.joint_names}"
+            f"{spec.name}: the RT process rebuilt joints {model.joint_names} from {spec.urdf}, expected {spec.joint_names}"
         )
     return _RTFollower(model, spec, spec.backend.load(), command, state)
 
@@ -519,11 +558,17 @@ class FrankaProcessFollower(Follower):
             self._sblock = SharedBlock(state_layout())
             self._snap = self._sblock.snapshot()
             spec = _ChildSpec(
-                name=self.name, urdf=str(self.model.urdf_path), ee_frame=self.model.ee_frame,
-                joint_names=tuple(self.joint_names), lower=tuple(float(v) for v in self.model.limits.lower),
+                name=self.name,
+                urdf=str(self.model.urdf_path),
+                ee_frame=self.model.ee_frame,
+                joint_names=tuple(self.joint_names),
+                lower=tuple(float(v) for v in self.model.limits.lower),
                 upper=tuple(float(v) for v in self.model.limits.upper),
-                config=replace(cfg, gripper=False) if own_hand else cfg, watchdog_s=self.watchdog_s,
-                backend=self.backend, command_block=self._cblock.name, state_block=self._sblock.name,
+                config=replace(cfg, gripper=False) if own_hand else cfg,
+                watchdog_s=self.watchdog_s,
+                backend=self.backend,
+                command_block=self._cblock.name,
+                state_block=self._sblock.name,
             )
             proc = ctx.Process(target=serve, args=(child, spec), name=f"{self.name}-rt", daemon=True)
             proc.start()
@@ -538,8 +583,7 @@ class FrankaProcessFollower(Follower):
             raise
 
     def _handshake(self, conn: Connection, proc: mp.process.BaseProcess) -> None:
-        await_start(conn, proc, f"{self.name}: the RT process", timeout=START_TIMEOUT_S, join_s=KILL_TIMEOUT_S,
-                    doing="connect")
+        await_start(conn, proc, f"{self.name}: the RT process", timeout=START_TIMEOUT_S, join_s=KILL_TIMEOUT_S, doing="connect")
 
     async def _await_first_cycle(self) -> None:
         """Wait (on the loop, polling shared memory) for the RT loop's first cycle, as thread mode does."""
@@ -547,17 +591,13 @@ class FrankaProcessFollower(Follower):
         while True:
             state = self._refresh()
             head = self._head
-            started = state is not None and (
-                head[_H["cycles"]] >= 1 or head[_H["phase"]] == ENDED or self._lost is not None
-            )
+            started = state is not None and (head[_H["cycles"]] >= 1 or head[_H["phase"]] == ENDED or self._lost is not None)
             if started or time.monotonic() > deadline:
                 break
             await asyncio.sleep(0.002)
         if started and not head[_H["permanent_fault"]] and self._lost is None:
             return
-        why = (state.fault if state is not None else None) or (
-            f"no state from the control loop within {FIRST_CYCLE_TIMEOUT_S} s"
-        )
+        why = (state.fault if state is not None else None) or (f"no state from the control loop within {FIRST_CYCLE_TIMEOUT_S} s")
         raise (DeviceError if started else DeviceTimeout)(f"{self.name}: the control loop did not start: {why}")
 
     def _stop_child(self) -> None:
@@ -671,7 +711,12 @@ class FrankaProcessFollower(Follower):
         hand = self._hand  # under the lock, as _stop_hand's swap
         gripper = float(snap["gripper"][0]) if hand is None else hand.opening
         self._last = FollowerState(
-            int(head[_H["t_ns"]]), vec(snap["q"]), vec(snap["dq"]), gripper, vec(snap["ee_force"]), self._fault,
+            int(head[_H["t_ns"]]),
+            vec(snap["q"]),
+            vec(snap["dq"]),
+            gripper,
+            vec(snap["ee_force"]),
+            self._fault,
         )
 
     def _check_alive(self, now: int) -> None:

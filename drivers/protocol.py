@@ -18,7 +18,6 @@ import enum
 import math
 import struct
 from dataclasses import dataclass, field
-from typing import Union
 
 from cobs import cobs
 
@@ -206,7 +205,7 @@ class Info:
     minor: int = PROTOCOL_MINOR
 
 
-Frame = Union[StateFrame, CommandFrame, Hello, Info]
+Frame = StateFrame | CommandFrame | Hello | Info
 
 # Fixed heads (version and type included); the tails depend on the joint count n.
 _STATE_HEAD = struct.Struct("<BBBBHHIQHH")  # ver type n status faults buttons seq t_us gripper reserved
@@ -264,8 +263,16 @@ def _u16_of_unit(x: float) -> int:
 def _pack_state(f: StateFrame) -> bytes:
     n = _joints(len(f.counts))
     head = _STATE_HEAD.pack(
-        PROTOCOL_VERSION, FrameType.STATE, n, f.status & 0xFF, f.faults & 0xFFFF, f.buttons & 0xFFFF,
-        f.seq & 0xFFFFFFFF, f.t_us & 0xFFFFFFFFFFFFFFFF, _u16_of_unit(f.gripper), 0,
+        PROTOCOL_VERSION,
+        FrameType.STATE,
+        n,
+        f.status & 0xFF,
+        f.faults & 0xFFFF,
+        f.buttons & 0xFFFF,
+        f.seq & 0xFFFFFFFF,
+        f.t_us & 0xFFFFFFFFFFFFFFFF,
+        _u16_of_unit(f.gripper),
+        0,
     )
     return head + _STATE_TAIL[n].pack(*f.counts, *f.gyro, *f.accel, *f.mag)
 
@@ -320,8 +327,17 @@ def pack_payload(frame: Frame) -> bytes:
         elif isinstance(frame, Info):
             fw = frame.firmware
             body = _INFO.pack(
-                frame.version, FrameType.INFO, frame.minor, _joints(frame.joints), frame.nonce & 0xFFFFFFFF,
-                frame.device_id & 0xFFFFFFFF, fw[0], fw[1], fw[2], frame.features & 0xFF, frame.rate_hz,
+                frame.version,
+                FrameType.INFO,
+                frame.minor,
+                _joints(frame.joints),
+                frame.nonce & 0xFFFFFFFF,
+                frame.device_id & 0xFFFFFFFF,
+                fw[0],
+                fw[1],
+                fw[2],
+                frame.features & 0xFF,
+                frame.rate_hz,
                 frame.heartbeat_ms,
             )
         else:
@@ -383,8 +399,16 @@ def _unpack_state(p: bytes) -> StateFrame:
     _, _, n, status, faults, buttons, seq, t_us, grip, _ = _STATE_HEAD.unpack_from(p)
     v = _STATE_TAIL[n].unpack_from(p, _STATE_HEAD.size)
     return StateFrame(
-        seq=seq, t_us=t_us, counts=v[:n], gripper=grip / _U16, buttons=buttons, gyro=v[n : n + 3],
-        accel=v[n + 3 : n + 6], mag=v[n + 6 : n + 9], status=status, faults=faults,
+        seq=seq,
+        t_us=t_us,
+        counts=v[:n],
+        gripper=grip / _U16,
+        buttons=buttons,
+        gyro=v[n : n + 3],
+        accel=v[n + 3 : n + 6],
+        mag=v[n + 6 : n + 9],
+        status=status,
+        faults=faults,
     )
 
 
@@ -392,7 +416,12 @@ def _unpack_command(p: bytes) -> CommandFrame:
     _, _, n, mode, seq = _CMD_HEAD.unpack_from(p)
     v = _CMD_TAIL[n].unpack_from(p, _CMD_HEAD.size)
     return CommandFrame(
-        seq=seq, mode=mode, tau_ff=v[:n], q_target=v[n : 2 * n], kp=v[2 * n : 3 * n], kd=v[3 * n : 4 * n],
+        seq=seq,
+        mode=mode,
+        tau_ff=v[:n],
+        q_target=v[n : 2 * n],
+        kp=v[2 * n : 3 * n],
+        kd=v[3 * n : 4 * n],
         tau_max=v[4 * n :],
     )
 
@@ -408,8 +437,15 @@ def _unpack_valid(p: bytes) -> Frame:
         return Hello(nonce=nonce, version=ver, minor=minor)
     ver, _, minor, n, nonce, dev, fa, fb, fc, feat, rate, hb = _INFO.unpack_from(p)
     return Info(
-        nonce=nonce, device_id=dev, joints=n, firmware=(fa, fb, fc), features=feat, rate_hz=rate,
-        heartbeat_ms=hb, version=ver, minor=minor,
+        nonce=nonce,
+        device_id=dev,
+        joints=n,
+        firmware=(fa, fb, fc),
+        features=feat,
+        rate_hz=rate,
+        heartbeat_ms=hb,
+        version=ver,
+        minor=minor,
     )
 
 

@@ -20,9 +20,10 @@ import random
 import select
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -166,7 +167,7 @@ class Link:
         """Close the port; never raises."""
         try:
             self.port.close()
-        except Exception:  # closing a port that already went away may fail; it is gone either way
+        except Exception:  # noqa: BLE001 - closing a port that already went away may fail; it is gone either way
             pass
 
 
@@ -200,7 +201,7 @@ def open_link(
     except BaseException:
         try:
             port.close()
-        except Exception:  # the original error matters more than a failed close
+        except Exception:  # noqa: BLE001 - the original error matters more than a failed close
             pass
         raise
 
@@ -323,9 +324,7 @@ class SerialLeader(Leader):
         super().__init__()
         self.dof = model.dof
         if config.joints != model.dof:
-            raise ConfigError(
-                f"[leader] per-joint settings describe {config.joints} joints, the leader URDF has {model.dof}"
-            )
+            raise ConfigError(f"[leader] per-joint settings describe {config.joints} joints, the leader URDF has {model.dof}")
         check_calibration(calibration, joints=model.dof, source="leader calibration")
         self.url = port or config.port
         if not self.url and opener is None:
@@ -366,8 +365,15 @@ class SerialLeader(Leader):
         self.link_lost_ns: list[int] = []
         self.link_back_ns: list[int] = []
         self._n = {
-            "reconnects": 0, "link_losses": 0, "commands_sent": 0, "commands_dropped": 0, "commands_invalid": 0,
-            "device_fault_frames": 0, "imu_invalid_frames": 0, "stream_restarts": 0, "reader_errors": 0,
+            "reconnects": 0,
+            "link_losses": 0,
+            "commands_sent": 0,
+            "commands_dropped": 0,
+            "commands_invalid": 0,
+            "device_fault_frames": 0,
+            "imu_invalid_frames": 0,
+            "stream_restarts": 0,
+            "reader_errors": 0,
         }
         self._command_cpu_ns = 0
 
@@ -443,7 +449,9 @@ class SerialLeader(Leader):
         np.maximum(cmd.kd, 0.0, out=buf[3])
         self._seq += 1
         try:
-            return encode_command(self._seq, CommandMode.TELEOP if cmd.friction_comp else CommandMode.MIRROR, buf.ravel().tolist())
+            return encode_command(
+                self._seq, CommandMode.TELEOP if cmd.friction_comp else CommandMode.MIRROR, buf.ravel().tolist()
+            )
         except ProtocolError:  # NaN or inf somewhere in the command: torques off, and count it
             self._n["commands_invalid"] += 1
             return self._off_frame()
@@ -558,7 +566,7 @@ class SerialLeader(Leader):
         try:
             self._ingest(frames, t)
             self._keep_streaming(link, t)
-        except Exception as err:  # a bug in decoding must not kill the thread: count it, keep reading
+        except Exception as err:  # noqa: BLE001 - a bug in decoding must not kill the thread: count it, keep reading
             self._n["reader_errors"] += 1
             self.last_error = f"{type(err).__name__}: {err}"
 

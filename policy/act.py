@@ -120,7 +120,7 @@ class ActConfig:
         return d
 
     @staticmethod
-    def from_dict(d: dict[str, Any]) -> "ActConfig":
+    def from_dict(d: dict[str, Any]) -> ActConfig:
         """The inverse of :meth:`to_dict` (raises ConfigError on unknown or bad values)."""
         names = set(ActConfig.__dataclass_fields__)
         unknown = sorted(set(d) - names)
@@ -156,9 +156,7 @@ class ActOutput:
 
 
 def _encoder(cfg: ActConfig, layers: int) -> nn.TransformerEncoder:
-    layer = nn.TransformerEncoderLayer(
-        cfg.d_model, cfg.heads, cfg.ff_dim, cfg.dropout, batch_first=True, norm_first=True
-    )
+    layer = nn.TransformerEncoderLayer(cfg.d_model, cfg.heads, cfg.ff_dim, cfg.dropout, batch_first=True, norm_first=True)
     # Pre-norm layers train stably at a high learning rate; nested tensors do not apply to them.
     return nn.TransformerEncoder(layer, layers, norm=nn.LayerNorm(cfg.d_model), enable_nested_tensor=False)
 
@@ -204,9 +202,7 @@ class ActModel(nn.Module):
     def encode_latent(self, state: Tensor, actions: Tensor, pad: Tensor | None) -> tuple[Tensor, Tensor]:
         """Posterior mean and log-variance, each (B, latent), of (B, S) states and (B, chunk, A) actions."""
         b = state.shape[0]
-        tokens = torch.cat(
-            [self.cvae_cls.expand(b, -1, -1), self.cvae_state(state)[:, None], self.cvae_action(actions)], dim=1
-        )
+        tokens = torch.cat([self.cvae_cls.expand(b, -1, -1), self.cvae_state(state)[:, None], self.cvae_action(actions)], dim=1)
         mask = None
         if pad is not None:  # padded steps past an episode's end must not inform the latent
             mask = torch.cat([torch.zeros(b, 2, dtype=torch.bool, device=pad.device), pad], dim=1)
@@ -265,4 +261,3 @@ def kl_divergence(mu: Tensor, logvar: Tensor) -> Tensor:
 def count(module: nn.Module) -> int:
     """Trainable parameters of ``module``."""
     return sum(p.numel() for p in module.parameters() if p.requires_grad)
-

@@ -208,7 +208,9 @@ def peek_checkpoint(path: str | Path) -> dict[str, Any]:
     except (ValueError, KeyError, TypeError, AttributeError) as err:  # JSON or layout errors
         raise CheckpointError(f"{p}: not a valid checkpoint (truncated or corrupt file?): {err}") from err
     if 8 + n + end != size:
-        raise CheckpointError(f"{p}: not a valid checkpoint (truncated or corrupt file?): {size} bytes, the header describes {8 + n + end}")
+        raise CheckpointError(
+            f"{p}: not a valid checkpoint (truncated or corrupt file?): {size} bytes, the header describes {8 + n + end}"
+        )
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise CheckpointError(f"{p}: not a copilot ACT checkpoint (no '{FORMAT}' metadata)")
     return meta
@@ -245,7 +247,9 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         raise CheckpointError(f"{p}: cannot read checkpoint: {err.strerror or err}") from err
     tensors, meta = _parse(raw, p)
     if int(meta.get("format_version", 0)) > FORMAT_VERSION:
-        raise CheckpointError(f"{p}: checkpoint format {meta['format_version']} is newer than this copilot reads ({FORMAT_VERSION})")
+        raise CheckpointError(
+            f"{p}: checkpoint format {meta['format_version']} is newer than this copilot reads ({FORMAT_VERSION})"
+        )
     try:
         cfg = ActConfig.from_dict(meta["config"])
     except (ConfigError, KeyError, TypeError) as err:

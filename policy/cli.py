@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -35,11 +34,18 @@ def _train_settings(args: argparse.Namespace, **defaults: Any) -> Any:
     from policy.train import TrainConfig
 
     fields = {
-        "steps": args.steps, "batch_size": args.batch_size, "lr": args.lr, "lr_backbone": args.backbone_lr,
+        "steps": args.steps,
+        "batch_size": args.batch_size,
+        "lr": args.lr,
+        "lr_backbone": args.backbone_lr,
         "kl_weight": args.kl_weight,
-        "seed": args.seed, "val_fraction": args.val_fraction, "threads": args.threads,
-        "checkpoint_every": args.checkpoint_every, "device": args.device,
-        "intervention_weighting": not args.no_intervention_weighting, "intervention_share": args.intervention_share,
+        "seed": args.seed,
+        "val_fraction": args.val_fraction,
+        "threads": args.threads,
+        "checkpoint_every": args.checkpoint_every,
+        "device": args.device,
+        "intervention_weighting": not args.no_intervention_weighting,
+        "intervention_share": args.intervention_share,
     }
     return TrainConfig(**{**defaults, **{k: v for k, v in fields.items() if v is not None}})
 
@@ -48,10 +54,17 @@ def _report(result: Any, as_json: bool) -> None:
     if int(os.environ.get("RANK", "0")) != 0:
         return  # one report per torchrun job
     figures = {
-        "checkpoint": str(result.path), "steps": result.steps, "first_loss": result.first_loss,
-        "train_loss": result.train_loss, "val_loss": result.val_loss, "val_loss_before": result.val_loss_before,
-        "seconds": round(result.seconds, 2), "samples_per_s": round(result.samples_per_s, 1),
-        "world_size": result.world_size, "demos": result.demos, "clips": result.clips,
+        "checkpoint": str(result.path),
+        "steps": result.steps,
+        "first_loss": result.first_loss,
+        "train_loss": result.train_loss,
+        "val_loss": result.val_loss,
+        "val_loss_before": result.val_loss_before,
+        "seconds": round(result.seconds, 2),
+        "samples_per_s": round(result.samples_per_s, 1),
+        "world_size": result.world_size,
+        "demos": result.demos,
+        "clips": result.clips,
     }
     print(dumps(figures) if as_json else dumps(figures, indent=2))
 
@@ -71,7 +84,11 @@ def _train(args: argparse.Namespace) -> int:
     _check_paths(args)  # before torch is imported: a second or two
     from policy.train import train
 
-    sizes = {k: getattr(args, k) for k in ("chunk", "d_model", "heads", "ff_dim", "enc_layers", "dec_layers", "cvae_layers", "latent_dim", "dropout") if getattr(args, k) is not None}
+    sizes = {
+        k: getattr(args, k)
+        for k in ("chunk", "d_model", "heads", "ff_dim", "enc_layers", "dec_layers", "cvae_layers", "latent_dim", "dropout")
+        if getattr(args, k) is not None
+    }
     if args.cameras:
         sizes["cameras"] = tuple(args.cameras)
     if args.image_hw:
@@ -101,26 +118,50 @@ def _bench_policy(args: argparse.Namespace) -> int:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", nargs="+", required=True, metavar="DIR",
-                   help="directories (searched recursively) of schema-v1 .hdf5 episodes, or LeRobot v3 datasets "
-                        "(copilot dataset export --format lerobot)")
+    p.add_argument(
+        "--data",
+        nargs="+",
+        required=True,
+        metavar="DIR",
+        help="directories (searched recursively) of schema-v1 .hdf5 episodes, or LeRobot v3 datasets "
+        "(copilot dataset export --format lerobot)",
+    )
     p.add_argument("--out", required=True, metavar="CKPT", help="checkpoint to write (.safetensors)")
-    p.add_argument("--steps", type=positive_int, default=None,
-                   help="optimiser steps in all (default: 3000 for train, 2000 for finetune)")
+    p.add_argument(
+        "--steps", type=positive_int, default=None, help="optimiser steps in all (default: 3000 for train, 2000 for finetune)"
+    )
     p.add_argument("--batch-size", type=positive_int, default=None, help="samples per step and process (default: 64)")
     p.add_argument("--lr", type=positive_float, default=None, help="learning rate (default: 3e-4)")
-    p.add_argument("--backbone-lr", type=positive_float, default=None,
-                   help="the ResNet's learning rate (default: 1e-5 when it starts from --backbone-weights, else --lr)")
+    p.add_argument(
+        "--backbone-lr",
+        type=positive_float,
+        default=None,
+        help="the ResNet's learning rate (default: 1e-5 when it starts from --backbone-weights, else --lr)",
+    )
     p.add_argument("--kl-weight", type=non_negative_float, default=None, help="weight of the CVAE's KL term (default: 10)")
     p.add_argument("--seed", type=non_negative_int, default=None, help="random seed (default: 0)")
-    p.add_argument("--val-fraction", type=float_in(0.0, 1.0, hi_open=True), default=None,
-                   help="share of episodes held out, per kind (default: 0.1)")
-    p.add_argument("--intervention-share", type=float_in(0.0, 1.0, lo_open=True, hi_open=True), default=None,
-                   help="share of each batch drawn from clips (default: 0.5)")
+    p.add_argument(
+        "--val-fraction",
+        type=float_in(0.0, 1.0, hi_open=True),
+        default=None,
+        help="share of episodes held out, per kind (default: 0.1)",
+    )
+    p.add_argument(
+        "--intervention-share",
+        type=float_in(0.0, 1.0, lo_open=True, hi_open=True),
+        default=None,
+        help="share of each batch drawn from clips (default: 0.5)",
+    )
     p.add_argument("--no-intervention-weighting", action="store_true", help="draw samples uniformly")
-    p.add_argument("--threads", type=non_negative_int, default=None, help="torch threads per process (default: cores / processes)")
-    p.add_argument("--checkpoint-every", type=non_negative_int, default=None,
-                   help="also write the checkpoint every N steps (default: 0, only at the end)")
+    p.add_argument(
+        "--threads", type=non_negative_int, default=None, help="torch threads per process (default: cores / processes)"
+    )
+    p.add_argument(
+        "--checkpoint-every",
+        type=non_negative_int,
+        default=None,
+        help="also write the checkpoint every N steps (default: 0, only at the end)",
+    )
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None, help="where to train (default: auto)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the result as one line of JSON")
@@ -130,17 +171,37 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     """Add ``train``, ``finetune`` and ``bench policy`` to the ``copilot`` parser."""
     tr = sub.add_parser("train", help="train an ACT policy from scratch on recorded demos")
     _common(tr)
-    tr.add_argument("--resume", default=None, metavar="CKPT", help="continue this checkpoint's run up to --steps (default: start afresh)")
+    tr.add_argument(
+        "--resume", default=None, metavar="CKPT", help="continue this checkpoint's run up to --steps (default: start afresh)"
+    )
     tr.add_argument("--cameras", nargs="*", default=None, help="camera names (default: none, the state-only policy)")
-    tr.add_argument("--image-hw", nargs=2, type=positive_int, default=None, metavar=("H", "W"),
-                    help="image size the backbone sees [px] (default: 96 128)")
-    tr.add_argument("--backbone-weights", default=None, help="torchvision-format ResNet-18 state dict to start from (default: random weights)")
-    for name, default in (("chunk", 20), ("d_model", 128), ("heads", 4), ("ff_dim", 512), ("enc_layers", 2),
-                          ("dec_layers", 2), ("cvae_layers", 2), ("latent_dim", 16)):
-        tr.add_argument(f"--{name.replace('_', '-')}", dest=name, type=positive_int, default=None,
-                        help=f"ACT size (default: {default})")
-    tr.add_argument("--dropout", type=float_in(0.0, 1.0, hi_open=True), default=None,
-                    help="dropout in the transformer layers (default: 0.1)")
+    tr.add_argument(
+        "--image-hw",
+        nargs=2,
+        type=positive_int,
+        default=None,
+        metavar=("H", "W"),
+        help="image size the backbone sees [px] (default: 96 128)",
+    )
+    tr.add_argument(
+        "--backbone-weights", default=None, help="torchvision-format ResNet-18 state dict to start from (default: random weights)"
+    )
+    for name, default in (
+        ("chunk", 20),
+        ("d_model", 128),
+        ("heads", 4),
+        ("ff_dim", 512),
+        ("enc_layers", 2),
+        ("dec_layers", 2),
+        ("cvae_layers", 2),
+        ("latent_dim", 16),
+    ):
+        tr.add_argument(
+            f"--{name.replace('_', '-')}", dest=name, type=positive_int, default=None, help=f"ACT size (default: {default})"
+        )
+    tr.add_argument(
+        "--dropout", type=float_in(0.0, 1.0, hi_open=True), default=None, help="dropout in the transformer layers (default: 0.1)"
+    )
     tr.set_defaults(func=_train)
 
     ft = sub.add_parser("finetune", help="fine-tune a policy on the base demos plus the clips")
@@ -152,8 +213,12 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     bp = bench.add_parser("policy", help="ACT inference latency, parameters and training throughput")
     bp.add_argument("--train-steps", type=positive_int, default=20, help="steps timed for samples_per_s")
     bp.add_argument("--queries", type=positive_int, default=300, help="inferences timed per configuration")
-    bp.add_argument("--loop-duration", type=non_negative_float, default=0.0,
-                    help="also run the 1 kHz loop this long with replay and with ACT [s]")
+    bp.add_argument(
+        "--loop-duration",
+        type=non_negative_float,
+        default=0.0,
+        help="also run the 1 kHz loop this long with replay and with ACT [s]",
+    )
     bp.add_argument("--json", action="store_true", help="print compact JSON on one line")
     bp.set_defaults(func=_bench_policy)
 
@@ -227,8 +292,11 @@ def _loop_compare(checkpoints: dict[str, Path], seconds: float) -> dict[str, Any
             close()
         c = stats["loops"]["control"]
         out[name] = {
-            "period_ms_p50": c["period_ms_p50"], "period_ms_p99": c["period_ms_p99"], "overruns": c["overruns"],
-            "policy_queries": stats["policy"]["queries"], "policy_errors": stats["policy"]["errors"],
+            "period_ms_p50": c["period_ms_p50"],
+            "period_ms_p99": c["period_ms_p99"],
+            "overruns": c["overruns"],
+            "policy_queries": stats["policy"]["queries"],
+            "policy_errors": stats["policy"]["errors"],
         }
     base = out["replay"]["period_ms_p99"]
     for name in runs:

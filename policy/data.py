@@ -28,9 +28,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import h5py
 import numpy as np
@@ -230,8 +230,19 @@ def read_lerobot_episodes(
         sample = trained_steps(kind, ep.source, ep.intervention)
         images = {c: _resize(ep.images[c], image_hw) for c in cameras}
         digest = hashlib.sha256(state.tobytes() + action.tobytes() + sample.tobytes()).hexdigest()
-        out.append(Episode(name=f"{root.name}/{ep.name}", kind=kind, joint_names=joints, rate_hz=float(ep.fps),
-                           state=state, action=action, sample=sample, images=images, digest=digest))
+        out.append(
+            Episode(
+                name=f"{root.name}/{ep.name}",
+                kind=kind,
+                joint_names=joints,
+                rate_hz=float(ep.fps),
+                state=state,
+                action=action,
+                sample=sample,
+                images=images,
+                digest=digest,
+            )
+        )
     if not out:
         raise DatasetError(f"{root}: the LeRobot dataset has no episodes")
     return out
@@ -451,8 +462,15 @@ def write_synthetic_dataset(
 
 
 def _write_file(
-    path: Path, kind: str, task: str, ep: tuple, cameras: Sequence[str], hw: tuple[int, int],
-    rate_hz: float, pre: int, rng: np.random.Generator,
+    path: Path,
+    kind: str,
+    task: str,
+    ep: tuple,
+    cameras: Sequence[str],
+    hw: tuple[int, int],
+    rate_hz: float,
+    pre: int,
+    rng: np.random.Generator,
 ) -> None:
     q, g, aq, ag, extra, _ = ep
     n, nj = q.shape
@@ -463,11 +481,21 @@ def _write_file(
     tmp = path.with_name(path.name + ".tmp")
     with h5py.File(tmp, "w") as h:
         attrs = {
-            "schema_version": SCHEMA_VERSION, "kind": kind, "task": task, "leader_robot": "reference_leader",
-            "follower_robot": "synthetic", "leader_urdf_sha256": "", "follower_urdf_sha256": "",
-            "follower_joint_names": json.dumps([f"joint{i + 1}" for i in range(nj)]), "alpha": 2.0,
-            "session_id": "synthetic", "start_time": "1970-01-01T00:00:00Z", "software_version": "synthetic",
-            "rate_hz": float(rate_hz), "pre_steps": int(pre), "cameras": json.dumps(list(cameras)),
+            "schema_version": SCHEMA_VERSION,
+            "kind": kind,
+            "task": task,
+            "leader_robot": "reference_leader",
+            "follower_robot": "synthetic",
+            "leader_urdf_sha256": "",
+            "follower_urdf_sha256": "",
+            "follower_joint_names": json.dumps([f"joint{i + 1}" for i in range(nj)]),
+            "alpha": 2.0,
+            "session_id": "synthetic",
+            "start_time": "1970-01-01T00:00:00Z",
+            "software_version": "synthetic",
+            "rate_hz": float(rate_hz),
+            "pre_steps": int(pre),
+            "cameras": json.dumps(list(cameras)),
         }
         h.attrs.update(attrs)
         h["time_ns"], h["mode"], h["source"], h["intervention"] = t, mode, source, intervention

@@ -91,7 +91,7 @@ class FinetuneSettings:
             raise ConfigError(f"intervention_share: must be in (0, 1), got {self.intervention_share!r}")
 
     @staticmethod
-    def from_config(cfg: CopilotConfig) -> "FinetuneSettings":
+    def from_config(cfg: CopilotConfig) -> FinetuneSettings:
         """From ``[policy]`` (and ``[recording]`` for the default data directory)."""
         from copilot.realtime import cpu_plan
 
@@ -99,8 +99,13 @@ class FinetuneSettings:
         data = p.finetune_data or (str(Path(cfg.recording.dir) / cfg.recording.task),)
         out = p.finetune_dir or str(Path(p.checkpoint).parent if p.checkpoint else Path(cfg.recording.dir) / "policies")
         return FinetuneSettings(
-            data=data, out_dir=out, k=p.finetune_k, steps=p.finetune_steps, intervention_weighting=p.intervention_weighting,
-            intervention_share=p.intervention_share, max_regression=p.finetune_max_regression,
+            data=data,
+            out_dir=out,
+            k=p.finetune_k,
+            steps=p.finetune_steps,
+            intervention_weighting=p.intervention_weighting,
+            intervention_share=p.intervention_share,
+            max_regression=p.finetune_max_regression,
             cpus=cpu_plan(cfg.loops.affinity).background,
         )
 
@@ -130,7 +135,7 @@ def _worker(job: dict[str, Any], queue: Any) -> None:
         queue.put(("done", str(r.path), r.val_loss, r.val_loss_before, r.train_loss, r.seconds))
     except CopilotError as err:
         queue.put(("failed", str(err)))
-    except Exception as err:  # a crash of the trainer must reach the operator, not vanish
+    except Exception as err:  # noqa: BLE001 - a crash of the trainer must reach the operator, not vanish
         queue.put(("failed", f"{type(err).__name__}: {err}"))
 
 
@@ -202,13 +207,18 @@ class Finetuner:
         base = self.policy.info.path
         out = Path(s.out_dir) / f"finetune_{time.strftime('%Y%m%d-%H%M%S')}_{self.count}.safetensors"
         train = {
-            "steps": s.steps, "batch_size": s.batch_size, "intervention_weighting": s.intervention_weighting,
-            "intervention_share": s.intervention_share, "threads": s.threads, "seed": s.seed,
-            "val_every": max(1, s.steps // 8), "keep_best": True,
-            "log_every": max(1, min(50, s.steps // 20)), "device": "cpu",
+            "steps": s.steps,
+            "batch_size": s.batch_size,
+            "intervention_weighting": s.intervention_weighting,
+            "intervention_share": s.intervention_share,
+            "threads": s.threads,
+            "seed": s.seed,
+            "val_every": max(1, s.steps // 8),
+            "keep_best": True,
+            "log_every": max(1, min(50, s.steps // 20)),
+            "device": "cpu",
         }
-        job = {"policy": base, "data": list(s.data), "out": str(out), "train": train, "nice": s.nice,
-               "cpus": list(s.cpus)}
+        job = {"policy": base, "data": list(s.data), "out": str(out), "train": train, "nice": s.nice, "cpus": list(s.cpus)}
         self._publish("running", total=s.steps, message=f"started: {reason}")
         try:
             result = await self._supervise(job)
@@ -217,7 +227,7 @@ class Finetuner:
         except asyncio.CancelledError:
             self._publish("failed", message="cancelled")
             raise
-        except Exception as err:  # whatever went wrong, the old policy keeps running
+        except Exception as err:  # noqa: BLE001 - whatever went wrong, the old policy keeps running
             self._publish("failed", message=f"{type(err).__name__}: {err}")
         finally:
             self.running = False
@@ -266,7 +276,10 @@ class Finetuner:
         total = s.steps
         if math.isfinite(val) and math.isfinite(before) and val > (1.0 + s.max_regression) * before:
             self._publish(
-                "failed", step=total, total=total, loss=train_loss,
+                "failed",
+                step=total,
+                total=total,
+                loss=train_loss,
                 message=f"validation loss {val:.4f} is worse than the running policy's {before:.4f} (limit +{s.max_regression:.0%}); kept the old policy",
             )
             return
@@ -280,8 +293,14 @@ class Finetuner:
             await asyncio.sleep(0.02)  # the policy takes it at its next chunk boundary
         took = "in use" if self.policy.version == version else "staged (takes over at the next chunk boundary)"
         val_txt = f"val {val:.4f} (was {before:.4f})" if math.isfinite(val) else "no held-out episodes"
-        self._publish("done", step=total, total=total, loss=train_loss, eta_s=0.0,
-                      message=f"{Path(path).name} {took}; {val_txt}; {seconds:.0f} s")
+        self._publish(
+            "done",
+            step=total,
+            total=total,
+            loss=train_loss,
+            eta_s=0.0,
+            message=f"{Path(path).name} {took}; {val_txt}; {seconds:.0f} s",
+        )
 
     def _publish(self, state: str, **fields: Any) -> FinetuneStatus:
         st = FinetuneStatus(self.clock.now_ns(), state, policy_version=str(getattr(self.policy, "version", "")), **fields)
@@ -307,18 +326,20 @@ def _bench_worker(job: dict[str, Any], queue: Any) -> None:
         root = Path(job["dir"])
         write_synthetic_dataset(root / "data", demos=4, clips=2, steps=80, home=PANDA_READY)
         base = root / "base.safetensors"
-        train([root / "data"], base, cfg=TrainConfig(steps=5, batch_size=16, val_fraction=0.0,
-                                                     threads=job["train"]["threads"], log_every=5, device="cpu"))
+        train(
+            [root / "data"],
+            base,
+            cfg=TrainConfig(steps=5, batch_size=16, val_fraction=0.0, threads=job["train"]["threads"], log_every=5, device="cpu"),
+        )
         _yield(job)
         queue.put(("started",))
 
         def progress(p: Any) -> None:
             queue.put(("progress", p.step, p.total, p.loss, p.eta_s))
 
-        r = finetune(base, [root / "data"], root / "ft.safetensors", cfg=TrainConfig(**job["train"]),
-                     on_progress=progress)
+        r = finetune(base, [root / "data"], root / "ft.safetensors", cfg=TrainConfig(**job["train"]), on_progress=progress)
         queue.put(("done", str(r.path), r.val_loss, r.val_loss_before, r.train_loss, r.seconds))
-    except Exception as err:  # the benchmark reports it rather than measuring an idle machine
+    except Exception as err:  # noqa: BLE001 - the benchmark reports it rather than measuring an idle machine
         queue.put(("failed", f"{type(err).__name__}: {err}"))
 
 
@@ -337,10 +358,18 @@ class BackgroundFinetune:
         cpus: CPUs it may use (CPU ids; empty: not pinned).
     """
 
-    def __init__(self, workdir: str | Path, *, steps: int = 100_000, threads: int = 1, nice: int = 10,
-                 cpus: tuple[int, ...] = ()) -> None:
-        train = {"steps": steps, "batch_size": 64, "threads": threads, "val_fraction": 0.0, "log_every": 2,
-                 "device": "cpu", "seed": 0}
+    def __init__(
+        self, workdir: str | Path, *, steps: int = 100_000, threads: int = 1, nice: int = 10, cpus: tuple[int, ...] = ()
+    ) -> None:
+        train = {
+            "steps": steps,
+            "batch_size": 64,
+            "threads": threads,
+            "val_fraction": 0.0,
+            "log_every": 2,
+            "device": "cpu",
+            "seed": 0,
+        }
         self._job = {"dir": str(workdir), "train": train, "nice": nice, "cpus": list(cpus)}
         self._proc: Any = None
         self._queue: Any = None
@@ -357,16 +386,18 @@ class BackgroundFinetune:
 
         ctx = mp.get_context("spawn")
         self._queue = ctx.Queue()
-        self._proc = ctx.Process(target=_bench_worker, args=(self._job, self._queue), name="copilot-bench-finetune",
-                                 daemon=True)
+        self._proc = ctx.Process(target=_bench_worker, args=(self._job, self._queue), name="copilot-bench-finetune", daemon=True)
         self._proc.start()
         deadline = time.monotonic() + timeout
         while True:
             left = deadline - time.monotonic()
             if left <= 0 or not self._proc.is_alive():
                 self.close()
-                raise PolicyError(f"the benchmark's fine-tune did not start within {timeout:.0f} s"
-                                  if left <= 0 else "the benchmark's fine-tune process exited during start-up")
+                raise PolicyError(
+                    f"the benchmark's fine-tune did not start within {timeout:.0f} s"
+                    if left <= 0
+                    else "the benchmark's fine-tune process exited during start-up"
+                )
             try:
                 msg = self._queue.get(timeout=min(left, 0.5))
             except Empty:
@@ -410,7 +441,7 @@ class BackgroundFinetune:
             self._queue.join_thread()
             self._queue = None
 
-    def __enter__(self) -> "BackgroundFinetune":
+    def __enter__(self) -> BackgroundFinetune:
         self.start()
         return self
 

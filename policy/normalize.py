@@ -64,7 +64,7 @@ class Normalizer:
         object.__setattr__(self, "_t", cache)
 
     @staticmethod
-    def fit(states: NDArray[np.floating], actions: NDArray[np.floating], std_floor: float = DEFAULT_STD_FLOOR) -> "Normalizer":
+    def fit(states: NDArray[np.floating], actions: NDArray[np.floating], std_floor: float = DEFAULT_STD_FLOOR) -> Normalizer:
         """Statistics of (N, S) states and (N, A) actions, with every std at least ``std_floor``."""
         if std_floor <= 0:
             raise ConfigError(f"std_floor: must be > 0, got {std_floor}")
@@ -104,7 +104,7 @@ class Normalizer:
         return {f"norm.{k}": v.clone() for k, v in self._t.items()}
 
     @staticmethod
-    def from_tensors(t: dict[str, Tensor]) -> "Normalizer":
+    def from_tensors(t: dict[str, Tensor]) -> Normalizer:
         """The inverse of :meth:`tensors`."""
         keys = ("state_mean", "state_std", "action_mean", "action_std")
         missing = [k for k in keys if f"norm.{k}" not in t]
@@ -118,7 +118,11 @@ class Normalizer:
 
 # x / 255 normalised is x * _SCALE - _SHIFT, per channel: one multiply-subtract pass over the pixels.
 _SCALE = (1.0 / (255.0 * torch.tensor(IMAGENET_STD, dtype=torch.float64))).to(torch.float32).view(3, 1, 1)
-_SHIFT = (torch.tensor(IMAGENET_MEAN, dtype=torch.float64) / torch.tensor(IMAGENET_STD, dtype=torch.float64)).to(torch.float32).view(3, 1, 1)
+_SHIFT = (
+    (torch.tensor(IMAGENET_MEAN, dtype=torch.float64) / torch.tensor(IMAGENET_STD, dtype=torch.float64))
+    .to(torch.float32)
+    .view(3, 1, 1)
+)
 
 
 def normalize_images(images: Tensor) -> Tensor:

@@ -99,6 +99,7 @@ class ResNet18(nn.Module):
     @staticmethod
     def feature_hw(h: int, w: int) -> tuple[int, int]:
         """The feature map's size for an (h, w) input [cells]."""
+
         def down(n: int) -> int:
             for k, s, p in ((7, 2, 3), (3, 2, 1), (3, 2, 1), (3, 2, 1), (3, 2, 1)):
                 n = (n + 2 * p - k) // s + 1
@@ -138,7 +139,9 @@ def load_torchvision_weights(model: ResNet18, path: str | Path) -> None:
     own = model.state_dict()
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
-    wrong = [f"{k} {tuple(state[k].shape)} != {tuple(v.shape)}" for k, v in own.items() if k in state and state[k].shape != v.shape]
+    wrong = [
+        f"{k} {tuple(state[k].shape)} != {tuple(v.shape)}" for k, v in own.items() if k in state and state[k].shape != v.shape
+    ]
     if missing or unexpected or wrong:
         parts = []
         for label, items in (("missing", missing), ("unexpected", unexpected), ("wrong shape", wrong)):

@@ -39,10 +39,11 @@ import subprocess
 import sys
 import threading
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -97,10 +98,14 @@ class PolicyInfo:
     state_mean: NDArray[np.float32]
 
     @staticmethod
-    def of(ck: Checkpoint) -> "PolicyInfo":
+    def of(ck: Checkpoint) -> PolicyInfo:
         return PolicyInfo(
-            path=ck.path, version=f"act-{ck.version}", config=ck.config, joint_names=ck.joint_names,
-            rate_hz=ck.rate_hz, state_mean=ck.normalizer.state_mean,
+            path=ck.path,
+            version=f"act-{ck.version}",
+            config=ck.config,
+            joint_names=ck.joint_names,
+            rate_hz=ck.rate_hz,
+            state_mean=ck.normalizer.state_mean,
         )
 
 
@@ -208,7 +213,7 @@ def _serve(conn: Any, path: str, threads: int) -> None:
             return
         try:
             conn.send(("chunk", loaded.predict(msg[1], msg[2])))
-        except Exception as err:  # report, keep serving: the next observation may be fine
+        except Exception as err:  # noqa: BLE001 - report, keep serving: the next observation may be fine
             conn.send(("error", f"{type(err).__name__}: {err}"))
 
 
@@ -229,7 +234,10 @@ class _ProcessBackend:
         fd = theirs.fileno()
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "policy.runner", "--serve", str(fd), str(path), str(threads)],
-            pass_fds=(fd,), env=env, stdin=subprocess.DEVNULL, start_new_session=True,
+            pass_fds=(fd,),
+            env=env,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
         )
         theirs.close()
         self._conn = Connection(ours.detach())
@@ -239,7 +247,12 @@ class _ProcessBackend:
             raise CheckpointError(reply[1])
         _, version, cfg, joints, rate, mean = reply
         self.info = PolicyInfo(
-            path=str(path), version=version, config=ActConfig.from_dict(cfg), joint_names=tuple(joints), rate_hz=rate, state_mean=mean
+            path=str(path),
+            version=version,
+            config=ActConfig.from_dict(cfg),
+            joint_names=tuple(joints),
+            rate_hz=rate,
+            state_mean=mean,
         )
 
     def _recv(self, timeout: float, what: str) -> tuple:
@@ -357,11 +370,16 @@ class ActPolicy(Policy):
         self._camera_sub: Any = None
 
     @classmethod
-    def from_config(cls, cfg: PolicyConfig, **kwargs: Any) -> "ActPolicy":
+    def from_config(cls, cfg: PolicyConfig, **kwargs: Any) -> ActPolicy:
         """Build from the ``[policy]`` section (its checkpoint and inference fields)."""
         return cls(
-            cfg.checkpoint, ensemble=cfg.ensemble, m=cfg.ensemble_m, execute=cfg.execute_steps,
-            threads=cfg.threads, inference=cfg.inference, **kwargs,
+            cfg.checkpoint,
+            ensemble=cfg.ensemble,
+            m=cfg.ensemble_m,
+            execute=cfg.execute_steps,
+            threads=cfg.threads,
+            inference=cfg.inference,
+            **kwargs,
         )
 
     @property
@@ -418,7 +436,7 @@ class ActPolicy(Policy):
     # --------------------------------------------------------------- hot swap
     def background(self, bus: Any, cfg: Any) -> list[Any]:
         """The live fine-tuner: watches for the operator's trigger or K new clips (Algorithm 1)."""
-        from policy.finetune import FinetuneSettings, Finetuner
+        from policy.finetune import Finetuner, FinetuneSettings
 
         return [Finetuner(bus, self, FinetuneSettings.from_config(cfg)).run()]
 

@@ -28,9 +28,10 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import torch
 import torch.distributed as dist
@@ -42,14 +43,24 @@ from policy.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from policy.data import Batch, ChunkDataset, Episode, fingerprint, load_episodes, split_episodes
 from policy.normalize import Normalizer, normalize_images
 
-__all__ = ["TrainConfig", "TrainProgress", "TrainResult", "train", "finetune", "evaluate", "model_config_for",
-           "clip_share", "clip_loss_weight", "CLIP_SHARE_MODES"]
+__all__ = [
+    "TrainConfig",
+    "TrainProgress",
+    "TrainResult",
+    "train",
+    "finetune",
+    "evaluate",
+    "model_config_for",
+    "clip_share",
+    "clip_loss_weight",
+    "CLIP_SHARE_MODES",
+]
 
 
 CLIP_SHARE_MODES = ("fixed", "proportional", "loss_weight")
 
 
-def clip_share(cfg: "TrainConfig", n_clip: int, n_demo: int) -> float:
+def clip_share(cfg: TrainConfig, n_clip: int, n_demo: int) -> float:
     """The share of the loss the clip samples carry under ``cfg``: [0, 1) [-] (0 with no clips,
     no demos or weighting off).
 
@@ -64,7 +75,7 @@ def clip_share(cfg: "TrainConfig", n_clip: int, n_demo: int) -> float:
     return cfg.intervention_share
 
 
-def clip_loss_weight(cfg: "TrainConfig", n_clip: int, n_demo: int) -> float:
+def clip_loss_weight(cfg: TrainConfig, n_clip: int, n_demo: int) -> float:
     """The loss weight of a clip sample against a demo sample's 1 ("loss_weight" mode; else 1):
     chosen so that, drawn uniformly, clips carry ``clip_share`` of the loss in expectation."""
     share = clip_share(cfg, n_clip, n_demo)
@@ -157,12 +168,18 @@ class TrainConfig:
             _check(math.isfinite(v) and v >= 0, f"{name}: must be a finite number >= 0, got {v!r}")
         _check(0.0 <= self.val_fraction < 1.0, f"val_fraction: must be in [0, 1), got {self.val_fraction!r}")
         _check(0.0 < self.intervention_share < 1.0, f"intervention_share: must be in (0, 1), got {self.intervention_share!r}")
-        _check(self.clip_share_mode in CLIP_SHARE_MODES,
-               f"clip_share_mode: must be one of {', '.join(CLIP_SHARE_MODES)}, got {self.clip_share_mode!r}")
-        _check(0.0 < self.clip_share_floor <= self.clip_share_cap < 1.0,
-               f"clip_share_floor, clip_share_cap: need 0 < floor <= cap < 1, got {self.clip_share_floor!r}, {self.clip_share_cap!r}")
-        _check(math.isfinite(self.clip_share_scale) and self.clip_share_scale > 0,
-               f"clip_share_scale: must be a finite number > 0, got {self.clip_share_scale!r}")
+        _check(
+            self.clip_share_mode in CLIP_SHARE_MODES,
+            f"clip_share_mode: must be one of {', '.join(CLIP_SHARE_MODES)}, got {self.clip_share_mode!r}",
+        )
+        _check(
+            0.0 < self.clip_share_floor <= self.clip_share_cap < 1.0,
+            f"clip_share_floor, clip_share_cap: need 0 < floor <= cap < 1, got {self.clip_share_floor!r}, {self.clip_share_cap!r}",
+        )
+        _check(
+            math.isfinite(self.clip_share_scale) and self.clip_share_scale > 0,
+            f"clip_share_scale: must be a finite number > 0, got {self.clip_share_scale!r}",
+        )
         _check(self.std_floor > 0, f"std_floor: must be > 0, got {self.std_floor!r}")
         _check(self.device in ("auto", "cpu", "cuda"), f"device: must be auto, cpu or cuda, got {self.device!r}")
 
@@ -170,7 +187,7 @@ class TrainConfig:
         return asdict(self)
 
     @staticmethod
-    def from_dict(d: Mapping[str, Any]) -> "TrainConfig":
+    def from_dict(d: Mapping[str, Any]) -> TrainConfig:
         known = set(TrainConfig.__dataclass_fields__)
         return TrainConfig(**{k: v for k, v in d.items() if k in known})
 
@@ -271,8 +288,9 @@ def _masked_l1(pred: Tensor, target: Tensor, pad: Tensor) -> Tensor:
     return per / (valid.sum(dim=(1, 2)) * pred.shape[-1]).clamp_min(1.0)
 
 
-def loss_of(model: nn.Module, batch: Batch, norm: Normalizer, kl_weight: float, device: torch.device,
-            clip_weight: float = 1.0) -> tuple[Tensor, Tensor, Tensor]:
+def loss_of(
+    model: nn.Module, batch: Batch, norm: Normalizer, kl_weight: float, device: torch.device, clip_weight: float = 1.0
+) -> tuple[Tensor, Tensor, Tensor]:
     """(loss, l1, kl) of one training batch: L1 plus ``kl_weight`` times the KL divergence; clip
     samples weigh ``clip_weight`` in the L1 mean (1: all alike)."""
     state, images, actions, pad = _to(batch, norm, device)
@@ -288,7 +306,9 @@ def loss_of(model: nn.Module, batch: Batch, norm: Normalizer, kl_weight: float, 
 
 
 @torch.no_grad()
-def evaluate(model: nn.Module, data: ChunkDataset, norm: Normalizer, device: torch.device, max_samples: int = 4096, batch_size: int = 256) -> float:
+def evaluate(
+    model: nn.Module, data: ChunkDataset, norm: Normalizer, device: torch.device, max_samples: int = 4096, batch_size: int = 256
+) -> float:
     """Validation L1 in normalised units, with z = 0 as at deployment (no CVAE encoder)."""
     n = len(data)
     if n == 0:
@@ -307,7 +327,7 @@ def evaluate(model: nn.Module, data: ChunkDataset, norm: Normalizer, device: tor
     return total / count
 
 
-def _validate(model: nn.Module, run: "_Run", device: torch.device) -> float:
+def _validate(model: nn.Module, run: _Run, device: torch.device) -> float:
     """The validation loss: held-out clips and demos weighed as the training batches weigh them."""
     cfg = run.cfg
     parts = {k: evaluate(model, ds, run.norm, device, cfg.val_max_samples) for k, ds in run.val.items()}
@@ -415,13 +435,21 @@ class _Run:
 
 
 def _prepare(
-    data: Sequence[str | Path], cfg: TrainConfig, d: _Dist, *, sizes: Mapping[str, Any], init: str | Path | None, resume: str | Path | None
+    data: Sequence[str | Path],
+    cfg: TrainConfig,
+    d: _Dist,
+    *,
+    sizes: Mapping[str, Any],
+    init: str | Path | None,
+    resume: str | Path | None,
 ) -> _Run:
     resumed = load_checkpoint(resume) if resume is not None else None
     parent = resumed or (load_checkpoint(init) if init is not None else None)
     if resumed is not None:
         kind = str(resumed.meta.get("kind", "train"))
-        cfg = replace(TrainConfig.from_dict(resumed.meta.get("train", {})), steps=cfg.steps, threads=cfg.threads, device=cfg.device)
+        cfg = replace(
+            TrainConfig.from_dict(resumed.meta.get("train", {})), steps=cfg.steps, threads=cfg.threads, device=cfg.device
+        )
     else:
         kind = "finetune" if parent is not None else "train"
     cameras = parent.config.cameras if parent else tuple(sizes.get("cameras", ()))
@@ -442,7 +470,9 @@ def _prepare(
     }
     norm = parent.normalizer if parent else Normalizer.fit(*train_ds.sample_arrays(), std_floor=cfg.std_floor)
     torch.manual_seed(cfg.seed)  # the same initial weights in every process
-    model = ActModel(model_cfg) if parent is None else ActModel(ActConfig.from_dict({**model_cfg.to_dict(), "backbone_weights": ""}))
+    model = (
+        ActModel(model_cfg) if parent is None else ActModel(ActConfig.from_dict({**model_cfg.to_dict(), "backbone_weights": ""}))
+    )
     if parent is not None:
         model.load_state_dict(parent.model_state)
     # A backbone from pretrained weights (this run's, or the parent's lineage) learns slowly; a random one
@@ -531,8 +561,7 @@ def _loop(run: _Run, out: Path, d: _Dist, progress: bool, on_progress: Callable[
     with _progress_bar(progress and d.main) as bar:
         task = bar.add_task(run.kind, total=cfg.steps, completed=run.start_step, loss=float("nan"), sps=0.0)
         for step in range(run.start_step + 1, cfg.steps + 1):
-            loss, _, _ = loss_of(net, run.train.batch(sampler.draw()), run.norm, cfg.kl_weight, d.device,
-                                 sampler.clip_weight)
+            loss, _, _ = loss_of(net, run.train.batch(sampler.draw()), run.norm, cfg.kl_weight, d.device, sampler.clip_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip > 0:
@@ -566,8 +595,12 @@ def _loop(run: _Run, out: Path, d: _Dist, progress: bool, on_progress: Callable[
     k = min(cfg.log_every, len(losses))
     sps = len(losses) * cfg.batch_size * d.world / max(seconds, 1e-9)
     figures = {
-        "val_loss": val_loss, "val_loss_before": val_before, "train_loss": sum(losses[-k:]) / k,
-        "seconds": seconds, "samples_per_s": sps, "best_step": best_step,
+        "val_loss": val_loss,
+        "val_loss_before": val_before,
+        "train_loss": sum(losses[-k:]) / k,
+        "seconds": seconds,
+        "samples_per_s": sps,
+        "best_step": best_step,
     }
     if d.main:
         _save(run, out, cfg.steps, opt, sampler, d, figures)
@@ -575,13 +608,24 @@ def _loop(run: _Run, out: Path, d: _Dist, progress: bool, on_progress: Callable[
         dist.barrier()  # the others return once the checkpoint exists
     demos = sum(e.kind == "demo" for e in run.train.episodes)
     return TrainResult(
-        path=out, steps=cfg.steps, first_loss=sum(losses[:k]) / k, train_loss=figures["train_loss"], val_loss=val_loss,
-        val_loss_before=val_before, seconds=seconds, samples_per_s=sps, world_size=d.world, demos=demos,
-        clips=len(run.train.episodes) - demos, losses=tuple(losses),
+        path=out,
+        steps=cfg.steps,
+        first_loss=sum(losses[:k]) / k,
+        train_loss=figures["train_loss"],
+        val_loss=val_loss,
+        val_loss_before=val_before,
+        seconds=seconds,
+        samples_per_s=sps,
+        world_size=d.world,
+        demos=demos,
+        clips=len(run.train.episodes) - demos,
+        losses=tuple(losses),
     )
 
 
-def _save(run: _Run, out: Path, step: int, opt: torch.optim.Optimizer, sampler: _Sampler, d: _Dist, figures: dict[str, float]) -> None:
+def _save(
+    run: _Run, out: Path, step: int, opt: torch.optim.Optimizer, sampler: _Sampler, d: _Dist, figures: dict[str, float]
+) -> None:
     first = run.episodes[0]
     demos = sum(e.kind == "demo" for e in run.episodes)
     meta = {
@@ -596,7 +640,15 @@ def _save(run: _Run, out: Path, step: int, opt: torch.optim.Optimizer, sampler: 
     if run.resumed is not None:
         meta["parent"] = run.resumed.meta.get("parent")
     save_checkpoint(
-        out, model=run.model, config=run.model_cfg, normalizer=run.norm, joint_names=first.joint_names,
-        rate_hz=first.rate_hz, step=step, data_fingerprint=fingerprint(run.episodes), extra_meta=meta,
-        optimizer=opt, rng_state={"torch": torch.get_rng_state(), "sampler": sampler.gen.get_state()},
+        out,
+        model=run.model,
+        config=run.model_cfg,
+        normalizer=run.norm,
+        joint_names=first.joint_names,
+        rate_hz=first.rate_hz,
+        step=step,
+        data_fingerprint=fingerprint(run.episodes),
+        extra_meta=meta,
+        optimizer=opt,
+        rng_state={"torch": torch.get_rng_state(), "sampler": sampler.gen.get_state()},
     )

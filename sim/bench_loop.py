@@ -53,7 +53,7 @@ class CpuHogs:
         self.n = n
         self._procs: list[subprocess.Popen[bytes]] = []
 
-    def __enter__(self) -> "CpuHogs":
+    def __enter__(self) -> CpuHogs:
         for _ in range(self.n):
             self._procs.append(subprocess.Popen([sys.executable, "-c", HOG], stdin=subprocess.DEVNULL))
         return self
@@ -100,17 +100,23 @@ def run_loop_bench_pair(
                 loaded = run_loop_bench(duration_s, cfg)
                 wall = time.monotonic() - t0
                 steps = ft.steps_done() - before
-                loaded["load"] = {"kind": "finetune", "finetune_steps": steps,
-                                  "finetune_steps_per_s": round(steps / wall, 2),
-                                  "finetune_cpu_pct": round(100.0 * (process_cpu_s(ft.pid) - cpu0) / wall, 1),
-                                  "finetune_error": ft.error}
+                loaded["load"] = {
+                    "kind": "finetune",
+                    "finetune_steps": steps,
+                    "finetune_steps_per_s": round(steps / wall, 2),
+                    "finetune_cpu_pct": round(100.0 * (process_cpu_s(ft.pid) - cpu0) / wall, 1),
+                    "finetune_error": ft.error,
+                }
     elif load > 0:
         with CpuHogs(load) as hogs:
             t0 = time.monotonic()
             loaded = run_loop_bench(duration_s, cfg)
             wall = time.monotonic() - t0
-            loaded["load"] = {"kind": "cpu_hogs", "processes": load,
-                              "hog_cpu_pct": round(100.0 * hogs.cpu_s() / wall, 1) if wall > 0 else 0.0}
+            loaded["load"] = {
+                "kind": "cpu_hogs",
+                "processes": load,
+                "hog_cpu_pct": round(100.0 * hogs.cpu_s() / wall, 1) if wall > 0 else 0.0,
+            }
     else:
         return out["quiet"] | {"realtime_mode": cfg.loops.realtime}
     out["loaded"] = loaded

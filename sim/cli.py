@@ -51,9 +51,12 @@ def _experiment(args: argparse.Namespace) -> int:
         run_experiment,
     )
 
-    rig = RigConfig(control_hz=args.control_hz, record_hz=args.record_hz,
-                    policy_hz=max(args.record_hz, min(50.0, args.control_hz)),
-                    stage_limits_s=tuple(args.stage_limits) if args.stage_limits else None).with_operator(args.operator)
+    rig = RigConfig(
+        control_hz=args.control_hz,
+        record_hz=args.record_hz,
+        policy_hz=max(args.record_hz, min(50.0, args.control_hz)),
+        stage_limits_s=tuple(args.stage_limits) if args.stage_limits else None,
+    ).with_operator(args.operator)
     echo = lambda s: print(s)  # noqa: E731 - the tables go to stdout, the progress to stderr
     if args.study == "alpha":
         cfg = AlphaConfig(trials=args.trials, seed=args.seed, rig=rig, out=args.out or "runs/alpha")
@@ -65,11 +68,26 @@ def _experiment(args: argparse.Namespace) -> int:
     from copilot.cliargs import writable_dir
 
     writable_dir(args.out or f"runs/experiment-{args.task}-{args.seed}", "--out", create=False)
-    train = TrainSettings(steps=args.train_steps, finetune_steps=args.finetune_steps, batch_size=args.batch_size,
-                          sizes=_sizes(args), clip_share_mode=args.clip_share_mode, holdout_check=args.holdout_check)
+    train = TrainSettings(
+        steps=args.train_steps,
+        finetune_steps=args.finetune_steps,
+        batch_size=args.batch_size,
+        sizes=_sizes(args),
+        clip_share_mode=args.clip_share_mode,
+        holdout_check=args.holdout_check,
+    )
     cfg = ExperimentConfig(
-        task=args.task, warmup=args.warmup, added=args.added, rollouts=args.rollouts, seed=args.seed, obs=args.obs,
-        finetune_every=args.finetune_every, workers=args.workers, leader=args.leader, rig=rig, train=train,
+        task=args.task,
+        warmup=args.warmup,
+        added=args.added,
+        rollouts=args.rollouts,
+        seed=args.seed,
+        obs=args.obs,
+        finetune_every=args.finetune_every,
+        workers=args.workers,
+        leader=args.leader,
+        rig=rig,
+        train=train,
         out=args.out or f"runs/experiment-{args.task}-{args.seed}",
     )
     if args.obs == "image" and args.image_size is not None:
@@ -104,16 +122,25 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     """Add ``experiment`` to the ``copilot`` parser."""
     from copilot.cliargs import non_negative_int, positive_float, positive_int
 
-    ex = sub.add_parser("experiment", help="the paper's experiment in simulation (or: experiment alpha)",
-                        description=__doc__.splitlines()[0])
-    ex.add_argument("study", nargs="?", choices=["alpha", "report", "recipes"],
-                    help="run the alpha study instead of the protocol, report the results under DIR, or compare "
-                         "fine-tune recipes on one (development) seed")
+    ex = sub.add_parser(
+        "experiment", help="the paper's experiment in simulation (or: experiment alpha)", description=__doc__.splitlines()[0]
+    )
+    ex.add_argument(
+        "study",
+        nargs="?",
+        choices=["alpha", "report", "recipes"],
+        help="run the alpha study instead of the protocol, report the results under DIR, or compare "
+        "fine-tune recipes on one (development) seed",
+    )
     ex.add_argument("dir", nargs="?", metavar="DIR", help="report: the folder searched for results.json")
     ex.add_argument("--json", action="store_true", help="report: print one JSON object instead of the tables")
     ex.add_argument("--png", default=None, metavar="FILE", help="report: draw the figure (needs the [plot] extra)")
-    ex.add_argument("--interval", choices=["bootstrap", "wilson"], default=None,
-                    help="report: the 95%% interval shown (default: bootstrap over seeds and rollouts)")
+    ex.add_argument(
+        "--interval",
+        choices=["bootstrap", "wilson"],
+        default=None,
+        help="report: the 95%% interval shown (default: bootstrap over seeds and rollouts)",
+    )
     ex.add_argument("--task", choices=["can", "square", "cubes", "hanoi"], default=None)
     ex.add_argument("--warmup", type=positive_int, default=20, help="demonstrations of the base policy")
     ex.add_argument("--added", type=positive_int, default=20, help="trajectories each method adds")
@@ -121,31 +148,57 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     ex.add_argument("--seed", type=non_negative_int, default=0)
     ex.add_argument("--obs", choices=["state", "image"], default="state", help="what the policy sees")
     ex.add_argument("--out", default=None, help="output directory (results.json, data, checkpoints)")
-    ex.add_argument("--finetune-every", type=non_negative_int, default=0, metavar="K",
-                    help="Algorithm 1's K: fine-tune after every K clips (0: once, after all of them)")
+    ex.add_argument(
+        "--finetune-every",
+        type=non_negative_int,
+        default=0,
+        metavar="K",
+        help="Algorithm 1's K: fine-tune after every K clips (0: once, after all of them)",
+    )
     ex.add_argument("--workers", type=positive_int, default=2, help="processes for training and evaluation")
-    ex.add_argument("--leader", choices=["sim", "emulated"], default="sim",
-                    help="what the demonstrations go through: the simulated leader in lockstep time, or the "
-                         "serial driver on the firmware emulator in real time")
+    ex.add_argument(
+        "--leader",
+        choices=["sim", "emulated"],
+        default="sim",
+        help="what the demonstrations go through: the simulated leader in lockstep time, or the "
+        "serial driver on the firmware emulator in real time",
+    )
     ex.add_argument("--train-steps", type=positive_int, default=2000, help="optimiser steps of a from-scratch training")
     ex.add_argument("--finetune-steps", type=positive_int, default=1000, help="optimiser steps of a fine-tune")
     ex.add_argument("--batch-size", type=positive_int, default=64)
-    ex.add_argument("--operator", choices=["fast", "human"], default="fast",
-                    help="the scripted operator: fast (a deft hand, ~8 s a can demo) or human (calibrated to the "
-                         "paper's people: ~25 s a can demo, a reaction delay before each takeover; docs/experiment.md) "
-                         "(default: %(default)s)")
-    ex.add_argument("--clip-share-mode", choices=["fixed", "proportional", "loss_weight"], default="fixed",
-                    help="the fine-tune's clip weighting (default: %(default)s)")
-    ex.add_argument("--holdout-check", action="store_true",
-                    help="keep the base policy when the fine-tuned one is worse on held-out clips and demos")
+    ex.add_argument(
+        "--operator",
+        choices=["fast", "human"],
+        default="fast",
+        help="the scripted operator: fast (a deft hand, ~8 s a can demo) or human (calibrated to the "
+        "paper's people: ~25 s a can demo, a reaction delay before each takeover; docs/experiment.md) "
+        "(default: %(default)s)",
+    )
+    ex.add_argument(
+        "--clip-share-mode",
+        choices=["fixed", "proportional", "loss_weight"],
+        default="fixed",
+        help="the fine-tune's clip weighting (default: %(default)s)",
+    )
+    ex.add_argument(
+        "--holdout-check",
+        action="store_true",
+        help="keep the base policy when the fine-tuned one is worse on held-out clips and demos",
+    )
     ex.add_argument("--recipes", default=None, help="recipes: comma-separated recipe names (default: all)")
     for name in ("chunk", "d_model", "ff_dim", "enc_layers", "dec_layers", "cvae_layers", "latent_dim", "heads"):
         ex.add_argument(f"--{name.replace('_', '-')}", dest=name, type=positive_int, default=None, help="ACT size")
     ex.add_argument("--image-size", nargs=2, type=positive_int, default=None, metavar=("W", "H"), help="recorded image size [px]")
     ex.add_argument("--control-hz", type=positive_float, default=250.0, help="simulated control rate [Hz]")
     ex.add_argument("--record-hz", type=positive_float, default=25.0, help="recording (and chunk) rate [Hz]")
-    ex.add_argument("--stage-limits", nargs=2, type=positive_float, default=None, metavar=("S1", "S2"),
-                    help="time a policy gets for stage 1 and for stage 2 in an evaluation [s] (default: the task's)")
+    ex.add_argument(
+        "--stage-limits",
+        nargs=2,
+        type=positive_float,
+        default=None,
+        metavar=("S1", "S2"),
+        help="time a policy gets for stage 1 and for stage 2 in an evaluation [s] (default: the task's)",
+    )
     ex.add_argument("--trials", type=positive_int, default=5, help="alpha study: trials per alpha")
     ex.add_argument("--quiet", action="store_true", help="no progress bar")
     ex.set_defaults(func=_experiment)

@@ -41,10 +41,11 @@ import asyncio
 import math
 import os
 import time
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 import h5py
 import mujoco
@@ -56,8 +57,8 @@ from copilot.clock import SimClock
 from copilot.config import CopilotConfig, LoopConfig, RecordingConfig
 from copilot.controller import Controller
 from copilot.errors import ConfigError, CopilotError, DeviceError
-from copilot.jsonio import write_json
 from copilot.geometry import Pose
+from copilot.jsonio import write_json
 from copilot.kinematics import RobotModel, reference_leader_urdf
 from copilot.messages import Mode, OperatorAction
 from copilot.policy import Policy
@@ -147,7 +148,7 @@ class RigConfig:
     operator: str = "fast"
     time_scale: float = 1.0
 
-    def with_operator(self, name: str) -> "RigConfig":
+    def with_operator(self, name: str) -> RigConfig:
         """This rig with the named operator profile (``sim.operator.OPERATOR_PROFILES``)."""
         p = operator_profile(name)
         return replace(self, hand=p.hand, gate=p.gate, operator=p.name, time_scale=p.time_scale)
@@ -224,10 +225,19 @@ class TrainSettings:
 
         lr = self.finetune_lr if finetune else self.lr
         held = finetune and self.holdout_check
-        return TrainConfig(steps=steps, batch_size=self.batch_size, lr=lr, seed=seed, threads=1,
-                           val_fraction=self.holdout_fraction if held else 0.0, val_every=0,
-                           log_every=max(1, min(50, steps)), intervention_share=self.intervention_share,
-                           clip_share_mode=self.clip_share_mode, device="cpu")
+        return TrainConfig(
+            steps=steps,
+            batch_size=self.batch_size,
+            lr=lr,
+            seed=seed,
+            threads=1,
+            val_fraction=self.holdout_fraction if held else 0.0,
+            val_every=0,
+            log_every=max(1, min(50, steps)),
+            intervention_share=self.intervention_share,
+            clip_share_mode=self.clip_share_mode,
+            device="cpu",
+        )
 
     @property
     def recipe(self) -> str:
@@ -320,7 +330,9 @@ class Rig:
         self.leader_model = RobotModel(base.leader.urdf or reference_leader_urdf(), base.leader.ee_frame)
         self.scene = SceneConfig()
         if abs(1.0 / self.cfg.control_hz - round(1.0 / self.cfg.control_hz / self.scene.timestep) * self.scene.timestep) > 1e-12:
-            raise ConfigError(f"control_hz {self.cfg.control_hz}: its period must be whole physics steps of {self.scene.timestep} s")
+            raise ConfigError(
+                f"control_hz {self.cfg.control_hz}: its period must be whole physics steps of {self.scene.timestep} s"
+            )
         self.start_q = self._start_pose(base)
         yaw = self.cfg.alignment_yaw if self.cfg.alignment_yaw is not None else self._alignment_yaw()
         c, s_ = math.cos(yaw), math.sin(yaw)
@@ -330,8 +342,11 @@ class Rig:
             map=replace(base.map, alignment=alignment),
             leader=replace(base.leader, home=tuple(self.cfg.leader_home)),
             follower=replace(base.follower, home=tuple(float(v) for v in self.start_q)),
-            loops=LoopConfig(control_hz=self.cfg.control_hz, policy_hz=self.cfg.policy_hz,
-                             stats_hz=min(base.loops.stats_hz, self.cfg.control_hz)),
+            loops=LoopConfig(
+                control_hz=self.cfg.control_hz,
+                policy_hz=self.cfg.policy_hz,
+                stats_hz=min(base.loops.stats_hz, self.cfg.control_hz),
+            ),
         )
 
     def _alignment_yaw(self) -> float:
@@ -380,8 +395,9 @@ class Rig:
         ee = np.array([x, y, task.table_z + h]) - r @ g.tcp
         res = self.follower_model.ik(Pose.of(ee, r), home, restarts=8)
         if not res.converged:
-            raise ConfigError(f"start_tcp {self.start_tcp}: the follower cannot reach it pointing down "
-                              f"({1000 * res.pos_err:.1f} mm off)")
+            raise ConfigError(
+                f"start_tcp {self.start_tcp}: the follower cannot reach it pointing down ({1000 * res.pos_err:.1f} mm off)"
+            )
         return res.q
 
     @property
@@ -433,9 +449,16 @@ class EpisodeResult:
         return d
 
 
-def _operator_for(rig: Rig, task: Task, data: mujoco.MjData, controller: Callable[[], Controller | None], seed: int, *,
-                  planner: Callable[[mujoco.MjData], Plan] | None = None,
-                  refresh: Callable[[], object] | None = None) -> ScriptedOperator:
+def _operator_for(
+    rig: Rig,
+    task: Task,
+    data: mujoco.MjData,
+    controller: Callable[[], Controller | None],
+    seed: int,
+    *,
+    planner: Callable[[mujoco.MjData], Plan] | None = None,
+    refresh: Callable[[], object] | None = None,
+) -> ScriptedOperator:
     """The scripted operator of an episode: it presses keys through, and watches the gripper
     command of, the controller that ``controller()`` returns (built after the operator)."""
     cfg = rig.copilot
@@ -450,16 +473,32 @@ def _operator_for(rig: Rig, task: Task, data: mujoco.MjData, controller: Callabl
         cmd = c.bus.follower_command.latest() if c is not None else None
         return float(cmd.gripper) if cmd is not None else 0.0
 
-    return ScriptedOperator(task, data, send, alignment=np.asarray(cfg.map.alignment), gripper_cmd=gripper_cmd,
-                            alpha=cfg.map.alpha, config=rig.cfg.hand, rng=np.random.default_rng([seed, 7]),
-                            planner=planner, refresh=refresh)
+    return ScriptedOperator(
+        task,
+        data,
+        send,
+        alignment=np.asarray(cfg.map.alignment),
+        gripper_cmd=gripper_cmd,
+        alpha=cfg.map.alpha,
+        config=rig.cfg.hand,
+        rng=np.random.default_rng([seed, 7]),
+        planner=planner,
+        refresh=refresh,
+    )
 
 
 class _Episode:
     """One episode's world: scene, devices, operator, controller, recorder and cameras."""
 
-    def __init__(self, rig: Rig, seed: int, *, policy: Policy | None, root: Path | None,
-                 planner: Callable[[mujoco.MjData], Plan] | None = None) -> None:
+    def __init__(
+        self,
+        rig: Rig,
+        seed: int,
+        *,
+        policy: Policy | None,
+        root: Path | None,
+        planner: Callable[[mujoco.MjData], Plan] | None = None,
+    ) -> None:
         from sim.mujoco_follower import MujocoFollower
 
         self.rig, self.seed = rig, seed
@@ -494,8 +533,16 @@ class _Episode:
             from policy.replay import ReplayPolicy
 
             policy = ReplayPolicy()
-        controller = Controller(cfg, leader=leader, follower=self.follower, leader_model=rig.leader_model,
-                                follower_model=rig.follower_model, policy=policy, clock=self.clock, stats_window=1000)
+        controller = Controller(
+            cfg,
+            leader=leader,
+            follower=self.follower,
+            leader_model=rig.leader_model,
+            follower_model=rig.follower_model,
+            policy=policy,
+            clock=self.clock,
+            stats_window=1000,
+        )
         self.controller = controller
         self.gate = Gate(self.operator, self.operator.send, rig.cfg.gate)
         if hasattr(policy, "attach"):
@@ -513,9 +560,17 @@ class _Episode:
 
             rec = RecordingConfig(dir=str(self.root), task=rig.task, rate_hz=rig.cfg.record_hz, pre_steps=rig.cfg.pre_steps)
             specs = [CameraSpec(name=c.name, width=c.width, height=c.height) for c in self.cameras]
-            self.recorder = Recorder(controller.bus, rec, follower_model=rig.follower_model, leader_model=rig.leader_model,
-                                     cameras=specs, clock=self.clock, root=self.root, sim=True,
-                                     session_id=f"{rig.task}-{self.seed}")
+            self.recorder = Recorder(
+                controller.bus,
+                rec,
+                follower_model=rig.follower_model,
+                leader_model=rig.leader_model,
+                cameras=specs,
+                clock=self.clock,
+                root=self.root,
+                sim=True,
+                session_id=f"{rig.task}-{self.seed}",
+            )
             self.recorder.start()
 
     async def _advance(self, dt: float) -> None:
@@ -572,8 +627,9 @@ def _add_extra(path: Path, extras: dict[int, FloatArray], k: int) -> None:
         h.flush()
         if "obs/extra" in h:
             del h["obs/extra"]
-        h.create_dataset("obs/extra", data=rows, chunks=(max(1, min(256, len(t))), max(1, k)) if len(t) else None,
-                         fletcher32=bool(len(t)))
+        h.create_dataset(
+            "obs/extra", data=rows, chunks=(max(1, min(256, len(t))), max(1, k)) if len(t) else None, fletcher32=bool(len(t))
+        )
         h.attrs["complete"] = complete
     fd = os.open(path, os.O_RDONLY)
     try:
@@ -634,8 +690,17 @@ async def _demo(rig: Rig, seed: int, root: Path | None) -> EpisodeResult:
     if not out["done"]:
         _remove(files)  # a failed demonstration is thrown away, as a person would
         files = ()
-    return EpisodeResult(kind="demo", seed=seed, stage1=goal.stage1, stage2=out["done"], done=out["done"],
-                         sim_s=ep.t_s, operator_s=ep.t_s, files=files, wall_s=time.perf_counter() - t0)
+    return EpisodeResult(
+        kind="demo",
+        seed=seed,
+        stage1=goal.stage1,
+        stage2=out["done"],
+        done=out["done"],
+        sim_s=ep.t_s,
+        operator_s=ep.t_s,
+        files=files,
+        wall_s=time.perf_counter() - t0,
+    )
 
 
 def collect_demo(rig: Rig, seed: int, root: str | Path | None = None, *, leader: str = "sim") -> EpisodeResult:
@@ -694,13 +759,28 @@ async def _demo_realtime(rig: Rig, seed: int, root: Path | None) -> EpisodeResul
     ref: dict[str, Controller] = {}
     op = _operator_for(rig, task, eyes.data, lambda: ref.get("c"), seed, refresh=eyes.refresh)
     leader = emulated_leader(cfg, rig.leader_model, operator=op, seed=seed)
-    controller = ref["c"] = Controller(cfg, leader=leader, follower=follower, leader_model=rig.leader_model,
-                                       follower_model=rig.follower_model, policy=ReplayPolicy(), clock=MONOTONIC)
+    controller = ref["c"] = Controller(
+        cfg,
+        leader=leader,
+        follower=follower,
+        leader_model=rig.leader_model,
+        follower_model=rig.follower_model,
+        policy=ReplayPolicy(),
+        clock=MONOTONIC,
+    )
     recorder = None
     if root is not None:
         rec = RecordingConfig(dir=str(root), task=rig.task, rate_hz=rig.cfg.record_hz, pre_steps=rig.cfg.pre_steps)
-        recorder = Recorder(controller.bus, rec, follower_model=rig.follower_model, leader_model=rig.leader_model,
-                            clock=MONOTONIC, root=root, sim=True, session_id=f"{rig.task}-{seed}-emulated")
+        recorder = Recorder(
+            controller.bus,
+            rec,
+            follower_model=rig.follower_model,
+            leader_model=rig.leader_model,
+            clock=MONOTONIC,
+            root=root,
+            sim=True,
+            session_id=f"{rig.task}-{seed}-emulated",
+        )
         recorder.start()
     goal = _Goal(task, ours.data, rig.cfg.settle_s)
     extras: dict[int, FloatArray] = {}
@@ -758,9 +838,18 @@ async def _demo_realtime(rig: Rig, seed: int, root: Path | None) -> EpisodeResul
         _remove(files)
         files = ()
     holds = [r for r, _ in controller.metrics.holds if r != "shutdown"]
-    return EpisodeResult(kind="demo", seed=seed, stage1=goal.stage1, stage2=out["done"], done=out["done"],
-                         sim_s=out["t_s"], operator_s=out["t_s"], files=files, wall_s=time.perf_counter() - t0,
-                         notes="; ".join(holds))
+    return EpisodeResult(
+        kind="demo",
+        seed=seed,
+        stage1=goal.stage1,
+        stage2=out["done"],
+        done=out["done"],
+        sim_s=out["t_s"],
+        operator_s=out["t_s"],
+        files=files,
+        wall_s=time.perf_counter() - t0,
+        notes="; ".join(holds),
+    )
 
 
 async def _rollout(rig: Rig, policy: Policy, seed: int, mode: str, root: Path | None) -> EpisodeResult:
@@ -824,9 +913,19 @@ async def _rollout(rig: Rig, policy: Policy, seed: int, mode: str, root: Path | 
     done = st["done"] or goal.update(ep.t_s)
     if mode == "copilot":
         st["s1"], st["s2"] = goal.stage1, done
-    return EpisodeResult(kind=mode, seed=seed, stage1=st["s1"], stage2=st["s2"], done=done, sim_s=ep.t_s,
-                         operator_s=gate.operator_time_s(ep.t_s), takeovers=tuple(gate.takeovers), files=files,
-                         wall_s=time.perf_counter() - t0, notes=st["notes"])
+    return EpisodeResult(
+        kind=mode,
+        seed=seed,
+        stage1=st["s1"],
+        stage2=st["s2"],
+        done=done,
+        sim_s=ep.t_s,
+        operator_s=gate.operator_time_s(ep.t_s),
+        takeovers=tuple(gate.takeovers),
+        files=files,
+        wall_s=time.perf_counter() - t0,
+        notes=st["notes"],
+    )
 
 
 def run_rollout(rig: Rig, policy: Policy, seed: int, *, mode: str = "eval", root: str | Path | None = None) -> EpisodeResult:
@@ -851,16 +950,26 @@ def _init_worker() -> None:
     torch.set_num_threads(1)
 
 
-def _train_job(data: list[str], out: str, steps: int, settings: TrainSettings, seed: int, sizes: dict[str, Any],
-               init: str | None) -> dict[str, Any]:
+def _train_job(
+    data: list[str], out: str, steps: int, settings: TrainSettings, seed: int, sizes: dict[str, Any], init: str | None
+) -> dict[str, Any]:
     from policy.train import train
 
     t0 = time.perf_counter()
     cfg = settings.config(steps=steps, seed=seed, finetune=init is not None)
     r = train(data, out, cfg=cfg, sizes=None if init else sizes, init=init)
-    return {"path": str(r.path), "steps": r.steps, "first_loss": r.first_loss, "train_loss": r.train_loss,
-            "val_loss": _finite(r.val_loss), "val_loss_before": _finite(r.val_loss_before),
-            "seconds": time.perf_counter() - t0, "demos": r.demos, "clips": r.clips, "samples_per_s": r.samples_per_s}
+    return {
+        "path": str(r.path),
+        "steps": r.steps,
+        "first_loss": r.first_loss,
+        "train_loss": r.train_loss,
+        "val_loss": _finite(r.val_loss),
+        "val_loss_before": _finite(r.val_loss_before),
+        "seconds": time.perf_counter() - t0,
+        "demos": r.demos,
+        "clips": r.clips,
+        "samples_per_s": r.samples_per_s,
+    }
 
 
 def _finite(x: float) -> float | None:
@@ -894,8 +1003,11 @@ def _pct(values: Sequence[bool]) -> float:
 
 
 def _scores(results: Sequence[EpisodeResult]) -> dict[str, float]:
-    return {"stage1": _pct([r.stage1 for r in results]), "stage2": _pct([r.stage2 for r in results]),
-            "total": _pct([r.total for r in results])}
+    return {
+        "stage1": _pct([r.stage1 for r in results]),
+        "stage2": _pct([r.stage2 for r in results]),
+        "total": _pct([r.total for r in results]),
+    }
 
 
 class _Jobs:
@@ -904,8 +1016,11 @@ class _Jobs:
     def __init__(self, workers: int) -> None:
         import multiprocessing as mp
 
-        self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                        initializer=_init_worker) if workers > 1 else None
+        self.pool = (
+            ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_init_worker)
+            if workers > 1
+            else None
+        )
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> Future:
         if self.pool is not None:
@@ -944,8 +1059,9 @@ class _Jobs:
             self.pool = None
 
 
-def _collect_demos(rig: Rig, cfg: ExperimentConfig, count: int, start: int, root: Path, progress: Progress, key: str,
-                   log: list[dict[str, Any]]) -> tuple[list[EpisodeResult], int]:
+def _collect_demos(
+    rig: Rig, cfg: ExperimentConfig, count: int, start: int, root: Path, progress: Progress, key: str, log: list[dict[str, Any]]
+) -> tuple[list[EpisodeResult], int]:
     """``count`` successful demos from demo seeds ``start``...; failures are retried with new seeds."""
     kept: list[EpisodeResult] = []
     i = start
@@ -996,16 +1112,25 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
             timings["warmup_demos_s"] = time.perf_counter() - t
             bar.done("warmup", f"{timings['warmup_demos_s']:.0f} s wall")
             bar.start("base", "in a worker process")
-            base_f = jobs.submit(_train_job, [str(data / "demos" / "warmup")], str(ckpt / "base.pt"), cfg.train.steps, cfg.train,
-                                 cfg.seed, sizes, None)
+            base_f = jobs.submit(
+                _train_job,
+                [str(data / "demos" / "warmup")],
+                str(ckpt / "base.pt"),
+                cfg.train.steps,
+                cfg.train,
+                cfg.seed,
+                sizes,
+                None,
+            )
             t = time.perf_counter()
             bar.start("added")
             added, _ = _collect_demos(rig, cfg, cfg.added, nxt, data / "demos" / "added", bar, "added", log)
             timings["added_demos_s"] = time.perf_counter() - t
             bar.done("added", f"{timings['added_demos_s']:.0f} s wall")
             bar.start("full", "in a worker process")
-            full_f = jobs.submit(_train_job, [str(data / "demos")], str(ckpt / "base_full.pt"),
-                                 cfg.train.steps, cfg.train, cfg.seed, sizes, None)
+            full_f = jobs.submit(
+                _train_job, [str(data / "demos")], str(ckpt / "base_full.pt"), cfg.train.steps, cfg.train, cfg.seed, sizes, None
+            )
             base = base_f.result()
             bar.done("base", f"loss {base['train_loss']:.3f}, {base['seconds']:.0f} s")
             t = time.perf_counter()
@@ -1015,8 +1140,7 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
             bar.done("full", f"loss {full['train_loss']:.3f}, {full['seconds']:.0f} s")
             t = time.perf_counter()
             bar.start("eval")
-            evals = _evaluate(cfg, {"base_warmup": base["path"], "base_full": full["path"], "copilot": ft["path"]},
-                              jobs, bar)
+            evals = _evaluate(cfg, {"base_warmup": base["path"], "base_full": full["path"], "copilot": ft["path"]}, jobs, bar)
             timings["evaluation_s"] = time.perf_counter() - t
             bar.done("eval", f"{timings['evaluation_s']:.0f} s wall")
     except BaseException:
@@ -1078,8 +1202,12 @@ def provenance() -> dict[str, Any]:
     try:
         head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
         if head.returncode == 0:
-            dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                                   capture_output=True, text=True, timeout=10).stdout.strip()
+            dirty = subprocess.run(
+                ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                capture_output=True,
+                text=True,
+                timeout=10,
+            ).stdout.strip()
             commit = head.stdout.strip() + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         commit = None
@@ -1108,8 +1236,17 @@ def _plain(x: Any) -> Any:
     return x
 
 
-def _copilot(rig: Rig, cfg: ExperimentConfig, base_ckpt: str, data: Path, ckpt: Path, jobs: _Jobs, bar: Progress,
-             log: list[dict[str, Any]], final_finetune: bool = True) -> tuple[list[EpisodeResult], dict[str, Any]]:
+def _copilot(
+    rig: Rig,
+    cfg: ExperimentConfig,
+    base_ckpt: str,
+    data: Path,
+    ckpt: Path,
+    jobs: _Jobs,
+    bar: Progress,
+    log: list[dict[str, Any]],
+    final_finetune: bool = True,
+) -> tuple[list[EpisodeResult], dict[str, Any]]:
     """Algorithm 1: deploy, intervene, record clips, fine-tune every K clips, redeploy (and,
     with ``final_finetune``, the last fine-tune on all the clips)."""
     clips_root = data / "clips"
@@ -1132,15 +1269,25 @@ def _copilot(rig: Rig, cfg: ExperimentConfig, base_ckpt: str, data: Path, ckpt: 
             if r.files:  # a trajectory carries an intervention once a clip of it is kept
                 with_interventions += 1
                 since += len(r.files)
-                bar.advance("copilot", info=f"{sum(len(x.files) for x in results)} clips, {sum(x.operator_s for x in results):.0f} s")
+                bar.advance(
+                    "copilot", info=f"{sum(len(x.files) for x in results)} clips, {sum(x.operator_s for x in results):.0f} s"
+                )
             else:
                 bar.advance("copilot", 0, info=f"rollout {i}: {'given up' if r.takeovers else 'no help needed'}")
             k = cfg.finetune_every
             if k and since >= k and with_interventions < cfg.added:
                 count += 1
                 out = ckpt / f"copilot_{count}.pt"
-                last = jobs.submit(_train_job, [str(data / "demos" / "warmup"), str(clips_root)], str(out), cfg.train.finetune_steps,
-                                   cfg.train, cfg.seed + count, {}, current).result()
+                last = jobs.submit(
+                    _train_job,
+                    [str(data / "demos" / "warmup"), str(clips_root)],
+                    str(out),
+                    cfg.train.finetune_steps,
+                    cfg.train,
+                    cfg.seed + count,
+                    {},
+                    current,
+                ).result()
                 current = last["path"]
                 policy.close()
                 policy = _act_policy(current)  # redeploy the fine-tuned policy
@@ -1162,12 +1309,21 @@ def _copilot(rig: Rig, cfg: ExperimentConfig, base_ckpt: str, data: Path, ckpt: 
     return results, {"path": last["deployed"], "count": count, "last": last}
 
 
-def finetune_job(cfg: ExperimentConfig, data: Path, clips_root: Path, out: Path, start: str, count: int,
-                 jobs: "_Jobs") -> dict[str, Any]:
+def finetune_job(
+    cfg: ExperimentConfig, data: Path, clips_root: Path, out: Path, start: str, count: int, jobs: _Jobs
+) -> dict[str, Any]:
     """The final fine-tune of the recipe in ``cfg.train`` (blocking); its figures with
     ``deployed`` (the checkpoint to evaluate) and ``verdict`` (why)."""
-    last = jobs.submit(_train_job, [str(data / "demos" / "warmup"), str(clips_root)], str(out),
-                       cfg.train.finetune_steps, cfg.train, cfg.seed + count, {}, start).result()
+    last = jobs.submit(
+        _train_job,
+        [str(data / "demos" / "warmup"), str(clips_root)],
+        str(out),
+        cfg.train.finetune_steps,
+        cfg.train,
+        cfg.seed + count,
+        {},
+        start,
+    ).result()
     if cfg.train.holdout_check:
         deployed, verdict = _holdout_verdict(last, start)
     else:
@@ -1210,8 +1366,7 @@ RECIPES: dict[str, dict[str, Any]] = {
 }
 
 
-def run_recipe_study(cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIPES), *,
-                     progress: bool = True) -> dict[str, Any]:
+def run_recipe_study(cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIPES), *, progress: bool = True) -> dict[str, Any]:
     """Compare fine-tune recipes on the same clips (meant for development seeds only).
 
     The warm-up demos, the base policy and the copilot rollouts (Algorithm 1 with one fine-tune
@@ -1245,8 +1400,16 @@ def run_recipe_study(cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIP
             _collect_demos(rig, cfg, cfg.warmup, 0, data / "demos" / "warmup", bar, "warmup", log)
             bar.done("warmup")
             bar.start("base")
-            base = jobs.submit(_train_job, [str(data / "demos" / "warmup")], str(ckpt / "base.pt"), cfg.train.steps,
-                               cfg.train, cfg.seed, sizes, None).result()
+            base = jobs.submit(
+                _train_job,
+                [str(data / "demos" / "warmup")],
+                str(ckpt / "base.pt"),
+                cfg.train.steps,
+                cfg.train,
+                cfg.seed,
+                sizes,
+                None,
+            ).result()
             bar.done("base", f"loss {base['train_loss']:.3f}")
             copilot_res, _ = _copilot(rig, cfg, base["path"], data, ckpt, jobs, bar, log, final_finetune=False)
             bar.start("finetune")
@@ -1267,14 +1430,22 @@ def run_recipe_study(cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIP
     finally:
         jobs.close()
     result = {
-        "task": cfg.task, "seed": cfg.seed, "rollouts": cfg.rollouts, "warmup": cfg.warmup, "added": cfg.added,
-        "operator": cfg.rig.operator, **provenance(),
+        "task": cfg.task,
+        "seed": cfg.seed,
+        "rollouts": cfg.rollouts,
+        "warmup": cfg.warmup,
+        "added": cfg.added,
+        "operator": cfg.rig.operator,
+        **provenance(),
         "clips": sum(len(r.files) for r in copilot_res),
         "corrected": sum(1 for r in copilot_res if r.files),
         "copilot_rollouts": len(copilot_res),
         "base_warmup": _scores(evals["base_warmup"]),
-        "recipes": {n: _scores(evals[n]) | {"verdict": fts[n]["verdict"], "val_loss": fts[n]["val_loss"],
-                                             "val_loss_before": fts[n]["val_loss_before"]} for n in recipes},
+        "recipes": {
+            n: _scores(evals[n])
+            | {"verdict": fts[n]["verdict"], "val_loss": fts[n]["val_loss"], "val_loss_before": fts[n]["val_loss_before"]}
+            for n in recipes
+        },
         "seconds": round(time.perf_counter() - t_start, 1),
     }
     write_json(out / "recipes.json", _plain(result))
@@ -1303,8 +1474,12 @@ def format_tables(results: dict[str, Any]) -> str:
     b0, b1, c = results["base_warmup"], results["base_full"], results["copilot"]
     t1.add_row(results["task"], f"{w} (warmup)", *(f"{b0[k]:.0f}" for k in ("stage1", "stage2", "total")), "--", "--", "--")
     total = w + a if isinstance(w, int) and isinstance(a, int) else "?"
-    t1.add_row("", f"{total}", *(f"{b1[k]:.0f}" for k in ("stage1", "stage2", "total")),
-               *(f"{c[k]:.0f}" for k in ("stage1", "stage2", "total")))
+    t1.add_row(
+        "",
+        f"{total}",
+        *(f"{b1[k]:.0f}" for k in ("stage1", "stage2", "total")),
+        *(f"{c[k]:.0f}" for k in ("stage1", "stage2", "total")),
+    )
     t3 = Table(title="Data collection time (s)")
     for head in ("Task", "Added", "Base", "Prop."):
         t3.add_column(head, justify="right" if head != "Task" else "left")
@@ -1381,8 +1556,9 @@ async def _align_trial(rig: Rig, cfg: AlphaConfig, alpha: float, seed: int) -> d
     target: dict[str, FloatArray] = {}
 
     def planner(data: mujoco.MjData) -> Plan:
-        return Plan(key="align", index=0, stage=1, waypoints=(
-            Waypoint(target=target["p"], alpha=alpha, tol=1e-6, label="align"),))
+        return Plan(
+            key="align", index=0, stage=1, waypoints=(Waypoint(target=target["p"], alpha=alpha, tol=1e-6, label="align"),)
+        )
 
     ep = _Episode(rig, seed, policy=None, root=None, planner=planner)
     await ep.setup()
@@ -1424,8 +1600,13 @@ def run_alpha_study(cfg: AlphaConfig, *, progress: bool = True, echo: Callable[[
                 tr = asyncio.run(_align_trial(rig, cfg, alpha, seed))
                 runs[alpha].append(tr)
                 bar.advance("alpha", info=f"alpha {alpha}")
-    summary: dict[str, Any] = {"alphas": list(cfg.alphas), "trials": cfg.trials, "seed": cfg.seed,
-                               "window_s": cfg.window_s, "per_alpha": {}}
+    summary: dict[str, Any] = {
+        "alphas": list(cfg.alphas),
+        "trials": cfg.trials,
+        "seed": cfg.seed,
+        "window_s": cfg.window_s,
+        "per_alpha": {},
+    }
     for alpha, trs in runs.items():
         lat, fwd, arrive = [], [], []
         for tr in trs:
@@ -1473,8 +1654,9 @@ def _plot_alpha(runs: dict[float, list[dict[str, Any]]], cfg: AlphaConfig, path:
             w = (tr["t"] >= tr["phase_start"]) & (tr["t"] <= tr["phase_start"] + cfg.window_s)
             tt = tr["t"][w] - tr["phase_start"]
             bottom.plot(tt, 1000 * (tr["y"][w] - tr["target"][1]), color=colour, label=f"lateral, alpha = {alpha}")
-            bottom.plot(tt, 1000 * (tr["x"][w] - tr["target"][0]), color=colour, linestyle="--",
-                        label=f"forward, alpha = {alpha}")
+            bottom.plot(
+                tt, 1000 * (tr["x"][w] - tr["target"][0]), color=colour, linestyle="--", label=f"forward, alpha = {alpha}"
+            )
     top.set_xlabel("time [s]")
     top.set_ylabel("lateral offset from the pole [mm]")
     top.legend()

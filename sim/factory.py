@@ -21,18 +21,22 @@ def sim_leader(
     return SimLeader(model, operator or ScriptedHand(), np.asarray(cfg.leader.home, dtype=np.float64), clock=clock)
 
 
-def mujoco_follower(
-    cfg: CopilotConfig, model: RobotModel, *, realtime: bool = True, clock: Clock = MONOTONIC, **_: Any
-) -> Any:
+def mujoco_follower(cfg: CopilotConfig, model: RobotModel, *, realtime: bool = True, clock: Clock = MONOTONIC, **_: Any) -> Any:
     """The MuJoCo follower built from the follower's URDF."""
-    from sim.mujoco_follower import MujocoFollower
-
     from copilot.realtime import cpu_plan
+    from sim.mujoco_follower import MujocoFollower
 
     q0 = np.asarray(cfg.follower.home, dtype=np.float64)
     lc = cfg.loops
-    return MujocoFollower(model, q0=q0, realtime=realtime, clock=clock, scheduling=lc.realtime,
-                          priority=lc.priority, cpus=cpu_plan(lc.affinity).physics)
+    return MujocoFollower(
+        model,
+        q0=q0,
+        realtime=realtime,
+        clock=clock,
+        scheduling=lc.realtime,
+        priority=lc.priority,
+        cpus=cpu_plan(lc.affinity).physics,
+    )
 
 
 def kinematic_follower(cfg: CopilotConfig, model: RobotModel, *, clock: Clock = MONOTONIC, **_: Any) -> Any:

@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import asyncio
 import gc
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Awaitable, Callable
+from typing import Any
 
 import numpy as np
 
@@ -136,8 +137,12 @@ async def _play(session: Session, steps: list[Step], log: Callable[[str], None])
             await asyncio.sleep(max(0.0, t0 + t - loop.time()))
             refused = await apply(action)
             give_up = loop.time() + RESUME_RETRY_S
-            while refused and all(r.startswith("cannot resume") for r in refused) and loop.time() < give_up \
-                    and not c.stopping.is_set():
+            while (
+                refused
+                and all(r.startswith("cannot resume") for r in refused)
+                and loop.time() < give_up
+                and not c.stopping.is_set()
+            ):
                 log(f"[{t:6.2f} s] {label}: refused: {'; '.join(refused)}; trying again")
                 await asyncio.sleep(RESUME_RETRY_EVERY_S)
                 refused = await apply(action)
@@ -208,7 +213,11 @@ def run_stats(controller: Controller) -> dict[str, Any]:
         "devices": {"leader": controller.leader.counters, "follower": controller.follower.counters},
         # The leader link's health in one fixed layout (zeros for a leader without a link).
         "leader": {k: int(controller.leader.counters.get(k, 0)) for k in LEADER_LINK_COUNTERS},
-        "policy": {"name": controller.runner.policy.name, "queries": controller.runner.queries, "errors": controller.runner.errors},
+        "policy": {
+            "name": controller.runner.policy.name,
+            "queries": controller.runner.queries,
+            "errors": controller.runner.errors,
+        },
     }
 
 
@@ -284,14 +293,22 @@ class SessionRecording:
         cams = cfg.recording.cameras
         if not cams:
             source = "mujoco" if importlib.util.find_spec("sim.mujoco_camera") is not None else "pattern"
-            cams = tuple(CameraConfig(name=n, source=f"{source}:{n}" if source == "mujoco" else source)
-                         for n in ("agentview", "wrist"))
+            cams = tuple(
+                CameraConfig(name=n, source=f"{source}:{n}" if source == "mujoco" else source) for n in ("agentview", "wrist")
+            )
         self.cameras = cams
         self._follower = c.follower
         self._stopping = c.stopping
         self.feed = CameraFeed(c.bus, [make_camera(cam, follower=c.follower) for cam in cams])
-        self.recorder = Recorder(c.bus, cfg.recording, follower_model=c.pipeline.follower,
-                                 leader_model=c.pipeline.leader, cameras=self.feed.specs, root=root, sim=True)
+        self.recorder = Recorder(
+            c.bus,
+            cfg.recording,
+            follower_model=c.pipeline.follower,
+            leader_model=c.pipeline.leader,
+            cameras=self.feed.specs,
+            root=root,
+            sim=True,
+        )
         log(f"recording to {self.recorder.root} (cameras: {', '.join(f'{k.name}={k.source}' for k in cams)})")
 
     def tasks(self) -> list[asyncio.Task[None]]:

@@ -197,7 +197,7 @@ class SimLeader(Leader):
         self.commands += 1
 
     # Simulation -------------------------------------------------------------
-    def _advance(self, t: int) -> "HandSample":
+    def _advance(self, t: int) -> HandSample:
         dt_total = max(0.0, (t - self._t_ns) * 1e-9)
         t_s = (t - self._t0_ns) * 1e-9
         handle = self.model.fk(self._q).position

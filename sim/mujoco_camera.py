@@ -77,7 +77,11 @@ class RenderProcess:
     """
 
     def __init__(
-        self, name: str, model: mujoco.MjModel, state_name: str, state_layout: BlockLayout,
+        self,
+        name: str,
+        model: mujoco.MjModel,
+        state_name: str,
+        state_layout: BlockLayout,
         backends: tuple[str, ...] | None = None,
     ) -> None:
         self.name = name
@@ -103,8 +107,10 @@ class RenderProcess:
         for backend in self.backends:
             parent, child = ctx.Pipe()
             proc = ctx.Process(
-                target=render_main, args=(child, backend, self._model, *self._state),
-                name=f"{self.name}-render", daemon=True,
+                target=render_main,
+                args=(child, backend, self._model, *self._state),
+                name=f"{self.name}-render",
+                daemon=True,
             )
             status: str = "gl_error"
             value: Any = "no answer"
@@ -135,7 +141,8 @@ class RenderProcess:
                 raise value
             tried.append(f"MUJOCO_GL={backend}: {value}")
         raise DeviceError(
-            f"{self.name}: no OpenGL backend can render the cameras; tried " + "; ".join(tried)
+            f"{self.name}: no OpenGL backend can render the cameras; tried "
+            + "; ".join(tried)
             + ". Install EGL (libegl1, libgl1-mesa-dri) or OSMesa (libosmesa6), or set MUJOCO_GL."
         )
 
@@ -201,7 +208,7 @@ class RenderProcess:
 class _LocalRenderer:
     """On-demand rendering of a non-realtime follower's camera on one dedicated thread."""
 
-    def __init__(self, follower: "MujocoFollower", camera: str, width: int, height: int) -> None:
+    def __init__(self, follower: MujocoFollower, camera: str, width: int, height: int) -> None:
         self.follower, self.camera = follower, camera
         self.width, self.height = width, height
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"render-{camera}")
@@ -260,8 +267,7 @@ class MujocoCamera(Camera):
         ConfigError: a size or rate that is not a positive number.
     """
 
-    def __init__(self, follower: "MujocoFollower", name: str, *, width: int = 320, height: int = 240,
-                 fps: float = 30.0) -> None:
+    def __init__(self, follower: MujocoFollower, name: str, *, width: int = 320, height: int = 240, fps: float = 30.0) -> None:
         super().__init__()
         for what, v in (("width", width), ("height", height)):
             if not (isinstance(v, int) and v > 0):
@@ -288,9 +294,7 @@ class MujocoCamera(Camera):
             raise DeviceError(f"{self.name}: connect the follower before its cameras")
         model = follower.model
         if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, self.name) < 0:
-            raise DeviceError(
-                f"unknown camera {self.name!r}; cameras in the scene: {', '.join(_camera_names(model))}"
-            )
+            raise DeviceError(f"unknown camera {self.name!r}; cameras in the scene: {', '.join(_camera_names(model))}")
         if follower.realtime:
             render = await asyncio.to_thread(follower.render_process)
             self._slot = await asyncio.to_thread(render.add_camera, self.name, self.width, self.height, self.fps)
@@ -344,9 +348,7 @@ class MujocoCamera(Camera):
             if self._frame is not None:
                 return
             if time.monotonic() >= deadline:
-                raise DeviceTimeout(
-                    f"{self.name}: no consistent first frame in the frame slot within {FIRST_FRAME_TIMEOUT_S} s"
-                )
+                raise DeviceTimeout(f"{self.name}: no consistent first frame in the frame slot within {FIRST_FRAME_TIMEOUT_S} s")
             await asyncio.sleep(0.001)
 
     def _latest(self) -> None:

@@ -178,10 +178,16 @@ class MujocoFollower(Follower):
     async def _connect(self) -> None:
         if self.realtime:
             spec = ServerSpec(
-                name=self.name, urdf=str(self.robot.urdf_path), ee_frame=self.robot.ee_frame,
-                joint_names=tuple(self.joint_names), posture=tuple(float(v) for v in self.robot.posture),
-                scene=self.scene, q0=None if self._q0 is None else tuple(float(v) for v in self._q0),
-                realtime=self._sched[0], priority=self._sched[1], cpus=self._sched[2],
+                name=self.name,
+                urdf=str(self.robot.urdf_path),
+                ee_frame=self.robot.ee_frame,
+                joint_names=tuple(self.joint_names),
+                posture=tuple(float(v) for v in self.robot.posture),
+                scene=self.scene,
+                q0=None if self._q0 is None else tuple(float(v) for v in self._q0),
+                realtime=self._sched[0],
+                priority=self._sched[1],
+                cpus=self._sched[2],
             )
             client = PhysicsClient(spec)
             await start_off_loop(client.start, client.shutdown_quietly)
@@ -332,7 +338,7 @@ class MujocoFollower(Follower):
             return state.t_ns, physics.sim_time, physics.data.qpos.copy()
 
     # --------------------------------------------------------------------------- cameras
-    def state_source(self) -> tuple[str, "BlockLayout"]:
+    def state_source(self) -> tuple[str, BlockLayout]:
         """The physics process's state block (name, layout), for another process that follows the
         simulation (the MuJoCo viewer of ``copilot tui --viewer``). Realtime mode, once connected.
 
@@ -344,7 +350,7 @@ class MujocoFollower(Follower):
             raise DeviceError(f"{self.name}: the state block exists only for a connected realtime follower")
         return client.state_source()
 
-    def render_process(self) -> "RenderProcess":
+    def render_process(self) -> RenderProcess:
         """The process that renders this follower's cameras (realtime mode), started on first use
         and closed with the follower. Blocking (a process start): call it off the event loop.
 
@@ -378,6 +384,10 @@ class MujocoFollower(Follower):
         assert physics is not None
         physics.check_finite()
         self._state = FollowerState(
-            t_ns=self.clock.now_ns(), q=vec(physics.q), dq=vec(physics.dq), gripper=physics.gripper_state(),
-            ee_force=None, fault=physics.fault,
+            t_ns=self.clock.now_ns(),
+            q=vec(physics.q),
+            dq=vec(physics.dq),
+            gripper=physics.gripper_state(),
+            ee_force=None,
+            fault=physics.fault,
         )

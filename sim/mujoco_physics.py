@@ -197,8 +197,13 @@ class FollowerPhysics:
                 lead_until = self.sim_time + cfg.feedforward_timeout
         g = min(1.0, max(0.0, float(gripper)))
         return _Target(
-            ctrl=q + lead, ctrl_hold=q, lead_until=lead_until, gripper_ctrl=self.gripper_ctrl(g),
-            gripper=g, q=q, t_ns=int(t_ns),
+            ctrl=q + lead,
+            ctrl_hold=q,
+            lead_until=lead_until,
+            gripper_ctrl=self.gripper_ctrl(g),
+            gripper=g,
+            q=q,
+            t_ns=int(t_ns),
         )
 
     def command(self, q: FloatArray, gripper: float, t_ns: int) -> None:

@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import mujoco
 import numpy as np
@@ -60,9 +60,7 @@ def _check_gain(name: str, value: GainSpec, *, zero_ok: bool = False) -> None:
     if value is None:
         return
     values = value if isinstance(value, tuple) else (value,)
-    ok = all(
-        isinstance(v, (int, float)) and math.isfinite(v) and (v >= 0.0 if zero_ok else v > 0.0) for v in values
-    )
+    ok = all(isinstance(v, (int, float)) and math.isfinite(v) and (v >= 0.0 if zero_ok else v > 0.0) for v in values)
     if not values or not ok:
         bound = ">= 0" if zero_ok else "> 0"
         raise ConfigError(f"SceneConfig.{name} must be a finite number {bound} or a tuple of them, got {value!r}")
@@ -147,8 +145,15 @@ class SceneConfig:
         _check_gain("kv", self.kv, zero_ok=True)
         _check_gain("armature", self.armature, zero_ok=True)
         _check_gain("gripper_kp", self.gripper_kp)
-        for name in ("kp_per_effort", "kp_min", "damping_ratio", "gripper_damping_ratio",
-                     "table_height", "camera_fovy", "feedforward_timeout"):
+        for name in (
+            "kp_per_effort",
+            "kp_min",
+            "damping_ratio",
+            "gripper_damping_ratio",
+            "table_height",
+            "camera_fovy",
+            "feedforward_timeout",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ConfigError(f"SceneConfig.{name} must be a finite number > 0, got {v}")
@@ -182,11 +187,11 @@ class SceneConfig:
 def _resolve_mesh(filename: str, urdf_dir: Path) -> Path:
     """Absolute path of a URDF mesh reference (package://, file:// or relative)."""
     if filename.startswith(_ERD_PREFIX):
-        return example_robot_data_dir() / filename[len(_ERD_PREFIX):]
+        return example_robot_data_dir() / filename[len(_ERD_PREFIX) :]
     if filename.startswith("file://"):
-        return Path(filename[len("file://"):])
+        return Path(filename[len("file://") :])
     if filename.startswith("package://"):
-        package, _, rest = filename[len("package://"):].partition("/")
+        package, _, rest = filename[len("package://") :].partition("/")
         # A ROS package is a folder of that name somewhere above the URDF (or beside an ancestor).
         for folder in (urdf_dir, *urdf_dir.parents):
             if folder.name == package:
@@ -232,8 +237,9 @@ def urdf_for_mujoco(urdf_path: Path) -> str:
     ext = ET.SubElement(root, "mujoco")
     # fusestatic=false keeps fixed-joint links (the ee frame, tool flanges) as bodies;
     # balanceinertia repairs URDF inertias that violate the triangle inequality.
-    ET.SubElement(ext, "compiler", fusestatic="false", strippath="false", discardvisual="true",
-                  balanceinertia="true", angle="radian")
+    ET.SubElement(
+        ext, "compiler", fusestatic="false", strippath="false", discardvisual="true", balanceinertia="true", angle="radian"
+    )
     return ET.tostring(root, encoding="unicode")
 
 
@@ -275,11 +281,7 @@ def default_arm_gains(robot: RobotModel, cfg: SceneConfig) -> tuple[FloatArray, 
     qpos0 instead, which for many arms is a stretched pose outside the working range.
     """
     n, effort = robot.dof, robot.limits.effort
-    kp = (
-        _per_joint(cfg.kp, n, "kp")
-        if cfg.kp is not None
-        else _effort_rule(effort, cfg.kp_per_effort, cfg.kp_min, cfg.kp_max)
-    )
+    kp = _per_joint(cfg.kp, n, "kp") if cfg.kp is not None else _effort_rule(effort, cfg.kp_per_effort, cfg.kp_min, cfg.kp_max)
     arm = (
         _per_joint(cfg.armature, n, "armature")
         if cfg.armature is not None
@@ -300,7 +302,9 @@ def _urdf_limits(urdf_text: str) -> dict[str, tuple[float, float, float]]:
         lim = joint.find("limit")
         if lim is not None:
             out[joint.get("name", "")] = (
-                float(lim.get("lower", "0")), float(lim.get("upper", "0")), float(lim.get("effort", "0"))
+                float(lim.get("lower", "0")),
+                float(lim.get("upper", "0")),
+                float(lim.get("effort", "0")),
             )
     return out
 
@@ -330,20 +334,42 @@ def _add_environment(spec: mujoco.MjSpec, cfg: SceneConfig, reach: float) -> Non
     world = spec.worldbody
     floor_z = cfg.table_top_z - cfg.table_height
     env = {"contype": ENV_COLLISION_BIT, "conaffinity": ENV_COLLISION_BIT | ROBOT_COLLISION_BIT}
-    world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0.0, 0.0, 0.05],
-                   pos=[0.0, 0.0, floor_z], rgba=[0.35, 0.37, 0.4, 1.0], **env)
+    world.add_geom(
+        name="floor",
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        size=[0.0, 0.0, 0.05],
+        pos=[0.0, 0.0, floor_z],
+        rgba=[0.35, 0.37, 0.4, 1.0],
+        **env,
+    )
     # The table runs from just behind the base to beyond the reach, so the base stands on it.
     sx, sy = cfg.table_size or (1.35 * reach, 2.0 * reach)
     x_min = -0.25 * reach if cfg.table_size is None else -0.2 * sx
-    world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX,
-                   size=[0.5 * sx, 0.5 * sy, 0.5 * cfg.table_height],
-                   pos=[x_min + 0.5 * sx, 0.0, cfg.table_top_z - 0.5 * cfg.table_height],
-                   rgba=[0.62, 0.5, 0.38, 1.0], **env)
+    world.add_geom(
+        name="table",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[0.5 * sx, 0.5 * sy, 0.5 * cfg.table_height],
+        pos=[x_min + 0.5 * sx, 0.0, cfg.table_top_z - 0.5 * cfg.table_height],
+        rgba=[0.62, 0.5, 0.38, 1.0],
+        **env,
+    )
     top = cfg.table_top_z + 2.5 * reach
-    world.add_light(name="key", pos=[0.5 * reach, -0.5 * reach, top], dir=[0.0, 0.2, -1.0],
-                    type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, diffuse=[0.7, 0.7, 0.7], castshadow=True)
-    world.add_light(name="fill", pos=[-reach, reach, top], dir=[0.3, -0.3, -1.0],
-                    type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, diffuse=[0.3, 0.3, 0.3], castshadow=False)
+    world.add_light(
+        name="key",
+        pos=[0.5 * reach, -0.5 * reach, top],
+        dir=[0.0, 0.2, -1.0],
+        type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+        diffuse=[0.7, 0.7, 0.7],
+        castshadow=True,
+    )
+    world.add_light(
+        name="fill",
+        pos=[-reach, reach, top],
+        dir=[0.3, -0.3, -1.0],
+        type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+        diffuse=[0.3, 0.3, 0.3],
+        castshadow=False,
+    )
     # In front of the robot and to its side, above the table, looking at the middle of the reach.
     eye = np.array([1.9 * reach, 1.0 * reach, cfg.table_top_z + 1.2 * reach])
     target = np.array([0.35 * reach, 0.0, cfg.table_top_z + 0.25 * reach])

@@ -26,8 +26,8 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import mujoco
 import numpy as np
@@ -38,8 +38,18 @@ from copilot.messages import OperatorAction
 from sim.leader import HandSample, OperatorModel
 from sim.tasks.base import Plan, Task, Waypoint, wrap_angle
 
-__all__ = ["HandConfig", "GateConfig", "OperatorProfile", "operator_profile", "OPERATOR_PROFILES", "Percept",
-           "ScriptedOperator", "Gate", "Takeover", "path_distance"]
+__all__ = [
+    "HandConfig",
+    "GateConfig",
+    "OperatorProfile",
+    "operator_profile",
+    "OPERATOR_PROFILES",
+    "Percept",
+    "ScriptedOperator",
+    "Gate",
+    "Takeover",
+    "path_distance",
+]
 
 FloatArray = NDArray[np.float64]
 Send = Callable[[OperatorAction, float | None], None]
@@ -110,14 +120,37 @@ class HandConfig:
     grab_s: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("decision_hz", "gain", "max_speed", "max_accel", "tremor_hz", "wander_s", "misjudge_s",
-                     "yaw_gain", "max_yaw_rate", "yaw_tol", "grip_s", "retry_s", "coarse_alpha", "fine_range",
-                     "resume_range"):
+        for name in (
+            "decision_hz",
+            "gain",
+            "max_speed",
+            "max_accel",
+            "tremor_hz",
+            "wander_s",
+            "misjudge_s",
+            "yaw_gain",
+            "max_yaw_rate",
+            "yaw_tol",
+            "grip_s",
+            "retry_s",
+            "coarse_alpha",
+            "fine_range",
+            "resume_range",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"HandConfig.{name} must be a finite number > 0, got {v!r}")
-        for name in ("reaction_s", "tremor_m", "wander_m", "motor_noise", "misjudge_m", "misjudge_rel", "foresight",
-                     "dwell_s", "grab_s"):
+        for name in (
+            "reaction_s",
+            "tremor_m",
+            "wander_m",
+            "motor_noise",
+            "misjudge_m",
+            "misjudge_rel",
+            "foresight",
+            "dwell_s",
+            "grab_s",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"HandConfig.{name} must be a finite number >= 0, got {v!r}")
@@ -138,14 +171,19 @@ class OperatorProfile:
 
     name: str
     hand: HandConfig
-    gate: "GateConfig"
+    gate: GateConfig
     time_scale: float = 1.0
     source: str = ""
 
 
 def _profiles() -> dict[str, OperatorProfile]:
-    fast = OperatorProfile(name="fast", hand=HandConfig(), gate=GateConfig(), time_scale=1.0,
-                           source="a deft scripted hand: a can demonstration in about 8 s")
+    fast = OperatorProfile(
+        name="fast",
+        hand=HandConfig(),
+        gate=GateConfig(),
+        time_scale=1.0,
+        source="a deft scripted hand: a can demonstration in about 8 s",
+    )
     # A person on the small leader, calibrated to the paper's collection times (can: 501.7 s for
     # 20 demonstrations, 25 s each; square: 713.7 s, 36 s each; docs/experiment.md): reaching at a
     # third of the scripted hand's speed and acceleration, a teleoperation reaction of 0.35 s, a
@@ -153,10 +191,19 @@ def _profiles() -> dict[str, OperatorProfile]:
     # from seeing that the policy is going wrong to pressing the key.
     human = OperatorProfile(
         name="human",
-        hand=HandConfig(reaction_s=0.35, gain=1.6, max_speed=0.05, max_accel=0.6, yaw_gain=1.5, max_yaw_rate=0.6,
-                        grip_s=0.8, retry_s=10.0, dwell_s=0.5, grab_s=0.8),
-        gate=GateConfig(phase_s=24.0, idle_s=4.0, idle_speed=0.003, grace_s=1.5, settle_s=0.5, give_up_s=45.0,
-                        notice_s=0.6),
+        hand=HandConfig(
+            reaction_s=0.35,
+            gain=1.6,
+            max_speed=0.05,
+            max_accel=0.6,
+            yaw_gain=1.5,
+            max_yaw_rate=0.6,
+            grip_s=0.8,
+            retry_s=10.0,
+            dwell_s=0.5,
+            grab_s=0.8,
+        ),
+        gate=GateConfig(phase_s=24.0, idle_s=4.0, idle_speed=0.003, grace_s=1.5, settle_s=0.5, give_up_s=45.0, notice_s=0.6),
         time_scale=3.0,
         source="the paper's per-demonstration times (can 25.1 s, square 35.7 s) and a 0.35 s teleoperation reaction",
     )
@@ -203,8 +250,9 @@ class Percept:
     gripper_state: float
 
 
-def look(task: Task, data: mujoco.MjData, t_s: float, gripper_cmd: float,
-         planner: Callable[[mujoco.MjData], Plan] | None = None) -> Percept:
+def look(
+    task: Task, data: mujoco.MjData, t_s: float, gripper_cmd: float, planner: Callable[[mujoco.MjData], Plan] | None = None
+) -> Percept:
     """A percept of the scene now (``planner`` replaces the task's plan, e.g. for a study)."""
     plan = (planner or task.plan)(data)
     tcp = task.tcp(data)
@@ -281,7 +329,9 @@ class _HandNoise:
             self.v = self.v + h * a + math.sqrt(q * h) * self.rng.standard_normal(3)
             self.x = self.x + h * self.v
         theta = 1.0 / c.wander_s
-        self.w = self.w * math.exp(-theta * dt) + c.wander_m * math.sqrt(1 - math.exp(-2 * theta * dt)) * self.rng.standard_normal(3)
+        self.w = self.w * math.exp(-theta * dt) + c.wander_m * math.sqrt(
+            1 - math.exp(-2 * theta * dt)
+        ) * self.rng.standard_normal(3)
         return self.x + self.w
 
 
@@ -428,7 +478,11 @@ class ScriptedOperator(OperatorModel):
         n = len(plan.waypoints)
         self.cursor = min(self.cursor, n - 1)
         wp = plan.waypoints[self.cursor]
-        if self.cursor > 0 and wp.alpha < self.cfg.coarse_alpha and np.linalg.norm(wp.target - p.points[wp.point]) > self.cfg.fine_range:
+        if (
+            self.cursor > 0
+            and wp.alpha < self.cfg.coarse_alpha
+            and np.linalg.norm(wp.target - p.points[wp.point]) > self.cfg.fine_range
+        ):
             # Fine work only near the goal: the object moved away (pushed, dropped), so the phase
             # starts over at the coarse scale instead of chasing it at 0.5 (twice the hand travel).
             self.cursor = 0
@@ -543,8 +597,17 @@ class GateConfig:
     notice_s: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("phase_s", "idle_s", "idle_speed", "stray_m", "grasp_tol", "grasp_height_tol", "release_tol",
-                     "policy_alpha", "give_up_s"):
+        for name in (
+            "phase_s",
+            "idle_s",
+            "idle_speed",
+            "stray_m",
+            "grasp_tol",
+            "grasp_height_tol",
+            "release_tol",
+            "policy_alpha",
+            "give_up_s",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"GateConfig.{name} must be a finite number > 0, got {v!r}")
@@ -635,8 +698,11 @@ class Gate:
                 # gone on too long. The open takeover's clip shows no correction.
                 tipped = op.task.tipped(op.data)
                 if tipped is not None or t_s - self.takeovers[-1].t_s > self.config.give_up_s:
-                    self._give_up(t_s, f"the {tipped} tipped over" if tipped else
-                                  f"no mend within {self.config.give_up_s:.0f} s", mid_takeover=True)
+                    self._give_up(
+                        t_s,
+                        f"the {tipped} tipped over" if tipped else f"no mend within {self.config.give_up_s:.0f} s",
+                        mid_takeover=True,
+                    )
                     return None
             if p.plan.index > self._taken_index or p.plan.done:
                 if self._complete_s is None:
@@ -703,7 +769,9 @@ class Gate:
             e = close.target - p.points[close.point]
             off, up = float(np.linalg.norm(e[:2])), float(abs(e[2]))
             if off > c.grasp_tol or up > c.grasp_height_tol:
-                return f"about to fail: closing {1000 * off:.0f} mm off and {1000 * up:.0f} mm from the grasp height in {plan.key}"
+                return (
+                    f"about to fail: closing {1000 * off:.0f} mm off and {1000 * up:.0f} mm from the grasp height in {plan.key}"
+                )
         release = next((w for w in plan.waypoints if w.label == "open"), None)
         if opening and release is not None:
             off = float(np.linalg.norm((release.target - p.points[release.point])[:2]))

@@ -38,9 +38,9 @@ import pickle
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -57,7 +57,13 @@ from sim.mujoco_physics import MAX_CATCHUP, FollowerPhysics
 from sim.mujoco_scene import SceneConfig, SceneLayout
 
 __all__ = [
-    "ServerSpec", "PhysicsClient", "RequestPipe", "serve", "stop_process", "state_layout", "command_layout",
+    "ServerSpec",
+    "PhysicsClient",
+    "RequestPipe",
+    "serve",
+    "stop_process",
+    "state_layout",
+    "command_layout",
     "FAULT_BYTES",
 ]
 
@@ -77,28 +83,33 @@ SIM_TIME, GRIPPER = range(len(SCALARS))
 
 def state_layout(dof: int, nq: int) -> BlockLayout:
     """The state block: one snapshot of the simulation after a wake of the stepping loop."""
-    return BlockLayout.of([
-        # One array each, written with one store per publish: [t_ns, steps, overruns, dropped,
-        # wakes], t_ns being time.monotonic_ns() of the snapshot [ns]; [sim_time [s], gripper
-        # (0 open .. 1 closed) [-]].
-        ("head", "i", len(HEAD)),
-        ("scalars", "f", len(SCALARS)),
-        ("fault_code", "i"), ("fault_len", "i"),
-        ("q", "f", dof),  # [rad]
-        ("dq", "f", dof),  # [rad/s]
-        ("qpos", "f", nq),  # the whole model's qpos, for rendering
-        ("fault", "b", FAULT_BYTES),
-    ])
+    return BlockLayout.of(
+        [
+            # One array each, written with one store per publish: [t_ns, steps, overruns, dropped,
+            # wakes], t_ns being time.monotonic_ns() of the snapshot [ns]; [sim_time [s], gripper
+            # (0 open .. 1 closed) [-]].
+            ("head", "i", len(HEAD)),
+            ("scalars", "f", len(SCALARS)),
+            ("fault_code", "i"),
+            ("fault_len", "i"),
+            ("q", "f", dof),  # [rad]
+            ("dq", "f", dof),  # [rad/s]
+            ("qpos", "f", nq),  # the whole model's qpos, for rendering
+            ("fault", "b", FAULT_BYTES),
+        ]
+    )
 
 
 def command_layout(dof: int) -> BlockLayout:
     """The command block: the latest follower command."""
-    return BlockLayout.of([
-        ("count", "i"),  # commands written so far
-        ("t_ns", "i"),  # the command's time stamp [ns]
-        ("gripper", "f"),  # 0 open .. 1 closed [-]
-        ("q", "f", dof),  # joint targets [rad]
-    ])
+    return BlockLayout.of(
+        [
+            ("count", "i"),  # commands written so far
+            ("t_ns", "i"),  # the command's time stamp [ns]
+            ("gripper", "f"),  # 0 open .. 1 closed [-]
+            ("q", "f", dof),  # joint targets [rad]
+        ]
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -325,8 +336,7 @@ def serve(conn: Connection, spec: ServerSpec) -> None:
         server = _Server(conn, spec)
         # After the build (which may take seconds) and before the first tick. The refusal's
         # warning is the parent's to print: the status travels in the handshake.
-        status = request_realtime(spec.realtime, spec.priority, cpus=spec.cpus,
-                                  what="physics process", warn=None)
+        status = request_realtime(spec.realtime, spec.priority, cpus=spec.cpus, what="physics process", warn=None)
     except BaseException as err:  # noqa: BLE001 - the parent must learn why, whatever it was
         conn.send(("error", portable(err)))
         conn.close()
@@ -334,9 +344,13 @@ def serve(conn: Connection, spec: ServerSpec) -> None:
     try:
         p = server.physics
         ready = _Ready(
-            state=server.state.name, command=server.command.name,
-            state_layout=server.state.layout, command_layout=server.command.layout,
-            model=pickle.dumps(p.model), layout=p.layout, realtime=status,
+            state=server.state.name,
+            command=server.command.name,
+            state_layout=server.state.layout,
+            command_layout=server.command.layout,
+            model=pickle.dumps(p.model),
+            layout=p.layout,
+            realtime=status,
         )
         requests = threading.Thread(target=server.serve_requests, name="physics-requests", daemon=True)
 
@@ -491,8 +505,7 @@ class PhysicsClient:
         self._pipe = RequestPipe(parent, proc, f"{self.name}: physics process")
         deadline = time.monotonic() + timeout
         try:
-            ready: _Ready = await_start(parent, proc, f"{self.name}: the physics process", timeout=timeout,
-                                        join_s=JOIN_TIMEOUT_S)
+            ready: _Ready = await_start(parent, proc, f"{self.name}: the physics process", timeout=timeout, join_s=JOIN_TIMEOUT_S)
             self._state = SharedBlock(ready.state_layout, ready.state)
             self._command = SharedBlock(ready.command_layout, ready.command)
             self.model = pickle.loads(ready.model)
@@ -527,9 +540,7 @@ class PhysicsClient:
                 if self._try_read() is not None:
                     return
             if self.exitcode is not None:
-                raise DeviceError(
-                    f"{self.name}: the physics process exited (code {self.exitcode}) before its first state"
-                )
+                raise DeviceError(f"{self.name}: the physics process exited (code {self.exitcode}) before its first state")
             if time.monotonic() >= deadline:
                 raise DeviceTimeout(
                     f"{self.name}: no consistent state snapshot from the physics process by the start-up "

@@ -28,8 +28,9 @@ class Progress:
         heartbeat_s: the longest silence in plain mode [s].
     """
 
-    def __init__(self, enabled: bool, *, stream: IO[str] | None = None, plain: bool | None = None,
-                 heartbeat_s: float = HEARTBEAT_S) -> None:
+    def __init__(
+        self, enabled: bool, *, stream: IO[str] | None = None, plain: bool | None = None, heartbeat_s: float = HEARTBEAT_S
+    ) -> None:
         self.stream = stream if stream is not None else sys.stderr
         self.enabled = enabled
         self.plain = (not _is_terminal(self.stream)) if plain is None else plain
@@ -50,11 +51,17 @@ class Progress:
             from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
             from rich.progress import Progress as Bar
 
-            self.bar = Bar(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                           TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=Console(file=self.stream))
+            self.bar = Bar(
+                TextColumn("[bold]{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("{task.fields[info]}"),
+                TimeElapsedColumn(),
+                console=Console(file=self.stream),
+            )
 
     # ------------------------------------------------------------------------- lifetime
-    def __enter__(self) -> "Progress":
+    def __enter__(self) -> Progress:
         if self.bar is not None:
             self.bar.__enter__()
         elif self.enabled and self.plain:
@@ -115,8 +122,10 @@ class Progress:
         while not self._stop.wait(min(1.0, self.heartbeat_s)):
             with self._lock:
                 quiet = time.monotonic() - self._last_line
-                running = [f"{self.texts[k]} {self.counts[k]}/{self.totals[k]} for {time.monotonic() - t:.0f} s"
-                           for k, t in self.active.items()]
+                running = [
+                    f"{self.texts[k]} {self.counts[k]}/{self.totals[k]} for {time.monotonic() - t:.0f} s"
+                    for k, t in self.active.items()
+                ]
             if quiet >= self.heartbeat_s:
                 self._line("working: " + ("; ".join(running) if running else "between phases"))
 

@@ -43,12 +43,14 @@ _RING = 256  # render durations kept per camera for the statistics
 
 def frame_layout(width: int, height: int) -> BlockLayout:
     """A camera's frame slot: one RGB image and its stamp."""
-    return BlockLayout.of([
-        ("t_ns", "i"),  # time.monotonic_ns() when the frame's state was sampled [ns]
-        ("seq", "i"),  # frames rendered by this camera
-        ("sim_time", "f"),  # simulated time of the rendered state [s]
-        ("image", "b", width * height * 3),  # (height, width, 3) uint8 RGB, row 0 at the top
-    ])
+    return BlockLayout.of(
+        [
+            ("t_ns", "i"),  # time.monotonic_ns() when the frame's state was sampled [ns]
+            ("seq", "i"),  # frames rendered by this camera
+            ("sim_time", "f"),  # simulated time of the rendered state [s]
+            ("image", "b", width * height * 3),  # (height, width, 3) uint8 RGB, row 0 at the top
+        ]
+    )
 
 
 def _deprioritise() -> str:
@@ -144,8 +146,9 @@ class _RenderLoop:
         renderer = mj.Renderer(model, height, width)
         slot = SharedBlock(frame_layout(width, height), slot_name)
         period = int(round(1e9 / fps))
-        cam = _Camera(name, renderer, slot, np.zeros((height, width, 3), np.uint8), period,
-                      0, durations=np.zeros(_RING, np.int64))
+        cam = _Camera(
+            name, renderer, slot, np.zeros((height, width, 3), np.uint8), period, 0, durations=np.zeros(_RING, np.int64)
+        )
         self.render(cam)  # the first frame is there before the camera's connect returns
         cam.next_ns = time.monotonic_ns() + period
         self.cams[name] = cam

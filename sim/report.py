@@ -28,9 +28,10 @@ import json
 import math
 import statistics
 import sys
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -203,9 +204,17 @@ def load_run(path: str | Path) -> SeedRun:
     collection = {name: _number(raw, f"collection_s.{name}", path) for name in ("base_full", "copilot")}
     if min(collection.values()) < 0:
         raise DatasetError(f"{path}: a collection time in 'collection_s' is negative")
-    return SeedRun(path=str(path), task=task, obs=obs, seed=_integer(raw, "seed", path, 0), rollouts=rollouts,
-                   warmup=_integer(raw, "warmup", path, 0), added=_integer(raw, "added", path, 0),
-                   successes=successes, collection_s=collection)
+    return SeedRun(
+        path=str(path),
+        task=task,
+        obs=obs,
+        seed=_integer(raw, "seed", path, 0),
+        rollouts=rollouts,
+        warmup=_integer(raw, "warmup", path, 0),
+        added=_integer(raw, "added", path, 0),
+        successes=successes,
+        collection_s=collection,
+    )
 
 
 def load_results(root: str | Path, warn: Callable[[str], None] | None = None) -> Loaded:
@@ -275,8 +284,13 @@ def wilson_interval(successes: int, n: int, confidence: float = CONFIDENCE) -> t
     return lo, hi
 
 
-def bootstrap_draws(successes: Sequence[Sequence[int]], rollouts: Sequence[int], *,
-                    resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED) -> list[np.ndarray]:
+def bootstrap_draws(
+    successes: Sequence[Sequence[int]],
+    rollouts: Sequence[int],
+    *,
+    resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> list[np.ndarray]:
     """The two-level bootstrap distribution of the mean success rate over seeds [%].
 
     ``successes`` holds one sequence per policy (the successes of each seed, aligned with
@@ -306,8 +320,14 @@ def _percentile_ci(draws: np.ndarray, confidence: float = CONFIDENCE) -> tuple[f
     return float(lo), float(hi)
 
 
-def bootstrap_interval(successes: Sequence[int], rollouts: Sequence[int], *, resamples: int = BOOTSTRAP_RESAMPLES,
-                       seed: int = BOOTSTRAP_SEED, confidence: float = CONFIDENCE) -> Interval:
+def bootstrap_interval(
+    successes: Sequence[int],
+    rollouts: Sequence[int],
+    *,
+    resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+    confidence: float = CONFIDENCE,
+) -> Interval:
     """Mean success rate over seeds [%] and its two-level percentile bootstrap interval [%]."""
     mean = float(np.mean([100.0 * k / n for k, n in zip(successes, rollouts, strict=True)]))
     lo, hi = _percentile_ci(bootstrap_draws([successes], rollouts, resamples=resamples, seed=seed)[0], confidence)
@@ -356,8 +376,9 @@ def build_report(loaded: Loaded, interval: str = "bootstrap") -> dict[str, Any]:
                 "stages": stages,
                 "per_seed": [r.rate(policy, "total") for r in g.runs],
             }
-        diff_a, diff_b = bootstrap_draws([[r.successes["copilot"]["total"] for r in g.runs],
-                                          [r.successes["base_full"]["total"] for r in g.runs]], n)
+        diff_a, diff_b = bootstrap_draws(
+            [[r.successes["copilot"]["total"] for r in g.runs], [r.successes["base_full"]["total"] for r in g.runs]], n
+        )
         per_seed = [r.rate("copilot", "total") - r.rate("base_full", "total") for r in g.runs]
         d_mean = float(np.mean(per_seed))
         d_lo, d_hi = _percentile_ci(diff_a - diff_b)
@@ -389,12 +410,16 @@ def build_report(loaded: Loaded, interval: str = "bootstrap") -> dict[str, Any]:
 
 def _caption(interval: str) -> str:
     if interval == "bootstrap":
-        return (f"Mean over seeds; [95 % interval]: two-level bootstrap (seeds resampled, then each seed's rollouts "
-                f"as Bernoulli draws from its rate; {BOOTSTRAP_RESAMPLES} resamples, RNG seed {BOOTSTRAP_SEED}), "
-                f"so it includes the seed-to-seed variance. A rate of 0 or 100 % on every seed gives a zero-width "
-                f"interval: see --interval wilson.")
-    return ("Mean over seeds; [95 % interval]: Wilson score interval of the successes pooled over all seeds' "
-            "rollouts (n = rollouts x seeds); it ignores the variance between seeds.")
+        return (
+            f"Mean over seeds; [95 % interval]: two-level bootstrap (seeds resampled, then each seed's rollouts "
+            f"as Bernoulli draws from its rate; {BOOTSTRAP_RESAMPLES} resamples, RNG seed {BOOTSTRAP_SEED}), "
+            f"so it includes the seed-to-seed variance. A rate of 0 or 100 % on every seed gives a zero-width "
+            f"interval: see --interval wilson."
+        )
+    return (
+        "Mean over seeds; [95 % interval]: Wilson score interval of the successes pooled over all seeds' "
+        "rollouts (n = rollouts x seeds); it ignores the variance between seeds."
+    )
 
 
 def _cell(d: Mapping[str, Any]) -> str:
@@ -408,20 +433,25 @@ def format_report(report: Mapping[str, Any], width: int = 140) -> str:
     from rich.console import Console
     from rich.table import Table
 
-    t1 = Table(title="Success rate (%) over seeds (paper's Table I)", caption=_caption(report["interval"]),
-               show_lines=True)
+    t1 = Table(title="Success rate (%) over seeds (paper's Table I)", caption=_caption(report["interval"]), show_lines=True)
     t1.add_column("Task")
     t1.add_column("Seeds", justify="right")
     t1.add_column("Num of Traj")
     for head in ("Base S1", "Base S2", "Base Total", "Proposed S1", "Proposed S2", "Proposed Total"):
         t1.add_column(head, justify="right")
     labels = _labels(list(report["tasks"].values()))
-    t3 = Table(title="Data collection time (s), mean over seeds (paper's Table III)", min_width=72,
-               caption="Prop./Base: mean copilot time over the mean time of the added demos.")
+    t3 = Table(
+        title="Data collection time (s), mean over seeds (paper's Table III)",
+        min_width=72,
+        caption="Prop./Base: mean copilot time over the mean time of the added demos.",
+    )
     for head in ("Task", "Seeds", "Added", "Base", "Prop.", "Prop./Base"):
         t3.add_column(head, justify="left" if head == "Task" else "right")
-    t4 = Table(title=f"Copilot minus {labels['base_full']}, Total success (percentage points)", min_width=72,
-               caption="Paired over seeds; two-level bootstrap interval of the mean difference.")
+    t4 = Table(
+        title=f"Copilot minus {labels['base_full']}, Total success (percentage points)",
+        min_width=72,
+        caption="Paired over seeds; two-level bootstrap interval of the mean difference.",
+    )
     for head in ("Task", "Seeds", "Mean", "95 % interval", "Per seed", "Seeds won / lost"):
         t4.add_column(head, justify="left" if head == "Task" else "right")
     for key, e in report["tasks"].items():
@@ -436,11 +466,23 @@ def format_report(report: Mapping[str, Any], width: int = 140) -> str:
         t1.add_row("", "", full, *(_cell(b1[s]) for s in STAGES), *(_cell(c[s]) for s in STAGES))
         cs = e["collection_s"]
         ratio = f"{cs['ratio']:.2f}" if cs["ratio"] is not None else "--"
-        t3.add_row(key, str(len(e["seeds"])), str(a) if a is not None else "mixed",
-                   f"{cs['base_full']:.1f}", f"{cs['copilot']:.1f}", ratio)
+        t3.add_row(
+            key,
+            str(len(e["seeds"])),
+            str(a) if a is not None else "mixed",
+            f"{cs['base_full']:.1f}",
+            f"{cs['copilot']:.1f}",
+            ratio,
+        )
         d = e["copilot_minus_base_full"]
-        t4.add_row(key, str(len(e["seeds"])), f"{d['mean']:+.1f}", f"[{d['ci_lo']:+.1f}, {d['ci_hi']:+.1f}]",
-                   ", ".join(f"{x:+.0f}" for x in d["per_seed"]), f"{d['seeds_won']} / {d['seeds_lost']}")
+        t4.add_row(
+            key,
+            str(len(e["seeds"])),
+            f"{d['mean']:+.1f}",
+            f"[{d['ci_lo']:+.1f}, {d['ci_hi']:+.1f}]",
+            ", ".join(f"{x:+.0f}" for x in d["per_seed"]),
+            f"{d['seeds_won']} / {d['seeds_lost']}",
+        )
     buf = StringIO()
     console = Console(file=buf, width=width, force_terminal=False, color_system=None)
     for t in (t1, t3, t4):
@@ -454,8 +496,11 @@ def _labels(tasks: Sequence[Mapping[str, Any]]) -> dict[str, str]:
     full = {t["warmup"] + t["added"] if t["warmup"] is not None and t["added"] is not None else None for t in tasks}
     w = warm.pop() if len(warm) == 1 else None
     f = full.pop() if len(full) == 1 else None
-    return {"base_warmup": f"base({w})" if w is not None else "base(warm-up)",
-            "base_full": f"base({f})" if f is not None else "base(all)", "copilot": "copilot"}
+    return {
+        "base_warmup": f"base({w})" if w is not None else "base(warm-up)",
+        "base_full": f"base({f})" if f is not None else "base(all)",
+        "copilot": "copilot",
+    }
 
 
 def plot_report(report: Mapping[str, Any], path: str | Path) -> Path:
@@ -479,15 +524,29 @@ def plot_report(report: Mapping[str, Any], path: str | Path) -> Path:
     colours = {"base_warmup": "tab:gray", "base_full": "tab:blue", "copilot": "tab:green"}
     for i, policy in enumerate(POLICIES):
         means = np.array([t[policy]["mean"] for t in tasks])
-        err = np.array([[m - t[policy]["ci_lo"] for t, m in zip(tasks, means)],
-                        [t[policy]["ci_hi"] - m for t, m in zip(tasks, means)]])
-        left.bar(x + (i - 1) * width, means, width, yerr=np.clip(err, 0.0, None), capsize=3,
-                 color=colours[policy], label=labels[policy])
+        err = np.array(
+            [[m - t[policy]["ci_lo"] for t, m in zip(tasks, means)], [t[policy]["ci_hi"] - m for t, m in zip(tasks, means)]]
+        )
+        left.bar(
+            x + (i - 1) * width,
+            means,
+            width,
+            yerr=np.clip(err, 0.0, None),
+            capsize=3,
+            color=colours[policy],
+            label=labels[policy],
+        )
         for xi, t in zip(x, tasks):  # each seed's rate, so the spread between seeds shows
-            left.plot(np.full(len(t[policy]["per_seed"]), xi + (i - 0.7) * width), t[policy]["per_seed"], "o",
-                      markerfacecolor="white", markeredgecolor="black", markersize=3.5, linestyle="none")
-    left.set_xticks(x, [f"{k}\n({len(t['seeds'])} seed{'s' if len(t['seeds']) != 1 else ''})"
-                        for k, t in zip(keys, tasks)])
+            left.plot(
+                np.full(len(t[policy]["per_seed"]), xi + (i - 0.7) * width),
+                t[policy]["per_seed"],
+                "o",
+                markerfacecolor="white",
+                markeredgecolor="black",
+                markersize=3.5,
+                linestyle="none",
+            )
+    left.set_xticks(x, [f"{k}\n({len(t['seeds'])} seed{'s' if len(t['seeds']) != 1 else ''})" for k, t in zip(keys, tasks)])
     left.set_ylim(0, 120)
     left.set_yticks(range(0, 101, 20))
     left.set_ylabel("success, Total [%]")
@@ -516,8 +575,7 @@ def plot_report(report: Mapping[str, Any], path: str | Path) -> Path:
 
 
 # ------------------------------------------------------------------------------------- the CLI
-def report_command(root: str | Path, *, as_json: bool = False, png: str | Path | None = None,
-                   interval: str = "bootstrap") -> int:
+def report_command(root: str | Path, *, as_json: bool = False, png: str | Path | None = None, interval: str = "bootstrap") -> int:
     """``copilot experiment report``: print the tables (or the JSON), optionally draw the figure."""
     loaded = load_results(root, warn=lambda s: print(f"copilot: warning: {s}", file=sys.stderr))
     report = build_report(loaded, interval)

@@ -104,8 +104,10 @@ def no_leaked_children():
         except ProcessLookupError:
             pass
     multiprocessing.active_children()
-    pytest.fail("the test left child processes running (killed now): "
-                + "; ".join(f"{pid}: {cmd}" for pid, cmd in leaked.items()), pytrace=False)
+    pytest.fail(
+        "the test left child processes running (killed now): " + "; ".join(f"{pid}: {cmd}" for pid, cmd in leaked.items()),
+        pytrace=False,
+    )
 
 
 # ------------------------------------------------------------------ leaked real-time scheduling
@@ -139,5 +141,8 @@ def no_leaked_realtime():
             os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
         except OSError:
             pass
-    pytest.fail("the test left threads on a real-time policy (reset now): "
-                + ", ".join(f"{tid}: policy {p} priority {q}" for tid, (p, q) in leaked.items()), pytrace=False)
+    pytest.fail(
+        "the test left threads on a real-time policy (reset now): "
+        + ", ".join(f"{tid}: policy {p} priority {q}" for tid, (p, q) in leaked.items()),
+        pytrace=False,
+    )

@@ -59,7 +59,9 @@ def reference_forward(sd: dict[str, torch.Tensor], x: torch.Tensor) -> torch.Ten
     """ResNet-18's trunk written out with functional ops from the state dict (eval-mode batch norm)."""
 
     def bn(p: str, y: torch.Tensor) -> torch.Tensor:
-        return F.batch_norm(y, sd[f"{p}.running_mean"], sd[f"{p}.running_var"], sd[f"{p}.weight"], sd[f"{p}.bias"], False, 0.0, 1e-5)
+        return F.batch_norm(
+            y, sd[f"{p}.running_mean"], sd[f"{p}.running_var"], sd[f"{p}.weight"], sd[f"{p}.bias"], False, 0.0, 1e-5
+        )
 
     y = F.relu(bn("bn1", F.conv2d(x, sd["conv1.weight"], stride=2, padding=3)))
     y = F.max_pool2d(y, 3, 2, 1)
@@ -69,7 +71,11 @@ def reference_forward(sd: dict[str, torch.Tensor], x: torch.Tensor) -> torch.Ten
             stride = 2 if (block == 0 and layer > 1) else 1
             out = F.relu(bn(f"{p}.bn1", F.conv2d(y, sd[f"{p}.conv1.weight"], stride=stride, padding=1)))
             out = bn(f"{p}.bn2", F.conv2d(out, sd[f"{p}.conv2.weight"], padding=1))
-            idn = bn(f"{p}.downsample.1", F.conv2d(y, sd[f"{p}.downsample.0.weight"], stride=stride)) if f"{p}.downsample.0.weight" in sd else y
+            idn = (
+                bn(f"{p}.downsample.1", F.conv2d(y, sd[f"{p}.downsample.0.weight"], stride=stride))
+                if f"{p}.downsample.0.weight" in sd
+                else y
+            )
             y = F.relu(out + idn)
     return y
 
@@ -299,7 +305,16 @@ def _tiny_checkpoint(path: Path, **over: object) -> tuple[ActModel, Normalizer]:
     model = ActModel(cfg)
     rng = np.random.default_rng(0)
     norm = Normalizer.fit(rng.normal(size=(50, cfg.state_dim)), rng.normal(size=(50, cfg.action_dim)))
-    save_checkpoint(path, model=model, config=cfg, normalizer=norm, joint_names=("a", "b", "c"), rate_hz=30.0, step=7, data_fingerprint="f" * 64)
+    save_checkpoint(
+        path,
+        model=model,
+        config=cfg,
+        normalizer=norm,
+        joint_names=("a", "b", "c"),
+        rate_hz=30.0,
+        step=7,
+        data_fingerprint="f" * 64,
+    )
     return model, norm
 
 

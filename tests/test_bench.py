@@ -17,8 +17,9 @@ def _run(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict:
 
 
 def test_bench_ik_json(capsys: pytest.CaptureFixture[str]) -> None:
-    out = _run(capsys, ["bench", "ik", "--urdf", "panda_description/urdf/panda.urdf", "--ee", "panda_hand",
-                        "--samples", "40", "--json"])
+    out = _run(
+        capsys, ["bench", "ik", "--urdf", "panda_description/urdf/panda.urdf", "--ee", "panda_hand", "--samples", "40", "--json"]
+    )
     assert out["robot"] == "panda" and out["dof"] == 7 and out["samples"] == 40
     for mode in ("tracking", "cold"):
         assert set(out[mode]) == {"success_rate", "pos_err_mm_p99", "rot_err_deg_p99", "time_us_p50", "time_us_p99"}
@@ -32,8 +33,20 @@ def test_bench_ik_json(capsys: pytest.CaptureFixture[str]) -> None:
 
 def test_bench_ik_on_the_pinocchio_solver(capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("COPILOT_IK_BACKEND", "pinocchio")
-    out = _run(capsys, ["bench", "ik", "--urdf", "so_arm_description/urdf/so101.urdf", "--ee", "gripper_frame_link",
-                        "--samples", "10", "--json"])
+    out = _run(
+        capsys,
+        [
+            "bench",
+            "ik",
+            "--urdf",
+            "so_arm_description/urdf/so101.urdf",
+            "--ee",
+            "gripper_frame_link",
+            "--samples",
+            "10",
+            "--json",
+        ],
+    )
     assert out["backend"] == "pinocchio" and set(out["compile"]) == {"first_solve_us"}
 
 

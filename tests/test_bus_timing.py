@@ -19,9 +19,20 @@ def test_latest_and_count() -> None:
     bus.faults.publish(Fault(1, "x", "a"))
     bus.faults.publish(Fault(2, "x", "b"))
     assert bus.faults.latest().reason == "b" and bus.faults.count == 2
-    assert set(bus.topics()) >= {"leader_state", "follower_state", "teleop_command", "policy_command",
-                                 "follower_command", "leader_command", "mode", "operator", "faults",
-                                 "holds", "loop_stats", "map_state"}
+    assert set(bus.topics()) >= {
+        "leader_state",
+        "follower_state",
+        "teleop_command",
+        "policy_command",
+        "follower_command",
+        "leader_command",
+        "mode",
+        "operator",
+        "faults",
+        "holds",
+        "loop_stats",
+        "map_state",
+    }
 
 
 def test_slow_subscriber_never_stalls_publisher() -> None:

@@ -65,14 +65,25 @@ def leader_cfg(ch: str, **extra: Any) -> CopilotConfig:
 
 
 def leader_rig(
-    clock: SimClock, *, external: Any = None, emu_config: EmulatorConfig | None = None, orientation: Any = None,
-    idle_s: float = 0.02, **extra: Any,
+    clock: SimClock,
+    *,
+    external: Any = None,
+    emu_config: EmulatorConfig | None = None,
+    orientation: Any = None,
+    idle_s: float = 0.02,
+    **extra: Any,
 ) -> tuple[CopilotConfig, RobotModel, MotorEmulator, CanLeader]:
     lm = robot("leader")
     cfg = leader_cfg(channel(), **extra)
     emu = MotorEmulator(
-        leader_joint_motors(cfg, lm), settings=leader_settings(cfg), model=lm, q0=cfg.leader.home,
-        physics=LEADER_PHYSICS, external=external, config=emu_config, clock=clock,
+        leader_joint_motors(cfg, lm),
+        settings=leader_settings(cfg),
+        model=lm,
+        q0=cfg.leader.home,
+        physics=LEADER_PHYSICS,
+        external=external,
+        config=emu_config,
+        clock=clock,
     )
     leader = make_leader(cfg, lm, clock=clock, orientation=orientation)
     assert isinstance(leader, CanLeader)
@@ -97,9 +108,13 @@ def test_leader_enables_reads_tracks_and_disables_on_close() -> None:
             errs = []
             for k in range(1200):
                 t = k * DT
-                target = np.asarray(cfg.leader.home) + np.array([0.4 * np.sin(2.0 * t), 0.2 * np.sin(3.0 * t), 0.2 * np.sin(2.5 * t)])
+                target = np.asarray(cfg.leader.home) + np.array(
+                    [0.4 * np.sin(2.0 * t), 0.2 * np.sin(3.0 * t), 0.2 * np.sin(2.5 * t)]
+                )
                 s = await leader.read()
-                await leader.command(LeaderCommand(clock.now_ns(), vec(target), vec([8.0] * 3), vec([0.25] * 3), vec(lm.gravity(s.q))))
+                await leader.command(
+                    LeaderCommand(clock.now_ns(), vec(target), vec([8.0] * 3), vec([0.25] * 3), vec(lm.gravity(s.q)))
+                )
                 await step(clock, leader.motors)
                 if k > 300:
                     errs.append(np.abs(emu.joint_state()[0] - target).max())
@@ -122,15 +137,22 @@ def test_leader_maps_joints_friction_and_torque_limits() -> None:
         clock = SimClock()
         # Joint 2 runs through a 2:1 belt, reversed, zeroed at 0.5 rad.
         cfg, lm, emu, leader = leader_rig(
-            clock, joint_signs=[1, -1, 1], gear_ratio=[1.0, 2.0, 1.0], can_offsets=[0.0, 0.5, 0.0],
-            torque_limits=[0.5, 0.5, 0.5], friction_coulomb=[0.1, 0.1, 0.1], friction_viscous=[0.0, 0.0, 0.0],
+            clock,
+            joint_signs=[1, -1, 1],
+            gear_ratio=[1.0, 2.0, 1.0],
+            can_offsets=[0.0, 0.5, 0.0],
+            torque_limits=[0.5, 0.5, 0.5],
+            friction_coulomb=[0.1, 0.1, 0.1],
+            friction_viscous=[0.0, 0.0, 0.0],
         )
         with emu:
             await leader.connect()
             s = await leader.read()
             assert np.allclose(s.q, emu.joint_state()[0], atol=1e-3)  # the map undoes sign, gear and offset
             target = np.array([0.1, 0.7, -0.3])
-            await leader.command(LeaderCommand(clock.now_ns(), vec(target), vec([4.0] * 3), vec([0.1] * 3), vec([0.2, 3.0, -3.0])))
+            await leader.command(
+                LeaderCommand(clock.now_ns(), vec(target), vec([4.0] * 3), vec([0.1] * 3), vec([0.2, 3.0, -3.0]))
+            )
             await step(clock, leader.motors)
             sp = [emu.motor(i).setpoint for i in (1, 2, 3)]
             res = MOTOR_MODELS["DM4310"].resolution()
@@ -174,7 +196,9 @@ def test_heartbeat_drops_torque_and_the_leader_falls() -> None:
             home = np.asarray(cfg.leader.home)
             for _ in range(200):
                 s = await leader.read()
-                await leader.command(LeaderCommand(clock.now_ns(), vec(home), vec([8.0] * 3), vec([0.25] * 3), vec(lm.gravity(s.q))))
+                await leader.command(
+                    LeaderCommand(clock.now_ns(), vec(home), vec([8.0] * 3), vec([0.25] * 3), vec(lm.gravity(s.q)))
+                )
                 await step(clock, leader.motors)
             held = emu.joint_state()[0]
             assert np.abs(held - home).max() < 0.02
@@ -355,8 +379,14 @@ def test_the_handle_board_on_the_serial_stack() -> None:
     lm = robot("leader")
     cfg = leader_cfg(channel())
     board = emulated_leader(cfg, lm)  # the serial device; only its orientation, trigger, buttons are used
-    emu = MotorEmulator(leader_joint_motors(cfg, lm), settings=leader_settings(cfg), model=lm, q0=[0.2, 0.3, -0.5],
-                        physics=LEADER_PHYSICS, config=EmulatorConfig(brakes=True))
+    emu = MotorEmulator(
+        leader_joint_motors(cfg, lm),
+        settings=leader_settings(cfg),
+        model=lm,
+        q0=[0.2, 0.3, -0.5],
+        physics=LEADER_PHYSICS,
+        config=EmulatorConfig(brakes=True),
+    )
     leader = make_leader(cfg, lm, orientation=DeviceOrientation(board))
 
     async def main() -> None:
@@ -383,8 +413,12 @@ def test_leader_construction_opens_nothing_and_close_leaves_nothing_running() ->
     lm = robot("leader")
     cfg = leader_cfg(channel())
     emu = MotorEmulator(
-        leader_joint_motors(cfg, lm), settings=leader_settings(cfg), model=lm, q0=cfg.leader.home,
-        physics=LEADER_PHYSICS, config=EmulatorConfig(brakes=True),
+        leader_joint_motors(cfg, lm),
+        settings=leader_settings(cfg),
+        model=lm,
+        q0=cfg.leader.home,
+        physics=LEADER_PHYSICS,
+        config=EmulatorConfig(brakes=True),
     )
     leader = make_leader(cfg, lm)
     assert not leader.connected and not leader.motors.is_open and leader.dof == 3
@@ -422,7 +456,9 @@ def arm_rig(
     table = truth if driver_table is None else {**driver_table, "channel": truth["channel"]}
     cfg = config_from_dict({"follower": {"driver": "can", "urdf": Z1[0], "ee_frame": Z1[1], "home": list(Z1_HOME), "can": table}})
     joints = [j.motor_map() for j in CanArmConfig.from_table(truth).joints]
-    emu = MotorEmulator(joints, settings=CanArmConfig.from_table(truth).settings, model=fm, q0=q0, physics=Z1_PHYSICS, clock=clock)
+    emu = MotorEmulator(
+        joints, settings=CanArmConfig.from_table(truth).settings, model=fm, q0=q0, physics=Z1_PHYSICS, clock=clock
+    )
     arm = make_follower(cfg, fm, clock=clock)
     assert isinstance(arm, CanArm)
     return cfg, fm, emu, arm
@@ -598,7 +634,13 @@ def test_motor_bus_counts_what_it_cannot_use_and_leaves_an_injected_bus_open() -
         bus.open()
         good = pack_reply(MotorReply(motor_id=2, position=1.0, velocity=0.0, torque=0.0), lim)
         other.send(can.Message(arbitration_id=0, data=good, is_extended_id=False))
-        other.send(can.Message(arbitration_id=0, data=pack_reply(MotorReply(motor_id=9, position=0, velocity=0, torque=0), lim), is_extended_id=False))
+        other.send(
+            can.Message(
+                arbitration_id=0,
+                data=pack_reply(MotorReply(motor_id=9, position=0, velocity=0, torque=0), lim),
+                is_extended_id=False,
+            )
+        )
         other.send(can.Message(arbitration_id=0, data=b"\x01\x02", is_extended_id=False))
         other.send(can.Message(arbitration_id=0x141, data=good, is_extended_id=False))
         other.send(can.Message(arbitration_id=0, data=good, is_extended_id=True))
@@ -674,7 +716,9 @@ def test_bus_load_and_the_rate_limit() -> None:
     assert bus_load(3, 1000.0, 1_000_000) == pytest.approx(0.666)
     table = {**z1_table("x"), "max_rate_hz": 0.0}
     cfg = config_from_dict({"follower": {"driver": "can", "urdf": Z1[0], "ee_frame": Z1[1], "home": list(Z1_HOME), "can": table}})
-    with pytest.raises(ConfigError, match=r"\[follower.can\] max_rate_hz: 6 motors at 1000 Hz need 133% of a 1 Mbit/s bus.*at most 676 Hz"):
+    with pytest.raises(
+        ConfigError, match=r"\[follower.can\] max_rate_hz: 6 motors at 1000 Hz need 133% of a 1 Mbit/s bus.*at most 676 Hz"
+    ):
         make_follower(cfg, RobotModel(*Z1))
     # 500 Hz: every other 1 kHz tick goes out, the newest target each time.
     clock = SimClock()
@@ -703,7 +747,11 @@ def test_the_example_config_drives_its_arm() -> None:
     assert arm.joints[4].sign == -1 and arm.arm[1].kp == 80.0 and arm.arm[5].kd == 0.3
     assert fm.limits.contains(cfg.follower.home)
     emu = MotorEmulator(
-        list(arm.joints), settings=arm.config.settings, model=fm, q0=cfg.follower.home, physics=Z1_PHYSICS,
+        list(arm.joints),
+        settings=arm.config.settings,
+        model=fm,
+        q0=cfg.follower.home,
+        physics=Z1_PHYSICS,
         config=EmulatorConfig(brakes=True),
     )
 
@@ -731,7 +779,9 @@ def test_controller_teleop_from_the_can_leader() -> None:
     cfg, lm, emu, leader = leader_rig(clock, external=hand)
     fm = robot("panda")
     follower = KinematicFollower(fm, cfg.follower.home, tau_s=0.005, clock=clock)
-    c = Controller(cfg, leader=leader, follower=follower, leader_model=lm, follower_model=fm, policy=make_policy("replay"), clock=clock)
+    c = Controller(
+        cfg, leader=leader, follower=follower, leader_model=lm, follower_model=fm, policy=make_policy("replay"), clock=clock
+    )
     ticks = {"n": 0}
     modes: list[Mode] = []
 
@@ -771,7 +821,9 @@ def test_controller_drives_the_can_arm_and_holds_on_its_fault() -> None:
     hand = ScriptedHand(speed=0.1)
     full = CopilotConfig(follower=cfg.follower)
     leader = SimLeader(lm, hand, np.asarray(full.leader.home), clock=clock)
-    c = Controller(full, leader=leader, follower=arm, leader_model=lm, follower_model=fm, policy=make_policy("replay"), clock=clock)
+    c = Controller(
+        full, leader=leader, follower=arm, leader_model=lm, follower_model=fm, policy=make_policy("replay"), clock=clock
+    )
     errs: list[float] = []
     ticks = {"n": 0}
 
@@ -803,8 +855,28 @@ def test_controller_drives_the_can_arm_and_holds_on_its_fault() -> None:
 def test_cli_emulate_motors(capsys: pytest.CaptureFixture[str]) -> None:
     from copilot.cli import main
 
-    assert main(["emulate", "motors", "--ids", "1,2,3", "--interface", "virtual", "--channel", channel(), "--duration", "0.05"]) == 0
+    assert (
+        main(["emulate", "motors", "--ids", "1,2,3", "--interface", "virtual", "--channel", channel(), "--duration", "0.05"]) == 0
+    )
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(out["motors"]) == {"1", "2", "3"} and out["counters"]["replies"] == 0
-    assert main(["emulate", "motors", "--ids", "1", "--interface", "virtual", "--channel", "x", "--motor", "AK99", "--duration", "0.01"]) == 2
+    assert (
+        main(
+            [
+                "emulate",
+                "motors",
+                "--ids",
+                "1",
+                "--interface",
+                "virtual",
+                "--channel",
+                "x",
+                "--motor",
+                "AK99",
+                "--duration",
+                "0.01",
+            ]
+        )
+        == 2
+    )
     assert "unknown motor model 'AK99'" in capsys.readouterr().err

@@ -113,8 +113,9 @@ def test_bad_argument_is_one_error_line_and_exit_2(tmp_path: Path, capsys, line:
 
 def test_bad_arguments_as_a_user_types_them(tmp_path: Path) -> None:
     for line in ("run --sim --headless --duration nan", "run --sim --headless --stats-json /nonexistent/dir/s.json"):
-        p = subprocess.run([sys.executable, "-m", "copilot.cli", *_argv(line, tmp_path)], cwd=ROOT,
-                           capture_output=True, text=True, timeout=120)
+        p = subprocess.run(
+            [sys.executable, "-m", "copilot.cli", *_argv(line, tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120
+        )
         assert p.returncode in (1, 2) and len(p.stderr.strip().splitlines()) == 1, (line, p.stderr)
         assert "Traceback" not in p.stderr
 
@@ -122,11 +123,25 @@ def test_bad_arguments_as_a_user_types_them(tmp_path: Path) -> None:
 def test_a_run_whose_recorder_failed_exits_1_with_its_figures(tmp_path: Path, capsys) -> None:
     (tmp_path / "rec").mkdir()
     (tmp_path / "rec" / "default").write_text("a file where the task's folder would go")
-    (tmp_path / "light.toml").write_text('[follower]\ndriver = "kinematic"\n'
-                                         '[[recording.cameras]]\nname = "cam"\nsource = "pattern"\nwidth = 32\nheight = 24\n')
+    (tmp_path / "light.toml").write_text(
+        '[follower]\ndriver = "kinematic"\n[[recording.cameras]]\nname = "cam"\nsource = "pattern"\nwidth = 32\nheight = 24\n'
+    )
     stats = tmp_path / "s.json"
-    rc = main(["run", "--sim", "--headless", "--duration", "1", "--config", str(tmp_path / "light.toml"),
-               "--record", str(tmp_path / "rec"), "--stats-json", str(stats)])
+    rc = main(
+        [
+            "run",
+            "--sim",
+            "--headless",
+            "--duration",
+            "1",
+            "--config",
+            str(tmp_path / "light.toml"),
+            "--record",
+            str(tmp_path / "rec"),
+            "--stats-json",
+            str(stats),
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 1, err
     assert "Traceback" not in err
@@ -158,8 +173,7 @@ def test_every_option_says_its_default() -> None:
 
 
 def test_version_and_help_read_as_plain_text() -> None:
-    p = subprocess.run([sys.executable, "-m", "copilot.cli", "--version"], cwd=ROOT, capture_output=True, text=True,
-                       timeout=60)
+    p = subprocess.run([sys.executable, "-m", "copilot.cli", "--version"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode == 0 and p.stdout.startswith("copilot ")
     text = build_parser().format_help()
     assert "``" not in text and "exit status" in text
@@ -172,8 +186,14 @@ def test_json_output_is_strict(tmp_path: Path) -> None:
 
     from copilot.jsonio import dumps, strict, write_json
 
-    obj = {"a": float("nan"), "b": [1.0, float("inf"), -math.inf], "c": np.float32(2.5), "d": np.array([1, 2]),
-           "e": (np.nan, "x"), "f": {"g": np.float64("nan")}}
+    obj = {
+        "a": float("nan"),
+        "b": [1.0, float("inf"), -math.inf],
+        "c": np.float32(2.5),
+        "d": np.array([1, 2]),
+        "e": (np.nan, "x"),
+        "f": {"g": np.float64("nan")},
+    }
     assert strict(obj) == {"a": None, "b": [1.0, None, None], "c": 2.5, "d": [1, 2], "e": [None, "x"], "f": {"g": None}}
     text = dumps(obj)
     assert json.loads(text, parse_constant=pytest.fail)["b"] == [1.0, None, None]

@@ -19,8 +19,8 @@ import sys
 import termios
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import h5py
 import pytest
@@ -37,9 +37,16 @@ class Copilot:
 
     def __init__(self, *args: str, cwd: Path) -> None:
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        self.proc = subprocess.Popen([sys.executable, "-m", "copilot.cli", *args], cwd=cwd, env=env,
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                     text=True, start_new_session=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "copilot.cli", *args],
+            cwd=cwd,
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
         self.lines: list[str] = []
         self.out = ""
         self._reader = threading.Thread(target=self._read, daemon=True)
@@ -145,7 +152,9 @@ MUJOCO = """
 watchdog_ms = 2000.0
 """
 # Light devices, no child process: quicker to start.
-LIGHT = MUJOCO + """
+LIGHT = (
+    MUJOCO
+    + """
 [follower]
 driver = "kinematic"
 
@@ -155,14 +164,27 @@ source = "pattern"
 width = 64
 height = 48
 """
+)
 
 
 def _open_clip(tmp_path: Path, running, setup: str) -> tuple[Copilot, Path, Path]:
     """A recorded run, at a moment when a takeover clip is open."""
     rec, stats = tmp_path / "rec", tmp_path / "stats.json"
     (tmp_path / "setup.toml").write_text(setup)
-    c = running("run", "--sim", "--headless", "--duration", "10", "--config", "setup.toml", "--record", str(rec),
-                "--stats-json", str(stats), cwd=tmp_path)
+    c = running(
+        "run",
+        "--sim",
+        "--headless",
+        "--duration",
+        "10",
+        "--config",
+        "setup.toml",
+        "--record",
+        str(rec),
+        "--stats-json",
+        str(stats),
+        cwd=tmp_path,
+    )
     c.wait_line("take over to TELEOP")
     assert "refused" not in next(line for line in c.lines if "take over to TELEOP" in line), c.err
     clips = rec / "default" / "clips"
@@ -201,8 +223,7 @@ def test_signal_while_a_clip_is_open_closes_it_and_writes_the_figures(tmp_path: 
 def test_a_second_signal_forces_the_exit_and_leaves_no_false_file(tmp_path: Path, running) -> None:
     # The MuJoCo follower: its physics process must not outlive the forced exit either.
     rec, stats = tmp_path / "rec", tmp_path / "stats.json"
-    c = running("run", "--sim", "--headless", "--duration", "10", "--record", str(rec), "--stats-json", str(stats),
-                cwd=tmp_path)
+    c = running("run", "--sim", "--headless", "--duration", "10", "--record", str(rec), "--stats-json", str(stats), cwd=tmp_path)
     c.wait_line("start recording a demo")
     c.wait_for(lambda: any(rec.rglob("*.hdf5.tmp")), 10.0, "the demo's .tmp file")
     # Two different signals: two of the same kind sent at once would merge into one pending
@@ -234,9 +255,16 @@ class Console:
         fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 80, 80 * 8, 24 * 16))
         self.cooked = termios.tcgetattr(slave)
         env = {**os.environ, "TERM": "xterm-256color", "COLUMNS": "80", "LINES": "24"}
-        self.proc = subprocess.Popen([sys.executable, "-m", "copilot.cli", "tui", *args], cwd=cwd, env=env,
-                                     stdin=slave, stdout=slave, stderr=slave, start_new_session=True,
-                                     close_fds=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "copilot.cli", "tui", *args],
+            cwd=cwd,
+            env=env,
+            stdin=slave,
+            stdout=slave,
+            stderr=slave,
+            start_new_session=True,
+            close_fds=True,
+        )
         self.slave = slave
         self.raw = b""
         self._reader = threading.Thread(target=self._read, daemon=True)
@@ -333,10 +361,39 @@ def test_sigterm_during_training_leaves_a_whole_checkpoint_or_none(tmp_path: Pat
     write_synthetic_dataset(tmp_path / "d", demos=2, clips=0, steps=30, joints=2, extra_dim=1)
     out = tmp_path / "ckpt" / "base.safetensors"
     # A checkpoint at every step: the signal lands while one is being written, or between two.
-    c = running("train", "--data", "d", "--out", str(out), "--steps", "100000", "--checkpoint-every", "1",
-                "--batch-size", "4", "--threads", "1", "--no-progress", "--d-model", "16", "--heads", "2",
-                "--ff-dim", "32", "--enc-layers", "1", "--dec-layers", "1", "--cvae-layers", "1", "--latent-dim", "4",
-                "--chunk", "4", cwd=tmp_path)
+    c = running(
+        "train",
+        "--data",
+        "d",
+        "--out",
+        str(out),
+        "--steps",
+        "100000",
+        "--checkpoint-every",
+        "1",
+        "--batch-size",
+        "4",
+        "--threads",
+        "1",
+        "--no-progress",
+        "--d-model",
+        "16",
+        "--heads",
+        "2",
+        "--ff-dim",
+        "32",
+        "--enc-layers",
+        "1",
+        "--dec-layers",
+        "1",
+        "--cvae-layers",
+        "1",
+        "--latent-dim",
+        "4",
+        "--chunk",
+        "4",
+        cwd=tmp_path,
+    )
     c.wait_for(out.exists, START_S, "the first checkpoint")
     c.send(signal.SIGTERM)
     assert c.finish() == 143, c.err

@@ -26,7 +26,10 @@ def test_defaults_describe_the_simulated_setup() -> None:
 
 
 def test_full_file_round_trip(tmp_path: Path) -> None:
-    cfg = load_config(write(tmp_path, """
+    cfg = load_config(
+        write(
+            tmp_path,
+            """
 [leader]
 driver = "sim"
 home = [0.0, 0.2, -0.4]
@@ -49,7 +52,9 @@ watchdog_ms = 30
 policy_kp = 12.0
 [policy]
 kind = "replay"
-"""))
+""",
+        )
+    )
     assert cfg.map.alpha == 1.0 and isinstance(cfg.map.alpha, float)
     assert cfg.map.alignment[0] == (0, -1, 0)
     assert cfg.follower.home[1] == -1.2
@@ -76,8 +81,8 @@ kind = "replay"
         ("[loops]\npolicy_hz = 2000\n", r"\[loops\] policy_hz: must not exceed control_hz"),
         ("[gains]\npolicy_kp = 0.0\n", r"\[gains\] policy_kp: must be stiffer than teleop_kp"),
         ("[gains]\nforce_max_n = -5\n", r"\[gains\] force_max_n"),
-        ("[policy]\nkind = \"diffusion\"\n", r"\[policy\] kind: must be one of replay, act"),
-        ("[policy]\nkind = \"act\"\n", r"\[policy\] checkpoint: required"),
+        ('[policy]\nkind = "diffusion"\n', r"\[policy\] kind: must be one of replay, act"),
+        ('[policy]\nkind = "act"\n', r"\[policy\] checkpoint: required"),
         ("[follower]\nurdf = 3\n", r"\[follower\] urdf: must be a string"),
         ("[follower]\nhome = 0.5\n", r"\[follower\] home: must be a list"),
         ("map = 3\n", r"setup\.toml: map: must be a table"),
@@ -99,6 +104,6 @@ def test_unknown_driver_lists_known(tmp_path: Path) -> None:
     from copilot.kinematics import RobotModel, reference_leader_urdf
     from copilot.registry import make_leader
 
-    cfg = load_config(write(tmp_path, "[leader]\ndriver = \"telepathy\"\n"))
+    cfg = load_config(write(tmp_path, '[leader]\ndriver = "telepathy"\n'))
     with pytest.raises(ConfigError, match=r"unknown leader driver .telepathy.; known: .*sim"):
         make_leader(cfg, RobotModel(reference_leader_urdf(), "handle"))

@@ -8,7 +8,7 @@ load; the timing figures come from ``copilot bench loop``.
 from __future__ import annotations
 
 import asyncio
-from typing import Awaitable, Callable
+from collections.abc import Awaitable, Callable
 
 import numpy as np
 import pytest
@@ -34,7 +34,9 @@ class NanPolicy(Policy):
         return PolicyOutput(np.full(obs.q.shape, np.nan), 0.0)
 
 
-def make(cfg: CopilotConfig | None = None, policy: Policy | None = None) -> tuple[Controller, SimLeader, KinematicFollower, ScriptedHand]:
+def make(
+    cfg: CopilotConfig | None = None, policy: Policy | None = None
+) -> tuple[Controller, SimLeader, KinematicFollower, ScriptedHand]:
     cfg = cfg or CopilotConfig()
     lm: RobotModel = robot("leader")
     fm: RobotModel = robot("panda")
@@ -45,8 +47,13 @@ def make(cfg: CopilotConfig | None = None, policy: Policy | None = None) -> tupl
     leader = SimLeader(lm, hand, np.asarray(cfg.leader.home), clock=clock)
     follower = KinematicFollower(fm, cfg.follower.home, tau_s=0.005, clock=clock)
     c = Controller(
-        cfg, leader=leader, follower=follower, leader_model=lm, follower_model=fm,
-        policy=policy or make_policy("replay"), clock=clock,
+        cfg,
+        leader=leader,
+        follower=follower,
+        leader_model=lm,
+        follower_model=fm,
+        policy=policy or make_policy("replay"),
+        clock=clock,
     )
     return c, leader, follower, hand
 
@@ -247,8 +254,10 @@ def test_a_device_that_raises_holds_and_the_loop_keeps_running() -> None:
         assert c.mode is Mode.HOLD and "follower lost" in c.bus.holds.latest().reason
         cmds += await ticks(c, 5)
         faults = [f for f in c.metrics.faults if f[0] == "follower"]
-        assert [f[1] for f in faults] == ["read failed: kinematic: the RT process died",
-                                          "command failed: kinematic: the RT process died"]  # once each
+        assert [f[1] for f in faults] == [
+            "read failed: kinematic: the RT process died",
+            "command failed: kinematic: the RT process died",
+        ]  # once each
         assert all(np.array_equal(cmd.q, cmds[0].q) for cmd in cmds)  # held where it was
         c.send(OperatorAction.RESUME)  # cannot resume on a lost device
         await ticks(c, 5)
@@ -340,8 +349,14 @@ def test_policy_background_services_run_beside_the_loops() -> None:
 
     cfg = CopilotConfig()
     lm, fm = robot("leader"), robot("panda")
-    c = Controller(cfg, leader=SimLeader(lm, ScriptedHand(), np.asarray(cfg.leader.home)),
-                   follower=KinematicFollower(fm, cfg.follower.home), leader_model=lm, follower_model=fm,
-                   policy=ServicePolicy(), clock=MONOTONIC)
+    c = Controller(
+        cfg,
+        leader=SimLeader(lm, ScriptedHand(), np.asarray(cfg.leader.home)),
+        follower=KinematicFollower(fm, cfg.follower.home),
+        leader_model=lm,
+        follower_model=fm,
+        policy=ServicePolicy(),
+        clock=MONOTONIC,
+    )
     asyncio.run(c.run(0.2))
     assert seen == ["started", "stopped"]

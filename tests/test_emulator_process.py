@@ -80,8 +80,24 @@ def test_copilot_run_puts_the_emulator_in_a_process_of_its_own(tmp_path: Path, m
             return super().start(*a, **k)
 
     monkeypatch.setattr(factory, "EmulatorProcess", Spy)
-    assert main(["run", "--sim", "--headless", "--leader", "emulated", "--config", str(cfg),
-                 "--duration", "2", "--stats-json", str(out)]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--sim",
+                "--headless",
+                "--leader",
+                "emulated",
+                "--config",
+                str(cfg),
+                "--duration",
+                "2",
+                "--stats-json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     assert seen == [True]
     stats = json.loads(out.read_text())
     assert stats["leader"]["frames_ok"] > 50 and stats["devices"]["leader"]["reader_errors"] == 0

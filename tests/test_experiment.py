@@ -36,8 +36,26 @@ from tests.conftest import robot
 
 # A coarser control rate keeps the tests fast; the physics still steps at 1 kHz.
 FAST = RigConfig(control_hz=125.0, policy_hz=25.0, record_hz=25.0, stage_limits_s=(2.0, 2.0))
-TINY = ["--d-model", "16", "--ff-dim", "32", "--enc-layers", "1", "--dec-layers", "1", "--cvae-layers", "1",
-        "--heads", "2", "--latent-dim", "4", "--chunk", "5", "--batch-size", "8"]
+TINY = [
+    "--d-model",
+    "16",
+    "--ff-dim",
+    "32",
+    "--enc-layers",
+    "1",
+    "--dec-layers",
+    "1",
+    "--cvae-layers",
+    "1",
+    "--heads",
+    "2",
+    "--latent-dim",
+    "4",
+    "--chunk",
+    "5",
+    "--batch-size",
+    "8",
+]
 
 
 @pytest.fixture(scope="module")
@@ -115,8 +133,9 @@ def _gated_scene() -> tuple[object, MujocoFollower, ScriptedOperator, Gate, list
     task.reset(f.data, np.random.default_rng(0))
     sent: list = []
     grip = {"cmd": 0.0}
-    op = ScriptedOperator(task, f.data, lambda a, v: sent.append((a, v)), alignment=np.eye(3),
-                          gripper_cmd=lambda: grip["cmd"], alpha=2.0)
+    op = ScriptedOperator(
+        task, f.data, lambda a, v: sent.append((a, v)), alignment=np.eye(3), gripper_cmd=lambda: grip["cmd"], alpha=2.0
+    )
     gate = Gate(op, lambda a, v: sent.append((a, v)), GateConfig(grace_s=0.0))
     return task, f, op, gate, sent, grip
 
@@ -237,11 +256,16 @@ def test_alignment_phase_starts_at_the_first_velocity_zero_crossing() -> None:
 
 
 def test_tables_have_the_papers_layout() -> None:
-    res = {"task": "can", "rollouts": 50, "warmup": 20, "added": 20,
-           "base_warmup": {"stage1": 60.0, "stage2": 86.0, "total": 52.0},
-           "base_full": {"stage1": 86.0, "stage2": 74.0, "total": 64.0},
-           "copilot": {"stage1": 84.0, "stage2": 80.0, "total": 72.0},
-           "collection_s": {"base_full": 501.7, "copilot": 189.8}}
+    res = {
+        "task": "can",
+        "rollouts": 50,
+        "warmup": 20,
+        "added": 20,
+        "base_warmup": {"stage1": 60.0, "stage2": 86.0, "total": 52.0},
+        "base_full": {"stage1": 86.0, "stage2": 74.0, "total": 64.0},
+        "copilot": {"stage1": 84.0, "stage2": 80.0, "total": 72.0},
+        "collection_s": {"base_full": 501.7, "copilot": 189.8},
+    }
     text = format_tables(res)
     assert "20 (warmup)" in text and "Num of Traj" in text and "Proposed Total" in text
     rows = [ln for ln in text.splitlines() if "│" in ln]
@@ -253,9 +277,36 @@ def test_tables_have_the_papers_layout() -> None:
 # ------------------------------------------------------------------------- the commands
 def test_tiny_experiment_runs_the_whole_protocol(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "run"
-    argv = ["experiment", "--task", "can", "--warmup", "2", "--added", "2", "--rollouts", "2", "--seed", "3",
-            "--out", str(out), "--workers", "1", "--train-steps", "4", "--finetune-steps", "2", "--finetune-every", "1",
-            "--control-hz", "125", "--stage-limits", "2", "2", "--quiet", *TINY]
+    argv = [
+        "experiment",
+        "--task",
+        "can",
+        "--warmup",
+        "2",
+        "--added",
+        "2",
+        "--rollouts",
+        "2",
+        "--seed",
+        "3",
+        "--out",
+        str(out),
+        "--workers",
+        "1",
+        "--train-steps",
+        "4",
+        "--finetune-steps",
+        "2",
+        "--finetune-every",
+        "1",
+        "--control-hz",
+        "125",
+        "--stage-limits",
+        "2",
+        "2",
+        "--quiet",
+        *TINY,
+    ]
     assert main(argv) == 0
     res = json.loads((out / "results.json").read_text())
     assert res["task"] == "can" and res["rollouts"] == 2
@@ -362,6 +413,12 @@ def test_episode_records_both_cameras_for_image_policies(tmp_path: Path) -> None
 
     # MuJoCo picks its GL backend when first imported: a fresh interpreter with EGL.
     env = os.environ | {"MUJOCO_GL": "egl"}
-    r = subprocess.run([sys.executable, "-c", _CAMERA_EPISODE, str(tmp_path)], env=env, capture_output=True, text=True,
-                       timeout=300, cwd=Path(__file__).resolve().parents[1])
+    r = subprocess.run(
+        [sys.executable, "-c", _CAMERA_EPISODE, str(tmp_path)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=Path(__file__).resolve().parents[1],
+    )
     assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-2000:]

@@ -12,28 +12,50 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = ["--d-model", "16", "--ff-dim", "32", "--enc-layers", "1", "--dec-layers", "1", "--cvae-layers", "1",
-        "--heads", "2", "--latent-dim", "4", "--chunk", "5", "--batch-size", "8"]
+TINY = [
+    "--d-model",
+    "16",
+    "--ff-dim",
+    "32",
+    "--enc-layers",
+    "1",
+    "--dec-layers",
+    "1",
+    "--cvae-layers",
+    "1",
+    "--heads",
+    "2",
+    "--latent-dim",
+    "4",
+    "--chunk",
+    "5",
+    "--batch-size",
+    "8",
+]
 
 
 def _copilot(*argv: str, **kw) -> subprocess.CompletedProcess[str]:  # type: ignore[no-untyped-def]
-    return subprocess.run([sys.executable, "-m", "copilot.cli", *argv], cwd=REPO, capture_output=True, text=True,
-                          timeout=120, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "copilot.cli", *argv], cwd=REPO, capture_output=True, text=True, timeout=120, **kw
+    )
 
 
-@pytest.mark.parametrize(("args", "names"), [
-    (["--warmup", "0"], "--warmup"),
-    (["--added", "-3"], "--added"),
-    (["--rollouts", "nan"], "--rollouts"),
-    (["--seed", "-1"], "--seed"),
-    (["--workers", "0"], "--workers"),
-    (["--train-steps", "0"], "--train-steps"),
-    (["--finetune-every", "-2"], "--finetune-every"),
-    (["--control-hz", "inf"], "--control-hz"),
-    (["--stage-limits", "2", "-1"], "--stage-limits"),
-    (["--out", "/proc/nope/run"], "--out"),
-    (["--operator", "robot"], "--operator"),
-])
+@pytest.mark.parametrize(
+    ("args", "names"),
+    [
+        (["--warmup", "0"], "--warmup"),
+        (["--added", "-3"], "--added"),
+        (["--rollouts", "nan"], "--rollouts"),
+        (["--seed", "-1"], "--seed"),
+        (["--workers", "0"], "--workers"),
+        (["--train-steps", "0"], "--train-steps"),
+        (["--finetune-every", "-2"], "--finetune-every"),
+        (["--control-hz", "inf"], "--control-hz"),
+        (["--stage-limits", "2", "-1"], "--stage-limits"),
+        (["--out", "/proc/nope/run"], "--out"),
+        (["--operator", "robot"], "--operator"),
+    ],
+)
 def test_bad_arguments_are_one_line_and_exit_2_before_any_work(args: list[str], names: str, tmp_path: Path) -> None:
     r = _copilot("experiment", "--task", "can", *args, "--quiet")
     lines = [line for line in r.stderr.splitlines() if line.strip()]
@@ -46,9 +68,36 @@ def test_bad_arguments_are_one_line_and_exit_2_before_any_work(args: list[str], 
 def test_sigterm_mid_run_stops_the_workers_and_exits_143_without_a_traceback(tmp_path: Path) -> None:
     out = tmp_path / "run"
     err = tmp_path / "stderr.log"
-    argv = [sys.executable, "-m", "copilot.cli", "experiment", "--task", "can", "--warmup", "2", "--added", "2",
-            "--rollouts", "2", "--seed", "5", "--out", str(out), "--workers", "2", "--train-steps", "100000",
-            "--finetune-steps", "2", "--control-hz", "125", "--stage-limits", "2", "2", *TINY]
+    argv = [
+        sys.executable,
+        "-m",
+        "copilot.cli",
+        "experiment",
+        "--task",
+        "can",
+        "--warmup",
+        "2",
+        "--added",
+        "2",
+        "--rollouts",
+        "2",
+        "--seed",
+        "5",
+        "--out",
+        str(out),
+        "--workers",
+        "2",
+        "--train-steps",
+        "100000",
+        "--finetune-steps",
+        "2",
+        "--control-hz",
+        "125",
+        "--stage-limits",
+        "2",
+        "2",
+        *TINY,
+    ]
     env = os.environ | {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     with err.open("w") as f:
         proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=f, text=True, env=env)

@@ -34,10 +34,20 @@ def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     # The scenario's takeover lasts 0.15 of the run; on a machine so loaded that the recorder's loop
     # misses that whole window the clip holds no step of its own and is deleted (by design): the
     # run is then made once more, the data being what these tests are about, not the scenario.
-    for attempt in range(2):
+    for _attempt in range(2):
         root = tmp_path_factory.mktemp("rec")
-        cmd = [sys.executable, "-c", "import sys; from copilot.cli import main; sys.exit(main())",
-               "run", "--sim", "--headless", "--duration", "8", "--record", str(root)]
+        cmd = [
+            sys.executable,
+            "-c",
+            "import sys; from copilot.cli import main; sys.exit(main())",
+            "run",
+            "--sim",
+            "--headless",
+            "--duration",
+            "8",
+            "--record",
+            str(root),
+        ]
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
         assert done.returncode == 0, done.stdout + done.stderr
         kinds = sorted(f.parent.name for f in root.rglob("*.hdf5"))
@@ -128,8 +138,9 @@ def test_lerobot_layout_info_and_schemas(recording: Path, lerobot: Path) -> None
             action = np.concatenate([h["action/q"][:], h["action/gripper"][:][:, None]], axis=1).astype(np.float32)
             np.testing.assert_array_equal(_column(rows, "observation.state"), state)
             np.testing.assert_array_equal(_column(rows, "action"), action)
-            np.testing.assert_array_equal(_column(rows, "ee_pose"),
-                                          np.concatenate([h["obs/ee_pos"][:], h["obs/ee_quat"][:]], 1).astype(np.float32))
+            np.testing.assert_array_equal(
+                _column(rows, "ee_pose"), np.concatenate([h["obs/ee_pos"][:], h["obs/ee_quat"][:]], 1).astype(np.float32)
+            )
             np.testing.assert_array_equal(_column(rows, "intervention"), h["intervention"][:].astype(bool))
             np.testing.assert_array_equal(_column(rows, "is_pre_intervention"), h["pre_intervention"][:].astype(bool))
             names = {0: "human", 1: "policy", 2: "hold"}
@@ -214,8 +225,23 @@ def test_lerobot_stats_agree_with_the_data(recording: Path, lerobot: Path) -> No
 
 def test_lerobot_trained_only_keeps_the_trained_steps_as_episodes(recording: Path, tmp_path: Path) -> None:
     out = tmp_path / "trained"
-    assert main(["dataset", "export", str(recording), "--format", "lerobot", str(out), "--trained-only",
-                 "--images", "--task", "reach the can"]) == 0
+    assert (
+        main(
+            [
+                "dataset",
+                "export",
+                str(recording),
+                "--format",
+                "lerobot",
+                str(out),
+                "--trained-only",
+                "--images",
+                "--task",
+                "reach the can",
+            ]
+        )
+        == 0
+    )
     table = _data(out)
     episodes = _episodes(out)
     assert set(_column(table, "source")) == {"human"} and _column(table, "intervention").all()
@@ -348,8 +374,13 @@ def test_lerobot_dataset_loads_in_lerobot_when_installed(recording: Path, lerobo
     if not python:
         pytest.skip("lerobot is not installed (it needs Python >= 3.12); set COPILOT_LEROBOT_PYTHON to check with it")
     src = _sources(recording)[0]
-    done = subprocess.run([python, "-c", _LEROBOT_CHECK, str(lerobot), str(src)], capture_output=True, text=True,
-                          timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    done = subprocess.run(
+        [python, "-c", _LEROBOT_CHECK, str(lerobot), str(src)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "HF_HUB_OFFLINE": "1"},
+    )
     assert done.returncode == 0 and "lerobot ok" in done.stdout, done.stdout + done.stderr[-3000:]
 
 
@@ -391,7 +422,8 @@ def test_robomimic_export_loads_in_robomimic_when_installed(recording: Path, tmp
     with h5py.File(out) as f:
         keys = sorted(f["data/demo_0/obs"])
     obs_utils.initialize_obs_modality_mapping_from_dict(
-        {"low_dim": [k for k in keys if not k.endswith("_image")], "rgb": [k for k in keys if k.endswith("_image")]})
+        {"low_dim": [k for k in keys if not k.endswith("_image")], "rgb": [k for k in keys if k.endswith("_image")]}
+    )
     ds = rm_dataset.SequenceDataset(hdf5_path=str(out), obs_keys=keys, dataset_keys=("actions", "rewards", "dones"))
     item = ds[1]
     assert set(item["next_obs"]) == set(keys) and item["actions"].shape[-1] == 8
@@ -401,8 +433,8 @@ def test_robomimic_export_loads_in_robomimic_when_installed(recording: Path, tmp
 
 
 def test_train_accepts_the_lerobot_export(recording: Path, lerobot: Path, tmp_path: Path) -> None:
-    from policy.data import load_episodes
     from policy.checkpoint import load_checkpoint
+    from policy.data import load_episodes
 
     hw = (48, 64)
     mine = load_episodes([recording], cameras=CAMERAS, image_hw=hw)
@@ -418,9 +450,40 @@ def test_train_accepts_the_lerobot_export(recording: Path, lerobot: Path, tmp_pa
         for cam in CAMERAS:
             assert np.abs(b.images[cam].astype(int) - a.images[cam]).mean() < 2.0
     ckpt = tmp_path / "p.safetensors"
-    assert main(["train", "--data", str(lerobot), "--out", str(ckpt), "--steps", "2", "--batch-size", "4",
-                 "--d-model", "32", "--heads", "2", "--ff-dim", "32", "--enc-layers", "1", "--dec-layers", "1",
-                 "--cvae-layers", "1", "--chunk", "5", "--val-fraction", "0", "--no-progress", "--json"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(lerobot),
+                "--out",
+                str(ckpt),
+                "--steps",
+                "2",
+                "--batch-size",
+                "4",
+                "--d-model",
+                "32",
+                "--heads",
+                "2",
+                "--ff-dim",
+                "32",
+                "--enc-layers",
+                "1",
+                "--dec-layers",
+                "1",
+                "--cvae-layers",
+                "1",
+                "--chunk",
+                "5",
+                "--val-fraction",
+                "0",
+                "--no-progress",
+                "--json",
+            ]
+        )
+        == 0
+    )
     ck = load_checkpoint(ckpt)
     assert ck.rate_hz == 30.0 and list(ck.joint_names) == list(mine[0].joint_names)
 
@@ -453,10 +516,11 @@ def test_plot_draws_frames_traces_and_shades_the_takeover(recording: Path, tmp_p
     # the contact sheet holds the recorded frames (resized), framed red where the person drove
     cell_w, cell_h = lay["cell"][:2]
     assert list(ep.frames) == list(picks)
-    for col, i in enumerate(picks):
+    for col, _ in enumerate(picks):
         tile = img[20 + 3 : 20 + cell_h - 3, col * cell_w + 3 : (col + 1) * cell_w - 3]
-        want = cv2.resize(np.ascontiguousarray(ep.images["agentview"][col][:, :, ::-1]), (cell_w - 6, cell_h - 6),
-                          interpolation=cv2.INTER_AREA)
+        want = cv2.resize(
+            np.ascontiguousarray(ep.images["agentview"][col][:, :, ::-1]), (cell_w - 6, cell_h - 6), interpolation=cv2.INTER_AREA
+        )
         inner = (slice(4, -4), slice(4, -4))  # inside the border
         np.testing.assert_array_equal(tile[inner], want[inner])
 
@@ -472,8 +536,16 @@ def test_view_saves_an_rrd_with_cameras_joints_and_flags(recording: Path, tmp_pa
     env = {"RERUN_ANALYTICS": "false", "PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}
     assert subprocess.run([str(cli), "rrd", "verify", str(rrd)], capture_output=True, env=env, timeout=60).returncode == 0
     printed = subprocess.run([str(cli), "rrd", "print", str(rrd)], capture_output=True, text=True, env=env, timeout=60).stdout
-    for entity in ("/cameras/agentview", "/cameras/wrist", "/joints/panda_joint1/observed", "/joints/panda_joint1/command",
-                   "/gripper/command", "/flags/intervention", "/flags/mode", "/map/alpha"):
+    for entity in (
+        "/cameras/agentview",
+        "/cameras/wrist",
+        "/joints/panda_joint1/observed",
+        "/joints/panda_joint1/command",
+        "/gripper/command",
+        "/flags/intervention",
+        "/flags/mode",
+        "/map/alpha",
+    ):
         assert entity in printed, entity
     assert main(["dataset", "view", str(recording), "--episode", "9", "--save", str(rrd)]) != 0
 

@@ -13,8 +13,8 @@ import math
 import multiprocessing
 import threading
 import time
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
-from typing import Awaitable, Callable
 
 import numpy as np
 import pytest
@@ -114,7 +114,9 @@ def franka_process_on_fake() -> Subject:
 
     model = robot("panda")
     f = FrankaProcessFollower(
-        model, FrankaConfig(ip="fake", gripper_speed=0.2), backend="drivers.franka_fake:FakeFranka",
+        model,
+        FrankaConfig(ip="fake", gripper_speed=0.2),
+        backend="drivers.franka_fake:FakeFranka",
         backend_kwargs={"q0": PANDA_HOME.tolist()},
     )
 
@@ -141,8 +143,12 @@ def can_arm() -> Subject:
         {"interface": "virtual", "channel": f"contract-{uuid.uuid4().hex[:8]}", "kp": 60.0, "kd": 2.0, "joints": joints}
     )
     emu = MotorEmulator(
-        [j.motor_map() for j in cfg.joints], settings=cfg.settings, model=model, q0=home,
-        physics=JointPhysics(inertia=0.02, viscous=0.05, coulomb=0.02), config=EmulatorConfig(brakes=True),
+        [j.motor_map() for j in cfg.joints],
+        settings=cfg.settings,
+        model=model,
+        q0=home,
+        physics=JointPhysics(inertia=0.02, viscous=0.05, coulomb=0.02),
+        config=EmulatorConfig(brakes=True),
     ).start()
     f = CanArm(MotorBus(cfg.motor_limits(), cfg.settings), cfg, model)
     weakref.finalize(f, emu.stop)  # the emulated motors live as long as the arm under test

@@ -12,8 +12,8 @@ import asyncio
 import sys
 import threading
 import time
+from collections.abc import Awaitable, Callable
 from pathlib import Path
-from typing import Awaitable, Callable
 
 import numpy as np
 import pytest
@@ -25,7 +25,6 @@ from copilot.messages import FollowerCommand, FollowerState, Source
 from copilot.registry import make_follower
 from drivers import franka_fake
 from drivers.franka import FrankaFollower, JointReference, external_force
-from drivers.franka_gripper import BackendSpec, GripperProcess, _GripperWorker
 from drivers.franka_fake import (
     PANDA_DDDQ_MAX,
     PANDA_DDQ_MAX,
@@ -34,6 +33,7 @@ from drivers.franka_fake import (
     FakeFranka,
     JointPositions,
 )
+from drivers.franka_gripper import BackendSpec, GripperProcess, _GripperWorker
 from tests.conftest import robot
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -369,9 +369,8 @@ def test_the_controller_holds_on_a_reflex_and_only_the_operator_resumes() -> Non
         fake = FakeFranka(np.asarray(cfg.follower.home))
         follower = make_follower(cfg, fm, backend=fake)
         leader = SimLeader(lm, ScriptedHand(speed=0.05), np.asarray(cfg.leader.home))
-        c = Controller(
-            cfg, leader=leader, follower=follower, leader_model=lm, follower_model=fm, policy=make_policy("replay")
-        )
+        c = Controller(cfg, leader=leader, follower=follower, leader_model=lm, follower_model=fm, policy=make_policy("replay"))
+
         async def resume(what: str) -> None:
             t0 = time.monotonic()
             while c.mode is not Mode.TELEOP:
@@ -634,17 +633,35 @@ def test_the_fakes_surface_is_pylibfranka_s() -> None:
     real = pytest.importorskip("pylibfranka")
     fake = FakeFranka()
     for name in (
-        "Robot", "Gripper", "JointPositions", "Torques", "ControllerMode", "RealtimeConfig", "RobotMode", "Errors",
-        "Duration", "ControlException", "CommandException", "NetworkException", "RealtimeException",
-        "InvalidOperationException", "FrankaException",
+        "Robot",
+        "Gripper",
+        "JointPositions",
+        "Torques",
+        "ControllerMode",
+        "RealtimeConfig",
+        "RobotMode",
+        "Errors",
+        "Duration",
+        "ControlException",
+        "CommandException",
+        "NetworkException",
+        "RealtimeException",
+        "InvalidOperationException",
+        "FrankaException",
     ):
         assert hasattr(real, name) and hasattr(fake, name), name
     for cls in ("ControlException", "CommandException", "NetworkException", "RealtimeException"):
         assert issubclass(getattr(real, cls), RuntimeError) and issubclass(getattr(fake, cls), RuntimeError)
     assert not issubclass(real.FrankaException, RuntimeError) and not issubclass(fake.FrankaException, RuntimeError)
     robot_api = (
-        "set_collision_behavior", "set_joint_impedance", "read_once", "load_model", "start_joint_position_control",
-        "start_torque_control", "automatic_error_recovery", "stop",
+        "set_collision_behavior",
+        "set_joint_impedance",
+        "read_once",
+        "load_model",
+        "start_joint_position_control",
+        "start_torque_control",
+        "automatic_error_recovery",
+        "stop",
     )
     for name in robot_api:
         assert hasattr(real.Robot, name) and hasattr(franka_fake.FakeRobot, name), name
@@ -690,10 +707,13 @@ def test_panda_config_and_registry_build_the_driver() -> None:
     [
         ('driver = "franka"', "franka.ip: required"),
         ('driver = "franka"\n[follower.franka]\nip = "x"\ncontrol_mode = "torque"', "franka.control_mode: must be one of"),
-        ('[follower.franka]\nkp = [1, 2, 3]', "franka.kp: must be 7 finite numbers"),
-        ('[follower.franka]\nupper_torque_thresholds = [1, 1, 1, 1, 1, 1, 1]', "franka.upper_torque_thresholds: must not be below"),
-        ('[follower.franka]\nmax_torque_rate = 2000', "franka.max_torque_rate: the robot allows at most 1000"),
-        ('[follower.franka]\nwrench_sign = 0', "franka.wrench_sign: must be -1 or 1"),
+        ("[follower.franka]\nkp = [1, 2, 3]", "franka.kp: must be 7 finite numbers"),
+        (
+            "[follower.franka]\nupper_torque_thresholds = [1, 1, 1, 1, 1, 1, 1]",
+            "franka.upper_torque_thresholds: must not be below",
+        ),
+        ("[follower.franka]\nmax_torque_rate = 2000", "franka.max_torque_rate: the robot allows at most 1000"),
+        ("[follower.franka]\nwrench_sign = 0", "franka.wrench_sign: must be -1 or 1"),
         ('[follower.franka]\nrobot_ip = "x"', "franka.robot_ip: unknown key; valid keys: ip, control_mode"),
     ],
 )

@@ -14,8 +14,9 @@ import multiprocessing
 import os
 import signal
 import time
+from collections.abc import Awaitable, Callable
 from pathlib import Path
-from typing import Any, Awaitable, Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -438,7 +439,7 @@ def test_a_finger_move_that_holds_the_gil_does_not_stall_the_rt_loop() -> None:
 def test_gripper_process_must_be_a_boolean(tmp_path: Path) -> None:
     assert FrankaConfig().gripper_process and load_config(ROOT / "configs" / "panda.toml").follower.franka.gripper
     p = tmp_path / "setup.toml"
-    p.write_text('[follower.franka]\ngripper_process = 1\n')
+    p.write_text("[follower.franka]\ngripper_process = 1\n")
     with pytest.raises(ConfigError, match="franka.gripper_process: must be true or false"):
         load_config(p)
 

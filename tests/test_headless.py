@@ -18,8 +18,17 @@ from copilot.policy import make_policy
 from sim.factory import kinematic_follower, sim_leader
 from sim.leader import ScriptedHand
 
-STATS_KEYS = {"loops", "mapping_us_p50", "mapping_us_p99", "tracking_err_mm_p50", "tracking_err_mm_p99",
-              "switches", "alpha_changes", "holds", "faults"}
+STATS_KEYS = {
+    "loops",
+    "mapping_us_p50",
+    "mapping_us_p99",
+    "tracking_err_mm_p50",
+    "tracking_err_mm_p99",
+    "switches",
+    "alpha_changes",
+    "holds",
+    "faults",
+}
 
 
 def test_headless_run_writes_documented_stats(tmp_path: Path) -> None:
@@ -54,8 +63,9 @@ def test_lockstep_run_is_reproducible() -> None:
         fm = RobotModel(cfg.follower.urdf, cfg.follower.ee_frame)
         leader = sim_leader(cfg, lm, operator=ScriptedHand(), clock=clock)
         follower = kinematic_follower(cfg, fm, clock=clock)
-        c = Controller(cfg, leader=leader, follower=follower, leader_model=lm, follower_model=fm,
-                       policy=make_policy("replay"), clock=clock)
+        c = Controller(
+            cfg, leader=leader, follower=follower, leader_model=lm, follower_model=fm, policy=make_policy("replay"), clock=clock
+        )
         c.send(OperatorAction.RESUME)
         asyncio.run(c.run_lockstep(1.0))
         assert c.mode is Mode.HOLD  # shutdown holds

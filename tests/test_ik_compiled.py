@@ -55,7 +55,12 @@ MIXED_URDF = """<?xml version="1.0"?>
   <joint name="side_joint" type="revolute"><parent link="l2"/><child link="side"/>
     <origin xyz="0 0.1 0" rpy="0 0 0"/><axis xyz="1 0 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
 </robot>
-""".format(links="".join(f'<link name="{n}"><inertial><mass value="0.1"/><inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/></inertial></link>' for n in ["l1", "l2", "l3", "l4", "l5", "l6", "l7", "tip", "side"]))
+""".format(
+    links="".join(
+        f'<link name="{n}"><inertial><mass value="0.1"/><inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/></inertial></link>'
+        for n in ["l1", "l2", "l3", "l4", "l5", "l6", "l7", "tip", "side"]
+    )
+)
 
 _MODELS: dict[tuple[str, str], RobotModel] = {}
 
@@ -251,7 +256,9 @@ def test_restarts_start_from_the_nearest_candidate() -> None:
     for i in range(60):
         target = ur10.fk(ur10.random_q(rng))
         for k in iters:
-            res = ur10.ik(target, ur10.limits.middle(), kin.IKOptions(restart_candidates=k), restarts=300, iter_budget=300, seed=i)
+            res = ur10.ik(
+                target, ur10.limits.middle(), kin.IKOptions(restart_candidates=k), restarts=300, iter_budget=300, seed=i
+            )
             iters[k] += res.iterations
     assert iters[16] < iters[1]
 

@@ -155,8 +155,9 @@ def test_yaw_drift_at_rest_with_gyro_bias_below_one_degree_per_minute() -> None:
     drift = drift_deg_per_min(yaw_err, dt, 1.0)  # 30 s after the first second, as deg/min
     assert abs(drift) <= 1.0, drift
     # Without the rest correction the same bias turns the yaw by about 0.45 deg/s.
-    _, yaw_open, _ = run(np.zeros((n // 3, 3)), dt, np.eye(3), noise=ImuNoise(rest_gyro=1e-9, gyro_bias_init=1e-9),
-                         seed=5, every=25)
+    _, yaw_open, _ = run(
+        np.zeros((n // 3, 3)), dt, np.eye(3), noise=ImuNoise(rest_gyro=1e-9, gyro_bias_init=1e-9), seed=5, every=25
+    )
     assert abs(drift_deg_per_min(yaw_open, dt, 1.0)) > 10.0
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -57,11 +57,17 @@ def can_on_emulator(hand: ScriptedHand) -> Leader:
     from drivers.can_leader import DeviceOrientation
 
     model = robot("leader")
-    lc = LeaderConfig(driver="can", can_interface="virtual", can_channel=f"contract-{uuid.uuid4().hex[:8]}", can_motor_ids=(1, 2, 3))
+    lc = LeaderConfig(
+        driver="can", can_interface="virtual", can_channel=f"contract-{uuid.uuid4().hex[:8]}", can_motor_ids=(1, 2, 3)
+    )
     cfg = CopilotConfig(leader=lc)
     emu = MotorEmulator(
-        leader_joint_motors(cfg, model), settings=leader_settings(cfg), model=model, q0=lc.home,
-        physics=JointPhysics(inertia=0.002, viscous=0.01, coulomb=0.02), config=MotorEmulatorConfig(brakes=True),
+        leader_joint_motors(cfg, model),
+        settings=leader_settings(cfg),
+        model=model,
+        q0=lc.home,
+        physics=JointPhysics(inertia=0.002, viscous=0.01, coulomb=0.02),
+        config=MotorEmulatorConfig(brakes=True),
     ).start()
     leader = make_leader(cfg, model, orientation=DeviceOrientation(SimLeader(model, hand, np.asarray(lc.home))))
     weakref.finalize(leader, emu.stop)  # the emulated motors live as long as the leader under test
@@ -69,7 +75,9 @@ def can_on_emulator(hand: ScriptedHand) -> Leader:
 
 
 LEADERS: dict[str, Callable[[ScriptedHand], Leader]] = {
-    "sim": sim, "serial-emulated": serial_on_emulator, "can-emulated": can_on_emulator,
+    "sim": sim,
+    "serial-emulated": serial_on_emulator,
+    "can-emulated": can_on_emulator,
 }
 
 

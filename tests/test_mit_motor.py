@@ -75,7 +75,9 @@ def test_command_round_trip_within_half_a_step(lim: MotorLimits, p: float, v: fl
 
 
 @settings(max_examples=200, deadline=None)
-@given(models, st.floats(-1e6, 1e6, allow_nan=False), st.floats(-1e6, 1e6, allow_nan=False), st.floats(-1e6, 1e6, allow_nan=False))
+@given(
+    models, st.floats(-1e6, 1e6, allow_nan=False), st.floats(-1e6, 1e6, allow_nan=False), st.floats(-1e6, 1e6, allow_nan=False)
+)
 def test_out_of_range_values_clamp_to_the_range(lim: MotorLimits, p: float, kp: float, t: float) -> None:
     back = unpack_command(pack_command(MitCommand(p_des=p, kp=kp, t_ff=t), lim), lim)
     res = lim.resolution()
@@ -194,8 +196,15 @@ def test_motor_models_and_limits() -> None:
 
 @settings(max_examples=200, deadline=None)
 @given(
-    st.sampled_from([1.0, -1.0]), st.floats(0.2, 9.0), st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.floats(-1.0, 1.0),
-    st.floats(0.0, 40.0), st.floats(0.0, 2.0), st.floats(-3.0, 3.0), st.floats(-1.0, 1.0),
+    st.sampled_from([1.0, -1.0]),
+    st.floats(0.2, 9.0),
+    st.floats(-1.0, 1.0),
+    st.floats(-1.0, 1.0),
+    st.floats(-1.0, 1.0),
+    st.floats(0.0, 40.0),
+    st.floats(0.0, 2.0),
+    st.floats(-3.0, 3.0),
+    st.floats(-1.0, 1.0),
 )
 def test_joint_map_gives_the_joint_law(
     sign: float, gear: float, offset: float, q: float, q_t: float, kp: float, kd: float, dq: float, tau: float

@@ -177,8 +177,10 @@ def test_read_and_command_never_block_the_event_loop() -> None:
     async def scenario() -> None:
         async with follower:
             reads, cmds = await timed(1000)
-            print(f"read p50 {np.median(reads) * 1e3:.1f} us p99 {np.percentile(reads, 99) * 1e3:.1f} us; "
-                  f"command p50 {np.median(cmds) * 1e3:.1f} us p99 {np.percentile(cmds, 99) * 1e3:.1f} us")
+            print(
+                f"read p50 {np.median(reads) * 1e3:.1f} us p99 {np.percentile(reads, 99) * 1e3:.1f} us; "
+                f"command p50 {np.median(cmds) * 1e3:.1f} us p99 {np.percentile(cmds, 99) * 1e3:.1f} us"
+            )
             assert np.percentile(reads, 99) < 1.0 and np.percentile(cmds, 99) < 1.0
             # A physics process that stops (here: SIGSTOP, possibly mid-write) stalls nobody.
             process = follower.process
@@ -231,8 +233,13 @@ def _running(pid: int) -> bool:
 
 def test_children_exit_when_their_parent_is_killed() -> None:
     """A controller that crashes leaves no physics or render process running."""
-    parent = subprocess.Popen([sys.executable, "-c", _ORPHAN], cwd=Path(__file__).parents[1],
-                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    parent = subprocess.Popen(
+        [sys.executable, "-c", _ORPHAN],
+        cwd=Path(__file__).parents[1],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
     try:
         assert parent.stdout is not None
         pids = [int(p) for p in parent.stdout.readline().split() if int(p) > 0]
@@ -324,8 +331,10 @@ def test_realtime_cameras_render_the_moving_arm_without_slowing_the_physics(
 ) -> None:
     follower = rendering_follower
     bot = follower.robot
-    cams = [MujocoCamera(follower, "agentview", width=320, height=240, fps=30),
-            MujocoCamera(follower, "wrist", width=320, height=240, fps=30)]
+    cams = [
+        MujocoCamera(follower, "agentview", width=320, height=240, fps=30),
+        MujocoCamera(follower, "wrist", width=320, height=240, fps=30),
+    ]
 
     async def scenario() -> None:
         for cam in cams:

@@ -51,8 +51,9 @@ def _scene(gate_cfg: GateConfig, hand: HandConfig | None = None) -> tuple[object
     task.attach(f.model, f.layout)
     task.reset(f.data, np.random.default_rng(0))
     sent: list = []
-    op = ScriptedOperator(task, f.data, lambda a, v: sent.append((a, v)), alignment=np.eye(3),
-                          gripper_cmd=lambda: 0.0, alpha=2.0, config=hand)
+    op = ScriptedOperator(
+        task, f.data, lambda a, v: sent.append((a, v)), alignment=np.eye(3), gripper_cmd=lambda: 0.0, alpha=2.0, config=hand
+    )
     return task, f, op, Gate(op, lambda a, v: sent.append((a, v)), gate_cfg), sent
 
 

@@ -35,8 +35,13 @@ STRESS_CYCLES = 100
 def _spec() -> ServerSpec:
     arm = robot("panda")
     return ServerSpec(
-        name="stress", urdf=str(arm.urdf_path), ee_frame=arm.ee_frame, joint_names=tuple(arm.joint_names),
-        posture=tuple(float(v) for v in arm.posture), scene=SCENE, q0=None,
+        name="stress",
+        urdf=str(arm.urdf_path),
+        ee_frame=arm.ee_frame,
+        joint_names=tuple(arm.joint_names),
+        posture=tuple(float(v) for v in arm.posture),
+        scene=SCENE,
+        q0=None,
     )
 
 

@@ -16,11 +16,20 @@ from copilot.bus import Bus
 from copilot.config import PANDA_READY, CopilotConfig
 from copilot.controller import Controller
 from copilot.errors import CheckpointError, PolicyError
-from copilot.messages import CameraFrame, FinetuneStatus, Mode, OperatorAction, OperatorCommand, RecorderStatus, now_ns, vec
+from copilot.messages import (
+    CameraFrame,
+    FinetuneStatus,
+    FollowerState,
+    Mode,
+    OperatorAction,
+    OperatorCommand,
+    RecorderStatus,
+    now_ns,
+    vec,
+)
 from copilot.policy import Observation, Policy, PolicyRunner, make_policy
-from copilot.messages import FollowerState
 from policy.data import write_synthetic_dataset
-from policy.finetune import FinetuneSettings, Finetuner
+from policy.finetune import Finetuner, FinetuneSettings
 from policy.runner import ActPolicy, PolicyInfo, temporal_ensemble
 from policy.train import TrainConfig, train
 from sim.kinematic_follower import KinematicFollower
@@ -43,7 +52,9 @@ def ckpts(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("ckpts")
     write_synthetic_dataset(root / "panda", demos=3, clips=1, steps=30, joints=7, extra_dim=0, home=PANDA_READY, rate_hz=RATE)
     write_synthetic_dataset(root / "obj", demos=2, clips=0, steps=20, joints=3, extra_dim=2, rate_hz=RATE)
-    write_synthetic_dataset(root / "cam", demos=1, clips=0, steps=10, joints=2, extra_dim=0, cameras=("front",), image_hw=(32, 32), rate_hz=RATE)
+    write_synthetic_dataset(
+        root / "cam", demos=1, clips=0, steps=10, joints=2, extra_dim=0, cameras=("front",), image_hw=(32, 32), rate_hz=RATE
+    )
     out = {
         "a": _train(root / "panda", root / "a.safetensors"),
         "b": _train(root / "panda", root / "b.safetensors", steps=15),

@@ -46,9 +46,16 @@ def state_frames(draw: st.DrawFn) -> StateFrame:
     n = draw(st.integers(1, MAX_JOINTS))
     vec3 = st.tuples(f32, f32, f32)
     return StateFrame(
-        seq=draw(u32), t_us=draw(st.integers(0, 2**64 - 1)), counts=tuple(draw(st.lists(i32, min_size=n, max_size=n))),
-        gripper=draw(st.integers(0, 65535)) / 65535.0, buttons=draw(st.integers(0, 65535)), gyro=draw(vec3),
-        accel=draw(vec3), mag=draw(vec3), status=draw(st.integers(0, 255)), faults=draw(st.integers(0, 65535)),
+        seq=draw(u32),
+        t_us=draw(st.integers(0, 2**64 - 1)),
+        counts=tuple(draw(st.lists(i32, min_size=n, max_size=n))),
+        gripper=draw(st.integers(0, 65535)) / 65535.0,
+        buttons=draw(st.integers(0, 65535)),
+        gyro=draw(vec3),
+        accel=draw(vec3),
+        mag=draw(vec3),
+        status=draw(st.integers(0, 255)),
+        faults=draw(st.integers(0, 65535)),
     )
 
 
@@ -57,15 +64,26 @@ def command_frames(draw: st.DrawFn) -> CommandFrame:
     n = draw(st.integers(1, MAX_JOINTS))
     vals = st.lists(f32, min_size=n, max_size=n).map(tuple)
     return CommandFrame(
-        seq=draw(u32), mode=draw(st.sampled_from(list(CommandMode))), tau_ff=draw(vals), q_target=draw(vals),
-        kp=draw(vals), kd=draw(vals), tau_max=draw(vals),
+        seq=draw(u32),
+        mode=draw(st.sampled_from(list(CommandMode))),
+        tau_ff=draw(vals),
+        q_target=draw(vals),
+        kp=draw(vals),
+        kd=draw(vals),
+        tau_max=draw(vals),
     )
 
 
 def state(seq: int, n: int = 3) -> StateFrame:
     # Values exact in float32, so that a decoded frame compares equal.
-    return StateFrame(seq=seq, t_us=1000 * seq, counts=tuple((seq + j) % 100_000 for j in range(n)), gyro=(0.5, 0.25, -1.0),
-                      accel=(0.0, 0.0, 9.8125), status=5)
+    return StateFrame(
+        seq=seq,
+        t_us=1000 * seq,
+        counts=tuple((seq + j) % 100_000 for j in range(n)),
+        gyro=(0.5, 0.25, -1.0),
+        accel=(0.0, 0.0, 9.8125),
+        status=5,
+    )
 
 
 # ---------------------------------------------------------------------------- building blocks
@@ -88,8 +106,18 @@ def test_cobs_rejects_a_zero() -> None:
 
 def test_state_layout_matches_the_specification() -> None:
     """Offsets and sizes as docs/leader-protocol.md lists them (a change must change both)."""
-    f = StateFrame(seq=0x01020304, t_us=0x1122334455667788, counts=(-1, 2, 3), gripper=1.0, buttons=0x0101,
-                   gyro=(1.0, 2.0, 3.0), accel=(4.0, 5.0, 6.0), mag=(7.0, 8.0, 9.0), status=0x05, faults=0x0002)
+    f = StateFrame(
+        seq=0x01020304,
+        t_us=0x1122334455667788,
+        counts=(-1, 2, 3),
+        gripper=1.0,
+        buttons=0x0101,
+        gyro=(1.0, 2.0, 3.0),
+        accel=(4.0, 5.0, 6.0),
+        mag=(7.0, 8.0, 9.0),
+        status=0x05,
+        faults=0x0002,
+    )
     p = pack_payload(f)
     assert len(p) == state_frame_size(3) == 64 + 4 * 3
     assert p[0] == PROTOCOL_VERSION and p[1] == FrameType.STATE and p[2] == 3 and p[3] == 0x05
@@ -103,8 +131,15 @@ def test_state_layout_matches_the_specification() -> None:
 
 
 def test_command_layout_matches_the_specification() -> None:
-    c = CommandFrame(seq=7, mode=CommandMode.MIRROR, tau_ff=(0.5, -0.5), q_target=(1.0, 2.0), kp=(8.0, 8.0),
-                     kd=(0.25, 0.25), tau_max=(2.0, 1.5))
+    c = CommandFrame(
+        seq=7,
+        mode=CommandMode.MIRROR,
+        tau_ff=(0.5, -0.5),
+        q_target=(1.0, 2.0),
+        kp=(8.0, 8.0),
+        kd=(0.25, 0.25),
+        tau_max=(2.0, 1.5),
+    )
     p = pack_payload(c)
     assert len(p) == 8 + 20 * 2 + 4
     assert p[:4] == bytes([PROTOCOL_VERSION, FrameType.COMMAND, 2, CommandMode.MIRROR])
@@ -112,8 +147,15 @@ def test_command_layout_matches_the_specification() -> None:
 
 
 def test_fast_command_path_is_the_same_frame() -> None:
-    c = CommandFrame(seq=9, mode=CommandMode.TELEOP, tau_ff=(0.1, 0.2, 0.3), q_target=(1.0, 2.0, 3.0),
-                     kp=(0.0,) * 3, kd=(0.02,) * 3, tau_max=(2.0, 2.0, 1.5))
+    c = CommandFrame(
+        seq=9,
+        mode=CommandMode.TELEOP,
+        tau_ff=(0.1, 0.2, 0.3),
+        q_target=(1.0, 2.0, 3.0),
+        kp=(0.0,) * 3,
+        kd=(0.02,) * 3,
+        tau_max=(2.0, 2.0, 1.5),
+    )
     values = [*c.tau_ff, *c.q_target, *c.kp, *c.kd, *c.tau_max]
     assert encode_command(9, CommandMode.TELEOP, values) == encode_frame(c)
     with pytest.raises(ProtocolError, match="finite"):
@@ -174,7 +216,9 @@ def test_invalid_frames_cannot_be_encoded() -> None:
     with pytest.raises(ProtocolError, match="finite"):
         pack_payload(CommandFrame(seq=1, mode=1, tau_ff=(float("inf"),), q_target=(0.0,), kp=(0.0,), kd=(0.0,), tau_max=(1.0,)))
     with pytest.raises(ProtocolError, match="3 values"):
-        pack_payload(CommandFrame(seq=1, mode=1, tau_ff=(0.0,) * 3, q_target=(0.0,), kp=(0.0,) * 3, kd=(0.0,) * 3, tau_max=(1.0,) * 3))
+        pack_payload(
+            CommandFrame(seq=1, mode=1, tau_ff=(0.0,) * 3, q_target=(0.0,), kp=(0.0,) * 3, kd=(0.0,) * 3, tau_max=(1.0,) * 3)
+        )
     with pytest.raises(ProtocolError, match="out of range"):
         pack_payload(StateFrame(seq=1, t_us=-5, counts=(2**40,)))
 
@@ -279,7 +323,7 @@ def test_fuzz_bit_flipped_frames() -> None:
     assert len(corrupted) > 100
     assert not corrupted & got.keys()
     assert got.keys() == set(range(1, n + 1)) - corrupted
-    assert all(got[s] == state(s) for s in list(got)[:: 97])
+    assert all(got[s] == state(s) for s in list(got)[::97])
     assert dec.stats.frames_bad >= len(corrupted)
 
 

@@ -24,7 +24,12 @@ from copilot.config import CopilotConfig, LoopConfig, config_from_dict
 from copilot.errors import ConfigError
 from copilot.messages import now_ns
 from copilot.realtime import (
-    HOW_TO_GRANT, RealtimeRefused, RealtimeSection, SlackCollector, background_threads, cpu_plan,
+    HOW_TO_GRANT,
+    RealtimeRefused,
+    RealtimeSection,
+    SlackCollector,
+    background_threads,
+    cpu_plan,
     request_realtime,
 )
 
@@ -86,8 +91,14 @@ def test_off_asks_for_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_bad_settings_are_config_errors() -> None:
-    for kwargs in ({"realtime": "yes"}, {"priority": 0}, {"priority": 100}, {"priority": True}, {"affinity": "all"},
-                   {"mlockall": "yes"}):
+    for kwargs in (
+        {"realtime": "yes"},
+        {"priority": 0},
+        {"priority": 100},
+        {"priority": True},
+        {"affinity": "all"},
+        {"mlockall": "yes"},
+    ):
         with pytest.raises(ConfigError):
             LoopConfig(**kwargs)  # type: ignore[arg-type]
     cfg = config_from_dict({"loops": {"realtime": "required", "priority": 70, "mlockall": True}})
@@ -201,8 +212,14 @@ def test_background_work_yields_batch_and_niced() -> None:
         "got = yield_background(7, policy='batch'); "
         "print(os.sched_getscheduler(0), os.nice(0) - n, got['policy'])"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-                         cwd=Path(__file__).resolve().parents[1], check=True).stdout.split()
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=Path(__file__).resolve().parents[1],
+        check=True,
+    ).stdout.split()
     assert out == [str(os.SCHED_BATCH), "7", "batch"]
 
 

@@ -88,8 +88,13 @@ def test_loss_weight_weighs_clip_samples_in_the_l1() -> None:
 
     # Two samples: a clip with |error| 3 and a demo with |error| 1.
     actions = torch.tensor([[[3.0]], [[1.0]]])
-    batch = Batch(state=torch.zeros(2, 1), actions=actions, pad=torch.zeros(2, 1, dtype=torch.bool),
-                  clip=torch.tensor([True, False]), images=None)
+    batch = Batch(
+        state=torch.zeros(2, 1),
+        actions=actions,
+        pad=torch.zeros(2, 1, dtype=torch.bool),
+        clip=torch.tensor([True, False]),
+        images=None,
+    )
     import policy.train as train_mod
 
     orig = train_mod._to
@@ -157,20 +162,69 @@ def test_progress_on_a_terminal_is_a_bar_not_lines() -> None:
 def test_tiny_recipe_study_logs_progress_to_a_file(tmp_path: Path) -> None:
     out = tmp_path / "study"
     log = tmp_path / "stderr.log"
-    argv = [sys.executable, "-m", "copilot.cli", "experiment", "recipes", "--task", "can", "--warmup", "2",
-            "--added", "1", "--rollouts", "2", "--seed", "100", "--out", str(out), "--workers", "1",
-            "--train-steps", "4", "--finetune-steps", "2", "--control-hz", "125", "--stage-limits", "2", "2",
-            "--recipes", "fixed,proportional+holdout",
-            "--d-model", "16", "--ff-dim", "32", "--enc-layers", "1", "--dec-layers", "1", "--cvae-layers", "1",
-            "--heads", "2", "--latent-dim", "4", "--chunk", "5", "--batch-size", "8"]
+    argv = [
+        sys.executable,
+        "-m",
+        "copilot.cli",
+        "experiment",
+        "recipes",
+        "--task",
+        "can",
+        "--warmup",
+        "2",
+        "--added",
+        "1",
+        "--rollouts",
+        "2",
+        "--seed",
+        "100",
+        "--out",
+        str(out),
+        "--workers",
+        "1",
+        "--train-steps",
+        "4",
+        "--finetune-steps",
+        "2",
+        "--control-hz",
+        "125",
+        "--stage-limits",
+        "2",
+        "2",
+        "--recipes",
+        "fixed,proportional+holdout",
+        "--d-model",
+        "16",
+        "--ff-dim",
+        "32",
+        "--enc-layers",
+        "1",
+        "--dec-layers",
+        "1",
+        "--cvae-layers",
+        "1",
+        "--heads",
+        "2",
+        "--latent-dim",
+        "4",
+        "--chunk",
+        "5",
+        "--batch-size",
+        "8",
+    ]
     env = os.environ | {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     with log.open("w") as err:
         proc = subprocess.run(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=err, text=True, timeout=600, env=env)
     text = log.read_text()
     assert proc.returncode == 0, text[-3000:]
     assert "Traceback" not in text
-    for phase in ("warm-up demos: started", "train base policy: done", "copilot rollouts: done",
-                  "fine-tune recipes: done", "evaluate base + 2 recipes: done"):
+    for phase in (
+        "warm-up demos: started",
+        "train base policy: done",
+        "copilot rollouts: done",
+        "fine-tune recipes: done",
+        "evaluate base + 2 recipes: done",
+    ):
         assert phase in text, text
     res = json.loads((out / "recipes.json").read_text())
     assert set(res["recipes"]) == {"fixed", "proportional+holdout"}

@@ -71,8 +71,9 @@ class Feeder:
         t = self.t(k)
         b = self.bus
         b.follower_state.publish(FollowerState(t - 2_000_000, vec(np.full(7, 0.01 * k)), vec(np.full(7, 0.1)), 0.2))
-        b.leader_state.publish(LeaderState(t - 1_000_000, vec([0.0, 0.3, -0.5 + 0.001 * k]), vec(np.zeros(3)),
-                                           vec(np.eye(3)).reshape(3, 3), 0.3))
+        b.leader_state.publish(
+            LeaderState(t - 1_000_000, vec([0.0, 0.3, -0.5 + 0.001 * k]), vec(np.zeros(3)), vec(np.eye(3)).reshape(3, 3), 0.3)
+        )
         b.follower_command.publish(FollowerCommand(t - 500_000, vec(np.full(7, 0.01 * k + 0.001)), 0.25, source))
         b.policy_command.publish(FollowerCommand(t - 3_000_000, vec(np.full(7, -0.02 * k)), 0.75, Source.POLICY))
         for cam in self.cameras:
@@ -92,8 +93,9 @@ class Feeder:
 
 def make_recorder(bus: Bus, root: Path, **cfg: object) -> Recorder:
     rc = RecordingConfig(**{"task": "pick", "pre_steps": 0, **cfg})  # type: ignore[arg-type]
-    return Recorder(bus, rc, follower_model=robot("panda"), leader_model=robot("leader"), cameras=(CAM,),
-                    root=root, session_id="session-1")
+    return Recorder(
+        bus, rc, follower_model=robot("panda"), leader_model=robot("leader"), cameras=(CAM,), root=root, session_id="session-1"
+    )
 
 
 def run_script(rec: Recorder, feeder: Feeder, script: list[tuple[int, Source, object]]) -> None:
@@ -118,8 +120,11 @@ def test_demo_is_opened_and_closed_by_operator_commands(tmp_path: Path) -> None:
     script = [(0, Source.HUMAN, None), (1, Source.HUMAN, lambda k: feeder.op(k, OperatorAction.RECORD_START))]
     script += [(k, Source.HUMAN, None) for k in range(2, 6)]
     script += [(6, Source.HUMAN, lambda k: feeder.op(k, OperatorAction.RECORD_TOGGLE)), (7, Source.HUMAN, None)]
-    script += [(8, Source.HUMAN, lambda k: feeder.op(k, OperatorAction.RECORD_TOGGLE)), (9, Source.HUMAN, None),
-               (10, Source.HUMAN, lambda k: feeder.op(k, OperatorAction.RECORD_STOP))]
+    script += [
+        (8, Source.HUMAN, lambda k: feeder.op(k, OperatorAction.RECORD_TOGGLE)),
+        (9, Source.HUMAN, None),
+        (10, Source.HUMAN, lambda k: feeder.op(k, OperatorAction.RECORD_STOP)),
+    ]
     run_script(rec, feeder, script)
     demos = sorted((tmp_path / "pick" / "demos").iterdir())
     assert [d.name for d in demos] == ["demo_000001.hdf5", "demo_000002.hdf5"]
@@ -155,8 +160,7 @@ def test_step_keeps_each_source_timestamp_and_the_policy_proposal(tmp_path: Path
     bus = Bus()
     feeder = Feeder(bus)
     rec = make_recorder(bus, tmp_path)
-    run_script(rec, feeder, [(0, Source.HUMAN, lambda k: feeder.op(k, OperatorAction.RECORD_START)),
-                             (1, Source.HUMAN, None)])
+    run_script(rec, feeder, [(0, Source.HUMAN, lambda k: feeder.op(k, OperatorAction.RECORD_START)), (1, Source.HUMAN, None)])
     with h5py.File(tmp_path / "pick/demos/demo_000001.hdf5") as h:
         t = h["time_ns"][:]
         np.testing.assert_array_equal(h["stamps/follower_state"][:], t - 100_000 - 2_000_000)
@@ -203,8 +207,10 @@ def takeover_script(feeder: Feeder, policy_steps: int = 10, teleop_steps: int = 
     script += [(k, Source.HUMAN, None) for k in range(k0 + 1, k0 + teleop_steps)]
     k1 = k0 + teleop_steps
     src = Source.POLICY if end is Mode.POLICY else Source.HOLD
-    script += [(k1, src, lambda k: feeder.switch(k, end, "hand back (button)" if end is Mode.POLICY else "operator stop")),
-               (k1 + 1, src, None)]
+    script += [
+        (k1, src, lambda k: feeder.switch(k, end, "hand back (button)" if end is Mode.POLICY else "operator stop")),
+        (k1 + 1, src, None),
+    ]
     return script
 
 
@@ -344,8 +350,14 @@ def test_the_controller_keeps_running_when_the_recording_fails(tmp_path: Path) -
     blocker.write_text("x")
     cfg = CopilotConfig(follower=FollowerConfig(driver="kinematic"))
     lm, fm = robot("leader"), robot("panda")
-    controller = Controller(cfg, leader=sim_leader(cfg, lm, operator=ScriptedHand()), follower=kinematic_follower(cfg, fm),
-                            leader_model=lm, follower_model=fm, policy=make_policy("replay"))
+    controller = Controller(
+        cfg,
+        leader=sim_leader(cfg, lm, operator=ScriptedHand()),
+        follower=kinematic_follower(cfg, fm),
+        leader_model=lm,
+        follower_model=fm,
+        policy=make_policy("replay"),
+    )
     rec = Recorder(controller.bus, RecordingConfig(task="t"), follower_model=fm, leader_model=lm, root=blocker / "rec")
     controller.send(OperatorAction.RESUME)
     controller.send(OperatorAction.RECORD_START)
@@ -376,8 +388,9 @@ def _child(code: str, tmp_path: Path) -> subprocess.Popen:
     script = tmp_path / "child.py"
     script.write_text(textwrap.dedent(code))
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    return subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=env, cwd=REPO)
+    return subprocess.Popen(
+        [sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO
+    )
 
 
 _CHILD_HEAD = """
@@ -392,7 +405,9 @@ ROOT = Path(sys.argv[0]).parent / "rec"
 
 
 def test_kill_9_during_a_clip_leaves_closed_files_intact_and_nothing_that_looks_valid(tmp_path: Path) -> None:
-    proc = _child(_CHILD_HEAD + """
+    proc = _child(
+        _CHILD_HEAD
+        + """
 async def go():
     bus = Bus()
     feeder = Feeder(bus)
@@ -422,7 +437,9 @@ async def go():
             print("READY", flush=True)
         await asyncio.sleep(0.002)
 asyncio.run(go())
-""", tmp_path)
+""",
+        tmp_path,
+    )
     try:
         assert proc.stdout is not None
         ready, _, _ = select.select([proc.stdout], [], [], 60.0)  # never hang the suite on the child
@@ -450,7 +467,9 @@ asyncio.run(go())
 
 def test_a_full_disk_stops_the_recording_with_a_clear_error(tmp_path: Path) -> None:
     # RLIMIT_FSIZE makes every write past 300 kB fail as a full disk does (EFBIG instead of ENOSPC).
-    proc = _child(_CHILD_HEAD + """
+    proc = _child(
+        _CHILD_HEAD
+        + """
 import resource, signal
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 async def go():
@@ -487,7 +506,9 @@ async def go():
     print(json.dumps({"error": rec.error, "faults": [f.reason for f in faults.drain()], "demos": rec.counters.demos,
                       "status_error": bus.recorder.latest().error, "after": ticks_after}))
 asyncio.run(go())
-""", tmp_path)
+""",
+        tmp_path,
+    )
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
     res = json.loads(out.strip().splitlines()[-1])
@@ -503,8 +524,14 @@ def test_cameras_on_the_bus_are_recorded_frame_for_frame(tmp_path: Path) -> None
     bus = Bus()
     cams = [PatternCamera("left", width=64, height=48, fps=30.0), PatternCamera("right", width=32, height=24, fps=30.0)]
     feed = CameraFeed(bus, cams)
-    rec = Recorder(bus, RecordingConfig(task="pick"), follower_model=robot("panda"), leader_model=robot("leader"),
-                   cameras=feed.specs, root=tmp_path)
+    rec = Recorder(
+        bus,
+        RecordingConfig(task="pick"),
+        follower_model=robot("panda"),
+        leader_model=robot("leader"),
+        cameras=feed.specs,
+        root=tmp_path,
+    )
 
     async def go() -> None:
         tasks = [asyncio.create_task(feed.run()), asyncio.create_task(rec.run())]
@@ -538,8 +565,9 @@ def test_cameras_on_the_bus_are_recorded_frame_for_frame(tmp_path: Path) -> None
 
 def test_headless_run_records_a_demo_and_a_clip(tmp_path: Path) -> None:
     out = tmp_path / "stats.json"
-    assert main(["run", "--sim", "--headless", "--duration", "4", "--record", str(tmp_path / "rec"),
-                 "--stats-json", str(out)]) == 0
+    assert (
+        main(["run", "--sim", "--headless", "--duration", "4", "--record", str(tmp_path / "rec"), "--stats-json", str(out)]) == 0
+    )
     stats = json.loads(out.read_text())
     r = stats["recording"]
     # One clip per takeover (on a machine loaded enough for the watchdog to hold, there is none;
@@ -582,9 +610,11 @@ def test_the_recording_config_section_is_validated_with_clear_messages(tmp_path:
     from copilot.errors import ConfigError
 
     good = tmp_path / "good.toml"
-    good.write_text('[recording]\ndir = "d"\ntask = "pick"\nrate_hz = 15\npre_steps = 5\nqueue_size = 64\n'
-                    '[[recording.cameras]]\nname = "agentview"\nsource = "mujoco:agentview"\n'
-                    '[[recording.cameras]]\nname = "wrist"\nsource = "opencv:0"\nwidth = 640\nheight = 480\nfps = 15\n')
+    good.write_text(
+        '[recording]\ndir = "d"\ntask = "pick"\nrate_hz = 15\npre_steps = 5\nqueue_size = 64\n'
+        '[[recording.cameras]]\nname = "agentview"\nsource = "mujoco:agentview"\n'
+        '[[recording.cameras]]\nname = "wrist"\nsource = "opencv:0"\nwidth = 640\nheight = 480\nfps = 15\n'
+    )
     rc = load_config(good).recording
     assert (rc.dir, rc.task, rc.rate_hz, rc.pre_steps, rc.queue_size) == ("d", "pick", 15.0, 5, 64)
     assert rc.cameras[1] == CameraConfig(name="wrist", source="opencv:0", width=640, height=480, fps=15.0)

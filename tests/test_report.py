@@ -24,9 +24,19 @@ from sim.report import (
 Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
 
 
-def write_run(root: Path, task: str, seed: int, totals: dict[str, float], *, rollouts: int = 50, obs: str = "state",
-              collection: tuple[float, float] = (500.0, 200.0), stage1: float = 100.0, sub: str | None = None,
-              **extra: Any) -> Path:
+def write_run(
+    root: Path,
+    task: str,
+    seed: int,
+    totals: dict[str, float],
+    *,
+    rollouts: int = 50,
+    obs: str = "state",
+    collection: tuple[float, float] = (500.0, 200.0),
+    stage1: float = 100.0,
+    sub: str | None = None,
+    **extra: Any,
+) -> Path:
     """One results.json in the layout run_experiment writes; stage2 equals total (stage 1 precedes stage 2)."""
     data: dict[str, Any] = {"task": task, "rollouts": rollouts, "warmup": 20, "added": 20, "seed": seed, "obs": obs}
     for policy in ("base_warmup", "base_full", "copilot"):
@@ -191,8 +201,15 @@ def test_a_damaged_file_is_skipped_with_a_warning(tmp_path: Path) -> None:
 
 
 def test_newer_keys_are_accepted_and_a_duplicate_seed_is_skipped(tmp_path: Path) -> None:
-    write_run(tmp_path, "can", 0, same(60.0), command="copilot experiment --task can --seed 0", commit="abc123",
-              episodes={"copilot": [True, False]})
+    write_run(
+        tmp_path,
+        "can",
+        0,
+        same(60.0),
+        command="copilot experiment --task can --seed 0",
+        commit="abc123",
+        episodes={"copilot": [True, False]},
+    )
     dup = write_run(tmp_path, "can", 0, same(90.0), sub="copy")
     warnings: list[str] = []
     loaded = load_results(tmp_path, warn=warnings.append)
@@ -211,8 +228,9 @@ def test_no_results_is_an_error(tmp_path: Path) -> None:
 
 
 def test_empty_dir_exits_non_zero_with_one_error_line(tmp_path: Path) -> None:
-    proc = subprocess.run([sys.executable, "-m", "copilot.cli", "experiment", "report", str(tmp_path)],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "copilot.cli", "experiment", "report", str(tmp_path)], capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode != 0
     assert proc.stdout == ""
     lines = proc.stderr.strip().splitlines()

@@ -13,8 +13,8 @@ import json
 import math
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import pytest
@@ -54,8 +54,12 @@ DEVICE_ID = 0x1EAD0001
 
 def calibration(n: int = 3, device_id: int = DEVICE_ID, zero: tuple[int, ...] = (0, 0, 0)) -> Calibration:
     return Calibration(
-        device_id=device_id, joints=n, zero_counts=zero[:n], reference_pose=(0.0, 0.3, -0.5)[:n],
-        imu_alignment=((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)), gravity=(0.0, 0.0, 9.81),
+        device_id=device_id,
+        joints=n,
+        zero_counts=zero[:n],
+        reference_pose=(0.0, 0.3, -0.5)[:n],
+        imu_alignment=((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)),
+        gravity=(0.0, 0.0, 9.81),
     )
 
 
@@ -79,8 +83,12 @@ def test_calibration_file_round_trip_and_clear_errors(tmp_path: Path) -> None:
     with pytest.raises(CalibrationError, match="no such calibration file"):
         load_calibration(tmp_path / "missing.json")
     with pytest.raises(CalibrationError, match="4 joints, this one has 3"):
-        load_calibration(save_calibration(dataclasses.replace(cal, joints=4, zero_counts=(0,) * 4,
-                                                              reference_pose=(0.0,) * 4), tmp_path / "four.json"), joints=3)
+        load_calibration(
+            save_calibration(
+                dataclasses.replace(cal, joints=4, zero_counts=(0,) * 4, reference_pose=(0.0,) * 4), tmp_path / "four.json"
+            ),
+            joints=3,
+        )
     with pytest.raises(CalibrationError, match="0x1ead0001, the connected device is 0x00000099"):
         load_calibration(path, device_id=0x99)
     (tmp_path / "other.json").write_text(json.dumps({"format": "something else"}))
@@ -99,8 +107,9 @@ def test_calibration_waits_for_the_button_and_times_out_without_it() -> None:
         said: list[str] = []
         hand.press(after_s=0.3, hold_s=0.15)
         t0 = time.monotonic()
-        cal = record_calibration(LeaderConfig(), port=emu.port, duration_s=0.2, wait_button=True, settle_s=0.1,
-                                 prompt=said.append)
+        cal = record_calibration(
+            LeaderConfig(), port=emu.port, duration_s=0.2, wait_button=True, settle_s=0.1, prompt=said.append
+        )
         # It waited for the press (0.3 s) and its release (0.15 s), settled and recorded.
         assert time.monotonic() - t0 >= 0.3 + 0.15 + 0.1 + 0.2 - 0.05
         assert cal.samples >= 10 and len(said) == 2 and "button" in said[0] and "recording" in said[1]
@@ -130,9 +139,19 @@ def test_config_validates_the_driver_fields() -> None:
     with pytest.raises(ConfigError, match="port"):
         SerialLeader(robot("leader"), LeaderConfig(), calibration())
     with pytest.raises(ConfigError, match="4 joints"):
-        SerialLeader(robot("leader"), LeaderConfig(counts_per_rev=(1,) * 4, gear_ratio=(1.0,) * 4, joint_signs=(1,) * 4,
-                                                   friction_coulomb=(0.0,) * 4, friction_viscous=(0.0,) * 4,
-                                                   torque_limits=(1.0,) * 4), calibration(), port="x")
+        SerialLeader(
+            robot("leader"),
+            LeaderConfig(
+                counts_per_rev=(1,) * 4,
+                gear_ratio=(1.0,) * 4,
+                joint_signs=(1,) * 4,
+                friction_coulomb=(0.0,) * 4,
+                friction_viscous=(0.0,) * 4,
+                torque_limits=(1.0,) * 4,
+            ),
+            calibration(),
+            port="x",
+        )
 
 
 # ---------------------------------------------------------------------------- in-memory port
@@ -224,8 +243,14 @@ def test_handshake_refuses_other_versions_joints_and_devices() -> None:
 
 def test_torque_output_friction_clamp_and_device_coordinates() -> None:
     async def main() -> None:
-        cfg = LeaderConfig(joint_signs=(1, -1, 1), gear_ratio=(1.0, 2.0, 1.0), torque_limits=(1.0, 1.0, 0.5),
-                           friction_coulomb=(0.1, 0.1, 0.1), friction_viscous=(0.5, 0.5, 0.5), connect_timeout_s=0.5)
+        cfg = LeaderConfig(
+            joint_signs=(1, -1, 1),
+            gear_ratio=(1.0, 2.0, 1.0),
+            torque_limits=(1.0, 1.0, 0.5),
+            friction_coulomb=(0.1, 0.1, 0.1),
+            friction_viscous=(0.5, 0.5, 0.5),
+            connect_timeout_s=0.5,
+        )
         dev = FakeDevice()
         leader = fake_leader(dev, cfg, calibration(zero=(1000, 2000, 3000)))
         await leader.connect()
@@ -382,8 +407,9 @@ def test_disconnect_holds_the_follower_reconnects_and_waits_for_the_operator() -
             emu._t0_ns = time.monotonic_ns()  # restart the fault clock: the port goes away 0.6 s from now
             leader = SerialLeader(lm, cfg.leader, cal, port=emu.port)
             follower = KinematicFollower(fm, cfg.follower.home)
-            c = Controller(cfg, leader=leader, follower=follower, leader_model=lm, follower_model=fm,
-                           policy=make_policy("replay"))
+            c = Controller(
+                cfg, leader=leader, follower=follower, leader_model=lm, follower_model=fm, policy=make_policy("replay")
+            )
             holds = c.bus.holds.subscribe()
             states = c.bus.leader_state.subscribe(maxsize=10_000)
             ticks = c.bus.follower_command.subscribe(maxsize=10_000)  # one per control tick

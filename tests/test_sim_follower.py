@@ -113,9 +113,17 @@ def test_mesh_paths_resolve_and_dae_visuals_are_dropped(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("timestep", 0.0), ("kp", -1.0), ("kv", float("nan")), ("table_height", 0.0), ("table_size", (1.0,)),
-     ("damping_ratio", -0.5), ("image_size", (0, 480)), ("shadow_size", -1),
-     ("offscreen_samples", 1.5)],
+    [
+        ("timestep", 0.0),
+        ("kp", -1.0),
+        ("kv", float("nan")),
+        ("table_height", 0.0),
+        ("table_size", (1.0,)),
+        ("damping_ratio", -0.5),
+        ("image_size", (0, 480)),
+        ("shadow_size", -1),
+        ("offscreen_samples", 1.5),
+    ],
 )
 def test_scene_config_rejects_bad_values(field: str, value: object) -> None:
     with pytest.raises(ConfigError, match=field):

@@ -19,8 +19,24 @@ from policy.data import ChunkDataset, load_episodes, write_synthetic_dataset
 from policy.train import TrainConfig, _Sampler, finetune, train
 
 TINY = dict(d_model=32, heads=2, ff_dim=64, enc_layers=1, dec_layers=1, cvae_layers=1, latent_dim=4, chunk=5, dropout=0.0)
-TINY_ARGS = ["--d-model", "32", "--heads", "2", "--ff-dim", "64", "--enc-layers", "1", "--dec-layers", "1",
-             "--cvae-layers", "1", "--latent-dim", "4", "--chunk", "5"]
+TINY_ARGS = [
+    "--d-model",
+    "32",
+    "--heads",
+    "2",
+    "--ff-dim",
+    "64",
+    "--enc-layers",
+    "1",
+    "--dec-layers",
+    "1",
+    "--cvae-layers",
+    "1",
+    "--latent-dim",
+    "4",
+    "--chunk",
+    "5",
+]
 
 
 def fast(**over: object) -> TrainConfig:
@@ -71,7 +87,9 @@ def test_finetune_starts_from_the_policy_and_keeps_its_normalisation(tmp_path: P
     write_synthetic_dataset(tmp_path / "d0", demos=4, clips=0, steps=30, joints=3, extra_dim=1)
     base = train([tmp_path / "d0"], tmp_path / "base.safetensors", cfg=fast(steps=40), sizes=TINY)
     write_synthetic_dataset(tmp_path / "c", demos=0, clips=4, steps=30, joints=3, extra_dim=1, seed=5)
-    r = finetune(tmp_path / "base.safetensors", [tmp_path / "d0", tmp_path / "c"], tmp_path / "ft.safetensors", cfg=fast(steps=20))
+    r = finetune(
+        tmp_path / "base.safetensors", [tmp_path / "d0", tmp_path / "c"], tmp_path / "ft.safetensors", cfg=fast(steps=20)
+    )
     b, f = load_checkpoint(base.path), load_checkpoint(r.path)
     assert np.array_equal(b.normalizer.state_mean, f.normalizer.state_mean)
     assert f.meta["kind"] == "finetune" and f.meta["parent"] == b.version and f.data_fingerprint != b.data_fingerprint
@@ -87,16 +105,52 @@ def test_finetune_starts_from_the_policy_and_keeps_its_normalisation(tmp_path: P
 def test_cli_train_and_finetune(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     write_synthetic_dataset(tmp_path / "d", demos=3, clips=2, steps=20, joints=2, extra_dim=0)
     out = tmp_path / "p.safetensors"
-    args = ["train", "--data", str(tmp_path / "d"), "--out", str(out), "--steps", "6", "--batch-size", "8",
-            "--threads", "1", "--no-progress", "--json", *TINY_ARGS]
+    args = [
+        "train",
+        "--data",
+        str(tmp_path / "d"),
+        "--out",
+        str(out),
+        "--steps",
+        "6",
+        "--batch-size",
+        "8",
+        "--threads",
+        "1",
+        "--no-progress",
+        "--json",
+        *TINY_ARGS,
+    ]
     assert main(args) == 0
     # Strict JSON: a training has no "before" validation loss, which is null, not NaN.
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1], parse_constant=pytest.fail)
     assert result["val_loss_before"] is None
     assert result["steps"] == 6 and result["samples_per_s"] > 0 and load_checkpoint(out).config.d_model == 32
     ft = tmp_path / "ft.safetensors"
-    assert main(["finetune", "--policy", str(out), "--data", str(tmp_path / "d"), "--out", str(ft), "--steps", "4",
-                 "--batch-size", "8", "--threads", "1", "--intervention-share", "0.3", "--no-progress", "--json"]) == 0
+    assert (
+        main(
+            [
+                "finetune",
+                "--policy",
+                str(out),
+                "--data",
+                str(tmp_path / "d"),
+                "--out",
+                str(ft),
+                "--steps",
+                "4",
+                "--batch-size",
+                "8",
+                "--threads",
+                "1",
+                "--intervention-share",
+                "0.3",
+                "--no-progress",
+                "--json",
+            ]
+        )
+        == 0
+    )
     assert load_checkpoint(ft).meta["train"]["intervention_share"] == 0.3
     capsys.readouterr()
     assert main(["train", "--data", str(tmp_path / "none"), "--out", str(out), "--no-progress"]) == 2
@@ -117,9 +171,30 @@ def test_ddp_with_two_gloo_processes(tmp_path: Path) -> None:
     write_synthetic_dataset(tmp_path / "d", demos=3, clips=1, steps=20, joints=2, extra_dim=0)
     out = tmp_path / "ddp.safetensors"
     env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "copilot.cli",
-           "train", "--data", str(tmp_path / "d"), "--out", str(out), "--steps", "8", "--batch-size", "4",
-           "--threads", "1", "--no-progress", "--json", *TINY_ARGS]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        "-m",
+        "copilot.cli",
+        "train",
+        "--data",
+        str(tmp_path / "d"),
+        "--out",
+        str(out),
+        "--steps",
+        "8",
+        "--batch-size",
+        "4",
+        "--threads",
+        "1",
+        "--no-progress",
+        "--json",
+        *TINY_ARGS,
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
@@ -141,14 +216,19 @@ def test_keep_best_writes_the_weights_of_the_best_intervention_weighted_validati
     ck = load_checkpoint(r.path)
     assert ck.meta["metrics"]["best_step"] in range(5, 41, 5)
     _, val = split_episodes(load_episodes([tmp_path / "d"]), cfg.val_fraction, cfg.seed)
-    part = {k: evaluate(ck.build_model(), ChunkDataset([e for e in val if e.kind == k], 5), ck.normalizer, torch.device("cpu")) for k in ("demo", "clip")}
+    part = {
+        k: evaluate(ck.build_model(), ChunkDataset([e for e in val if e.kind == k], 5), ck.normalizer, torch.device("cpu"))
+        for k in ("demo", "clip")
+    }
     assert r.val_loss == pytest.approx(0.7 * part["clip"] + 0.3 * part["demo"], rel=1e-5)
 
 
 def test_backbone_lr_is_the_heads_for_a_random_resnet_and_1e5_for_pretrained_weights(tmp_path: Path) -> None:
     from tests.test_act import torchvision_resnet18_state
 
-    write_synthetic_dataset(tmp_path / "d", demos=2, clips=1, steps=12, joints=2, extra_dim=1, cameras=("cam",), image_hw=(32, 32))
+    write_synthetic_dataset(
+        tmp_path / "d", demos=2, clips=1, steps=12, joints=2, extra_dim=1, cameras=("cam",), image_hw=(32, 32)
+    )
     weights = tmp_path / "r18.pth"
     torch.save(torchvision_resnet18_state(torch.Generator().manual_seed(0)), weights)
     sizes = {**TINY, "cameras": ("cam",), "image_hw": (32, 32)}
@@ -166,9 +246,36 @@ def test_backbone_lr_is_the_heads_for_a_random_resnet_and_1e5_for_pretrained_wei
     # a fine-tune keeps the lineage's rate: slow for a backbone that started pretrained
     assert lrs(finetune(pre.path, [tmp_path / "d"], tmp_path / "ft.safetensors", cfg=cfg).path) == (2e-4, 1e-5, True)
     out = tmp_path / "cli.safetensors"
-    assert main(["train", "--data", str(tmp_path / "d"), "--out", str(out), *TINY_ARGS, "--cameras", "cam", "--image-hw", "32", "32",
-                 "--steps", "1", "--batch-size", "4", "--val-fraction", "0", "--threads", "1", "--backbone-lr", "3e-5",
-                 "--no-progress", "--json"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(tmp_path / "d"),
+                "--out",
+                str(out),
+                *TINY_ARGS,
+                "--cameras",
+                "cam",
+                "--image-hw",
+                "32",
+                "32",
+                "--steps",
+                "1",
+                "--batch-size",
+                "4",
+                "--val-fraction",
+                "0",
+                "--threads",
+                "1",
+                "--backbone-lr",
+                "3e-5",
+                "--no-progress",
+                "--json",
+            ]
+        )
+        == 0
+    )
     assert lrs(out)[1] == 3e-5
     with pytest.raises(ConfigError, match="lr_backbone"):
         TrainConfig(lr_backbone=0.0)

@@ -21,8 +21,9 @@ import subprocess
 import sys
 import time
 import uuid
+from collections.abc import Awaitable, Callable
 from pathlib import Path
-from typing import Any, Awaitable, Callable
+from typing import Any
 
 import pytest
 
@@ -94,7 +95,9 @@ async def shown(app: CopilotApp, part: str, text: str, timeout_s: float = 6.0) -
     await wait_for(lambda: text in app.dashboard.section_text(part), timeout_s, f"{part!r} to show {text!r}")
 
 
-TEXT = re.compile(r'<text class="[^"]*" x="([\d.]+)" y="[\d.]+" textLength="[\d.]+" clip-path="url\(#terminal-\d+-line-(\d+)\)">([^<]*)</text>')
+TEXT = re.compile(
+    r'<text class="[^"]*" x="([\d.]+)" y="[\d.]+" textLength="[\d.]+" clip-path="url\(#terminal-\d+-line-(\d+)\)">([^<]*)</text>'
+)
 
 
 def svg_text(svg: str, cell: float = 12.2) -> list[str]:
@@ -152,7 +155,7 @@ def test_alpha_keys_change_alpha_without_a_jump() -> None:
         step = app.cfg.map.alpha_step
         for k, want in (("plus", 2.0 * step), ("minus", 2.0), ("2", 0.5), ("minus", 0.5 / step), ("1", 2.0)):
             await key(app, k)
-            await wait_for(lambda: math.isclose(c.bus.map_state.latest().alpha, want), what=f"alpha {want} after {k}")
+            await wait_for(lambda want=want: math.isclose(c.bus.map_state.latest().alpha, want), what=f"alpha {want} after {k}")
         await shown(app, "map", "alpha   2.000")
         assert [round(a.alpha, 6) for a in c.metrics.alpha_changes] == [round(x, 6) for x in (2.5, 2.0, 0.5, 0.4, 2.0)]
         assert all(a.target_jump_mm <= 0.1 for a in c.metrics.alpha_changes)
@@ -301,7 +304,9 @@ def test_panels_light_up_when_their_topics_get_data() -> None:
         bus.recorder.publish(RecorderStatus(now_ns(), recording=True, kind="demo", demos=2, clips=5, clips_since_finetune=3))
         await shown(app, "recorder", "● REC demo")
         await shown(app, "recorder", "clips   5  since fine-tune 3/10")
-        bus.finetune.publish(FinetuneStatus(now_ns(), "running", step=40, total=200, loss=0.0123, eta_s=31.0, policy_version="act-7"))
+        bus.finetune.publish(
+            FinetuneStatus(now_ns(), "running", step=40, total=200, loss=0.0123, eta_s=31.0, policy_version="act-7")
+        )
         await shown(app, "policy", "fine-tune running  40/200")
         await shown(app, "policy", "loss 0.0123  ETA 31 s")
         await shown(app, "policy", "version act-7")
@@ -496,7 +501,9 @@ def test_bench_tui_measures_both_phases() -> None:
     view = result["runs"]["tui_view"][0]
     assert not ui["view_shown"] and view["view_shown"] and view["camera"] == "front"
     assert view["camera_frames_drawn"] >= 1 and view["plots_drawn"] >= 1 and view["view_error"] == ""
-    assert result["view_p99_ratio"] == pytest.approx(result["tui_view"]["period_ms_p99"] / result["tui"]["period_ms_p99"], rel=1e-2)
+    assert result["view_p99_ratio"] == pytest.approx(
+        result["tui_view"]["period_ms_p99"] / result["tui"]["period_ms_p99"], rel=1e-2
+    )
 
 
 def _tmux(socket: str, *args: str) -> str:
@@ -549,14 +556,20 @@ def test_fine_tune_and_policy_swap_are_logged_in_time_order() -> None:
         t = now_ns()
         bus.finetune.publish(FinetuneStatus(t, "running", step=0, total=40, policy_version=v0))
         bus.finetune.publish(FinetuneStatus(t + 1, "running", step=10, total=40, policy_version=v0))
-        bus.finetune.publish(FinetuneStatus(t + 2, "done", step=40, total=40, message="ft.ckpt in use; val 0.0123 (was 0.0456); 3 s",
-                                            policy_version="ft-1"))
+        bus.finetune.publish(
+            FinetuneStatus(
+                t + 2, "done", step=40, total=40, message="ft.ckpt in use; val 0.0123 (was 0.0456); 3 s", policy_version="ft-1"
+            )
+        )
         bus.finetune.publish(FinetuneStatus(t + 3, "failed", message="validation loss 0.9 is worse", policy_version="ft-1"))
         await shown(app, "log", "fine-tune failed: validation loss 0.9 is worse")
         texts = app.dashboard.events.texts()
         tune = [x.split("  tune  ", 1)[1] for x in texts if "  tune  " in x]
-        assert tune == ["fine-tune started (40 steps)", "fine-tune finished: ft.ckpt in use; val 0.0123 (was 0.0456); 3 s",
-                        "fine-tune failed: validation loss 0.9 is worse"]
+        assert tune == [
+            "fine-tune started (40 steps)",
+            "fine-tune finished: ft.ckpt in use; val 0.0123 (was 0.0456); 3 s",
+            "fine-tune failed: validation loss 0.9 is worse",
+        ]
         assert any(f"policy swapped: version {v0} → ft-1" in x for x in texts)
         times = [float(x.split(" s ", 1)[0]) for x in texts]
         assert times == sorted(times)

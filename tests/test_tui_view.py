@@ -17,8 +17,9 @@ import re
 import shutil
 import time
 import types
+from collections.abc import Awaitable, Callable
 from pathlib import Path
-from typing import Any, Awaitable, Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -43,13 +44,13 @@ QUADRANTS = ((255, 0, 132), (0, 197, 255), (230, 230, 33), (33, 33, 197))
 def pattern(h: int = 120, w: int = 160) -> np.ndarray:
     img = np.zeros((h, w, 3), np.uint8)
     (tl, tr), (bl, br) = QUADRANTS[:2], QUADRANTS[2:]
-    img[: h // 2, : w // 2], img[: h // 2, w // 2:] = tl, tr
-    img[h // 2:, : w // 2], img[h // 2:, w // 2:] = bl, br
+    img[: h // 2, : w // 2], img[: h // 2, w // 2 :] = tl, tr
+    img[h // 2 :, : w // 2], img[h // 2 :, w // 2 :] = bl, br
     return img
 
 
 def hexcolor(rgb: tuple[int, int, int]) -> str:
-    return "#%02x%02x%02x" % rgb
+    return "#{:02x}{:02x}{:02x}".format(*rgb)
 
 
 async def wait_for(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
@@ -60,14 +61,16 @@ async def wait_for(cond: Callable[[], bool], timeout_s: float, what: str) -> Non
         await asyncio.sleep(0.01)
 
 
-def run_app(body: Callable[[CopilotApp, Any], Awaitable[None]], cfg: CopilotConfig = KINEMATIC,
-            size: tuple[int, int] = WIDE) -> None:
+def run_app(
+    body: Callable[[CopilotApp, Any], Awaitable[None]], cfg: CopilotConfig = KINEMATIC, size: tuple[int, int] = WIDE
+) -> None:
     async def main() -> None:
         app = CopilotApp(cfg)
         async with app.run_test(size=size) as pilot:
             await wait_for(lambda: app.status != "starting", 60.0, "the session to be built")
-            await wait_for(lambda: app.status != "running" or app.controller.bus.mode.latest() is not None, 30.0,
-                           "the devices to connect")
+            await wait_for(
+                lambda: app.status != "running" or app.controller.bus.mode.latest() is not None, 30.0, "the devices to connect"
+            )
             assert app.status == "running", app.status
             await body(app, pilot)
             await app.quit_safely()
@@ -162,8 +165,11 @@ def test_camera_panel_draws_a_bus_frame_plots_update_and_the_keys_work(tmp_path:
 
 def test_the_column_hides_on_a_narrow_terminal_until_a_key_shows_it() -> None:
     """... and then feeds the configured camera itself (no --record: no recorder publishes)."""
-    cfg = CopilotConfig(follower=FollowerConfig(driver="kinematic"), tui=TuiConfig(keys=TuiKeys(camera="v", plots="o")),
-                        recording=RecordingConfig(cameras=(CameraConfig(name="front", source="pattern"),)))
+    cfg = CopilotConfig(
+        follower=FollowerConfig(driver="kinematic"),
+        tui=TuiConfig(keys=TuiKeys(camera="v", plots="o")),
+        recording=RecordingConfig(cameras=(CameraConfig(name="front", source="pattern"),)),
+    )
 
     async def body(app: CopilotApp, pilot: Any) -> None:
         col = app.view_column
@@ -217,8 +223,7 @@ def test_plots_are_drawn_with_takeovers_and_without_data() -> None:
     assert set(draw_plots(s.figures(), {"xy": (40, 10), "period": (40, 8)})) == {"xy", "period"}
     for i in range(50):
         t = i * 0.1
-        s.add(PlotSample(t, (200 + 20 * np.cos(t), 20 * np.sin(t)), (500 + 40 * np.cos(t), 40 * np.sin(t)),
-                         1.0 + (i == 30), 1.0))
+        s.add(PlotSample(t, (200 + 20 * np.cos(t), 20 * np.sin(t)), (500 + 40 * np.cos(t), 40 * np.sin(t)), 1.0 + (i == 30), 1.0))
     s.takeovers.append((3.0, (520.0, 0.0)))
     rows = draw_plots(s.figures(), {"xy": (44, 12), "period": (44, 8)})
     assert len(rows["xy"]) == 12 and len(rows["period"]) == 8
@@ -260,8 +265,8 @@ def test_terminal_graphics_bands_get_the_frame_at_the_cells_pixel_size(kind: str
     """Kitty's protocol and Sixel (textual-image's widgets): each band gets its part of the frame
     at the terminal's pixel size of its cells, and the screen renders with it."""
     from textual.app import App
-
     from textual_image._terminal import get_cell_size
+
     from tui.camera_panel import BAND_ROWS, CameraPanel
 
     panel = CameraPanel(("front",), kind=kind)

@@ -24,9 +24,10 @@ import asyncio
 import gc
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 from textual import on
@@ -39,9 +40,9 @@ from textual.worker import Worker, WorkerState
 from copilot.bus import Subscription
 from copilot.config import CopilotConfig
 from copilot.controller import Controller
-from copilot.messages import FinetuneStatus, Fault, Hold, LoopStats, MapState, Mode, ModeChange, OperatorAction
-from copilot.policy import Policy
 from copilot.errors import CopilotError
+from copilot.messages import Fault, FinetuneStatus, Hold, LoopStats, MapState, Mode, ModeChange, OperatorAction
+from copilot.policy import Policy
 from copilot.shutdown import SHUTDOWN, exit_code, signal_name
 from copilot.timing import PeriodicTimer, Ring
 from sim.headless import Session, SessionRecording, build_session
@@ -69,7 +70,9 @@ RECORD_START = ("RECORD_START",)
 RECORD_STOP = ("RECORD_STOP",)
 FINETUNE = ("FINETUNE",)
 _QUIT_HOLD_WAIT_S = 0.5  # longest wait for the HOLD to take effect before stopping [s]
-_QUIT_STOP_WAIT_S = 35.0  # longest wait for the controller to close the devices and the recorder its files (its writer gets 30 s) [s]
+_QUIT_STOP_WAIT_S = (
+    35.0  # longest wait for the controller to close the devices and the recorder its files (its writer gets 30 s) [s]
+)
 _KEY_DISPLAY = {"plus": "+", "minus": "-", "space": "space", "escape": "esc", "equals_sign": "="}
 
 
@@ -307,8 +310,11 @@ class CopilotApp(App[int]):
     def _key_names(self) -> dict[str, str]:
         keys = self.cfg.tui.keys
         holds = [k.strip() for k in keys.hold.split(",") if k.strip()]
-        return {"resume": self.key_name("resume"), "toggle": self.key_name("toggle"),
-                "hold": " or ".join(_KEY_DISPLAY.get(k, k) for k in holds[:2])}
+        return {
+            "resume": self.key_name("resume"),
+            "toggle": self.key_name("toggle"),
+            "hold": " or ".join(_KEY_DISPLAY.get(k, k) for k in holds[:2]),
+        }
 
     def _bind_keys(self) -> None:
         """Bindings from ``cfg.tui.keys`` (only the first key of an action shows in the footer)."""
@@ -379,8 +385,13 @@ class CopilotApp(App[int]):
         bus = session.controller.bus
         self._alpha = session.controller.mapping.position.alpha
         self._policy_version = str(session.controller.runner.policy.version)
-        relays = ((bus.mode, self._fmt_mode), (bus.holds, self._fmt_hold), (bus.faults, self._fmt_fault),
-                  (bus.map_state, self._fmt_map), (bus.finetune, self._fmt_finetune))
+        relays = (
+            (bus.mode, self._fmt_mode),
+            (bus.holds, self._fmt_hold),
+            (bus.faults, self._fmt_fault),
+            (bus.map_state, self._fmt_map),
+            (bus.finetune, self._fmt_finetune),
+        )
         for topic, fmt in relays:
             sub = topic.subscribe(maxsize=256)
             self._subs.append(sub)
@@ -425,8 +436,9 @@ class CopilotApp(App[int]):
         before_state, self._finetune_state = self._finetune_state, st.state
         before_version, self._policy_version = self._policy_version, st.policy_version
         if before_version and st.policy_version != before_version:
-            self.post_message(BusEvent(t, "policy", f"policy swapped: version {before_version} → {st.policy_version}",
-                                       "bold blue"))
+            self.post_message(
+                BusEvent(t, "policy", f"policy swapped: version {before_version} → {st.policy_version}", "bold blue")
+            )
         if st.state == before_state:
             return None
         if st.state == "running":
@@ -595,8 +607,11 @@ class CopilotApp(App[int]):
             self.notice("fine-tune: not available (no fine-tune action in this build)", "yellow")
         elif c is not None and type(c.runner.policy).background is Policy.background:
             # Nothing would answer the command: say why instead of sending it.
-            self.notice(f"fine-tune: the {c.runner.policy.name} policy does not learn; "
-                        "fine-tuning needs a learned one ([policy] kind = \"act\")", "yellow")
+            self.notice(
+                f"fine-tune: the {c.runner.policy.name} policy does not learn; "
+                'fine-tuning needs a learned one ([policy] kind = "act")',
+                "yellow",
+            )
         elif self._send_op(action):
             self.notice("fine-tune: requested (it starts once the fine-tuner takes it)")
 

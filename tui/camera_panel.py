@@ -18,10 +18,14 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Any
+from typing import Any, ClassVar
 
 import cv2
 import numpy as np
+
+# Imported before the app starts: textual-image asks the terminal what it supports (and the
+# size of a cell) on import, which it cannot do once Textual reads the terminal.
+import textual_image.renderable as _renderable
 from PIL import Image as PILImage
 from rich.color import Color
 from rich.segment import Segment
@@ -29,10 +33,6 @@ from rich.style import Style
 from textual.containers import Vertical
 from textual.strip import Strip
 from textual.widget import Widget
-
-# Imported before the app starts: textual-image asks the terminal what it supports (and the
-# size of a cell) on import, which it cannot do once Textual reads the terminal.
-import textual_image.renderable as _renderable
 from textual_image._terminal import get_cell_size
 from textual_image.widget import SixelImage, TGPImage
 
@@ -142,7 +142,7 @@ class _HalfcellBand(Widget):
     (in the view timer's slot) and the frame only copies them.
     """
 
-    _segments: dict[int, Segment] = {}
+    _segments: ClassVar[dict[int, Segment]] = {}  # one cache for every band: the segments are immutable
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
@@ -279,7 +279,9 @@ class CameraPanel(Vertical):
         """The title row: the camera, which of how many, the key."""
         cam = self.camera
         if cam is None:
-            self.title.set(("camera: ", "bold"), ("none configured, no frames on the bus yet" if self.selected >= 0 else "hidden", "dim"))
+            self.title.set(
+                ("camera: ", "bold"), ("none configured, no frames on the bus yet" if self.selected >= 0 else "hidden", "dim")
+            )
             return
         frame = self.latest.get(cam)
         n = f" ({self.selected + 1}/{len(self.names)})"
@@ -305,7 +307,7 @@ class CameraPanel(Vertical):
         small = cv2.resize(img, (px_w, px_h), interpolation=cv2.INTER_AREA)
         self._cols = cols
         per = px_h // len(self.bands)
-        bands = [np.ascontiguousarray(small[i * per:(i + 1) * per]) for i in range(len(self.bands))]
+        bands = [np.ascontiguousarray(small[i * per : (i + 1) * per]) for i in range(len(self.bands))]
         if self.kind == "halfcell":
             return list(enumerate(bands))
         return [(i, PILImage.fromarray(b)) for i, b in enumerate(bands)]

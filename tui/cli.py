@@ -17,8 +17,9 @@ import asyncio
 import gc
 import sys
 import time
+from collections.abc import Callable
 from functools import partial
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -58,8 +59,11 @@ def _tui(args: argparse.Namespace) -> int:
     rec = app.recording
     if rec is not None:
         k = rec.recorder.counters
-        print(f"recorded {k.demos} demos, {k.clips} clips under {rec.recorder.root}"
-              + (f"; error: {rec.recorder.error}" if rec.recorder.error else ""), file=sys.stderr)
+        print(
+            f"recorded {k.demos} demos, {k.clips} clips under {rec.recorder.root}"
+            + (f"; error: {rec.recorder.error}" if rec.recorder.error else ""),
+            file=sys.stderr,
+        )
     if SHUTDOWN.signum is not None:
         print(f"copilot tui: stopped by {signal_name(SHUTDOWN.signum)}", file=sys.stderr)
     code = int(app.return_code or 0)
@@ -111,13 +115,20 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     """Add ``copilot tui`` and ``copilot bench tui``."""
     tui = sub.add_parser("tui", help="the operator's console (the controller runs inside it)")
     tui.add_argument("--config", default=None, help="TOML configuration (default: the simulated setup)")
-    tui.add_argument("--record", metavar="DIR", default=None,
-                     help="record demos (the record key) and takeover clips under DIR (created; default: no recording)")
-    tui.add_argument("--viewer", action="store_true",
-                     help="also open MuJoCo's passive viewer window (needs a display; default: off)")
+    tui.add_argument(
+        "--record",
+        metavar="DIR",
+        default=None,
+        help="record demos (the record key) and takeover clips under DIR (created; default: no recording)",
+    )
+    tui.add_argument(
+        "--viewer", action="store_true", help="also open MuJoCo's passive viewer window (needs a display; default: off)"
+    )
     tui.set_defaults(func=_tui)
 
-    bt = bench.add_parser("tui", help="control-loop p99 headless vs with the console vs with its camera panel and plots; update rates")
+    bt = bench.add_parser(
+        "tui", help="control-loop p99 headless vs with the console vs with its camera panel and plots; update rates"
+    )
     bt.add_argument("--duration", type=positive_float, default=5.0, help="measured seconds of each phase")
     bt.add_argument("--warmup", type=non_negative_float, default=2.0, help="seconds before measuring in each phase")
     bt.add_argument("--rounds", type=positive_int, default=2, help="alternations of the two phases")
@@ -196,8 +207,9 @@ def _sink_driver() -> type:
 _VIEW_READY_S = 60.0  # longest wait for the first camera frame and plot of the view phase [s]
 
 
-async def _ui_phase(cfg: Any, duration_s: float, warmup_s: float, size: tuple[int, int],
-                    view: bool = False) -> tuple[dict[str, Any], np.ndarray]:
+async def _ui_phase(
+    cfg: Any, duration_s: float, warmup_s: float, size: tuple[int, int], view: bool = False
+) -> tuple[dict[str, Any], np.ndarray]:
     """The console with the controller on its loop; resumes into TELEOP with its own key (g).
 
     With ``view``, the camera key then shows the view column (the camera panel and the plots),
@@ -221,6 +233,7 @@ async def _ui_phase(cfg: Any, duration_s: float, warmup_s: float, size: tuple[in
         if view:
             app.simulate_key(cfg.tui.keys.camera.split(",")[0].strip())
             deadline = time.monotonic() + _VIEW_READY_S
+
             def ready() -> bool:  # a frame from each configured camera's first, and the plots
                 cams = col.camera_panel
                 return (cams.frames_drawn >= 1 or not cams.names) and col.plots.drawn >= 1
@@ -240,28 +253,30 @@ async def _ui_phase(cfg: Any, duration_s: float, warmup_s: float, size: tuple[in
         got.append(periods)
         took = app.refresh_took_ns.values(last=app.refreshes - before[2]) * 1e-6
         out.update(_summary(periods, duration_s))
-        out.update({
-            "overruns": meter.overruns - before[1],
-            "mode": c.mode.name,
-            "holds": [reason for reason, _ in c.metrics.holds],
-            "loop_cpu_ms_per_s": round(cpu * 1e3 / duration_s, 1),
-            "refresh_hz": round((app.refreshes - before[2]) / duration_s, 2),
-            "refresh_ms_p50": round(float(np.percentile(took, 50)), 4) if took.size else 0.0,
-            "refresh_ms_p99": round(float(np.percentile(took, 99)), 4) if took.size else 0.0,
-            "screen_frames_hz": round((driver.frames - before[3]) / duration_s, 2),
-            "screen_kib_per_s": round((driver.bytes - before[4]) / duration_s / 1024, 1),
-            "part_updates_hz": {k: round((n - updates[k]) / duration_s, 2) for k, n in board.updates.items()},
-            "view_shown": bool(col.display),
-            "camera": col.camera_panel.camera if col.display else None,
-            "camera_frames_hz": round((col.camera_panel.frames_drawn - shown[0]) / duration_s, 2),
-            "camera_bands_hz": round((col.camera_panel.bands_drawn - shown[1]) / duration_s, 2),
-            "plots_hz": round((col.plots.drawn - shown[2]) / duration_s, 2),
-            "view_slots_hz": round((col.slots - shown[3]) / duration_s, 2),
-            "view_busy_slots_hz": round((col.busy - shown[4]) / duration_s, 2),
-            "view_error": col.draw_error,
-            "camera_frames_drawn": col.camera_panel.frames_drawn,  # since the phase began (it waits for the first)
-            "plots_drawn": col.plots.drawn,
-        })
+        out.update(
+            {
+                "overruns": meter.overruns - before[1],
+                "mode": c.mode.name,
+                "holds": [reason for reason, _ in c.metrics.holds],
+                "loop_cpu_ms_per_s": round(cpu * 1e3 / duration_s, 1),
+                "refresh_hz": round((app.refreshes - before[2]) / duration_s, 2),
+                "refresh_ms_p50": round(float(np.percentile(took, 50)), 4) if took.size else 0.0,
+                "refresh_ms_p99": round(float(np.percentile(took, 99)), 4) if took.size else 0.0,
+                "screen_frames_hz": round((driver.frames - before[3]) / duration_s, 2),
+                "screen_kib_per_s": round((driver.bytes - before[4]) / duration_s / 1024, 1),
+                "part_updates_hz": {k: round((n - updates[k]) / duration_s, 2) for k, n in board.updates.items()},
+                "view_shown": bool(col.display),
+                "camera": col.camera_panel.camera if col.display else None,
+                "camera_frames_hz": round((col.camera_panel.frames_drawn - shown[0]) / duration_s, 2),
+                "camera_bands_hz": round((col.camera_panel.bands_drawn - shown[1]) / duration_s, 2),
+                "plots_hz": round((col.plots.drawn - shown[2]) / duration_s, 2),
+                "view_slots_hz": round((col.slots - shown[3]) / duration_s, 2),
+                "view_busy_slots_hz": round((col.busy - shown[4]) / duration_s, 2),
+                "view_error": col.draw_error,
+                "camera_frames_drawn": col.camera_panel.frames_drawn,  # since the phase began (it waits for the first)
+                "plots_drawn": col.plots.drawn,
+            }
+        )
         await app.quit_safely()
 
     await app.run_async(headless=False, size=size, auto_pilot=pilot)
@@ -289,8 +304,11 @@ def run_tui_bench(
     names = ("headless", "tui", "tui_view")
     runs: dict[str, list[dict[str, Any]]] = {n: [] for n in names}
     pooled: dict[str, list[np.ndarray]] = {n: [] for n in names}
-    phases = (("headless", _headless_phase), ("tui", partial(_ui_phase, size=size)),
-              ("tui_view", partial(_ui_phase, size=size, view=True)))
+    phases = (
+        ("headless", _headless_phase),
+        ("tui", partial(_ui_phase, size=size)),
+        ("tui_view", partial(_ui_phase, size=size, view=True)),
+    )
     for _ in range(max(1, rounds)):
         for name, phase in phases:
             out, periods = asyncio.run(phase(cfg, duration_s, warmup_s))

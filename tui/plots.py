@@ -20,9 +20,10 @@ import multiprocessing as mp
 import os
 import signal
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from rich.segment import Segment
@@ -401,7 +402,11 @@ class PlotPanel(Widget):
     def _set(self, rows: Rows) -> None:
         old, strips = self._source, self._rows
         self._source = rows
-        changed = [y for y in range(max(len(old), len(rows))) if (old[y] if y < len(old) else None) != (rows[y] if y < len(rows) else None)]
+        changed = [
+            y
+            for y in range(max(len(old), len(rows)))
+            if (old[y] if y < len(old) else None) != (rows[y] if y < len(rows) else None)
+        ]
         # Only the rows that changed are built again (when Textual asks for them).
         keep = set(range(len(rows))) - set(changed)
         self._rows = [strips[y] if y in keep and y < len(strips) else None for y in range(len(rows))]

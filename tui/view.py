@@ -122,7 +122,7 @@ class ViewColumn(Vertical):
         self.run_worker(self._run(), name="view", group="view", exit_on_error=False)
 
     @property
-    def _app(self) -> "CopilotApp":
+    def _app(self) -> CopilotApp:
         return self.app  # type: ignore[return-value]
 
     def _key(self, action: str, default: str) -> str:
@@ -133,8 +133,11 @@ class ViewColumn(Vertical):
 
     def _titles(self) -> None:
         other = "numbers" if self.plots.mode == "plots" else "plots"
-        self.plots_title.set(("last 10 s", "bold"), (f"  {self._key('plots', 'p')}: {other}", "dim"),
-                             (f"  {self._key('camera', 'c')}: next camera / hide", "dim"))
+        self.plots_title.set(
+            ("last 10 s", "bold"),
+            (f"  {self._key('plots', 'p')}: {other}", "dim"),
+            (f"  {self._key('camera', 'c')}: next camera / hide", "dim"),
+        )
 
     # ----------------------------------------------------------------------------- keys
     def cycle_camera(self) -> str:
@@ -200,7 +203,7 @@ class ViewColumn(Vertical):
         finally:
             self.close()
 
-    def _start(self, app: "CopilotApp") -> None:
+    def _start(self, app: CopilotApp) -> None:
         """What the column costs starts the first time it shows: its own camera feed (without a
         recorder, whose feed already publishes) and the draw process (in the background: the
         camera panel draws meanwhile)."""
@@ -209,7 +212,7 @@ class ViewColumn(Vertical):
             self._start_feed(app)
         self._draw_start = asyncio.create_task(self._start_draw())
 
-    async def _run_viewer(self, app: "CopilotApp") -> None:
+    async def _run_viewer(self, app: CopilotApp) -> None:
         """Open MuJoCo's viewer once the follower is connected (or say why not); close it when
         the controller stops, before the follower closes."""
         from tui.viewer import ViewerProcess, display_missing
@@ -241,7 +244,7 @@ class ViewColumn(Vertical):
         except CopilotError as err:
             self.draw_error = str(err)
 
-    def _start_feed(self, app: "CopilotApp") -> None:
+    def _start_feed(self, app: CopilotApp) -> None:
         from copilot.recording.recorder import CameraFeed, make_camera
 
         c = app.controller
@@ -276,8 +279,9 @@ class ViewColumn(Vertical):
                 t.cancel()
             await asyncio.gather(run, stopping, return_exceptions=True)
 
-    def _slot(self, c: Any, frames: Subscription[CameraFrame], modes: Subscription[ModeChange],
-              faults: Subscription[Fault]) -> None:
+    def _slot(
+        self, c: Any, frames: Subscription[CameraFrame], modes: Subscription[ModeChange], faults: Subscription[Fault]
+    ) -> None:
         """One timer slot: the cheap bookkeeping, then at most one piece of drawing."""
         self.slots += 1
         panel = self.camera_panel
@@ -306,11 +310,15 @@ class ViewColumn(Vertical):
         def xy(p: Any) -> tuple[float, float] | None:
             return None if p is None else (p[0] * 1e3, p[1] * 1e3)
 
-        self.sampler.add(PlotSample(
-            c.t_s(), xy(view.leader_ee), xy(view.follower_ee),
-            float(periods.max()) if periods.size else math.nan,
-            float(np.median(periods)) if periods.size else math.nan,
-        ))
+        self.sampler.add(
+            PlotSample(
+                c.t_s(),
+                xy(view.leader_ee),
+                xy(view.follower_ee),
+                float(periods.max()) if periods.size else math.nan,
+                float(np.median(periods)) if periods.size else math.nan,
+            )
+        )
 
     def _plot_step(self, now: float) -> bool:
         """Show the plots' rows that came back, else ask for new ones when due (one request in

@@ -35,8 +35,10 @@ def display_missing(env: dict[str, str] | None = None) -> str | None:
     env = dict(os.environ) if env is None else env
     if env.get("DISPLAY") or env.get("WAYLAND_DISPLAY"):
         return None
-    return ("--viewer: no display (neither DISPLAY nor WAYLAND_DISPLAY is set), so MuJoCo's viewer "
-            "cannot open; the console runs without it (over SSH: ssh -X, or the camera panel)")
+    return (
+        "--viewer: no display (neither DISPLAY nor WAYLAND_DISPLAY is set), so MuJoCo's viewer "
+        "cannot open; the console runs without it (over SSH: ssh -X, or the camera panel)"
+    )
 
 
 def viewer_main(conn: Connection, model: bytes, state_name: str, state_layout: Any) -> None:
@@ -105,8 +107,9 @@ class ViewerProcess:
         name, layout = source()
         ctx = mp.get_context("spawn")
         parent, child = ctx.Pipe()
-        proc = ctx.Process(target=viewer_main, args=(child, pickle.dumps(self.follower.model), name, layout),
-                           name="copilot-viewer", daemon=True)
+        proc = ctx.Process(
+            target=viewer_main, args=(child, pickle.dumps(self.follower.model), name, layout), name="copilot-viewer", daemon=True
+        )
         proc.start()
         child.close()
         self._proc, self._conn = proc, parent

@@ -13,12 +13,11 @@ would show as late ticks. Tests render fixed views.
 from __future__ import annotations
 
 import bisect
-
 import functools
 import math
 from collections import deque
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 from rich.cells import cell_len
 from rich.segment import Segment
@@ -378,12 +377,14 @@ class LoopsSection(Section):
         out: list[Line] = [(("loop        Hz  jitter overrun", "dim"),)]
         for lp in view.loops:
             slow = lp.target_hz > 0 and lp.hz < 0.95 * lp.target_hz
-            out.append((
-                f"{lp.name:<7}",
-                (f"{lp.hz:7.1f}", "bold red" if slow else ""),
-                f"{lp.jitter_ms_p99:+8.3f}",
-                f"{lp.overruns:8d}",
-            ))
+            out.append(
+                (
+                    f"{lp.name:<7}",
+                    (f"{lp.hz:7.1f}", "bold red" if slow else ""),
+                    f"{lp.jitter_ms_p99:+8.3f}",
+                    f"{lp.overruns:8d}",
+                )
+            )
         worst = max(lp.work_ms_p99 for lp in view.loops)
         out.append((("jitter: p99 period - nominal", "dim"),))
         out.append(("work p99 ", f"{worst:.3f}", ("  (ms)", "dim")))
@@ -479,7 +480,12 @@ class EventLog:
 
 
 SECTIONS: tuple[type[Section], ...] = (
-    MapSection, RecorderSection, PolicySection, LoopsSection, DevicesSection, TrackingSection,
+    MapSection,
+    RecorderSection,
+    PolicySection,
+    LoopsSection,
+    DevicesSection,
+    TrackingSection,
 )
 
 
@@ -718,7 +724,7 @@ class ConfirmQuit(ModalScreen[bool]):
     ConfirmQuit Label { width: 100%; margin-bottom: 1; }
     ConfirmQuit Button { margin-right: 2; }
     """
-    BINDINGS = [("y", "answer(True)", "quit"), ("n,escape", "answer(False)", "stay")]
+    BINDINGS: ClassVar = [("y", "answer(True)", "quit"), ("n,escape", "answer(False)", "stay")]
 
     def __init__(self, kind: str = "recording") -> None:
         super().__init__()

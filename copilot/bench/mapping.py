@@ -113,5 +113,3 @@ def run_mapping_bench(cfg: MappingBenchConfig | None = None) -> dict[str, object
         "roundtrip_mm_p99": round(float(np.percentile(roundtrip, 99)) * 1e3, 6),
         "follower_ik_unconverged": unconverged,
     }
-
-

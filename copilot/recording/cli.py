@@ -46,12 +46,16 @@ def _info(args: argparse.Namespace) -> int:
     share = result["share"]
     cams = ", ".join(f"{k} {v['height']}x{v['width']}" for k, v in result["cameras"].items()) or "none"
     hist = ", ".join(f"{a}: {n}" for a, n in result["alpha_histogram"].items()) or "none"
-    print(f"{result['path']}: {result['demos']} demos, {result['clips']} clips, {result['steps']} steps, "
-          f"{result['duration_s']:.1f} s")
+    print(
+        f"{result['path']}: {result['demos']} demos, {result['clips']} clips, {result['steps']} steps, "
+        f"{result['duration_s']:.1f} s"
+    )
     print(f"  tasks: {', '.join(result['tasks'])}; cameras: {cams}")
     print(f"  alpha histogram (steps): {hist}")
-    print(f"  source: human {share['human']:.1%}, policy {share['policy']:.1%}, hold {share['hold']:.1%}; "
-          f"intervention steps {result['intervention_steps']}, pre-intervention {result['pre_intervention_steps']}")
+    print(
+        f"  source: human {share['human']:.1%}, policy {share['policy']:.1%}, hold {share['hold']:.1%}; "
+        f"intervention steps {result['intervention_steps']}, pre-intervention {result['pre_intervention_steps']}"
+    )
     for p in result["incomplete"]:
         print(f"  incomplete (never closed, ignored): {p}")
     for d in result["damaged"]:
@@ -64,8 +68,10 @@ def _verify(args: argparse.Namespace) -> int:
 
     files, problems, incomplete = verify(args.path)
     if not files:
-        print(f"{args.path}: no episodes (*.hdf5) to verify" + (f"; {len(incomplete)} incomplete" if incomplete else ""),
-              file=sys.stderr)
+        print(
+            f"{args.path}: no episodes (*.hdf5) to verify" + (f"; {len(incomplete)} incomplete" if incomplete else ""),
+            file=sys.stderr,
+        )
         return 1
     bad = {p.path for p in problems}
     for f in files:
@@ -90,13 +96,18 @@ def _export(args: argparse.Namespace) -> int:
     elif not out.exists():
         writable_dir(out, "out", create=False)
     if args.format == "robomimic":
-        result = export_robomimic(args.path, args.out, valid_fraction=args.valid_fraction, seed=args.seed,
-                                  next_obs=args.next_obs)
+        result = export_robomimic(args.path, args.out, valid_fraction=args.valid_fraction, seed=args.seed, next_obs=args.next_obs)
     elif args.format == "lerobot":
         from copilot.recording.lerobot import LeRobotExportConfig, export_lerobot
 
-        cfg = LeRobotExportConfig(video=not args.images, codec=args.codec, crf=args.crf, trained_only=args.trained_only,
-                                  task=args.task, overwrite=bool(getattr(args, "force", False)))
+        cfg = LeRobotExportConfig(
+            video=not args.images,
+            codec=args.codec,
+            crf=args.crf,
+            trained_only=args.trained_only,
+            task=args.task,
+            overwrite=bool(getattr(args, "force", False)),
+        )
         result = export_lerobot(args.path, args.out, cfg)
     else:
         result = export_act(args.path, args.out)
@@ -138,15 +149,22 @@ def _add_dataset(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--valid-fraction", type=fraction, default=0.1, help="robomimic: share of demos in mask/valid")
     p.add_argument("--seed", type=non_negative_int, default=0, help="robomimic: seed of the train/valid split")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file (or write into a non-empty directory)")
-    p.add_argument("--next-obs", action=argparse.BooleanOptionalAction, default=True,
-                   help="robomimic: write next_obs/<key>, which robomimic's SequenceDataset loads by default "
-                        "(--no-next-obs: half the size, load with load_next_obs=False)")
+    p.add_argument(
+        "--next-obs",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="robomimic: write next_obs/<key>, which robomimic's SequenceDataset loads by default "
+        "(--no-next-obs: half the size, load with load_next_obs=False)",
+    )
     p.add_argument("--codec", choices=("h264", "av1"), default="h264", help="lerobot: video codec (PyAV)")
     p.add_argument("--crf", type=int_range(0, 63), default=18, help="lerobot: video quality, lower is closer to the frames")
     p.add_argument("--images", action="store_true", help="lerobot: cameras as PNG images in the parquet files, not videos")
-    p.add_argument("--trained-only", action="store_true",
-                   help="lerobot: keep only the steps copilot trains on (demo: human; clip: intervention), "
-                        "each contiguous run as its own episode")
+    p.add_argument(
+        "--trained-only",
+        action="store_true",
+        help="lerobot: keep only the steps copilot trains on (demo: human; clip: intervention), "
+        "each contiguous run as its own episode",
+    )
     p.add_argument("--task", default=None, help="lerobot: the task string of every episode (default: the recording's task)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_export)
@@ -225,8 +243,17 @@ def run_record_bench(
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
-    result.update({"duration_s": duration_s, "cycles": cycles, "cameras": cameras, "width": width,
-                   "height": height, "fps": fps, "rate_hz": rate_hz})
+    result.update(
+        {
+            "duration_s": duration_s,
+            "cycles": cycles,
+            "cameras": cameras,
+            "width": width,
+            "height": height,
+            "fps": fps,
+            "rate_hz": rate_hz,
+        }
+    )
     return result
 
 
@@ -258,11 +285,19 @@ async def _segments(session: Any, rec_cfg: Any, cam: dict[str, Any], segment: fl
     for _ in range(cycles):
         await asyncio.sleep(_SETTLE_S)
         await measure("without", segment - _SETTLE_S)
-        cams = [PatternCamera(f"cam{i}", width=cam["width"], height=cam["height"], fps=cam["fps"], noise=cam["noise"])
-                for i in range(cam["n"])]
+        cams = [
+            PatternCamera(f"cam{i}", width=cam["width"], height=cam["height"], fps=cam["fps"], noise=cam["noise"])
+            for i in range(cam["n"])
+        ]
         feed = CameraFeed(controller.bus, cams)
-        rec = Recorder(controller.bus, rec_cfg, follower_model=controller.pipeline.follower,
-                       leader_model=controller.pipeline.leader, cameras=feed.specs, sim=True)
+        rec = Recorder(
+            controller.bus,
+            rec_cfg,
+            follower_model=controller.pipeline.follower,
+            leader_model=controller.pipeline.leader,
+            cameras=feed.specs,
+            sim=True,
+        )
         tasks = [asyncio.create_task(feed.run()), asyncio.create_task(rec.run())]
         await asyncio.sleep(_SETTLE_S)
         controller.send(OperatorAction.RECORD_START, origin="bench")
@@ -313,7 +348,7 @@ def _read_back(root: Path) -> dict[str, Any]:
     for f in sorted(root.rglob("*.hdf5")):
         size += f.stat().st_size
         with h5py.File(f, "r") as h:
-            for key, ds in h["frame_seq"].items() if "frame_seq" in h else ():
+            for ds in h["frame_seq"].values() if "frame_seq" in h else ():
                 seq = np.asarray(ds)
                 seq = seq[seq >= 0]
                 frames += int(seq.size)
@@ -321,22 +356,38 @@ def _read_back(root: Path) -> dict[str, Any]:
                     d = np.diff(seq)
                     repeated += int(np.count_nonzero(d == 0))
                     skipped += int(np.sum(np.maximum(d - 1, 0)))
-    return {"frames_recorded": frames, "camera_frames_skipped": skipped, "camera_frames_repeated": repeated,
-            "bytes_written": size}
+    return {
+        "frames_recorded": frames,
+        "camera_frames_skipped": skipped,
+        "camera_frames_repeated": repeated,
+        "bytes_written": size,
+    }
 
 
 def _bench_record(args: argparse.Namespace) -> int:
-    result = run_record_bench(args.duration, cycles=args.cycles, cameras=args.cameras, width=args.width,
-                              height=args.height, fps=args.fps, rate_hz=args.rate, noise=args.noise,
-                              out_dir=args.dir)
+    result = run_record_bench(
+        args.duration,
+        cycles=args.cycles,
+        cameras=args.cameras,
+        width=args.width,
+        height=args.height,
+        fps=args.fps,
+        rate_hz=args.rate,
+        noise=args.noise,
+        out_dir=args.dir,
+    )
     _emit(result, args.json)
     return 0
 
 
 def _add_bench(bench: argparse._SubParsersAction) -> None:
     p = bench.add_parser("record", help="control-loop period p99 without and with the recorder, in one run")
-    p.add_argument("--duration", type=positive_float, default=60.0,
-                   help="measured time, all segments together [s]; half of it records (1200: the 10 min soak)")
+    p.add_argument(
+        "--duration",
+        type=positive_float,
+        default=60.0,
+        help="measured time, all segments together [s]; half of it records (1200: the 10 min soak)",
+    )
     p.add_argument("--cycles", type=positive_int, default=None, help="(without, with) segment pairs (default: one per 20 s)")
     p.add_argument("--cameras", type=non_negative_int, default=2, help="generated cameras")
     p.add_argument("--width", type=positive_int, default=320, help="camera image width [px]")

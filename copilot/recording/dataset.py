@@ -18,9 +18,10 @@ from __future__ import annotations
 import json
 import math
 from collections import Counter
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import h5py
 import numpy as np
@@ -28,6 +29,7 @@ from numpy.typing import NDArray
 
 from copilot import jsonio
 from copilot.errors import DatasetError
+from copilot.messages import Source
 from copilot.recording.schema import (
     EXTENSION,
     FILE_ATTRS,
@@ -42,7 +44,6 @@ from copilot.recording.schema import (
     TMP_SUFFIX,
     check_version,
 )
-from copilot.messages import Source
 
 __all__ = [
     "Problem",
@@ -411,7 +412,11 @@ def _copy_images(src: h5py.Dataset, dst_group: h5py.Group, name: str, shift: NDA
     ``shift``: frame i of the copy is frame ``shift[i]`` of ``src`` (one frame per chunk).
     """
     dst = dst_group.create_dataset(
-        name, shape=src.shape, dtype=src.dtype, chunks=src.chunks, compression=src.compression,
+        name,
+        shape=src.shape,
+        dtype=src.dtype,
+        chunks=src.chunks,
+        compression=src.compression,
         compression_opts=src.compression_opts,
     )
     for i in range(src.shape[0]):

@@ -49,10 +49,11 @@ import contextlib
 import json
 import os
 import shutil
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import h5py
 import numpy as np
@@ -178,7 +179,10 @@ def feature_stats(x: NDArray, *, image: bool = False) -> dict[str, NDArray]:
     else:
         v = np.asarray(x, dtype=np.float64).reshape(x.shape[0], -1)
     out: dict[str, NDArray] = {
-        "min": v.min(axis=0), "max": v.max(axis=0), "mean": v.mean(axis=0), "std": v.std(axis=0),
+        "min": v.min(axis=0),
+        "max": v.max(axis=0),
+        "mean": v.mean(axis=0),
+        "std": v.std(axis=0),
         "count": np.array([x.shape[0]], dtype=np.int64),
     }
     qs = np.quantile(v, QUANTILES, axis=0)
@@ -343,8 +347,10 @@ def _layout(files: Sequence[Path]) -> dict[str, Any]:
             continue
         for key in ("joints", "extra", "cameras", "rate_hz"):
             if this[key] != first[key]:
-                raise DatasetError(f"{f}: {key} {this[key]!r} differs from the first episode's {first[key]!r}; "
-                                   "one LeRobot dataset needs one layout (export these separately)")
+                raise DatasetError(
+                    f"{f}: {key} {this[key]!r} differs from the first episode's {first[key]!r}; "
+                    "one LeRobot dataset needs one layout (export these separately)"
+                )
     assert first is not None
     fps = first["rate_hz"]
     if not (fps > 0 and abs(fps - round(fps)) < 1e-6):
@@ -360,16 +366,29 @@ def _features(layout: dict[str, Any], cfg: LeRobotExportConfig) -> dict[str, dic
         ACTION: {"dtype": "float32", "shape": [len(names)], "names": names},
     }
     if layout["extra"]:
-        feats[ENV_STATE] = {"dtype": "float32", "shape": [layout["extra"]],
-                            "names": [f"extra_{i}" for i in range(layout["extra"])]}
+        feats[ENV_STATE] = {
+            "dtype": "float32",
+            "shape": [layout["extra"]],
+            "names": [f"extra_{i}" for i in range(layout["extra"])],
+        }
     for cam, (h, w) in layout["cameras"].items():
-        ft: dict[str, Any] = {"dtype": "video" if cfg.video else "image", "shape": [h, w, 3],
-                              "names": ["height", "width", "channels"]}
+        ft: dict[str, Any] = {
+            "dtype": "video" if cfg.video else "image",
+            "shape": [h, w, 3],
+            "names": ["height", "width", "channels"],
+        }
         if cfg.video:
             ft["info"] = {
-                "video.height": h, "video.width": w, "video.codec": cfg.codec, "video.pix_fmt": "yuv420p",
-                "is_depth_map": False, "video.fps": layout["fps"], "video.channels": 3,
-                "video.g": cfg.gop, "video.crf": cfg.crf, "has_audio": False,
+                "video.height": h,
+                "video.width": w,
+                "video.codec": cfg.codec,
+                "video.pix_fmt": "yuv420p",
+                "is_depth_map": False,
+                "video.fps": layout["fps"],
+                "video.channels": 3,
+                "video.g": cfg.gop,
+                "video.crf": cfg.crf,
+                "has_audio": False,
             }
         feats[IMAGE_PREFIX + cam] = ft
     feats |= {
@@ -498,8 +517,9 @@ def _export(path: str | Path, out: Path, tmp: Path, cfg: LeRobotExportConfig) ->
     fps = layout["fps"]
     odd = {c: hw for c, hw in layout["cameras"].items() if hw[0] % 2 or hw[1] % 2}
     if cfg.video and odd:
-        raise DatasetError(f"cameras {odd} have an odd height or width, which yuv420p video cannot hold; "
-                           "export them as images (--images)")
+        raise DatasetError(
+            f"cameras {odd} have an odd height or width, which yuv420p video cannot hold; export them as images (--images)"
+        )
     feats = _features(layout, cfg)
     cams = list(layout["cameras"])
     tasks = list(dict.fromkeys(s.task for s in segments))
@@ -526,8 +546,10 @@ def _export(path: str | Path, out: Path, tmp: Path, cfg: LeRobotExportConfig) ->
             images = {c: h[f"{IMAGE_GROUP}/{c}"] for c in cams}  # read a block at a time, never whole
             fi = np.arange(n, dtype=np.int64)
             cols |= {
-                "timestamp": (fi / fps).astype(np.float32), "frame_index": fi,
-                "episode_index": np.full(n, ep, np.int64), "index": total + fi,
+                "timestamp": (fi / fps).astype(np.float32),
+                "frame_index": fi,
+                "episode_index": np.full(n, ep, np.int64),
+                "index": total + fi,
                 "task_index": np.full(n, task_index[seg.task], np.int64),
             }
             # per-episode stats
@@ -556,9 +578,13 @@ def _export(path: str | Path, out: Path, tmp: Path, cfg: LeRobotExportConfig) ->
                 writer = pq.ParquetWriter(p, schema, compression="snappy")
             writer.write_table(table.cast(schema), row_group_size=max(n, 1))
             row: dict[str, Any] = {
-                "episode_index": ep, "tasks": [seg.task], "length": n,
-                "data/chunk_index": data_roll.chunk, "data/file_index": data_roll.file,
-                "dataset_from_index": total, "dataset_to_index": total + n,
+                "episode_index": ep,
+                "tasks": [seg.task],
+                "length": n,
+                "data/chunk_index": data_roll.chunk,
+                "data/file_index": data_roll.file,
+                "dataset_from_index": total,
+                "dataset_to_index": total + n,
             }
             data_roll.size += table.nbytes
             data_roll.frames += n
@@ -578,8 +604,10 @@ def _export(path: str | Path, out: Path, tmp: Path, cfg: LeRobotExportConfig) ->
                     roll.frames += n
                     roll.size = videos[c].bytes  # the encoder may hold frames back: a lower bound
                     row |= {
-                        f"videos/{key}/chunk_index": roll.chunk, f"videos/{key}/file_index": roll.file,
-                        f"videos/{key}/from_timestamp": start / fps, f"videos/{key}/to_timestamp": (start + n) / fps,
+                        f"videos/{key}/chunk_index": roll.chunk,
+                        f"videos/{key}/file_index": roll.file,
+                        f"videos/{key}/from_timestamp": start / fps,
+                        f"videos/{key}/to_timestamp": (start + n) / fps,
                     }
             row |= {"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0}
             for k, st in ep_stats.items():
@@ -597,8 +625,7 @@ def _export(path: str | Path, out: Path, tmp: Path, cfg: LeRobotExportConfig) ->
             v.close()
 
     # global stats over all the data
-    stats = {k: feature_stats(np.concatenate(v).reshape(total, -1)) for k, v in all_cols.items()
-             if feats[k]["dtype"] != "string"}
+    stats = {k: feature_stats(np.concatenate(v).reshape(total, -1)) for k, v in all_cols.items() if feats[k]["dtype"] != "string"}
     for c in cams:
         stats[IMAGE_PREFIX + c] = histogram_stats(image_hist[c], image_count[c])
     (tmp / STATS_PATH).write_text(jsonio.dumps(_jsonable(stats), indent=2))
@@ -625,8 +652,15 @@ def _export(path: str | Path, out: Path, tmp: Path, cfg: LeRobotExportConfig) ->
     if out.exists():
         shutil.rmtree(out) if out.is_dir() else out.unlink()
     tmp.rename(out)
-    return {"out": str(out), "episodes": len(segments), "frames": total, "fps": fps, "tasks": tasks,
-            "cameras": cams, "video": cfg.codec if cfg.video else "png"}
+    return {
+        "out": str(out),
+        "episodes": len(segments),
+        "frames": total,
+        "fps": fps,
+        "tasks": tasks,
+        "cameras": cams,
+        "video": cfg.codec if cfg.video else "png",
+    }
 
 
 # --------------------------------------------------------------------------------------- read
@@ -768,11 +802,12 @@ def read_lerobot(root: str | Path, *, cameras: Sequence[str] = ()) -> Iterator[L
         if n != ep["length"]:
             raise DatasetError(f"{p}: episode {ep['episode_index']} has {n} rows, its metadata says {ep['length']}")
 
-        def vec(key: str, dim: int | None = None) -> NDArray[np.float32]:
+        def vec(key: str, dim: int | None = None, rows: pa.Table = rows, n: int = n) -> NDArray[np.float32]:
             if key not in rows.column_names:
                 return np.zeros((n, dim or 0), np.float32)
-            return np.asarray(rows.column(key).combine_chunks().flatten().to_numpy(zero_copy_only=False),
-                              dtype=np.float32).reshape(n, -1)
+            return np.asarray(
+                rows.column(key).combine_chunks().flatten().to_numpy(zero_copy_only=False), dtype=np.float32
+            ).reshape(n, -1)
 
         state, action = vec(STATE), vec(ACTION)
         env = vec(ENV_STATE, 0)
@@ -791,17 +826,25 @@ def read_lerobot(root: str | Path, *, cameras: Sequence[str] = ()) -> Iterator[L
         for cam in cameras:
             key = IMAGE_PREFIX + cam
             if feats[key]["dtype"] == "video":
-                vp = root / info["video_path"].format(video_key=key, chunk_index=ep[f"videos/{key}/chunk_index"],
-                                                      file_index=ep[f"videos/{key}/file_index"])
+                vp = root / info["video_path"].format(
+                    video_key=key, chunk_index=ep[f"videos/{key}/chunk_index"], file_index=ep[f"videos/{key}/file_index"]
+                )
                 if not vp.is_file():
                     raise DatasetError(f"{vp}: video file missing")
                 images[cam] = decode_video(vp, ep[f"videos/{key}/from_timestamp"] + ts, 0.5 / fps)
             else:
                 images[cam] = _decode_png(rows.column(key))
         yield LeRobotEpisode(
-            index=int(ep["episode_index"]), kind=str(ep.get("copilot/kind") or "demo"),
+            index=int(ep["episode_index"]),
+            kind=str(ep.get("copilot/kind") or "demo"),
             name=f"episode_{int(ep['episode_index']):06d}",
             task=task_names.get(int(rows.column("task_index")[0].as_py()), "") if n else "",
-            fps=fps, state=state, action=action, env_state=env, intervention=intervention, source=source,
-            state_names=names, images=images,
+            fps=fps,
+            state=state,
+            action=action,
+            env_state=env,
+            intervention=intervention,
+            source=source,
+            state_names=names,
+            images=images,
         )

@@ -28,9 +28,10 @@ import importlib
 import importlib.metadata
 import uuid
 from collections import deque
-from datetime import datetime, timezone
+from collections.abc import Sequence
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from copilot.bus import Bus
 from copilot.clock import MONOTONIC, Clock
@@ -337,7 +338,7 @@ class Recorder:
         meta = EpisodeMeta(
             kind=kind,
             alpha=mp.alpha if mp is not None else float("nan"),
-            start_time=datetime.now(timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z"),
+            start_time=datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z"),
             **self._base,  # type: ignore[arg-type]
         )
         self.writer.open(episode, self.root, meta, pre)
@@ -390,7 +391,12 @@ class Recorder:
         st = self.status(t)
         last = self._last_status
         changed = last is None or (st.recording, st.kind, st.demos, st.clips, st.dropped, st.error) != (
-            last.recording, last.kind, last.demos, last.clips, last.dropped, last.error
+            last.recording,
+            last.kind,
+            last.demos,
+            last.clips,
+            last.dropped,
+            last.error,
         )
         if force or changed or t - self._last_status_ns >= STATUS_PERIOD_NS:
             self.bus.recorder.publish(st)

@@ -8,9 +8,10 @@ people and for readers in other projects.
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from copilot.errors import DatasetError, SchemaVersionError
 from copilot.messages import Mode, Source

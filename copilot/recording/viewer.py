@@ -17,25 +17,36 @@ it the joint positions (lines) and commands (dots), then the gripper, over time,
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import h5py
 import numpy as np
 from numpy.typing import NDArray
 
 from copilot.errors import DatasetError
-from copilot.recording.schema import IMAGE_GROUP, MODE_CODES
 from copilot.messages import Mode
+from copilot.recording.schema import IMAGE_GROUP, MODE_CODES
 
 __all__ = ["EpisodeView", "load_episode", "pick_episode", "plot", "view", "SHADE"]
 
 # BGR colours of the plot's shading and frame borders
 SHADE = {"intervention": (200, 200, 255), "pre": (170, 220, 255), "hold": (215, 215, 215)}
 _BORDER = {"intervention": (40, 40, 220), "pre": (0, 140, 255)}
-_JOINT_COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
-                  (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]  # RGB (tab10)
+_JOINT_COLOURS = [
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (127, 127, 127),
+    (188, 189, 34),
+    (23, 190, 207),
+]  # RGB (tab10)
 _HOLD = MODE_CODES[Mode.HOLD]
 
 
@@ -107,20 +118,27 @@ def load_episode(path: str | Path, frames: Sequence[int] | None = None) -> Episo
         if picks.size and (picks[0] < 0 or picks[-1] >= n):
             raise DatasetError(f"{p}: frames {picks.tolist()} out of range 0 .. {n - 1}")
         return EpisodeView(
-            path=p, kind=str(h.attrs.get("kind", "")), t=(t_ns - t_ns[0]) / 1e9,
+            path=p,
+            kind=str(h.attrs.get("kind", "")),
+            t=(t_ns - t_ns[0]) / 1e9,
             joints=tuple(names) or tuple(f"joint{i}" for i in range(q.shape[1])),
-            q=q, q_cmd=np.asarray(h["action/q"], dtype=np.float64), q_policy=np.asarray(h["policy/q"], dtype=np.float64),
+            q=q,
+            q_cmd=np.asarray(h["action/q"], dtype=np.float64),
+            q_policy=np.asarray(h["policy/q"], dtype=np.float64),
             gripper=np.asarray(h["obs/gripper"], dtype=np.float64),
             gripper_cmd=np.asarray(h["action/gripper"], dtype=np.float64),
             gripper_policy=np.asarray(h["policy/gripper"], dtype=np.float64),
-            mode=np.asarray(h["mode"]), source=np.asarray(h["source"]),
+            mode=np.asarray(h["mode"]),
+            source=np.asarray(h["source"]),
             intervention=np.asarray(h["intervention"]).astype(bool),
             pre=np.asarray(h["pre_intervention"]).astype(bool) if "pre_intervention" in h else np.zeros(n, bool),
             alpha=np.asarray(h["map/alpha"], dtype=np.float64),
             cameras=tuple(cams),
             frame_hw=tuple(h[f"{IMAGE_GROUP}/{cams[0]}"].shape[1:3]) if cams else (0, 0),
-            images={c: np.stack([h[f"{IMAGE_GROUP}/{c}"][int(i)] for i in picks]) if picks.size
-                    else np.zeros((0, 0, 0, 3), np.uint8) for c in cams},
+            images={
+                c: np.stack([h[f"{IMAGE_GROUP}/{c}"][int(i)] for i in picks]) if picks.size else np.zeros((0, 0, 0, 3), np.uint8)
+                for c in cams
+            },
             frames=picks,
         )
 
@@ -167,8 +185,12 @@ def view(path: str | Path, *, episode: int = 0, save: str | Path | None = None) 
     steps = np.arange(n)
 
     def column(entity: str, values: NDArray) -> None:
-        rr.send_columns(entity, indexes=[rr.TimeColumn("time", duration=ep.t), rr.TimeColumn("step", sequence=steps)],
-                        columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)), recording=rec)
+        rr.send_columns(
+            entity,
+            indexes=[rr.TimeColumn("time", duration=ep.t), rr.TimeColumn("step", sequence=steps)],
+            columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)),
+            recording=rec,
+        )
 
     for j, name in enumerate(ep.joints):
         column(f"joints/{name}/observed", ep.q[:, j])
@@ -204,8 +226,12 @@ def _shade_runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
 
 
 def _panel(
-    img: NDArray[np.uint8], box: tuple[int, int, int, int], ep: EpisodeView,
-    series: list[tuple[NDArray, NDArray, tuple[int, int, int]]], title: str, span: tuple[float, float] | None = None,
+    img: NDArray[np.uint8],
+    box: tuple[int, int, int, int],
+    ep: EpisodeView,
+    series: list[tuple[NDArray, NDArray, tuple[int, int, int]]],
+    title: str,
+    span: tuple[float, float] | None = None,
 ) -> None:
     """Draw a trace panel in ``box`` (x0, y0, x1, y1): shading first, then each (values, commands, RGB
     colour), over the data's range or at least ``span``."""
@@ -260,8 +286,13 @@ def plot_layout(width: int, cameras: int, frames: int, hw: tuple[int, int]) -> d
     left, right = 50, width - 10
     joints = (left, sheet_h + 10, right, sheet_h + 10 + 260)
     gripper = (left, joints[3] + 30, right, joints[3] + 30 + 120)
-    return {"sheet": (0, 0, width, sheet_h), "joints": joints, "gripper": gripper, "cell": (cell_w, cell_h, 0, 0),
-            "size": (width, gripper[3] + 40, 0, 0)}
+    return {
+        "sheet": (0, 0, width, sheet_h),
+        "joints": joints,
+        "gripper": gripper,
+        "cell": (cell_w, cell_h, 0, 0),
+        "size": (width, gripper[3] + 40, 0, 0),
+    }
 
 
 def plot(path: str | Path, png: str | Path, *, frames: int = 6, width: int = 1200) -> dict[str, Any]:
@@ -291,7 +322,9 @@ def plot(path: str | Path, png: str | Path, *, frames: int = 6, width: int = 120
         cv2.putText(img, cam, (4, y + 14), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
         for col, i in enumerate(picks):
             x = col * cell_w
-            tile = cv2.resize(np.ascontiguousarray(stack[col][:, :, ::-1]), (cell_w - 6, cell_h - 6), interpolation=cv2.INTER_AREA)
+            tile = cv2.resize(
+                np.ascontiguousarray(stack[col][:, :, ::-1]), (cell_w - 6, cell_h - 6), interpolation=cv2.INTER_AREA
+            )
             img[y + 20 + 3 : y + 20 + cell_h - 3, x + 3 : x + cell_w - 3] = tile
             flag = "intervention" if ep.intervention[i] else "pre" if ep.pre[i] else None
             if flag:
@@ -306,5 +339,13 @@ def plot(path: str | Path, png: str | Path, *, frames: int = 6, width: int = 120
     out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out), img):
         raise DatasetError(f"{out}: OpenCV could not write the PNG")
-    return {"png": str(out), "steps": n, "duration_s": round(float(ep.t[-1]), 3), "cameras": list(ep.cameras),
-            "frames": len(picks), "intervention_steps": int(ep.intervention.sum()), "width": w, "height": h}
+    return {
+        "png": str(out),
+        "steps": n,
+        "duration_s": round(float(ep.t[-1]), 3),
+        "cameras": list(ep.cameras),
+        "frames": len(picks),
+        "intervention_steps": int(ep.intervention.sum()),
+        "width": w,
+        "height": h,
+    }

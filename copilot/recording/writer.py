@@ -29,9 +29,10 @@ import math
 import os
 import threading
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import h5py
 import numpy as np
@@ -90,6 +91,8 @@ def _breathe() -> None:
     row (several ms); a short GIL-free wait between them keeps each stretch to one call.
     """
     _NEVER.wait(_BREATHE_S)
+
+
 _IMAGE_GROW = 256  # image datasets are grown this many frames at a time (shrunk at close)
 
 
@@ -436,8 +439,13 @@ class EpisodeFile:
             self._add(h, f"{FRAME_SEQ_GROUP}/{cam.name}", "int64", ())
             shape = (cam.height, cam.width, 3)
             ds = h.create_dataset(
-                f"{IMAGE_GROUP}/{cam.name}", shape=(0, *shape), maxshape=(None, *shape), dtype="uint8",
-                chunks=(1, *shape), compression="gzip", compression_opts=IMAGE_DEFLATE_LEVEL,
+                f"{IMAGE_GROUP}/{cam.name}",
+                shape=(0, *shape),
+                maxshape=(None, *shape),
+                dtype="uint8",
+                chunks=(1, *shape),
+                compression="gzip",
+                compression_opts=IMAGE_DEFLATE_LEVEL,
             )
             ds.attrs["layout"] = "HWC RGB"
             self._images.append(ds)
@@ -448,8 +456,12 @@ class EpisodeFile:
 
     def _add(self, h: h5py.File, name: str, dtype: str, trailing: tuple[int, ...]) -> None:
         ds = h.create_dataset(
-            name, shape=(0, *trailing), maxshape=(None, *trailing), dtype=dtype,
-            chunks=(_ROW_CHUNK, *trailing), fletcher32=True,
+            name,
+            shape=(0, *trailing),
+            maxshape=(None, *trailing),
+            dtype=dtype,
+            chunks=(_ROW_CHUNK, *trailing),
+            fletcher32=True,
         )
         self._names.append(name)
         self._sets.append(ds)
@@ -478,14 +490,29 @@ class EpisodeFile:
         ee_pos, ee_quat = self.kin.ee(fs.q if fs is not None else None)
         h_pos, h_quat = self.kin.handle(ls)
         row: list[Any] = [
-            step.t_ns, MODE_CODES[step.mode], SOURCE_CODES[source], human, pre,
-            _fit(cmd.q, n) if cmd else _nan(n), cmd.gripper if cmd else math.nan,
-            _fit(fs.q, n) if fs else _nan(n), _fit(fs.dq, n) if fs else _nan(n), fs.gripper if fs else math.nan,
-            ee_pos, ee_quat,
-            _fit(ls.q, m) if ls else _nan(m), h_pos, h_quat,
-            mp.alpha if mp else math.nan, mp.c_t if mp else _NAN3,
-            _fit(pol.q, n) if pol else _nan(n), pol.gripper if pol else math.nan,
-            ls.t_ns if ls else 0, fs.t_ns if fs else 0, cmd.t_ns if cmd else 0, pol.t_ns if pol else 0,
+            step.t_ns,
+            MODE_CODES[step.mode],
+            SOURCE_CODES[source],
+            human,
+            pre,
+            _fit(cmd.q, n) if cmd else _nan(n),
+            cmd.gripper if cmd else math.nan,
+            _fit(fs.q, n) if fs else _nan(n),
+            _fit(fs.dq, n) if fs else _nan(n),
+            fs.gripper if fs else math.nan,
+            ee_pos,
+            ee_quat,
+            _fit(ls.q, m) if ls else _nan(m),
+            h_pos,
+            h_quat,
+            mp.alpha if mp else math.nan,
+            mp.c_t if mp else _NAN3,
+            _fit(pol.q, n) if pol else _nan(n),
+            pol.gripper if pol else math.nan,
+            ls.t_ns if ls else 0,
+            fs.t_ns if fs else 0,
+            cmd.t_ns if cmd else 0,
+            pol.t_ns if pol else 0,
         ]
         for frame in step.frames:
             row += [frame.t_ns, frame.seq] if frame is not None else [0, -1]
@@ -830,4 +857,3 @@ class WriterThread:
             f.abort()
             self._events.append(WriterEvent(episode, f.meta.kind, "failed", f.path, f.steps, error))
         self._files.clear()
-

@@ -179,9 +179,7 @@ def _gripper_of(model: mujoco.MjModel, layout: SceneLayout) -> Gripper:
         fingers.append(int(model.jnt_bodyid[jid]))
     fingers = sorted(set(fingers))
     if len(fingers) < 2:
-        raise ConfigError(
-            f"the tasks need a gripper with two moving fingers; this follower has {len(fingers)} gripper bodies"
-        )
+        raise ConfigError(f"the tasks need a gripper with two moving fingers; this follower has {len(fingers)} gripper bodies")
     data = mujoco.MjData(model)
     data.qpos[layout.gripper_qpos_adr] = layout.gripper_open
     mujoco.mj_kinematics(model, data)
@@ -258,7 +256,7 @@ class Task(abc.ABC):
     upright: ClassVar[tuple[str, ...]] = ()
 
     @property
-    def workspace(self) -> "Region":
+    def workspace(self) -> Region:
         """The part of the table where the task happens (objects, fixtures, goals) [m]: the rig
         centres the task workspace on it."""
         return Region(x=(0.4, 0.6), y=(-0.2, 0.2))
@@ -279,7 +277,7 @@ class Task(abc.ABC):
         self._finger_open = np.zeros(0)
         self._finger_span = np.zeros(0)
 
-    def preset(self, layout: dict[str, Placement]) -> "Task":
+    def preset(self, layout: dict[str, Placement]) -> Task:
         """Build the scene with everything already at ``layout`` (the model's initial state).
 
         For a scene built where this process cannot reach its state (a follower's physics
@@ -373,7 +371,7 @@ class Task(abc.ABC):
         return spec.worldbody.add_geom(**_FIXTURE, **kw)
 
     # ------------------------------------------------------------------ binding
-    def attach(self, model: mujoco.MjModel, layout: SceneLayout) -> "Task":
+    def attach(self, model: mujoco.MjModel, layout: SceneLayout) -> Task:
         """Resolve the task's names in the compiled ``model``; returns self.
 
         Raises:
@@ -580,8 +578,16 @@ class Task(abc.ABC):
         return self.in_gripper(data, name) and self.height(data, name) >= self.pick_rise
 
     def put(
-        self, obj: str, x: float, y: float, z: float, *, yaw: float | None = None, fine: float | None = None,
-        clearance: float = 0.03, align: float | None = None,
+        self,
+        obj: str,
+        x: float,
+        y: float,
+        z: float,
+        *,
+        yaw: float | None = None,
+        fine: float | None = None,
+        clearance: float = 0.03,
+        align: float | None = None,
     ) -> tuple[Waypoint, ...]:
         """The expert's placement of the held ``obj`` with its origin at (x, y, z) [m], then release.
 
@@ -602,13 +608,11 @@ class Task(abc.ABC):
         ]
         if fine is not None:
             up = 0.5 * clearance if align is None else align
-            wps.append(Waypoint(target=[x, y, z + up], point=obj, yaw=yaw, gripper=1.0, alpha=0.5, tol=fine,
-                                label="align"))
+            wps.append(Waypoint(target=[x, y, z + up], point=obj, yaw=yaw, gripper=1.0, alpha=0.5, tol=fine, label="align"))
         wps += [
             Waypoint(target=[x, y, z], point=obj, yaw=yaw, gripper=1.0, alpha=alpha, tol=0.006, label="lower"),
             Waypoint(target=[x, y, z], point=obj, gripper=0.0, alpha=alpha, tol=0.03, dwell_s=0.4, label="open"),
-            Waypoint(target=[x, y, z + 0.03 + 0.05 * (fine is None)], gripper=0.0, alpha=alpha, tol=0.01,
-                     label="retreat"),
+            Waypoint(target=[x, y, z + 0.03 + 0.05 * (fine is None)], gripper=0.0, alpha=alpha, tol=0.01, label="retreat"),
         ]
         return tuple(wps)
 
@@ -678,8 +682,9 @@ class Region:
         return self.x[0] - tol <= x <= self.x[1] + tol and self.y[0] - tol <= y <= self.y[1] + tol
 
 
-def add_open_box(task: Task, body: mujoco.MjsBody, *, inner: float, wall: float, height: float,
-                 floor: float, rgba: list[float]) -> None:
+def add_open_box(
+    task: Task, body: mujoco.MjsBody, *, inner: float, wall: float, height: float, floor: float, rgba: list[float]
+) -> None:
     """A square container on ``body`` (a fixture): a floor and four walls.
 
     Args:
@@ -689,13 +694,23 @@ def add_open_box(task: Task, body: mujoco.MjsBody, *, inner: float, wall: float,
         floor: floor thickness [m].
         rgba: colour.
     """
-    task.fixture_geom(body, type=mujoco.mjtGeom.mjGEOM_BOX, size=[inner + wall, inner + wall, 0.5 * floor],
-                      pos=[0.0, 0.0, 0.5 * floor], rgba=rgba)
+    task.fixture_geom(
+        body,
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[inner + wall, inner + wall, 0.5 * floor],
+        pos=[0.0, 0.0, 0.5 * floor],
+        rgba=rgba,
+    )
     c = inner + 0.5 * wall
-    for dx, dy, sx, sy in ((c, 0.0, 0.5 * wall, inner + wall), (-c, 0.0, 0.5 * wall, inner + wall),
-                           (0.0, c, inner, 0.5 * wall), (0.0, -c, inner, 0.5 * wall)):
-        task.fixture_geom(body, type=mujoco.mjtGeom.mjGEOM_BOX, size=[sx, sy, 0.5 * height],
-                          pos=[dx, dy, 0.5 * height], rgba=rgba)
+    for dx, dy, sx, sy in (
+        (c, 0.0, 0.5 * wall, inner + wall),
+        (-c, 0.0, 0.5 * wall, inner + wall),
+        (0.0, c, inner, 0.5 * wall),
+        (0.0, -c, inner, 0.5 * wall),
+    ):
+        task.fixture_geom(
+            body, type=mujoco.mjtGeom.mjGEOM_BOX, size=[sx, sy, 0.5 * height], pos=[dx, dy, 0.5 * height], rgba=rgba
+        )
 
 
 def inside_box(p: FloatArray, centre: FloatArray, inner: float, margin: float, top: float) -> bool:

@@ -75,17 +75,25 @@ class CanTask(Task):
         c = self.config
         bx, by = c.bin_xy
         r = c.bin_inner + c.bin_wall
-        return Region(x=(min(c.spawn.x[0], bx - r), max(c.spawn.x[1], bx + r)),
-                      y=(min(c.spawn.y[0], by - r), max(c.spawn.y[1], by + r)))
+        return Region(
+            x=(min(c.spawn.x[0], bx - r), max(c.spawn.x[1], bx + r)), y=(min(c.spawn.y[0], by - r), max(c.spawn.y[1], by + r))
+        )
 
     def build_objects(self, spec: mujoco.MjSpec) -> None:
         c = self.config
         can = self.add_object(spec, "can", c.half_height)
-        self.object_geom(can, name="can_geom", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
-                         size=[c.radius, c.half_height, 0.0], mass=c.mass, rgba=[0.75, 0.12, 0.1, 1.0])
+        self.object_geom(
+            can,
+            name="can_geom",
+            type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+            size=[c.radius, c.half_height, 0.0],
+            mass=c.mass,
+            rgba=[0.75, 0.12, 0.1, 1.0],
+        )
         bin_ = self.add_fixture(spec, "bin")
-        add_open_box(self, bin_, inner=c.bin_inner, wall=c.bin_wall, height=c.bin_height, floor=c.bin_floor,
-                     rgba=[0.3, 0.45, 0.7, 1.0])
+        add_open_box(
+            self, bin_, inner=c.bin_inner, wall=c.bin_wall, height=c.bin_height, floor=c.bin_floor, rgba=[0.3, 0.45, 0.7, 1.0]
+        )
 
     def sample(self, rng: np.random.Generator) -> dict[str, Placement]:
         x, y = self.config.spawn.draw(rng)
@@ -123,8 +131,9 @@ class CanTask(Task):
         if holding or self._in_bin(data, margin=0.0, above=0.15):
             # The bin is wide: the placement is coarse work at alpha 2.0.
             low = self.table_z + c.bin_floor + c.half_height + 0.025
-            return Plan(key="place:can", index=1, stage=1,
-                        waypoints=self.put("can", b[0], b[1], low, clearance=c.bin_height + 0.02))
+            return Plan(
+                key="place:can", index=1, stage=1, waypoints=self.put("can", b[0], b[1], low, clearance=c.bin_height + 0.02)
+            )
         if self.tilt(data, "can") > math.pi / 4:
             # Knocked over: grasp across the lying can, the fingers closing across its axis.
             axis = data.xmat[self.body("can")].reshape(3, 3)[:, 2]

@@ -88,11 +88,24 @@ class CubesTask(Task):
         c = self.config
         for colour, rgba in COLOURS.items():
             cube = self.add_object(spec, f"{colour}_cube", c.cube_half)
-            self.object_geom(cube, name=f"{colour}_cube_geom", type=mujoco.mjtGeom.mjGEOM_BOX,
-                             size=[c.cube_half] * 3, mass=c.cube_mass, rgba=rgba)
+            self.object_geom(
+                cube,
+                name=f"{colour}_cube_geom",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=[c.cube_half] * 3,
+                mass=c.cube_mass,
+                rgba=rgba,
+            )
             box = self.add_fixture(spec, f"{colour}_box")
-            add_open_box(self, box, inner=c.box_inner, wall=c.box_wall, height=c.box_height, floor=c.box_floor,
-                         rgba=[0.5 * v for v in rgba[:3]] + [1.0])
+            add_open_box(
+                self,
+                box,
+                inner=c.box_inner,
+                wall=c.box_wall,
+                height=c.box_height,
+                floor=c.box_floor,
+                rgba=[0.5 * v for v in rgba[:3]] + [1.0],
+            )
 
     def _footprint(self, name: str) -> float:
         """Radius of a circle around an object's footprint [m]."""
@@ -110,8 +123,7 @@ class CubesTask(Task):
             for n in names:
                 x, y = c.area.draw(rng)
                 ok = all(
-                    math.hypot(x - p.x, y - p.y) >= self._footprint(n) + self._footprint(m) + c.gap
-                    for m, p in placed.items()
+                    math.hypot(x - p.x, y - p.y) >= self._footprint(n) + self._footprint(m) + c.gap for m, p in placed.items()
                 )
                 if not ok:
                     break
@@ -125,8 +137,7 @@ class CubesTask(Task):
     def _in_box(self, data: mujoco.MjData, colour: str, above: float) -> bool:
         c = self.config
         top = self.table_z + c.box_floor + c.cube_half + above
-        return inside_box(self.pos(data, f"{colour}_cube"), self.pos(data, f"{colour}_box"), c.box_inner,
-                          0.5 * c.cube_half, top)
+        return inside_box(self.pos(data, f"{colour}_cube"), self.pos(data, f"{colour}_box"), c.box_inner, 0.5 * c.cube_half, top)
 
     def sorted_cubes(self, data: mujoco.MjData) -> list[bool]:
         """For each colour in order: its cube is in its container and let go."""
@@ -159,8 +170,12 @@ class CubesTask(Task):
         if holding or self._in_box(data, colour, 0.1):
             b = self.pos(data, f"{colour}_box")
             low = self.table_z + c.box_floor + c.cube_half + 0.01
-            return Plan(key=f"place:{colour}", index=2 * i + 1, stage=stage,
-                        waypoints=self.put(cube, b[0], b[1], low, clearance=c.box_height + 0.02))
+            return Plan(
+                key=f"place:{colour}",
+                index=2 * i + 1,
+                stage=stage,
+                waypoints=self.put(cube, b[0], b[1], low, clearance=c.box_height + 0.02),
+            )
         # Close across two faces: the nearest of the cube's four face directions.
         face = self.yaw(data, cube) + math.pi / 2
         yaw = self.closing_yaw(data) + wrap_angle(face - self.closing_yaw(data), math.pi / 2)

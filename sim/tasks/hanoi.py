@@ -58,8 +58,10 @@ class HanoiConfig:
 
     def __post_init__(self) -> None:
         if not (0 < self.pole_radius < self.hole_radius < self.disk_radius):
-            raise ConfigError(f"HanoiConfig: need 0 < pole_radius < hole_radius < disk_radius, got "
-                              f"{self.pole_radius}, {self.hole_radius}, {self.disk_radius}")
+            raise ConfigError(
+                f"HanoiConfig: need 0 < pole_radius < hole_radius < disk_radius, got "
+                f"{self.pole_radius}, {self.hole_radius}, {self.disk_radius}"
+            )
         if self.segments < 8:
             raise ConfigError(f"HanoiConfig.segments must be >= 8, got {self.segments}")
         for name in ("disk_half", "disk_mass", "pole_height", "base_half", "lift"):
@@ -91,8 +93,10 @@ class HanoiTask(Task):
     @property
     def workspace(self) -> Region:
         c = self.config
-        return Region(x=(min(c.spawn.x[0], c.tower_x), max(c.spawn.x[1], c.tower_x)),
-                      y=(min(c.spawn.y[0], c.tower_y[0]), max(c.spawn.y[1], c.tower_y[1])))
+        return Region(
+            x=(min(c.spawn.x[0], c.tower_x), max(c.spawn.x[1], c.tower_x)),
+            y=(min(c.spawn.y[0], c.tower_y[0]), max(c.spawn.y[1], c.tower_y[1])),
+        )
 
     def build_objects(self, spec: mujoco.MjSpec) -> None:
         c = self.config
@@ -104,21 +108,45 @@ class HanoiTask(Task):
         mid = 0.5 * (c.disk_radius + c.hole_radius)
         for i in range(c.segments):
             a = 2 * math.pi * i / c.segments
-            self.object_geom(disk, name=f"disk_seg{i}", type=mujoco.mjtGeom.mjGEOM_BOX,
-                             size=[radial, half_w, c.disk_half], pos=[mid * math.cos(a), mid * math.sin(a), 0.0],
-                             quat=[math.cos(a / 2), 0.0, 0.0, math.sin(a / 2)], mass=c.disk_mass / c.segments,
-                             rgba=[0.15, 0.35, 0.85, 1.0])
+            self.object_geom(
+                disk,
+                name=f"disk_seg{i}",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=[radial, half_w, c.disk_half],
+                pos=[mid * math.cos(a), mid * math.sin(a), 0.0],
+                quat=[math.cos(a / 2), 0.0, 0.0, math.sin(a / 2)],
+                mass=c.disk_mass / c.segments,
+                rgba=[0.15, 0.35, 0.85, 1.0],
+            )
         tower = self.add_fixture(spec, "tower")
         cyl = mujoco.mjtGeom.mjGEOM_CYLINDER
-        self.fixture_geom(tower, name="tower_base", type=cyl, size=[0.06, c.base_half, 0.0], pos=[0.0, 0.0, c.base_half],
-                          rgba=[0.55, 0.4, 0.25, 1.0])
+        self.fixture_geom(
+            tower,
+            name="tower_base",
+            type=cyl,
+            size=[0.06, c.base_half, 0.0],
+            pos=[0.0, 0.0, c.base_half],
+            rgba=[0.55, 0.4, 0.25, 1.0],
+        )
         z = 2 * c.base_half
         for k, (r, h) in enumerate(c.stack):
-            self.fixture_geom(tower, name=f"tower_disk{k}", type=cyl, size=[r, h, 0.0], pos=[0.0, 0.0, z + h],
-                              rgba=[[0.85, 0.2, 0.2, 1.0], [0.95, 0.75, 0.15, 1.0]][k % 2])
+            self.fixture_geom(
+                tower,
+                name=f"tower_disk{k}",
+                type=cyl,
+                size=[r, h, 0.0],
+                pos=[0.0, 0.0, z + h],
+                rgba=[[0.85, 0.2, 0.2, 1.0], [0.95, 0.75, 0.15, 1.0]][k % 2],
+            )
             z += 2 * h
-        self.fixture_geom(tower, name="tower_pole", type=cyl, size=[c.pole_radius, 0.5 * c.pole_height, 0.0],
-                          pos=[0.0, 0.0, 2 * c.base_half + 0.5 * c.pole_height], rgba=[0.55, 0.4, 0.25, 1.0])
+        self.fixture_geom(
+            tower,
+            name="tower_pole",
+            type=cyl,
+            size=[c.pole_radius, 0.5 * c.pole_height, 0.0],
+            pos=[0.0, 0.0, 2 * c.base_half + 0.5 * c.pole_height],
+            rgba=[0.55, 0.4, 0.25, 1.0],
+        )
 
     def sample(self, rng: np.random.Generator) -> dict[str, Placement]:
         c = self.config
@@ -147,8 +175,10 @@ class HanoiTask(Task):
     def stages(self, data: mujoco.MjData) -> tuple[bool, bool]:
         c = self.config
         down = self.pos(data, "disk")[2] <= self.table_z + c.rest_on_stack + 0.01
-        return (self.grasped_and_lifted(data, "disk", c.lift),
-                self.threaded(data, 0.02) and down and not self.in_gripper(data, "disk"))
+        return (
+            self.grasped_and_lifted(data, "disk", c.lift),
+            self.threaded(data, 0.02) and down and not self.in_gripper(data, "disk"),
+        )
 
     def extra(self, data: mujoco.MjData) -> FloatArray:
         return np.concatenate([self.pos(data, "disk"), [self.tilt(data, "disk")], self.pos(data, "tower")[:2]])
@@ -164,8 +194,12 @@ class HanoiTask(Task):
             # Align with the disk's bottom 3 mm above the pole's top, thread it 1.5 cm onto the pole,
             # then let go: it slides down the pole.
             z = self.pole_top - 0.015 + c.disk_half
-            return Plan(key="place:disk", index=1, stage=1,
-                        waypoints=self.put("disk", t[0], t[1], z, fine=0.0006, clearance=0.03, align=0.018))
+            return Plan(
+                key="place:disk",
+                index=1,
+                stage=1,
+                waypoints=self.put("disk", t[0], t[1], z, fine=0.0006, clearance=0.03, align=0.018),
+            )
         d = self.grounded(data, "disk")
         z = self.grasp_height(d[2], d[2] + c.disk_half)
         return Plan(key="grasp:disk", index=0, stage=0, waypoints=self.pick(d[0], d[1], z))

@@ -57,8 +57,10 @@ class SquareConfig:
 
     def __post_init__(self) -> None:
         if not (0 < self.peg_half < self.hole_half < self.ring_half):
-            raise ConfigError(f"SquareConfig: need 0 < peg_half < hole_half < ring_half, got "
-                              f"{self.peg_half}, {self.hole_half}, {self.ring_half}")
+            raise ConfigError(
+                f"SquareConfig: need 0 < peg_half < hole_half < ring_half, got "
+                f"{self.peg_half}, {self.hole_half}, {self.ring_half}"
+            )
         for name in ("peg_height", "thickness", "handle_length", "handle_half_width", "mass", "lift", "down"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"SquareConfig.{name} must be > 0, got {getattr(self, name)}")
@@ -90,8 +92,9 @@ class SquareTask(Task):
         c = self.config
         px, py = c.peg_xy
         r = c.handle_offset + c.ring_half
-        return Region(x=(min(c.spawn.x[0], px) - r, max(c.spawn.x[1], px) + r),
-                      y=(min(c.spawn.y[0], py) - r, max(c.spawn.y[1], py) + r))
+        return Region(
+            x=(min(c.spawn.x[0], px) - r, max(c.spawn.x[1], px) + r), y=(min(c.spawn.y[0], py) - r, max(c.spawn.y[1], py) + r)
+        )
 
     def build_objects(self, spec: mujoco.MjSpec) -> None:
         c = self.config
@@ -102,14 +105,28 @@ class SquareTask(Task):
         wall = 0.5 * (c.ring_half - c.hole_half)
         mid = 0.5 * (c.ring_half + c.hole_half)
         m = c.mass / 6.0  # six boxes; the handle counts double (it is longer)
-        for i, (x, y, sx, sy) in enumerate(((mid, 0.0, wall, c.ring_half), (-mid, 0.0, wall, c.ring_half),
-                                            (0.0, mid, c.hole_half, wall), (0.0, -mid, c.hole_half, wall))):
+        for i, (x, y, sx, sy) in enumerate(
+            (
+                (mid, 0.0, wall, c.ring_half),
+                (-mid, 0.0, wall, c.ring_half),
+                (0.0, mid, c.hole_half, wall),
+                (0.0, -mid, c.hole_half, wall),
+            )
+        ):
             self.object_geom(nut, name=f"nut_side{i}", type=box, size=[sx, sy, h], pos=[x, y, 0.0], mass=m, rgba=colour)
-        self.object_geom(nut, name="nut_handle", type=box, size=[0.5 * c.handle_length, c.handle_half_width, h],
-                         pos=[c.handle_offset, 0.0, 0.0], mass=2 * m, rgba=colour)
+        self.object_geom(
+            nut,
+            name="nut_handle",
+            type=box,
+            size=[0.5 * c.handle_length, c.handle_half_width, h],
+            pos=[c.handle_offset, 0.0, 0.0],
+            mass=2 * m,
+            rgba=colour,
+        )
         peg = self.add_fixture(spec, "peg", 0.5 * c.peg_height)
-        self.fixture_geom(peg, name="peg_geom", type=box, size=[c.peg_half, c.peg_half, 0.5 * c.peg_height],
-                          rgba=[0.45, 0.45, 0.5, 1.0])
+        self.fixture_geom(
+            peg, name="peg_geom", type=box, size=[c.peg_half, c.peg_half, 0.5 * c.peg_height], rgba=[0.45, 0.45, 0.5, 1.0]
+        )
 
     def sample(self, rng: np.random.Generator) -> dict[str, Placement]:
         c = self.config
@@ -132,8 +149,7 @@ class SquareTask(Task):
 
     def stages(self, data: mujoco.MjData) -> tuple[bool, bool]:
         c = self.config
-        return (self.grasped_and_lifted(data, "nut", c.lift),
-                self._on_peg(data, 0.5 * c.thickness + c.down))
+        return (self.grasped_and_lifted(data, "nut", c.lift), self._on_peg(data, 0.5 * c.thickness + c.down))
 
     def extra(self, data: mujoco.MjData) -> FloatArray:
         yaw = self.yaw(data, "nut")
@@ -153,9 +169,21 @@ class SquareTask(Task):
             # Turn the gripper so that the nut's square lines up with the peg's (the nearest of four).
             turn = wrap_angle(-nut_yaw, math.pi / 2)
             yaw = self.closing_yaw(data) + turn
-            return Plan(key="place:nut", index=1, stage=1,
-                        waypoints=self.put("nut", peg[0], peg[1], top - 0.015, yaw=yaw, fine=0.0025, clearance=0.04,
-                                         align=0.015 + 0.5 * c.thickness + 0.004))
+            return Plan(
+                key="place:nut",
+                index=1,
+                stage=1,
+                waypoints=self.put(
+                    "nut",
+                    peg[0],
+                    peg[1],
+                    top - 0.015,
+                    yaw=yaw,
+                    fine=0.0025,
+                    clearance=0.04,
+                    align=0.015 + 0.5 * c.thickness + 0.004,
+                ),
+            )
         handle = self._handle(data)
         # The fingers close across the handle: the closing axis is the nut's y axis.
         yaw = nut_yaw + math.pi / 2
