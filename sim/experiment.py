@@ -40,7 +40,9 @@ from __future__ import annotations
 import asyncio
 import math
 import os
+import shutil
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
@@ -988,6 +990,22 @@ def _holdout_verdict(ft: dict[str, Any], start: str) -> tuple[str, str]:
     return ft["path"], f"held-out L1 {after:.4f} <= {before:.4f} before: the fine-tuned policy is deployed"
 
 
+_WORKER_RIGS: dict[tuple[str, str, str], tuple[Rig, Policy]] = {}  # a worker's rig and policy, kept between jobs
+
+
+def _copilot_job(task: str, rig_cfg: RigConfig, checkpoint: str, seed: int, root: str) -> tuple[EpisodeResult, str]:
+    """One copilot rollout of a fixed policy in a worker process (its clips under ``root``). The
+    rig and the policy stay loaded for the worker's next rollout of the same run."""
+    key = (task, repr(rig_cfg), checkpoint)
+    if key not in _WORKER_RIGS:
+        for _, old in _WORKER_RIGS.values():
+            old.close()
+        _WORKER_RIGS.clear()
+        _WORKER_RIGS[key] = (Rig(task, rig_cfg), _act_policy(checkpoint))
+    rig, policy = _WORKER_RIGS[key]
+    return run_rollout(rig, policy, seed, mode="copilot", root=root), str(policy.version)
+
+
 def _eval_job(task: str, rig_cfg: RigConfig, checkpoint: str, seeds: list[int]) -> list[EpisodeResult]:
     rig = Rig(task, rig_cfg)
     policy = _act_policy(checkpoint)
@@ -1251,31 +1269,110 @@ def _copilot(
     with ``final_finetune``, the last fine-tune on all the clips)."""
     clips_root = data / "clips"
     current = base_ckpt
-    policy = _act_policy(current)
-    results: list[EpisodeResult] = []
-    with_interventions = 0
-    since = 0
-    count = 0
-    last: dict[str, Any] = {}
     limit = cfg.max_copilot_rollouts or 5 * cfg.added
     bar.start("copilot", f"at most {limit} rollouts")
+    count = 0
+    last: dict[str, Any] = {}
+    if cfg.finetune_every or cfg.workers < 2:
+        results, current, count, last = _copilot_rollouts_redeploying(
+            rig, cfg, current, data, clips_root, ckpt, jobs, bar, log, limit
+        )
+    else:
+        results = _copilot_rollouts_parallel(cfg, current, clips_root, jobs, bar, log, limit)
+    with_interventions = sum(1 for r in results if r.files)
+    bar.done("copilot", f"{len(results)} rollouts, {with_interventions} corrected")
+    if not any(r.files for r in results):
+        # The base policy never needed help in ``limit`` rollouts: there is nothing to fine-tune on,
+        # and the copilot policy is the base policy (the results say so).
+        bar.done("finetune", "no clips: the base policy is kept")
+        return results, {"path": current, "count": count, "last": last}
+    if not final_finetune:
+        return results, {"path": current, "count": count, "last": last}
+    count += 1
+    bar.start("finetune", cfg.train.recipe)
+    last = finetune_job(cfg, data, clips_root, ckpt / "copilot.pt", current, count, jobs)
+    bar.done("finetune", f"loss {last['train_loss']:.3f}, {last['seconds']:.0f} s; {last['verdict']}")
+    return results, {"path": last["deployed"], "count": count, "last": last}
+
+
+def _count_rollout(results: list[EpisodeResult], r: EpisodeResult, bar: Progress) -> None:
+    """Account one copilot rollout, in rollout order."""
+    results.append(r)
+    if r.files:  # a trajectory carries an intervention once a clip of it is kept
+        clips = sum(len(x.files) for x in results)
+        bar.advance("copilot", info=f"{clips} clips, {sum(x.operator_s for x in results):.0f} s")
+    else:
+        bar.advance("copilot", 0, info=f"rollout {len(results)}: {'given up' if r.takeovers else 'no help needed'}")
+
+
+def _copilot_rollouts_parallel(
+    cfg: ExperimentConfig, policy_path: str, clips_root: Path, jobs: _Jobs, bar: Progress, log: list[dict[str, Any]], limit: int
+) -> list[EpisodeResult]:
+    """The copilot rollouts of one fixed policy (K = 0), run by the workers a few ahead and taken in
+    rollout order: the same rollouts, results and stopping point as one after the other, since a
+    lockstep rollout depends only on its seed and the policy. Rollouts started past the stopping
+    point are discarded with their clips. Each rollout records under a folder of its own, so two
+    at once never pick the same clip number."""
+    ahead = 2 * cfg.workers
+    pending: deque[tuple[int, Future]] = deque()
+    results: list[EpisodeResult] = []
+    nxt = 0
+    try:
+        while sum(1 for r in results if r.files) < cfg.added and len(results) < limit:
+            while len(pending) < ahead and nxt < limit:
+                root = clips_root / f"rollout_{nxt:03d}"
+                seed = episode_seed(cfg.seed, "copilot", nxt)
+                pending.append((nxt, jobs.submit(_copilot_job, cfg.task, cfg.rig, policy_path, seed, str(root))))
+                nxt += 1
+            i, fut = pending.popleft()
+            r, version = fut.result()
+            log.append(r.to_dict() | {"index": i, "policy_version": version})
+            _count_rollout(results, r, bar)
+    except BaseException:
+        for _, fut in pending:  # a failure or a signal: the caller ends the workers
+            fut.cancel()
+        raise
+    for _, fut in pending:
+        fut.cancel()
+    for i, fut in pending:  # started past the stopping point: not part of the run
+        if not fut.cancelled():
+            try:
+                _remove(fut.result()[0].files)
+            except Exception:  # noqa: BLE001 - a discarded rollout's failure is not the run's
+                pass
+        shutil.rmtree(clips_root / f"rollout_{i:03d}", ignore_errors=True)
+    return results
+
+
+def _copilot_rollouts_redeploying(
+    rig: Rig,
+    cfg: ExperimentConfig,
+    current: str,
+    data: Path,
+    clips_root: Path,
+    ckpt: Path,
+    jobs: _Jobs,
+    bar: Progress,
+    log: list[dict[str, Any]],
+    limit: int,
+) -> tuple[list[EpisodeResult], str, int, dict[str, Any]]:
+    """The copilot rollouts one after the other in this process, fine-tuning every K clips and
+    redeploying (Algorithm 1 with K > 0): (results, the policy deployed last, fine-tunes, the last
+    fine-tune's figures)."""
+    policy = _act_policy(current)
+    results: list[EpisodeResult] = []
+    since = count = 0
+    last: dict[str, Any] = {}
     try:
         i = 0
-        while with_interventions < cfg.added and i < limit:
+        while sum(1 for r in results if r.files) < cfg.added and i < limit:
             r = run_rollout(rig, policy, episode_seed(cfg.seed, "copilot", i), mode="copilot", root=clips_root)
-            results.append(r)
             log.append(r.to_dict() | {"index": i, "policy_version": policy.version})
+            _count_rollout(results, r, bar)
             i += 1
-            if r.files:  # a trajectory carries an intervention once a clip of it is kept
-                with_interventions += 1
-                since += len(r.files)
-                bar.advance(
-                    "copilot", info=f"{sum(len(x.files) for x in results)} clips, {sum(x.operator_s for x in results):.0f} s"
-                )
-            else:
-                bar.advance("copilot", 0, info=f"rollout {i}: {'given up' if r.takeovers else 'no help needed'}")
+            since += len(r.files)
             k = cfg.finetune_every
-            if k and since >= k and with_interventions < cfg.added:
+            if k and since >= k and sum(1 for x in results if x.files) < cfg.added:
                 count += 1
                 out = ckpt / f"copilot_{count}.pt"
                 last = jobs.submit(
@@ -1294,19 +1391,7 @@ def _copilot(
                 since = 0
     finally:
         policy.close()
-    bar.done("copilot", f"{len(results)} rollouts, {with_interventions} corrected")
-    if not any(r.files for r in results):
-        # The base policy never needed help in ``limit`` rollouts: there is nothing to fine-tune on,
-        # and the copilot policy is the base policy (the results say so).
-        bar.done("finetune", "no clips: the base policy is kept")
-        return results, {"path": current, "count": count, "last": last}
-    if not final_finetune:
-        return results, {"path": current, "count": count, "last": last}
-    count += 1
-    bar.start("finetune", cfg.train.recipe)
-    last = finetune_job(cfg, data, clips_root, ckpt / "copilot.pt", current, count, jobs)
-    bar.done("finetune", f"loss {last['train_loss']:.3f}, {last['seconds']:.0f} s; {last['verdict']}")
-    return results, {"path": last["deployed"], "count": count, "last": last}
+    return results, current, count, last
 
 
 def finetune_job(

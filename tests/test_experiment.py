@@ -422,3 +422,48 @@ def test_episode_records_both_cameras_for_image_policies(tmp_path: Path) -> None
         cwd=Path(__file__).resolve().parents[1],
     )
     assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-2000:]
+
+
+def test_parallel_copilot_rollouts_are_the_sequential_ones(tmp_path: Path) -> None:
+    """With K = 0 the workers run the copilot rollouts a few ahead; what the run keeps (which
+    rollouts, their figures, their clips, where it stops) is what one-after-the-other gives."""
+    from sim.experiment import ExperimentConfig, TrainSettings, _copilot, _Jobs, _train_job, collect_demo
+    from sim.progress import Progress
+
+    sizes = (
+        ("d_model", 16),
+        ("ff_dim", 32),
+        ("enc_layers", 1),
+        ("dec_layers", 1),
+        ("cvae_layers", 1),
+        ("heads", 2),
+        ("latent_dim", 4),
+        ("chunk", 5),
+    )
+    train = TrainSettings(steps=4, finetune_steps=2, batch_size=8, sizes=sizes)
+    rig = Rig("can", FAST)
+    demos = tmp_path / "demos"
+    for i in range(2):
+        assert collect_demo(rig, episode_seed(5, "demo", i), demos).done
+    base = _train_job([str(demos)], str(tmp_path / "base.pt"), 4, train, 5, dict(sizes), None)["path"]
+
+    def rollouts(workers: int) -> tuple[list[tuple], list[str]]:
+        root = tmp_path / f"w{workers}"
+        cfg = ExperimentConfig(task="can", added=2, seed=5, workers=workers, max_copilot_rollouts=4, rig=FAST, train=train)
+        jobs = _Jobs(workers)
+        try:
+            with Progress(False) as bar:
+                for key in ("copilot", "finetune"):
+                    bar.add(key, key, 1)
+                res, _ = _copilot(rig, cfg, base, root, root / "ckpt", jobs, bar, [], final_finetune=False)
+        finally:
+            jobs.close()
+        figures = [(r.seed, r.stage1, r.stage2, r.takeovers, round(r.operator_s, 6), len(r.files)) for r in res]
+        clips = sorted(p.name for p in (root / "clips").rglob("*.hdf5"))
+        assert sum(len(r.files) for r in res) == len(clips)  # no clip of a discarded rollout is left
+        return figures, clips
+
+    one, clips_one = rollouts(1)
+    two, clips_two = rollouts(2)
+    assert two == one and len(clips_two) == len(clips_one)
+    assert 1 <= len(one) <= 4 and any(f[5] for f in one)  # rollouts that were mended, and clips kept
