@@ -11,6 +11,7 @@ from __future__ import annotations
 import abc
 import asyncio
 import importlib
+import os
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
 from typing import Any
@@ -19,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from copilot.clock import MONOTONIC, Clock
-from copilot.errors import ConfigError
+from copilot.errors import ConfigError, PolicyError
 from copilot.messages import FollowerCommand, FollowerState, Source, vec
 
 __all__ = ["Observation", "PolicyOutput", "Policy", "POLICIES", "make_policy", "policy_from_config", "PolicyRunner"]
@@ -73,11 +74,14 @@ class Policy(abc.ABC):
         name: short label ("replay", "act").
         version: identifies the weights in use (changes on a hot swap).
         blocking: True when ``act`` may take long (inference): the runner then calls it in a thread.
+        fine_tunable: True when the policy can take new weights while it serves
+            (:meth:`swap_weights`): the live fine-tuner refuses the others, saying why.
     """
 
     name: str = "policy"
     version: str = "0"
     blocking: bool = False
+    fine_tunable: bool = False
 
     @abc.abstractmethod
     def act(self, obs: Observation) -> PolicyOutput:
@@ -93,6 +97,15 @@ class Policy(abc.ABC):
         """Coroutines the controller runs beside its loops while this policy serves (a learned
         policy's live fine-tuner, watching the bus for its trigger). None by default."""
         return []
+
+    def attach(self, bus: Any = None, *, extra: Callable[[], FloatArray] | None = None) -> None:
+        """Take what an observation needs and the controller's do not carry: camera frames from
+        ``bus.camera``, the task state from ``extra``. A policy that needs neither ignores both."""
+
+    def swap_weights(self, checkpoint: str | os.PathLike[str]) -> str:
+        """Stage new weights (a fine-tune's checkpoint) to take over at the next chance; returns
+        their version. Only a :attr:`fine_tunable` policy can."""
+        raise PolicyError(f"the policy {self.name!r} cannot take new weights (it is not fine-tunable)")
 
 
 # name -> (module, class); imported only when chosen.

@@ -263,6 +263,7 @@ def _loop_compare(checkpoints: dict[str, Path], seconds: float) -> dict[str, Any
 
     from copilot.config import CopilotConfig, PolicyConfig
     from copilot.messages import CameraFrame
+    from policy.runner import ActPolicy
     from sim.headless import Session, run_headless
 
     frame = np.zeros((*BENCH_IMAGE_HW, 3), np.uint8)
@@ -272,7 +273,7 @@ def _loop_compare(checkpoints: dict[str, Path], seconds: float) -> dict[str, Any
         # The cameras at 30 Hz and the task state, as a simulated scene would provide them.
         bus = session.controller.bus
         policy = session.controller.runner.policy
-        if hasattr(policy, "attach"):
+        if isinstance(policy, ActPolicy):  # the benchmark's policy (the replay policy takes no task state)
             policy.attach(bus, extra=lambda: np.zeros(policy.info.config.extra_dim))
         seq = 0
         while True:

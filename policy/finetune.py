@@ -188,8 +188,8 @@ class Finetuner:
         if self.running:
             self._publish("running", message=f"already fine-tuning; ignored: {reason}")
             return False
-        if not hasattr(self.policy, "swap_weights"):
-            self._publish("failed", message=f"the policy {getattr(self.policy, 'name', '?')!r} cannot be fine-tuned (needs act)")
+        if not self.policy.fine_tunable:
+            self._publish("failed", message=f"the policy {self.policy.name!r} cannot be fine-tuned (needs act)")
             return False
         self.running = True
         self.count += 1

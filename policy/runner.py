@@ -332,6 +332,7 @@ class ActPolicy(Policy):
 
     name = "act"
     blocking = True
+    fine_tunable = True
 
     def __init__(
         self,

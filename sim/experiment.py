@@ -547,8 +547,7 @@ class _Episode:
         )
         self.controller = controller
         self.gate = Gate(self.operator, self.operator.send, rig.cfg.gate)
-        if hasattr(policy, "attach"):
-            policy.attach(controller.bus if rig.cfg.cameras else None, extra=lambda: self.task.extra(data))
+        policy.attach(controller.bus if rig.cfg.cameras else None, extra=lambda: self.task.extra(data))
         if rig.cfg.cameras:
             from sim.mujoco_camera import MujocoCamera
 

@@ -333,7 +333,11 @@ def test_live_finetune_on_operator_command_swaps_in_without_stalling(ckpts: dict
     running = [s for s in seen if s.state == "running" and s.step > 0]
     assert running and running[-1].step == 20 and math.isfinite(running[-1].loss) and math.isfinite(running[-1].eta_s)
     assert list(tmp_path.glob("finetune_*.safetensors"))
-    assert max(gaps) < 0.25, f"the event loop stalled for {max(gaps) * 1e3:.0f} ms"
+    # The fine-tune is seconds of work (a process that imports torch, reads the clips, trains and
+    # saves) and the swap loads a checkpoint; done on the loop, any of it would stall the ticker
+    # that long. The bound leaves room for a loaded machine's scheduling (250 ms failed a run
+    # beside two other heavy jobs), not for the work itself.
+    assert max(gaps) < 1.0, f"the event loop stalled for {max(gaps) * 1e3:.0f} ms"
 
 
 def test_auto_trigger_after_k_clips_and_a_failed_finetune_keeps_the_old_policy(ckpts: dict[str, Path], tmp_path: Path) -> None:

@@ -404,7 +404,7 @@ def test_disconnect_holds_the_follower_reconnects_and_waits_for_the_operator() -
         modes: dict[str, Mode] = {}
         with emu:
             cal = await asyncio.to_thread(record_calibration, cfg.leader, port=emu.port, duration_s=0.2)
-            emu._t0_ns = time.monotonic_ns()  # restart the fault clock: the port goes away 0.6 s from now
+            emu._t0_ns = time.monotonic_ns() + 3600 * 10**9  # hold the fault clock: the operator starts it in TELEOP
             leader = SerialLeader(lm, cfg.leader, cal, port=emu.port)
             follower = KinematicFollower(fm, cfg.follower.home)
             c = Controller(
@@ -415,11 +415,18 @@ def test_disconnect_holds_the_follower_reconnects_and_waits_for_the_operator() -
             ticks = c.bus.follower_command.subscribe(maxsize=10_000)  # one per control tick
 
             async def operator() -> None:
-                await asyncio.sleep(0.1)
-                c.send(OperatorAction.RESUME)
-                await asyncio.sleep(0.1)
+                # Resume until TELEOP (a resume is refused while the start-up data is stale), then
+                # start the fault clock: the port goes away 0.1 s later, whatever the start took on
+                # a loaded machine.
+                t0 = time.monotonic()
+                while c.mode is not Mode.TELEOP:
+                    assert time.monotonic() - t0 < 20.0, "never got into TELEOP"
+                    c.send(OperatorAction.RESUME)
+                    await asyncio.sleep(0.05)
+                emu._t0_ns = time.monotonic_ns() - 500_000_000
+                await asyncio.sleep(0.05)
                 modes["before"] = c.mode
-                await settle(lambda: leader.counters["reconnects"] == 1, timeout=3.0)
+                await settle(lambda: leader.counters["reconnects"] == 1, timeout=10.0)
                 await asyncio.sleep(0.2)
                 modes["reconnected"] = c.mode  # fresh data alone does not leave HOLD
                 c.send(OperatorAction.RESUME)
@@ -428,7 +435,7 @@ def test_disconnect_holds_the_follower_reconnects_and_waits_for_the_operator() -
                 c.stop()
 
             task = asyncio.create_task(operator())
-            await c.run(4.0)
+            await c.run(30.0)  # until the operator stops it
             await task
         stale = [h for h in holds.drain() if "leader data stale" in h.reason]
         assert len(stale) == 1

@@ -191,8 +191,8 @@ def test_finetune_key_sends_the_command_or_says_not_available(monkeypatch: pytes
         await key(app, "f")
         await shown(app, "log", "fine-tune: the replay policy does not learn")
         assert sent.actions() == []
-        # A policy with a fine-tuner beside it gets the command.
-        monkeypatch.setattr(type(app.controller.runner.policy), "background", lambda self, bus, cfg: [])
+        # A fine-tunable policy gets the command.
+        monkeypatch.setattr(type(app.controller.runner.policy), "fine_tunable", True)
         await key(app, "f")
         action = tui_app.operator_action(*tui_app.FINETUNE)
         if action is not None:

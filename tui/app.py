@@ -42,7 +42,6 @@ from copilot.config import CopilotConfig
 from copilot.controller import Controller
 from copilot.errors import CopilotError
 from copilot.messages import Fault, FinetuneStatus, Hold, LoopStats, MapState, Mode, ModeChange, OperatorAction
-from copilot.policy import Policy
 from copilot.shutdown import SHUTDOWN, exit_code, signal_name
 from copilot.timing import PeriodicTimer, Ring
 from sim.headless import Session, SessionRecording, build_session
@@ -605,7 +604,7 @@ class CopilotApp(App[int]):
         c = self.controller
         if action is None:
             self.notice("fine-tune: not available (no fine-tune action in this build)", "yellow")
-        elif c is not None and type(c.runner.policy).background is Policy.background:
+        elif c is not None and not c.runner.policy.fine_tunable:
             # Nothing would answer the command: say why instead of sending it.
             self.notice(
                 f"fine-tune: the {c.runner.policy.name} policy does not learn; "
