@@ -537,6 +537,7 @@ def test_cameras_on_the_bus_are_recorded_frame_for_frame(tmp_path: Path) -> None
         tasks = [asyncio.create_task(feed.run()), asyncio.create_task(rec.run())]
         await asyncio.sleep(0.3)
         bus.operator.publish(OperatorCommand(0, OperatorAction.RECORD_START))
+        span["start"] = time.monotonic()
         for _ in range(60):  # a controller publishing at 100 Hz for 0.6 s
             t = now_ns()
             bus.follower_state.publish(FollowerState(t, vec(np.zeros(7)), vec(np.zeros(7))))
@@ -545,12 +546,16 @@ def test_cameras_on_the_bus_are_recorded_frame_for_frame(tmp_path: Path) -> None
         for t in tasks:
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
+        span["end"] = time.monotonic()
 
+    span: dict[str, float] = {}
     asyncio.run(go())
     (demo,) = (tmp_path / "pick" / "demos").iterdir()
     with h5py.File(demo) as h:
         n = h["time_ns"].shape[0]
-        assert 5 <= n <= 22  # 30 Hz for about 0.6 s (fewer when the machine is starved)
+        # 30 Hz over the recording's span: about 0.6 s, longer (and fewer steps than 100 Hz would
+        # give) on a starved machine; never more than the sampler's rate allows.
+        assert 5 <= n <= 30.0 * (span["end"] - span["start"]) + 4, (n, span)
         for name, shape in (("left", (48, 64, 3)), ("right", (24, 32, 3))):
             images, seq = h[f"images/{name}"][:], h[f"frame_seq/{name}"][:]
             stamps = h[f"stamps/{name}"][:]
