@@ -227,7 +227,14 @@ def _add_bench(sub: argparse._SubParsersAction) -> argparse._SubParsersAction:
 # Packages that add subcommands: each module defines ``register(sub, bench)`` that adds parsers to
 # the top-level subparsers and to the ``bench`` subparsers. Registering must stay cheap: the
 # implementation of a command is imported only when it runs.
-EXTENSIONS: tuple[str, ...] = ("drivers.cli", "drivers.can_cli", "copilot.recording.cli", "policy.cli", "tui.cli", "sim.cli")
+EXTENSIONS: tuple[str, ...] = (
+    "drivers.cli",
+    "drivers.can_motors.cli",
+    "copilot.recording.cli",
+    "policy.cli",
+    "tui.cli",
+    "sim.cli",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

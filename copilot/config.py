@@ -378,7 +378,7 @@ class FollowerConfig:
         home: (n,) joint angles of the start pose [rad]; c_t defaults to its FK.
         franka: the Franka driver's settings (a ``[follower.franka]`` table).
         can: the CAN arm's bus and joint map (a ``[follower.can]`` table), validated by
-            ``drivers.can_arm.CanArmConfig`` when the "can" driver is built; None otherwise.
+            ``drivers.can_motors.arm.CanArmConfig`` when the "can" driver is built; None otherwise.
     """
 
     driver: str = "mujoco"

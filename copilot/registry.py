@@ -19,15 +19,15 @@ __all__ = ["LEADERS", "FOLLOWERS", "make_leader", "make_follower"]
 
 LEADERS: dict[str, tuple[str, str]] = {
     "sim": ("sim.factory", "sim_leader"),
-    "serial": ("drivers.factory", "serial_leader"),
-    "emulated": ("drivers.factory", "emulated_leader"),
-    "can": ("drivers.can_factory", "can_leader"),
+    "serial": ("drivers.leader.factory", "serial_leader"),
+    "emulated": ("sim.emulators.emulated_leader", "emulated_leader"),
+    "can": ("drivers.can_motors.factory", "can_leader"),
 }
 FOLLOWERS: dict[str, tuple[str, str]] = {
     "mujoco": ("sim.factory", "mujoco_follower"),
     "kinematic": ("sim.factory", "kinematic_follower"),
-    "franka": ("drivers.franka_factory", "franka_follower"),
-    "can": ("drivers.can_factory", "can_arm"),
+    "franka": ("drivers.franka.factory", "franka_follower"),
+    "can": ("drivers.can_motors.factory", "can_arm"),
 }
 
 

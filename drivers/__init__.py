@@ -11,10 +11,7 @@ from typing import Any
 
 __all__ = [
     "SerialLeader",
-    "EmulatedLeader",
-    "LeaderEmulator",
-    "EmulatorConfig",
-    "FaultProfile",
+    "open_link",
     "OrientationEKF",
     "ImuNoise",
     "Calibration",
@@ -28,20 +25,17 @@ __all__ = [
 
 # name -> module that defines it
 _LAZY = {
-    "SerialLeader": "drivers.serial_leader",
-    "EmulatedLeader": "drivers.factory",
-    "LeaderEmulator": "drivers.emulator",
-    "EmulatorConfig": "drivers.emulator",
-    "FaultProfile": "drivers.emulator",
-    "OrientationEKF": "drivers.imu",
-    "ImuNoise": "drivers.imu",
-    "Calibration": "drivers.calibration",
-    "load_calibration": "drivers.calibration",
-    "record_calibration": "drivers.calibration",
-    "save_calibration": "drivers.calibration",
-    "StreamDecoder": "drivers.protocol",
-    "encode_frame": "drivers.protocol",
-    "decode_frame": "drivers.protocol",
+    "SerialLeader": "drivers.leader.serial_leader",
+    "open_link": "drivers.leader.link",
+    "OrientationEKF": "drivers.leader.imu",
+    "ImuNoise": "drivers.leader.imu",
+    "Calibration": "drivers.leader.calibration",
+    "load_calibration": "drivers.leader.calibration",
+    "record_calibration": "drivers.leader.calibration",
+    "save_calibration": "drivers.leader.calibration",
+    "StreamDecoder": "drivers.leader.protocol",
+    "encode_frame": "drivers.leader.protocol",
+    "decode_frame": "drivers.leader.protocol",
 }
 
 

@@ -53,14 +53,14 @@ def _model(leader_cfg: Any) -> Any:
 
 # ---------------------------------------------------------------------------- emulate
 def _hand(kind: str) -> Any:
-    from drivers.emulator import StillHand
+    from sim.emulators.leader import StillHand
     from sim.leader import ScriptedHand
 
     return {"scripted": ScriptedHand(), "still": StillHand(), "none": None}[kind]
 
 
 def _emulate_leader(args: argparse.Namespace) -> int:
-    from drivers.emulator import EmulatorConfig, ImuSimConfig, LeaderEmulator, fault_profile
+    from sim.emulators.leader import EmulatorConfig, ImuSimConfig, LeaderEmulator, fault_profile
 
     lc = _leader_config(args.config)
     cfg = EmulatorConfig.for_leader(
@@ -92,7 +92,7 @@ def _calibrate_leader(args: argparse.Namespace) -> int:
     if args.out:
         writable_file(args.out, "--out", parents=True)  # before the drivers are imported
     from copilot.errors import CalibrationError
-    from drivers.calibration import record_calibration, save_calibration
+    from drivers.leader.calibration import record_calibration, save_calibration
 
     lc = _leader_config(args.config)
     out = args.out or lc.calibration
@@ -131,7 +131,7 @@ def fuzz_decoder(
     """The decoder on ``n_bytes`` random bytes, then on ``n_frames`` valid frames of which a fraction
     ``flip`` carry one flipped bit, each fed in random-sized reads. Checks every frame by sequence.
     """
-    from drivers.protocol import StateFrame, StreamDecoder, encode_frame
+    from drivers.leader.protocol import StateFrame, StreamDecoder, encode_frame
 
     rng = np.random.default_rng(seed)
     out: dict[str, Any] = {"random_bytes": n_bytes, "frames": n_frames, "flip_fraction": flip}
@@ -284,9 +284,9 @@ def bench_leader(
     from copilot.bus import Bus
     from copilot.messages import LeaderCommand, vec
     from copilot.timing import PeriodicTimer
-    from drivers.calibration import record_calibration
-    from drivers.emulator import EmulatorConfig, LeaderEmulator, StillHand, fault_profile
-    from drivers.serial_leader import SerialLeader
+    from drivers.leader.calibration import record_calibration
+    from drivers.leader.serial_leader import SerialLeader
+    from sim.emulators.leader import EmulatorConfig, LeaderEmulator, StillHand, fault_profile
 
     lc = _leader_config(config)
     model = _model(lc)

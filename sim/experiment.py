@@ -745,8 +745,8 @@ class _Mirror:
 async def _demo_realtime(rig: Rig, seed: int, root: Path | None) -> EpisodeResult:
     from copilot.clock import MONOTONIC
     from copilot.recording.recorder import Recorder
-    from drivers.factory import emulated_leader
     from policy.replay import ReplayPolicy
+    from sim.emulators.emulated_leader import emulated_leader
     from sim.mujoco_follower import MujocoFollower
 
     t0 = time.perf_counter()

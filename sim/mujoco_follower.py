@@ -43,10 +43,10 @@ from copilot.realtime import RealtimeStatus, warn_refused
 from sim.mujoco_physics import MAX_CATCHUP, FollowerPhysics
 from sim.mujoco_scene import SceneConfig, SceneLayout
 from sim.physics_server import PhysicsClient, ServerSpec
+from sim.render_process import RenderProcess
 
 if TYPE_CHECKING:
     from copilot.seqlock import BlockLayout
-    from sim.mujoco_camera import RenderProcess
 
 __all__ = ["MujocoFollower", "MAX_CATCHUP"]
 
@@ -357,7 +357,6 @@ class MujocoFollower(Follower):
         Raises:
             DeviceError: not a connected realtime follower, or no OpenGL backend works.
         """
-        from sim.mujoco_camera import RenderProcess
 
         with self._render_lock:
             client = self._client

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import time
 import uuid
 from typing import Any
 
@@ -25,12 +26,12 @@ from copilot.kinematics import RobotModel
 from copilot.messages import FollowerCommand, LeaderCommand, Mode, OperatorAction, Source, vec
 from copilot.policy import make_policy
 from copilot.registry import make_follower, make_leader
-from drivers.can_arm import CanArm, CanArmConfig
-from drivers.can_bus import CanSettings, MotorBus, bus_load, frame_bits, joint_motors
-from drivers.can_emulator import EmulatorConfig, JointPhysics, MotorEmulator
-from drivers.can_factory import leader_joint_motors, leader_settings
-from drivers.can_leader import CanLeader, DeviceOrientation, FixedOrientation
-from drivers.mit_motor import MOTOR_MODELS, MitCommand, MotorReply, pack_reply
+from drivers.can_motors.arm import CanArm, CanArmConfig
+from drivers.can_motors.bus import CanSettings, MotorBus, bus_load, frame_bits, joint_motors
+from drivers.can_motors.factory import leader_joint_motors, leader_settings
+from drivers.can_motors.leader import CanLeader, DeviceOrientation, FixedOrientation
+from drivers.can_motors.mit import MOTOR_MODELS, MitCommand, MotorReply, pack_reply
+from sim.emulators.can_motors import EmulatorConfig, JointPhysics, MotorEmulator
 from sim.kinematic_follower import KinematicFollower
 from sim.leader import ScriptedHand, SimLeader
 from tests.conftest import robot
@@ -262,9 +263,17 @@ def test_the_leader_floats_while_the_controller_pauses() -> None:
             for _ in range(40):  # 200 ms of simulated time without a command
                 clock.advance(0.005)
                 await asyncio.sleep(0.004)  # real time for the idle thread to wake
-            await asyncio.to_thread(leader.motors.wait_for_replies, 0.05)
-            emu.sync()
-            s = await leader.read()
+            # The idle sender runs on a real-time period: on a loaded machine it may lag the
+            # simulated clock, so wait (with a deadline, the clock held) for its next round.
+            deadline = time.monotonic() + 10.0
+            while True:
+                await asyncio.to_thread(leader.motors.wait_for_replies, 0.05)
+                emu.sync()
+                s = await leader.read()
+                fresh = (clock.now_ns() - s.t_ns) * 1e-6 < 25.0
+                if (fresh and leader.counters["idle_rounds"] >= 5) or time.monotonic() > deadline:
+                    break
+                await asyncio.sleep(0.005)
             assert leader.counters["idle_rounds"] >= 5 and emu.counters["heartbeat_trips"] == 0
             sp = emu.motor(2).setpoint
             assert sp.kp == 0.0 and sp.t_ff == pytest.approx(lm.gravity(s.q)[1], abs=0.01)  # gravity only
@@ -374,7 +383,7 @@ def test_orientation_from_another_device() -> None:
 def test_the_handle_board_on_the_serial_stack() -> None:
     """The IMU on its serial link: the serial leader's driver and EKF against the firmware emulator
     on a pseudo-terminal, the joints from the CAN motors (real time, both emulators in threads)."""
-    from drivers.factory import emulated_leader
+    from sim.emulators.emulated_leader import emulated_leader
 
     lm = robot("leader")
     cfg = leader_cfg(channel())

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 
 from copilot.config import CopilotConfig
-from drivers.emulator_process import EmulatorProcess
-from drivers.factory import emulated_leader
+from sim.emulators.emulated_leader import emulated_leader
+from sim.emulators.leader_process import EmulatorProcess
 from sim.leader import ScriptedHand
 from tests.conftest import robot
 
@@ -70,7 +70,7 @@ def test_copilot_run_puts_the_emulator_in_a_process_of_its_own(tmp_path: Path, m
     cfg.write_text('[follower]\ndriver = "kinematic"\n')
     out = tmp_path / "stats.json"
     seen: list[bool] = []
-    import drivers.factory as factory
+    import sim.emulators.emulated_leader as factory
 
     real = factory.EmulatorProcess
 

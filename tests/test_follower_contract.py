@@ -93,8 +93,8 @@ def mujoco_realtime() -> Subject:
 
 def franka_on_fake() -> Subject:
     from copilot.config import FrankaConfig
-    from drivers.franka import FrankaFollower
-    from drivers.franka_fake import FakeFranka, RobotMode
+    from drivers.franka.robot import FrankaFollower
+    from sim.emulators.franka import FakeFranka, RobotMode
 
     model = robot("panda")
     fake = FakeFranka(PANDA_HOME)
@@ -110,13 +110,13 @@ def franka_on_fake() -> Subject:
 def franka_process_on_fake() -> Subject:
     """The Franka driver with its RT loop in a process of its own, on the fake built there."""
     from copilot.config import FrankaConfig
-    from drivers.franka_process import FrankaProcessFollower
+    from drivers.franka.process import FrankaProcessFollower
 
     model = robot("panda")
     f = FrankaProcessFollower(
         model,
         FrankaConfig(ip="fake", gripper_speed=0.2),
-        backend="drivers.franka_fake:FakeFranka",
+        backend="sim.emulators.franka:FakeFranka",
         backend_kwargs={"q0": PANDA_HOME.tolist()},
     )
 
@@ -132,9 +132,9 @@ def can_arm() -> Subject:
     import uuid
     import weakref
 
-    from drivers.can_arm import CanArm, CanArmConfig
-    from drivers.can_bus import MotorBus
-    from drivers.can_emulator import EmulatorConfig, JointPhysics, MotorEmulator
+    from drivers.can_motors.arm import CanArm, CanArmConfig
+    from drivers.can_motors.bus import MotorBus
+    from sim.emulators.can_motors import EmulatorConfig, JointPhysics, MotorEmulator
 
     model = robot("z1")
     home = np.array([0.0, 1.2, -1.4, 0.2, 0.0, 0.0])

@@ -1,6 +1,6 @@
 """The Franka driver's logic on the fake pylibfranka: threading, holding, reflexes, force, gripper, stop.
 
-The fake (``drivers.franka_fake``) runs a simulated Panda at 1 kHz on the driver's RT thread and
+The fake (``sim.emulators.franka``) runs a simulated Panda at 1 kHz on the driver's RT thread and
 makes the checks the robot makes on a command stream (start pose, limits, velocity, acceleration
 and jerk, torque rate), so a driver that sends a discontinuous stream fails these tests with the
 reflex the real robot would raise.
@@ -23,9 +23,10 @@ from copilot.errors import ConfigError, ConnectionLost, DeviceError, DriverUnava
 from copilot.kinematics import RobotModel
 from copilot.messages import FollowerCommand, FollowerState, Source
 from copilot.registry import make_follower
-from drivers import franka_fake
-from drivers.franka import FrankaFollower, JointReference, external_force
-from drivers.franka_fake import (
+from drivers.franka.gripper import BackendSpec, GripperProcess, _GripperWorker
+from drivers.franka.robot import FrankaFollower, JointReference, external_force
+from sim.emulators import franka as franka_fake
+from sim.emulators.franka import (
     PANDA_DDDQ_MAX,
     PANDA_DDQ_MAX,
     PANDA_DQ_MAX,
@@ -33,7 +34,6 @@ from drivers.franka_fake import (
     FakeFranka,
     JointPositions,
 )
-from drivers.franka_gripper import BackendSpec, GripperProcess, _GripperWorker
 from tests.conftest import robot
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -503,7 +503,7 @@ def test_the_hand_gets_a_process_of_its_own_in_thread_mode_too() -> None:
     of their own and the RT thread keeps cycling; an injected object alone gets a worker thread."""
 
     async def main() -> None:
-        spec = BackendSpec.of("drivers.franka_fake:FakeFranka", {"q0": HOME.tolist(), "gripper_hold_gil": True})
+        spec = BackendSpec.of("sim.emulators.franka:FakeFranka", {"q0": HOME.tolist(), "gripper_hold_gil": True})
         f, fake = make(FrankaConfig(ip="x", gripper_speed=0.08), gripper_backend=spec)  # a 0.5 s move
         await f.connect()
         try:

@@ -23,7 +23,7 @@ import pytest
 
 from copilot.config import FrankaConfig
 from copilot.messages import FollowerCommand, Source
-from drivers.franka import FrankaFollower
+from drivers.franka.robot import FrankaFollower
 from tests.conftest import robot
 
 pytestmark = pytest.mark.hardware

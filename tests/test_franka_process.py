@@ -1,6 +1,6 @@
 """The Franka driver with its RT loop in a process of its own, on the fake pylibfranka.
 
-The RT process builds the fake from ``"drivers.franka_fake:FakeFranka"`` and JSON keyword
+The RT process builds the fake from ``"sim.emulators.franka:FakeFranka"`` and JSON keyword
 arguments; faults are scripted through them (``reflexes``, ``connection_lost_at``, ``reachable``,
 ``realtime_kernel``), since a test cannot reach the object in the other process. The Hand's own
 process builds another fake from the same spec and drives its ``FakeGripper``. Timing bounds are
@@ -25,16 +25,16 @@ from copilot.config import CopilotConfig, FollowerConfig, FrankaConfig, load_con
 from copilot.errors import ConfigError, ConnectionLost, DeviceError, DriverUnavailable
 from copilot.messages import FollowerCommand, FollowerState, Source
 from copilot.registry import make_follower
-from drivers.franka import FrankaFollower
-from drivers.franka_fake import FakeFranka
-from drivers.franka_gripper import GripperStatus
-from drivers.franka_process import LOST_AFTER_S, SILENT_S, BackendSpec, FrankaProcessFollower
+from drivers.franka.gripper import GripperStatus
+from drivers.franka.process import LOST_AFTER_S, SILENT_S, BackendSpec, FrankaProcessFollower
+from drivers.franka.robot import FrankaFollower
+from sim.emulators.franka import FakeFranka
 from tests.conftest import robot
 
 ROOT = Path(__file__).resolve().parents[1]
 HOME = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785])
 TARGET = HOME + np.array([0.15, 0.1, -0.1, 0.15, 0.2, -0.15, 0.2])
-FAKE = "drivers.franka_fake:FakeFranka"
+FAKE = "sim.emulators.franka:FakeFranka"
 
 
 def make(cfg: FrankaConfig | None = None, watchdog_s: float = 0.05, **fake: Any) -> FrankaProcessFollower:
@@ -275,7 +275,7 @@ def test_connect_errors_come_back_with_their_type_and_message() -> None:
 def test_backend_specs_are_checked_on_construction() -> None:
     model, cfg = robot("panda"), FrankaConfig(ip="x")
     with pytest.raises(ConfigError, match="'pylibfranka' or 'package.module:factory'"):
-        FrankaProcessFollower(model, cfg, backend="drivers.franka_fake.FakeFranka")
+        FrankaProcessFollower(model, cfg, backend="sim.emulators.franka.FakeFranka")
     with pytest.raises(ConfigError, match="JSON values"):
         FrankaProcessFollower(model, cfg, backend=FAKE, backend_kwargs={"q0": HOME})  # an array, not a list
     with pytest.raises(ConfigError, match="takes no arguments"):

@@ -16,8 +16,7 @@ import pytest
 
 from copilot.errors import ConfigError
 from copilot.geometry import rotation_angle
-from drivers.emulator import ImuSimConfig, ImuSimulator, tilt
-from drivers.imu import (
+from drivers.leader.imu import (
     GRAVITY,
     ImuNoise,
     OrientationEKF,
@@ -27,6 +26,7 @@ from drivers.imu import (
     rot_z,
     yaw_of,
 )
+from sim.emulators.leader import ImuSimConfig, ImuSimulator, tilt
 
 BIAS = (0.006, -0.005, 0.008)  # about 0.3-0.5 deg/s per axis: a plain MEMS gyro
 

@@ -19,9 +19,9 @@ from copilot.devices import Leader
 from copilot.errors import DeviceError
 from copilot.geometry import is_rotation
 from copilot.messages import LeaderCommand, LeaderState, vec
-from drivers.calibration import Calibration, record_calibration
-from drivers.emulator import EmulatorConfig, LeaderEmulator
-from drivers.factory import emulated_leader
+from drivers.leader.calibration import Calibration, record_calibration
+from sim.emulators.emulated_leader import emulated_leader
+from sim.emulators.leader import EmulatorConfig, LeaderEmulator
 from sim.leader import ScriptedHand, SimLeader
 from tests.conftest import robot
 
@@ -51,10 +51,10 @@ def can_on_emulator(hand: ScriptedHand) -> Leader:
     import weakref
 
     from copilot.registry import make_leader
-    from drivers.can_emulator import EmulatorConfig as MotorEmulatorConfig
-    from drivers.can_emulator import JointPhysics, MotorEmulator
-    from drivers.can_factory import leader_joint_motors, leader_settings
-    from drivers.can_leader import DeviceOrientation
+    from drivers.can_motors.factory import leader_joint_motors, leader_settings
+    from drivers.can_motors.leader import DeviceOrientation
+    from sim.emulators.can_motors import EmulatorConfig as MotorEmulatorConfig
+    from sim.emulators.can_motors import JointPhysics, MotorEmulator
 
     model = robot("leader")
     lc = LeaderConfig(

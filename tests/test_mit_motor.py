@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from copilot.errors import ConfigError, CopilotError, ProtocolError
-from drivers.can_bus import JointMotor
-from drivers.mit_motor import (
+from drivers.can_motors.bus import JointMotor
+from drivers.can_motors.mit import (
     DISABLE,
     ENABLE,
     MOTOR_MODELS,

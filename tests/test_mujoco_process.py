@@ -29,10 +29,11 @@ from copilot.messages import FollowerCommand, Mode, OperatorAction, Source  # no
 from copilot.seqlock import BlockLayout, SharedBlock  # noqa: E402
 from copilot.timing import PeriodicTimer  # noqa: E402
 from sim.headless import build_session  # noqa: E402
-from sim.mujoco_camera import MujocoCamera, RenderProcess  # noqa: E402
+from sim.mujoco_camera import MujocoCamera  # noqa: E402
 from sim.mujoco_follower import MujocoFollower  # noqa: E402
 from sim.mujoco_scene import SceneConfig, build_follower_scene  # noqa: E402
 from sim.physics_server import state_layout  # noqa: E402
+from sim.render_process import RenderProcess  # noqa: E402
 from tests.conftest import robot  # noqa: E402
 
 SCENE = SceneConfig(table_top_z=-0.5)  # servos, not contacts

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from copilot.errors import ProtocolError
 from drivers.cli import fuzz_decoder
-from drivers.protocol import (
+from drivers.leader.protocol import (
     MAX_JOINTS,
     PROTOCOL_VERSION,
     CommandFrame,

@@ -26,7 +26,7 @@ from copilot.geometry import rotation_angle
 from copilot.messages import LeaderCommand, Mode, OperatorAction, vec
 from copilot.policy import make_policy
 from copilot.registry import make_leader
-from drivers.calibration import (
+from drivers.leader.calibration import (
     Calibration,
     EncoderMap,
     calibrate_from_frames,
@@ -34,8 +34,7 @@ from drivers.calibration import (
     record_calibration,
     save_calibration,
 )
-from drivers.emulator import EmulatorConfig, FaultProfile, ImuSimConfig, LeaderEmulator, StillHand
-from drivers.protocol import (
+from drivers.leader.protocol import (
     CommandFrame,
     CommandMode,
     Hello,
@@ -45,7 +44,8 @@ from drivers.protocol import (
     StreamDecoder,
     encode_frame,
 )
-from drivers.serial_leader import SerialLeader
+from drivers.leader.serial_leader import SerialLeader
+from sim.emulators.leader import EmulatorConfig, FaultProfile, ImuSimConfig, LeaderEmulator, StillHand
 from sim.kinematic_follower import KinematicFollower
 from tests.conftest import robot
 
@@ -501,7 +501,7 @@ def test_calibrate_and_emulate_commands(tmp_path: Path, capsys: pytest.CaptureFi
 
 def test_run_flags_and_fault_profiles(capsys: pytest.CaptureFixture[str]) -> None:
     from copilot.cli import build_parser, main
-    from drivers.emulator import fault_profile
+    from sim.emulators.leader import fault_profile
 
     args = build_parser().parse_args(["run", "--sim", "--headless", "--leader", "emulated", "--leader-faults", "noisy"])
     assert (args.leader, args.leader_faults) == ("emulated", "noisy")

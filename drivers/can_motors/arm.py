@@ -30,8 +30,8 @@ from copilot.devices import Follower
 from copilot.errors import ConfigError, DeviceError
 from copilot.kinematics import RobotModel
 from copilot.messages import FollowerCommand, FollowerState, vec
-from drivers.can_bus import CanSettings, JointMotor, MotorBus, check_ranges
-from drivers.mit_motor import MitCommand, MotorLimits, motor_limits
+from drivers.can_motors.bus import CanSettings, JointMotor, MotorBus, check_ranges
+from drivers.can_motors.mit import MitCommand, MotorLimits, motor_limits
 
 __all__ = ["CanArmJoint", "CanArmConfig", "CanArm"]
 
@@ -63,7 +63,7 @@ class CanArmJoint:
     Attributes:
         joint: the URDF joint name.
         motor_id: the motor's CAN id.
-        motor: the motor model (see :data:`drivers.mit_motor.MOTOR_MODELS`).
+        motor: the motor model (see :data:`drivers.can_motors.mit.MOTOR_MODELS`).
         sign: +1 or -1, motor direction relative to the URDF axis [-].
         offset: joint angle at the motor's zero [rad].
         gear: motor output turns per joint turn [-].

@@ -1,7 +1,7 @@
 """A bus of MIT-mode motors over python-can: one command per motor and tick, the latest reply of each.
 
-The motor layer that the CAN leader (:mod:`drivers.can_leader`) and the CAN arm
-(:mod:`drivers.can_arm`) share. A :class:`MotorBus` owns
+The motor layer that the CAN leader (:mod:`drivers.can_motors.leader`) and the CAN arm
+(:mod:`drivers.can_motors.arm`) share. A :class:`MotorBus` owns
 
 - the python-can bus: injected (any ``can.BusABC``), or built in :meth:`MotorBus.open` from
   :class:`CanSettings` (``can.Bus(interface=..., channel=..., bitrate=...)``), never in ``__init__``;
@@ -33,7 +33,7 @@ from copilot.clock import MONOTONIC, Clock
 from copilot.errors import ConfigError, ConnectionLost, DeviceError, DeviceTimeout, DriverUnavailable
 from copilot.realtime import as_helper
 from copilot.timing import PeriodicTimer
-from drivers.mit_motor import (
+from drivers.can_motors.mit import (
     DISABLE,
     ENABLE,
     SET_ZERO,

@@ -15,21 +15,21 @@ def franka_follower(cfg: CopilotConfig, model: RobotModel, *, backend: Any = Non
     """A Franka arm from ``[follower.franka]``; it holds when a command is older than ``[safety] watchdog_ms``.
 
     With ``rt_process = true`` (the default) the RT loop runs in a process of its own
-    (:class:`drivers.franka_process.FrankaProcessFollower`), which imports its backend by name;
+    (:class:`drivers.franka.process.FrankaProcessFollower`), which imports its backend by name;
     an injected backend object can only live in this process, so it gets the RT thread
-    (:class:`drivers.franka.FrankaFollower`). The Hand gets a process of its own likewise
+    (:class:`drivers.franka.robot.FrankaFollower`). The Hand gets a process of its own likewise
     (``gripper_process = true``, the default) when its backend is named, in either mode.
 
     Args:
         backend: None (pylibfranka), a backend spec for the RT process (``"pylibfranka"``,
-            ``"package.module:factory"`` or a :class:`drivers.franka_process.BackendSpec`), or the
+            ``"package.module:factory"`` or a :class:`drivers.franka.process.BackendSpec`), or the
             pylibfranka module or a stand-in object with its names
-            (``drivers.franka_fake.FakeFranka()``), which keeps the RT thread. With
+            (``sim.emulators.franka.FakeFranka()``), which keeps the RT thread. With
             ``rt_process = false`` a spec string is imported (and a factory called) here, and the
             Hand's process imports it again by name.
     """
-    from drivers.franka import FrankaFollower
-    from drivers.franka_process import BackendSpec, FrankaProcessFollower
+    from drivers.franka.process import BackendSpec, FrankaProcessFollower
+    from drivers.franka.robot import FrankaFollower
 
     fr = cfg.follower.franka
     watchdog_s = cfg.safety.watchdog_ms * 1e-3

@@ -43,9 +43,9 @@ def _emulate_motors(args: argparse.Namespace) -> int:
     import threading
 
     from copilot.errors import ConfigError
-    from drivers.can_bus import CanSettings, joint_motors
-    from drivers.can_emulator import EmulatorConfig, JointPhysics, MotorEmulator
-    from drivers.mit_motor import motor_limits
+    from drivers.can_motors.bus import CanSettings, joint_motors
+    from drivers.can_motors.mit import motor_limits
+    from sim.emulators.can_motors import EmulatorConfig, JointPhysics, MotorEmulator
 
     settings = CanSettings(
         interface=args.interface, channel=args.channel, bitrate=args.bitrate, host_id=args.host_id, id_bits=args.id_bits

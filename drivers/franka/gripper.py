@@ -98,7 +98,7 @@ class BackendSpec:
 
     Attributes:
         target: ``"pylibfranka"``, or ``"package.module:factory"``: a callable returning an object
-            with pylibfranka's names (``"drivers.franka_fake:FakeFranka"``).
+            with pylibfranka's names (``"sim.emulators.franka:FakeFranka"``).
         kwargs_json: the factory's keyword arguments as JSON text (what reaches the other process
             unchanged); ``"{}"`` for pylibfranka.
 

@@ -16,10 +16,10 @@ from copilot.clock import MONOTONIC, Clock
 from copilot.config import CopilotConfig
 from copilot.errors import ConfigError
 from copilot.kinematics import RobotModel
-from drivers.can_arm import CanArm, CanArmConfig
-from drivers.can_bus import CanSettings, MotorBus, check_bus_load, joint_motors
-from drivers.can_leader import CanLeader, DeviceOrientation, FrictionModel, OrientationSource
-from drivers.mit_motor import motor_limits
+from drivers.can_motors.arm import CanArm, CanArmConfig
+from drivers.can_motors.bus import CanSettings, MotorBus, check_bus_load, joint_motors
+from drivers.can_motors.leader import CanLeader, DeviceOrientation, FrictionModel, OrientationSource
+from drivers.can_motors.mit import motor_limits
 
 __all__ = ["can_leader", "can_arm", "handle_board", "leader_settings", "leader_joint_motors"]
 
@@ -98,8 +98,8 @@ def handle_board(cfg: CopilotConfig, model: RobotModel) -> OrientationSource:
 
     The board speaks docs/leader-protocol.md and reports the leader's joint count.
     """
-    from drivers.calibration import load_calibration
-    from drivers.serial_leader import SerialLeader
+    from drivers.leader.calibration import load_calibration
+    from drivers.leader.serial_leader import SerialLeader
 
     lc = cfg.leader
     return DeviceOrientation(SerialLeader(model, lc, load_calibration(lc.calibration, joints=model.dof)))

@@ -11,7 +11,7 @@ Threads and what they exchange:
 * The **gripper worker** runs the Franka Hand's blocking ``move`` / ``grasp`` calls and polls the
   Hand's width; it always acts on the newest gripper command (older ones are dropped). With
   ``gripper_process = true`` (the default) and a backend by name it is a process of its own
-  (:class:`drivers.franka_gripper.GripperProcess`: pylibfranka holds the GIL in those calls too,
+  (:class:`drivers.franka.gripper.GripperProcess`: pylibfranka holds the GIL in those calls too,
   which would stall the RT loop for a whole finger move); the RT cycle reads the Hand's width from
   shared memory. With an injected backend object it is a thread beside the RT loop.
 * The **event loop** only swaps references: ``command`` stores an immutable :class:`_Command`,
@@ -19,7 +19,7 @@ Threads and what they exchange:
   neither side takes a lock and the event loop never waits on the robot.
 
 pylibfranka 0.21 does not release the GIL in ``readOnce`` / ``writeOnce``, so on a robot this RT
-thread starves the event loop (docs/hardware.md, "The GIL"). :mod:`drivers.franka_process` runs
+thread starves the event loop (docs/hardware.md, "The GIL"). :mod:`drivers.franka.process` runs
 this same class in a process of its own and exchanges command and state through shared memory;
 the RT loop reaches both only through :meth:`FrankaFollower._take_command` and
 :meth:`FrankaFollower._store`, the two methods it overrides.
@@ -47,7 +47,7 @@ Force feedback: libfranka estimates the external wrench at the stiffness frame i
 :attr:`FollowerState.ee_force` carries. ``docs/hardware.md`` has the check of the sign.
 
 ``pylibfranka`` is imported in ``connect`` (``pip install 'copilot[franka]'``); a ``backend``
-object with the same names (such as :class:`drivers.franka_fake.FakeFranka`) can be injected.
+object with the same names (such as :class:`sim.emulators.franka.FakeFranka`) can be injected.
 """
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ from copilot.geometry import readonly
 from copilot.kinematics import RobotModel
 from copilot.messages import FollowerCommand, FollowerState, Source, vec
 from copilot.timing import LoopMeter
-from drivers.franka_gripper import BackendSpec, GripperProcess, _GripperWorker, load_pylibfranka, open_hand
+from drivers.franka.gripper import BackendSpec, GripperProcess, _GripperWorker, load_pylibfranka, open_hand
 
 __all__ = ["FrankaFollower", "JointReference", "external_force", "load_pylibfranka", "make_command", "check_arm", "DOF"]
 
@@ -221,7 +221,7 @@ def make_command(
             dq = np.clip((q - prev.q) / dt, -v_max, v_max)
     g = min(1.0, max(0.0, float(cmd.gripper)))
     # time.monotonic_ns is one clock for every process on Linux: the watchdog can judge a command
-    # stamped here in another process (the RT process of drivers.franka_process).
+    # stamped here in another process (the RT process of drivers.franka.process).
     return _Command(readonly(q), readonly(dq), g, cmd.source, int(cmd.t_ns), time.monotonic_ns())
 
 
@@ -642,7 +642,7 @@ class FrankaFollower(Follower):
 
     # --------------------------------------------------- where commands come from, states go
     # The RT loop takes its command and hands over its state only through these two methods, so
-    # that the RT process (drivers.franka_process) runs this same loop on shared memory instead.
+    # that the RT process (drivers.franka.process) runs this same loop on shared memory instead.
     def _take_command(self) -> _Command | None:
         """The command the RT cycle acts on: the one ``command`` swapped in last."""
         return self._cmd

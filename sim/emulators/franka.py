@@ -1,4 +1,4 @@
-"""A fake of the pylibfranka surface that :mod:`drivers.franka` uses: a simulated Panda and Hand.
+"""A fake of the pylibfranka surface that :mod:`drivers.franka.robot` uses: a simulated Panda and Hand.
 
 :class:`FakeFranka` stands where the ``pylibfranka`` module stands: it carries the same names
 (``Robot``, ``Gripper``, ``JointPositions``, ``Torques``, ``ControllerMode``, ``RealtimeConfig``,
@@ -38,7 +38,7 @@ does where the driver depends on it:
   so nothing can interrupt them either).
 
 The constructor takes only JSON values (lists for arrays) apart from ``fk``, so the RT process of
-:mod:`drivers.franka_process` can build it from ``"drivers.franka_fake:FakeFranka"`` and keyword
+:mod:`drivers.franka.process` can build it from ``"sim.emulators.franka:FakeFranka"`` and keyword
 arguments; ``reflexes``, ``connection_lost_at`` and ``recovery_failures`` script its faults there,
 where a test cannot reach the object.
 

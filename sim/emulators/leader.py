@@ -48,8 +48,8 @@ from copilot.errors import ConfigError, DeviceError
 from copilot.kinematics import RobotModel
 from copilot.realtime import as_helper
 from copilot.timing import PeriodicTimer
-from drivers.imu import GRAVITY
-from drivers.protocol import (
+from drivers.leader.imu import GRAVITY
+from drivers.leader.protocol import (
     CommandFrame,
     CommandMode,
     Feature,

@@ -1,6 +1,6 @@
 """An emulator of MIT-mode CAN motors: joint dynamics under the commanded PD law, on any python-can bus.
 
-Each emulated motor drives one joint (the same :class:`~drivers.can_bus.JointMotor` map the drivers
+Each emulated motor drives one joint (the same :class:`~drivers.can_motors.bus.JointMotor` map the drivers
 use: sign, offset, gear). On every command frame the motor applies
 
     tau_m = kp (p_des - p) + kd (v_des - v) + t_ff,   clamped to +-t_max,
@@ -36,8 +36,8 @@ from copilot.clock import MONOTONIC, Clock
 from copilot.errors import ConfigError
 from copilot.kinematics import RobotModel
 from copilot.realtime import as_helper
-from drivers.can_bus import CanSettings, JointMotor
-from drivers.mit_motor import MitCodecError, MitCommand, MotorReply, Special, pack_reply, special_kind, unpack_command
+from drivers.can_motors.bus import CanSettings, JointMotor
+from drivers.can_motors.mit import MitCodecError, MitCommand, MotorReply, Special, pack_reply, special_kind, unpack_command
 
 __all__ = ["JointPhysics", "EmulatorConfig", "MotorSnapshot", "MotorEmulator", "ExternalTorque", "EMULATOR_COUNTERS"]
 

@@ -1,11 +1,11 @@
-"""Factories of the leader device drivers, referenced by name from ``copilot.registry``.
+"""The serial leader on its firmware emulator, referenced by name (``emulated``) from ``copilot.registry``.
 
-``serial``: the real device on ``[leader] port`` with the calibration the config names.
-``emulated``: the same driver against the firmware emulator on a pseudo-terminal, so that
-``copilot run --sim --headless --leader emulated`` runs the real serial stack in simulation. With
-``process=True`` (what ``copilot run`` asks for) the emulator runs in a process of its own
-(:class:`drivers.emulator_process.EmulatorProcess`), as the firmware runs on a microcontroller of its
-own; by default in this process's threads (tests and the experiment, which reach into it).
+The real serial driver (:class:`drivers.leader.serial_leader.SerialLeader`) against the firmware
+emulator on a pseudo-terminal, so that ``copilot run --sim --headless --leader emulated`` runs the
+real serial stack in simulation. With ``process=True`` (what ``copilot run`` asks for) the emulator
+runs in a process of its own (:class:`sim.emulators.leader_process.EmulatorProcess`), as the
+firmware runs on a microcontroller of its own; by default in this process's threads (tests and the
+experiment, which reach into it).
 """
 
 from __future__ import annotations
@@ -19,24 +19,13 @@ from copilot.config import CopilotConfig, LeaderConfig
 from copilot.devices import Leader
 from copilot.kinematics import RobotModel
 from copilot.messages import LeaderCommand, LeaderState
-from drivers.calibration import Calibration, load_calibration, record_calibration
-from drivers.emulator import EmulatorConfig, LeaderEmulator, fault_profile
-from drivers.emulator_process import EmulatorProcess
-from drivers.serial_leader import SerialLeader
+from drivers.leader.calibration import Calibration, load_calibration, record_calibration
+from drivers.leader.serial_leader import SerialLeader
+from sim.emulators.leader import EmulatorConfig, LeaderEmulator, fault_profile
+from sim.emulators.leader_process import EmulatorProcess
 from sim.leader import OperatorModel, ScriptedHand
 
-__all__ = ["serial_leader", "emulated_leader", "EmulatedLeader"]
-
-
-def serial_leader(cfg: CopilotConfig, model: RobotModel, *, port: str | None = None, **_: Any) -> SerialLeader:
-    """The leader on ``cfg.leader.port`` (or ``port``).
-
-    Raises:
-        CalibrationError: no calibration configured, no such file, or one for another joint count.
-        ConfigError: no port.
-    """
-    cal = load_calibration(cfg.leader.calibration, joints=model.dof)
-    return SerialLeader(model, cfg.leader, cal, port=port)
+__all__ = ["emulated_leader", "EmulatedLeader"]
 
 
 class EmulatedLeader(Leader):

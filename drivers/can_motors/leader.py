@@ -34,8 +34,8 @@ from copilot.errors import ConfigError, DeviceError
 from copilot.geometry import readonly
 from copilot.kinematics import RobotModel
 from copilot.messages import LeaderCommand, LeaderState, vec
-from drivers.can_bus import JointMotor, MotorBus, check_ranges
-from drivers.mit_motor import MitCodecError, MitCommand
+from drivers.can_motors.bus import JointMotor, MotorBus, check_ranges
+from drivers.can_motors.mit import MitCodecError, MitCommand
 
 __all__ = ["HandleSample", "OrientationSource", "FixedOrientation", "DeviceOrientation", "FrictionModel", "CanLeader"]
 

@@ -31,8 +31,9 @@ from copilot import jsonio
 from copilot.config import LeaderConfig
 from copilot.errors import CalibrationError
 from copilot.geometry import is_rotation
-from drivers.imu import GRAVITY, gravity_alignment
-from drivers.protocol import Info, StateFrame, Status
+from drivers.leader.imu import GRAVITY, gravity_alignment
+from drivers.leader.link import open_link
+from drivers.leader.protocol import Info, StateFrame, Status
 
 __all__ = [
     "CALIBRATION_FORMAT",
@@ -312,8 +313,6 @@ def record_calibration(
             pressed within ``button_timeout_s``.
         ConnectionLost, DeviceTimeout, ProtocolError: the device could not be reached.
     """
-    from drivers.serial_leader import open_link  # the handshake lives with the driver
-
     ref = cfg.reference_pose or cfg.home
     link = open_link(port or cfg.port, cfg.baudrate, timeout_s=cfg.connect_timeout_s, opener=opener)
     frames: list[StateFrame] = [f for f in link.frames if isinstance(f, StateFrame)]

@@ -8,14 +8,14 @@ loop holds its own GIL (docs/hardware.md, "The GIL").
 
 The child (started with "spawn", like :mod:`sim.physics_server`) rebuilds the arm's model from
 its URDF, imports the backend by name (:class:`BackendSpec`: ``"pylibfranka"`` or a factory such
-as ``"drivers.franka_fake:FakeFranka"`` with JSON keyword arguments) and runs
-:class:`drivers.franka.FrankaFollower`'s own connect, RT loop, reflex recovery and clean stop.
+as ``"sim.emulators.franka:FakeFranka"`` with JSON keyword arguments) and runs
+:class:`drivers.franka.robot.FrankaFollower`'s own connect, RT loop, reflex recovery and clean stop.
 Only the loop's two ends change (:class:`_RTFollower` overrides ``_take_command`` and
 ``_store``): each RT cycle takes the newest command from shared memory and publishes its state
 there, on the loop's own thread, without locks or system calls (:mod:`copilot.seqlock`):
 
 - the command block (the parent writes it in ``command``): the fields of the driver's
-  ``_Command``, built and checked in the parent by :func:`drivers.franka.make_command`, whose
+  ``_Command``, built and checked in the parent by :func:`drivers.franka.robot.make_command`, whose
   arrival stamp (``time.monotonic_ns``, one clock for every process on Linux) is what the
   child's watchdog compares with;
 - the state block (the child writes it after every robot packet, at a reflex, after a recovery
@@ -25,7 +25,7 @@ there, on the loop's own thread, without locks or system calls (:mod:`copilot.se
 The Hand: its ``move`` / ``grasp`` / ``homing`` hold the GIL in pylibfranka 0.21 too, so a worker
 thread in the RT process would stop the loop for a whole finger move. With ``gripper_process =
 true`` (the default) the parent starts the Hand's own process
-(:class:`drivers.franka_gripper.GripperProcess`, same :class:`BackendSpec`) beside the RT process
+(:class:`drivers.franka.gripper.GripperProcess`, same :class:`BackendSpec`) beside the RT process
 and the RT process runs without a Hand: ``command`` writes the newest gripper goal to the Hand's
 goal block, ``read`` takes the opening from its status block, and the counters and
 ``gripper_error`` come from there. A Hand process that dies is a Hand error, not a fault: the arm
@@ -76,7 +76,8 @@ from copilot.geometry import readonly
 from copilot.kinematics import RobotModel
 from copilot.messages import FollowerCommand, FollowerState, Source, vec
 from copilot.seqlock import BlockLayout, SharedBlock
-from drivers.franka import (
+from drivers.franka.gripper import BackendSpec, GripperProcess, GripperStatus, read_text, write_text
+from drivers.franka.robot import (
     _JOIN_TIMEOUT_S,
     _STOP_TIMEOUT_S,
     DOF,
@@ -85,7 +86,6 @@ from drivers.franka import (
     check_arm,
     make_command,
 )
-from drivers.franka_gripper import BackendSpec, GripperProcess, GripperStatus, read_text, write_text
 
 __all__ = [
     "FrankaProcessFollower",

@@ -3,7 +3,7 @@ microcontroller of its own.
 
 In the controller's process the emulator's firmware thread (dynamics, IMU, encoding, a write per
 frame at 1 kHz) holds the GIL that the control loop needs: about 60 % of a core beside the event
-loop. :class:`EmulatorProcess` runs the very same :class:`~drivers.emulator.LeaderEmulator` in a
+loop. :class:`EmulatorProcess` runs the very same :class:`~sim.emulators.leader.LeaderEmulator` in a
 "spawn" child; the serial driver talks to it through its pseudo-terminal exactly as it would to
 the device. The operator model is pickled into the child; what the scenario changes on the
 parent's copy (``engaged``, ``gripper``) is sent over a control pipe by :meth:`sync_operator`.
@@ -24,7 +24,7 @@ from typing import Any
 from copilot.child import await_start, end_process, portable
 from copilot.errors import DeviceError, DeviceTimeout
 from copilot.kinematics import RobotModel
-from drivers.emulator import EmulatorConfig, EmulatorStats, LeaderEmulator, Truth
+from sim.emulators.leader import EmulatorConfig, EmulatorStats, LeaderEmulator, Truth
 
 __all__ = ["EmulatorProcess"]
 
