@@ -62,17 +62,12 @@ def _bench_mapping(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     import asyncio
 
-    from copilot.config import load_config
+    from copilot.app.run import run_headless
+    from copilot.app.session import is_simulated
+    from copilot.app.stats import write_stats
     from copilot.shutdown import SHUTDOWN, signal_name
-    from sim.headless import run_headless, write_stats
 
-    if not args.sim:
-        raise CopilotError("copilot run needs --sim for now (hardware drivers come with their config)")
-    if not args.headless:
-        raise CopilotError("copilot run without --headless is the console: use `copilot tui`")
-    cfg = load_config(args.config)
-    if args.leader:
-        cfg = dataclasses.replace(cfg, leader=dataclasses.replace(cfg.leader, driver=args.leader))
+    cfg = _run_config(args)
     leader_options = None
     if args.leader_faults:
         if cfg.leader.driver != "emulated":
@@ -81,6 +76,13 @@ def _run(args: argparse.Namespace) -> int:
     if cfg.leader.driver == "emulated":
         # The firmware is a microcontroller of its own: its emulator runs in a process of its own.
         leader_options = (leader_options or {}) | {"process": True}
+    follower_options = None
+    if args.follower_backend:
+        if cfg.follower.driver != "franka":
+            raise CopilotError(f"--follower-backend names the Franka's backend; this follower is {cfg.follower.driver!r}")
+        follower_options = {"backend": args.follower_backend}
+    scenario = is_simulated(cfg) if args.scenario is None else args.scenario
+    commands = args.commands or ("none" if scenario else "stdin")
     if args.stats_json:
         writable_file(args.stats_json, "--stats-json")
     if args.record:
@@ -98,7 +100,17 @@ def _run(args: argparse.Namespace) -> int:
             stop.set()
 
         with SHUTDOWN.stopping_with(on_signal, asyncio.get_running_loop()):
-            return await run_headless(cfg, args.duration, log=log, record=args.record, leader_options=leader_options, stop=stop)
+            return await run_headless(
+                cfg,
+                args.duration,
+                scenario=scenario,
+                log=log,
+                record=args.record,
+                leader_options=leader_options,
+                follower_options=follower_options,
+                commands=sys.stdin if commands == "stdin" else None,
+                stop=stop,
+            )
 
     # A signal while the figures are written is noted; the shutdown is under way already.
     with SHUTDOWN.deferring():
@@ -112,6 +124,24 @@ def _run(args: argparse.Namespace) -> int:
         log(f"copilot run: stopped by {signal_name(SHUTDOWN.signum)}")
     failed = bool(stats.get("recording", {}).get("error"))
     return 1 if failed else 0
+
+
+def _run_config(args: argparse.Namespace) -> Any:
+    """The configuration ``copilot run`` uses: ``--config`` (default: the simulated setup), with
+    ``--sim`` (a real leader becomes the simulated one and a real follower the MuJoCo one; the
+    config's simulated drivers stay) and then ``--leader`` applied."""
+    from copilot.app.session import SIMULATED_FOLLOWERS, SIMULATED_LEADERS
+    from copilot.config import load_config
+
+    cfg = load_config(args.config)
+    if args.sim:
+        if cfg.leader.driver not in SIMULATED_LEADERS:
+            cfg = dataclasses.replace(cfg, leader=dataclasses.replace(cfg.leader, driver="sim"))
+        if cfg.follower.driver not in SIMULATED_FOLLOWERS:
+            cfg = dataclasses.replace(cfg, follower=dataclasses.replace(cfg.follower, driver="mujoco"))
+    if args.leader:
+        cfg = dataclasses.replace(cfg, leader=dataclasses.replace(cfg.leader, driver=args.leader))
+    return cfg
 
 
 def _run_summary(stats: dict[str, Any]) -> None:
@@ -141,8 +171,8 @@ def _run_summary(stats: dict[str, Any]) -> None:
 def _bench_loop(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
+    from copilot.app.bench_loop import run_loop_bench_pair
     from copilot.config import CopilotConfig, load_config
-    from sim.bench_loop import run_loop_bench_pair
 
     cfg = load_config(args.config) if args.config else CopilotConfig()
     if args.realtime is not None:
@@ -152,10 +182,44 @@ def _bench_loop(args: argparse.Namespace) -> int:
 
 
 def _add_run(sub: argparse._SubParsersAction) -> None:
-    run = sub.add_parser("run", help="run the controller (headless, on the simulated devices)")
-    run.add_argument("--sim", action="store_true", help="simulated leader and MuJoCo follower")
-    run.add_argument("--headless", action="store_true", help="no console: run the scenario and exit")
-    run.add_argument("--duration", type=positive_float, default=10.0, help="run length [s]")
+    run = sub.add_parser(
+        "run",
+        help="run the controller headless on the configured devices (the simulated setup by default)",
+        description="Run the controller without a console on whatever --config names. On the simulated setup the "
+        "scripted scenario plays; on real devices the controller starts in HOLD and takes the operator's commands "
+        "from stdin, one per line (resume, takeover, handback, toggle, hold, recentre, alpha <value>, record start, "
+        "record stop, quit), until a signal, quit or --duration.",
+    )
+    run.add_argument(
+        "--sim",
+        action="store_true",
+        help="the simulated setup whatever the config says: a simulated leader and the MuJoCo follower",
+    )
+    run.add_argument("--headless", action="store_true", help="no console (always so: the console is `copilot tui`)")
+    run.add_argument(
+        "--duration",
+        type=positive_float,
+        default=None,
+        help="run length [s] (default: 10 s for the scenario; on real devices until a signal or quit)",
+    )
+    run.add_argument(
+        "--scenario",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="play the scripted scenario (default: on the simulated setup only; it needs a simulated leader and follower)",
+    )
+    run.add_argument(
+        "--commands",
+        choices=("stdin", "none"),
+        default=None,
+        help="where the operator's commands come from (default: stdin without the scenario, none with it)",
+    )
+    run.add_argument(
+        "--follower-backend",
+        default=None,
+        metavar="SPEC",
+        help="the Franka's backend, module:factory (sim.emulators.franka:FakeFranka: the fake arm; default: pylibfranka)",
+    )
     run.add_argument(
         "--stats-json",
         default=None,

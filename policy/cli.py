@@ -261,10 +261,11 @@ def _loop_compare(checkpoints: dict[str, Path], seconds: float) -> dict[str, Any
 
     import numpy as np
 
+    from copilot.app.run import run_headless
+    from copilot.app.session import Session
     from copilot.config import CopilotConfig, PolicyConfig
     from copilot.messages import CameraFrame
     from policy.runner import ActPolicy
-    from sim.headless import Session, run_headless
 
     frame = np.zeros((*BENCH_IMAGE_HW, 3), np.uint8)
     frame.setflags(write=False)

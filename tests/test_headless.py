@@ -50,9 +50,11 @@ def test_headless_run_writes_documented_stats(tmp_path: Path) -> None:
     assert stats["tracking_err_mm_p99"] < 50.0  # it tracks at all; the figure comes from bench loop
 
 
-def test_run_requires_sim_and_headless(capsys) -> None:
-    assert main(["run", "--headless"]) == 2
-    assert "--sim" in capsys.readouterr().err
+def test_the_scenario_on_real_devices_is_refused_before_any_device_is_touched(capsys) -> None:
+    # A scripted hand cannot move a real leader: the scenario needs the simulated setup.
+    assert main(["run", "--leader", "serial", "--scenario"]) == 2
+    err = capsys.readouterr().err
+    assert "scripted scenario needs the simulated setup" in err and "'serial'" in err
 
 
 def test_lockstep_run_is_reproducible() -> None:
@@ -76,16 +78,17 @@ def test_lockstep_run_is_reproducible() -> None:
 
 
 def test_a_refused_scenario_step_is_printed_as_refused_with_the_reason(monkeypatch) -> None:
-    import sim.headless as headless
+    import sim.scenario as scenario
+    from copilot.app.run import run_headless
 
     def steps(duration_s: float, *, record: bool = False):
-        take_over = lambda s: s.controller.send(OperatorAction.TAKE_OVER, origin="scenario")  # noqa: E731
-        hold = lambda s: s.controller.send(OperatorAction.HOLD, origin="scenario")  # noqa: E731
+        take_over = lambda c, hand: c.send(OperatorAction.TAKE_OVER, origin="scenario")  # noqa: E731
+        hold = lambda c, hand: c.send(OperatorAction.HOLD, origin="scenario")  # noqa: E731
         return [(0.05, "take over to TELEOP", take_over), (0.1, "stop (HOLD)", hold)]
 
-    monkeypatch.setattr(headless, "scenario_steps", steps)
+    monkeypatch.setattr(scenario, "scenario_steps", steps)
     lines: list[str] = []
     cfg = CopilotConfig(follower=FollowerConfig(driver="kinematic"))
-    asyncio.run(headless.run_headless(cfg, 0.5, log=lines.append))
+    asyncio.run(run_headless(cfg, 0.5, log=lines.append))
     assert "[  0.05 s] take over to TELEOP: refused: take over ignored in HOLD" in lines, lines
     assert "[  0.10 s] stop (HOLD)" in lines, lines

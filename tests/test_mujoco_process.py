@@ -22,13 +22,13 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 mujoco = pytest.importorskip("mujoco")
 
+from copilot.app.session import build_session  # noqa: E402
 from copilot.clock import SimClock  # noqa: E402
 from copilot.config import CopilotConfig  # noqa: E402
 from copilot.errors import ConfigError, ConnectionLost, DeviceError  # noqa: E402
 from copilot.messages import FollowerCommand, Mode, OperatorAction, Source  # noqa: E402
 from copilot.seqlock import BlockLayout, SharedBlock  # noqa: E402
 from copilot.timing import PeriodicTimer  # noqa: E402
-from sim.headless import build_session  # noqa: E402
 from sim.mujoco_camera import MujocoCamera  # noqa: E402
 from sim.mujoco_follower import MujocoFollower  # noqa: E402
 from sim.mujoco_scene import SceneConfig, build_follower_scene  # noqa: E402

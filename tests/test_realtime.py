@@ -117,7 +117,7 @@ def test_cpu_plan_pins_only_where_cores_are_spare() -> None:
 
 
 def test_a_controller_run_reports_the_refusal_in_its_stats(monkeypatch: pytest.MonkeyPatch, capsys) -> None:
-    from sim.headless import run_headless
+    from copilot.app.run import run_headless
 
     monkeypatch.setattr(os, "sched_setscheduler", _refuse)
     monkeypatch.setattr("copilot.realtime._WARNED", set())
@@ -131,7 +131,7 @@ def test_a_controller_run_reports_the_refusal_in_its_stats(monkeypatch: pytest.M
 
 
 def test_required_refusal_stops_the_run_before_any_tick(monkeypatch: pytest.MonkeyPatch) -> None:
-    from sim.headless import build_session
+    from copilot.app.session import build_session
 
     monkeypatch.setattr(os, "sched_setscheduler", _refuse)
     base = CopilotConfig()
@@ -163,7 +163,7 @@ def test_the_section_gives_sched_fifo_and_puts_the_policy_back() -> None:
 
 @needs_rt
 def test_the_control_loop_thread_runs_sched_fifo_during_a_run() -> None:
-    from sim.headless import run_headless
+    from copilot.app.run import run_headless
 
     seen: list[tuple[int, int]] = []
 
@@ -272,7 +272,7 @@ def test_the_collector_runs_only_in_the_slack() -> None:
 
 # ------------------------------------------------------------------------------ the benchmark
 def test_bench_loop_reports_quiet_and_loaded_in_one_object() -> None:
-    from sim.bench_loop import CpuHogs, process_cpu_s, run_loop_bench_pair
+    from copilot.app.bench_loop import CpuHogs, process_cpu_s, run_loop_bench_pair
 
     base = CopilotConfig()
     cfg = replace(base, follower=replace(base.follower, driver="kinematic"))

@@ -457,7 +457,7 @@ def test_disconnect_holds_the_follower_reconnects_and_waits_for_the_operator() -
 
 def test_headless_run_on_the_emulated_leader_reports_the_link() -> None:
     async def main() -> None:
-        from sim.headless import run_headless
+        from copilot.app.run import run_headless
 
         cfg = CopilotConfig(leader=LeaderConfig(driver="emulated"), follower=FollowerConfig(driver="kinematic"))
         session, stats = await run_headless(cfg, 3.0, log=lambda s: None, leader_options={"faults": "noisy"})

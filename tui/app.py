@@ -1,7 +1,7 @@
 """``copilot tui``: the operator's console, and the controller, on one asyncio loop.
 
 Textual runs on asyncio, so the console starts the very controller that ``copilot run --headless``
-runs (:func:`sim.headless.build_session`, :meth:`Controller.run`) as a worker on Textual's loop.
+runs (:func:`copilot.app.session.build_session`, :meth:`Controller.run`) as a worker on Textual's loop.
 Building the session (URDFs, the MuJoCo scene) blocks, so it runs in a thread first.
 
 The console only reads the bus's latest values, ``tui.refresh_hz`` times a second, and sends
@@ -37,6 +37,8 @@ from textual.message import Message
 from textual.widgets import Footer
 from textual.worker import Worker, WorkerState
 
+from copilot.app.recording import SessionRecording
+from copilot.app.session import Session, build_session
 from copilot.bus import Subscription
 from copilot.config import CopilotConfig
 from copilot.controller import Controller
@@ -44,7 +46,6 @@ from copilot.errors import CopilotError
 from copilot.messages import Fault, FinetuneStatus, Hold, LoopStats, MapState, Mode, ModeChange, OperatorAction
 from copilot.shutdown import SHUTDOWN, exit_code, signal_name
 from copilot.timing import PeriodicTimer, Ring
-from sim.headless import Session, SessionRecording, build_session
 from tui.view import ConsoleBody, ViewColumn
 from tui.widgets import ConfirmQuit, ConsoleView, Dashboard, DeviceView, LoopView
 

@@ -30,9 +30,9 @@ __all__ = ["register", "run_tui_bench"]
 
 
 def _tui(args: argparse.Namespace) -> int:
+    from copilot.app.session import build_session
     from copilot.config import load_config
     from copilot.shutdown import SHUTDOWN, signal_name
-    from sim.headless import build_session
 
     cfg = load_config(args.config)
     if args.record:
@@ -157,8 +157,8 @@ def _summary(periods: np.ndarray, duration_s: float) -> dict[str, float]:
 
 async def _headless_phase(cfg: Any, duration_s: float, warmup_s: float) -> tuple[dict[str, Any], np.ndarray]:
     """The controller alone on the loop, in TELEOP, as ``copilot run --headless`` runs it."""
+    from copilot.app.session import build_session
     from copilot.messages import OperatorAction
-    from sim.headless import build_session
 
     window = int(cfg.loops.control_hz * (duration_s + warmup_s + 5))
     session = build_session(cfg, stats_window=window)
@@ -215,7 +215,7 @@ async def _ui_phase(
     With ``view``, the camera key then shows the view column (the camera panel and the plots),
     and the warm-up starts once a camera frame and the plots are on screen (the render and draw
     processes take seconds to start on a loaded machine)."""
-    from sim.headless import build_session
+    from copilot.app.session import build_session
     from tui.app import CopilotApp
 
     window = int(cfg.loops.control_hz * (duration_s + warmup_s + 5))

@@ -210,9 +210,9 @@ def run_record_bench(
     """
     import asyncio
 
+    from copilot.app.run import run_headless
     from copilot.config import CopilotConfig, RecordingConfig
     from copilot.errors import ConfigError
-    from sim.headless import run_headless
 
     if cycles is None:
         cycles = max(1, round(duration_s / 20.0))

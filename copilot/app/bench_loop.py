@@ -16,8 +16,8 @@ import tempfile
 import time
 from typing import Any
 
+from copilot.app.run import run_headless
 from copilot.config import CopilotConfig
-from sim.headless import run_headless
 
 __all__ = ["run_loop_bench", "run_loop_bench_pair", "CpuHogs"]
 

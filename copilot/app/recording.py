@@ -1,0 +1,92 @@
+"""The recorder and its cameras beside a session's controller (``copilot run --record DIR``, the console)."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from copilot.app.session import SIMULATED_FOLLOWERS, Session
+from copilot.config import CopilotConfig
+
+__all__ = ["SessionRecording"]
+
+
+class SessionRecording:
+    """The recorder and its cameras for a session (``copilot run --record DIR``; the console can
+    use it too): ``tasks()`` starts them next to the controller, ``stats()`` reports.
+
+    Without cameras in ``cfg.recording``, a simulated follower's agent and wrist views are
+    recorded (MuJoCo render cameras of a MuJoCo follower, generated patterns otherwise) and a real
+    follower's run is recorded without images. The files say whether they were recorded in
+    simulation.
+    """
+
+    def __init__(self, session: Session, cfg: CopilotConfig, root: str | Path, log: Callable[[str], None]) -> None:
+        import importlib.util
+
+        from copilot.config import CameraConfig
+        from copilot.recording.recorder import CameraFeed, Recorder, make_camera
+
+        c = session.controller
+        cams = cfg.recording.cameras
+        simulated = cfg.follower.driver in SIMULATED_FOLLOWERS
+        if not cams and simulated:
+            rendered = cfg.follower.driver == "mujoco" and importlib.util.find_spec("sim.mujoco_camera") is not None
+            source = "mujoco" if rendered else "pattern"
+            cams = tuple(
+                CameraConfig(name=n, source=f"{source}:{n}" if source == "mujoco" else source) for n in ("agentview", "wrist")
+            )
+        self.cameras = cams
+        self._follower = c.follower
+        self._stopping = c.stopping
+        self.feed = CameraFeed(c.bus, [make_camera(cam, follower=c.follower) for cam in cams])
+        self.recorder = Recorder(
+            c.bus,
+            cfg.recording,
+            follower_model=c.pipeline.follower,
+            leader_model=c.pipeline.leader,
+            cameras=self.feed.specs,
+            root=root,
+            sim=simulated,
+        )
+        names = ", ".join(f"{k.name}={k.source}" for k in cams) or "none"
+        log(f"recording to {self.recorder.root} (cameras: {names})")
+
+    def tasks(self) -> list[asyncio.Task[None]]:
+        return [asyncio.create_task(self._feed()), asyncio.create_task(self.recorder.run())]
+
+    async def _feed(self) -> None:
+        follower = self._follower
+        while not follower.connected:  # render cameras need the follower's scene
+            await asyncio.sleep(0.01)
+        feed = asyncio.create_task(self.feed.run())
+        stopping = asyncio.create_task(self._stopping.wait())
+        try:
+            # Close the cameras as soon as the controller stops, before it closes the follower
+            # whose scene they render.
+            await asyncio.wait({feed, stopping}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for t in (feed, stopping):
+                t.cancel()
+            await asyncio.gather(feed, stopping, return_exceptions=True)
+
+    def stats(self) -> dict[str, Any]:
+        r = self.recorder
+        k = r.counters
+        return {
+            "dir": str(r.root),
+            "demos": k.demos,
+            "clips": k.clips,
+            "steps": k.steps,
+            "missed": k.missed,
+            "dropped": k.dropped,
+            "missing_frames": k.missing_frames,
+            "discarded": k.discarded,
+            "queue_peak": r.writer.peak_depth,
+            "error": r.error,
+            "cameras": [{"name": cam.name, "source": cam.source} for cam in self.cameras],
+            "camera_faults": dict(self.feed.failed),
+            "files": [str(f) for f in k.files],
+        }
