@@ -385,7 +385,8 @@ import asyncio, sys
 from pathlib import Path
 import h5py, numpy as np
 from copilot.messages import OperatorAction
-from sim.experiment import Rig, RigConfig, _Episode
+from sim.experiment import Rig, RigConfig
+from sim.experiment.episodes import _Episode
 
 async def main(root):
     rig = Rig("can", RigConfig(control_hz=125.0, policy_hz=25.0, cameras=("agentview", "wrist"), image_size=(64, 48)))
@@ -427,7 +428,9 @@ def test_episode_records_both_cameras_for_image_policies(tmp_path: Path) -> None
 def test_parallel_copilot_rollouts_are_the_sequential_ones(tmp_path: Path) -> None:
     """With K = 0 the workers run the copilot rollouts a few ahead; what the run keeps (which
     rollouts, their figures, their clips, where it stops) is what one-after-the-other gives."""
-    from sim.experiment import ExperimentConfig, TrainSettings, _copilot, _Jobs, _train_job, collect_demo
+    from sim.experiment import ExperimentConfig, TrainSettings, collect_demo
+    from sim.experiment.jobs import _Jobs, _train_job
+    from sim.experiment.protocol import _copilot
     from sim.progress import Progress
 
     sizes = (

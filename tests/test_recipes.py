@@ -17,7 +17,8 @@ import torch
 from copilot.errors import ConfigError
 from policy.data import Batch
 from policy.train import TrainConfig, _Sampler, clip_loss_weight, clip_share, loss_of
-from sim.experiment import RECIPES, TrainSettings, _holdout_verdict
+from sim.experiment import RECIPES, TrainSettings
+from sim.experiment.jobs import _holdout_verdict
 from sim.progress import Progress
 
 REPO = Path(__file__).resolve().parents[1]

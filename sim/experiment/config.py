@@ -1,0 +1,230 @@
+"""The experiment's settings: the rig, the training budget and the protocol, and the seed streams."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from copilot.errors import ConfigError
+from sim.operator import GateConfig, HandConfig, operator_profile
+from sim.tasks import TASKS
+from sim.tasks.base import Task
+
+__all__ = ["RigConfig", "TrainSettings", "ExperimentConfig", "episode_seed"]
+
+FloatArray = NDArray[np.float64]
+
+
+STREAMS = {"demo": 1, "copilot": 2, "eval": 3, "alpha": 4}
+
+
+OBS = ("state", "image")
+
+
+def episode_seed(seed: int, stream: str, i: int) -> int:
+    """The seed of episode ``i`` of ``stream`` ("demo", "copilot", "eval", "alpha") of run ``seed``."""
+    return int(np.random.SeedSequence([int(seed), STREAMS[stream], int(i)]).generate_state(1)[0])
+
+
+@dataclass(frozen=True, kw_only=True)
+class RigConfig:
+    """How the simulated rig runs.
+
+    Attributes:
+        control_hz: the control loop in simulated time [Hz]; its period must be a whole number of
+            physics steps (1 ms).
+        policy_hz: policy queries [Hz] (the ACT runner runs its model at most once per data step).
+        record_hz: recording rate, hence the rate the policy's chunks step at [Hz].
+        pre_steps: policy steps kept before a takeover in each clip.
+        leader_home: leader joint angles where the hand starts and the workspace centre c_l is
+            [rad]: a pose with room in every direction (the default shipped pose is near the top of
+            the reference leader's reach).
+        start_tcp: where the fingertips start, (x, y, height above the table) [m], gripper pointing
+            down; the task-workspace centre c_t is there. None: above the middle of the task's
+            workspace, at ``start_height``.
+        start_height: height of the default start above the table [m].
+        alignment_yaw: rotation of the leader's frame onto the follower's about the vertical [rad].
+            None: the task's longer side along the leader's wider reach (a small leader at alpha
+            2.0 covers about 45 cm one way and 25 cm the other).
+        hand: the operator's hand.
+        gate: the operator's takeover decision.
+        cameras: cameras of the scene recorded and seen by an image policy (none: state only).
+        image_size: (width, height) of recorded images [px].
+        settle_s: a goal counts once it has held this long [s].
+        stage_limits_s: (stage 1, stage 2) time a policy gets in an evaluation [s]; None: the
+            task's own, times ``time_scale``.
+        operator: the name of the operator profile ``hand`` and ``gate`` come from (a record;
+            :meth:`with_operator` sets all three).
+        time_scale: the task's time limits are multiplied by this (a slower operator's policy
+            is slower too) [-].
+    """
+
+    control_hz: float = 250.0
+    policy_hz: float = 50.0
+    record_hz: float = 25.0
+    pre_steps: int = 10
+    leader_home: tuple[float, ...] = (0.0, 0.3, 0.3)
+    start_tcp: tuple[float, float, float] | None = None
+    start_height: float = 0.12
+    alignment_yaw: float | None = None
+    hand: HandConfig = field(default_factory=HandConfig)
+    gate: GateConfig = field(default_factory=GateConfig)
+    cameras: tuple[str, ...] = ()
+    image_size: tuple[int, int] = (128, 96)
+    settle_s: float = 0.3
+    stage_limits_s: tuple[float, float] | None = None
+    operator: str = "fast"
+    time_scale: float = 1.0
+
+    def with_operator(self, name: str) -> RigConfig:
+        """This rig with the named operator profile (``sim.operator.OPERATOR_PROFILES``)."""
+        p = operator_profile(name)
+        return replace(self, hand=p.hand, gate=p.gate, operator=p.name, time_scale=p.time_scale)
+
+    def demo_limit_s(self, task: Task) -> float:
+        """The longest a demonstration of ``task`` may take [s]."""
+        return task.demo_limit_s * self.time_scale
+
+    def stage_limits(self, task: Task) -> tuple[float, float]:
+        """(stage 1, stage 2) time a policy gets in an evaluation of ``task`` [s]."""
+        if self.stage_limits_s is not None:
+            return self.stage_limits_s
+        a, b = task.stage_limits_s
+        return a * self.time_scale, b * self.time_scale
+
+    def __post_init__(self) -> None:
+        if self.stage_limits_s is not None and not (len(self.stage_limits_s) == 2 and all(v > 0 for v in self.stage_limits_s)):
+            raise ConfigError(f"RigConfig.stage_limits_s must be two times > 0 [s], got {self.stage_limits_s!r}")
+        for name in ("control_hz", "policy_hz", "record_hz", "settle_s", "time_scale"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"RigConfig.{name} must be a finite number > 0, got {v!r}")
+        if self.policy_hz > self.control_hz or self.record_hz > self.control_hz:
+            raise ConfigError("RigConfig: policy_hz and record_hz must not exceed control_hz")
+        period_ms = 1000.0 / self.control_hz
+        if abs(period_ms - round(period_ms)) > 1e-9:
+            raise ConfigError(f"RigConfig.control_hz: the period ({period_ms:.3f} ms) must be whole physics steps of 1 ms")
+        if self.pre_steps < 0:
+            raise ConfigError(f"RigConfig.pre_steps must be >= 0, got {self.pre_steps}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainSettings:
+    """Training of the policies.
+
+    Attributes:
+        steps: optimiser steps of a from-scratch run (base, baseline).
+        finetune_steps: optimiser steps of each fine-tune.
+        batch_size: samples per step.
+        lr: learning rate of a from-scratch run.
+        finetune_lr: learning rate of a fine-tune (a third of it: the policy starts converged).
+        sizes: ACT sizes (``policy.act.ActConfig`` fields other than joints, extra_dim, cameras).
+        intervention_share: share of clip samples in each fine-tuning batch [-] ("fixed" and
+            "loss_weight" recipes).
+        clip_share_mode: the fine-tune recipe's clip weighting: "fixed", "proportional" or
+            "loss_weight" (``policy.train.TrainConfig``).
+        holdout_check: hold out ``holdout_fraction`` of the clips and demos in the final
+            fine-tune and keep the policy it started from when the fine-tuned one is not better
+            on them (validation L1, weighed as the batches weigh the kinds).
+        holdout_fraction: that share of the episodes, per kind [-].
+    """
+
+    steps: int = 2000
+    finetune_steps: int = 1000
+    batch_size: int = 64
+    lr: float = 3e-4
+    finetune_lr: float = 1e-4
+    sizes: tuple[tuple[str, Any], ...] = ()
+    intervention_share: float = 0.5
+    clip_share_mode: str = "fixed"
+    holdout_check: bool = False
+    holdout_fraction: float = 0.2
+
+    def __post_init__(self) -> None:
+        from policy.train import CLIP_SHARE_MODES
+
+        if self.clip_share_mode not in CLIP_SHARE_MODES:
+            raise ConfigError(f"clip_share_mode: must be one of {', '.join(CLIP_SHARE_MODES)}, got {self.clip_share_mode!r}")
+        if not 0.0 < self.holdout_fraction < 1.0:
+            raise ConfigError(f"holdout_fraction: must be in (0, 1), got {self.holdout_fraction!r}")
+
+    def config(self, *, steps: int, seed: int, finetune: bool = False) -> Any:
+        from policy.train import TrainConfig
+
+        lr = self.finetune_lr if finetune else self.lr
+        held = finetune and self.holdout_check
+        return TrainConfig(
+            steps=steps,
+            batch_size=self.batch_size,
+            lr=lr,
+            seed=seed,
+            threads=1,
+            val_fraction=self.holdout_fraction if held else 0.0,
+            val_every=0,
+            log_every=max(1, min(50, steps)),
+            intervention_share=self.intervention_share,
+            clip_share_mode=self.clip_share_mode,
+            device="cpu",
+        )
+
+    @property
+    def recipe(self) -> str:
+        """The fine-tune recipe's name ("fixed", "proportional+holdout", ...)."""
+        return self.clip_share_mode + ("+holdout" if self.holdout_check else "")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExperimentConfig:
+    """The experiment (``copilot experiment``).
+
+    Attributes:
+        task: a task name (``sim.tasks.TASKS``).
+        warmup: demonstrations of the base policy.
+        added: trajectories added by each method (full demos, or rollouts with interventions).
+        rollouts: evaluation rollouts per policy.
+        seed: the run's seed.
+        obs: "state" (object state from the simulation) or "image" (the rig's cameras).
+        finetune_every: K of Algorithm 1: fine-tune after this many clips (0: once, at the end).
+        max_copilot_rollouts: give up collecting after this many rollouts (0: 5 x added).
+        workers: processes for training and evaluation (1: all in this one).
+        leader: the leader the demonstrations are recorded through: "sim" (lockstep simulated
+            time) or "emulated" (the serial driver and the firmware emulator, in real time); the
+            rollouts run in lockstep either way.
+        rig: the simulated rig.
+        train: training settings.
+        out: the output directory.
+    """
+
+    task: str
+    warmup: int = 20
+    added: int = 20
+    rollouts: int = 50
+    seed: int = 0
+    obs: str = "state"
+    finetune_every: int = 0
+    max_copilot_rollouts: int = 0
+    workers: int = 2
+    leader: str = "sim"
+    rig: RigConfig = field(default_factory=RigConfig)
+    train: TrainSettings = field(default_factory=TrainSettings)
+    out: str = "runs/experiment"
+
+    def __post_init__(self) -> None:
+        if self.task not in TASKS:
+            raise ConfigError(f"task: unknown {self.task!r}; known: {', '.join(TASKS)}")
+        if self.leader not in ("sim", "emulated"):
+            raise ConfigError(f"leader: must be sim or emulated, got {self.leader!r}")
+        if self.obs not in OBS:
+            raise ConfigError(f"obs: must be one of {', '.join(OBS)}, got {self.obs!r}")
+        for name in ("warmup", "added", "rollouts", "workers"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                raise ConfigError(f"{name}: must be an integer >= 1, got {getattr(self, name)!r}")
+        for name in ("finetune_every", "max_copilot_rollouts"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 0):
+                raise ConfigError(f"{name}: must be an integer >= 0, got {getattr(self, name)!r}")
+        if self.obs == "image" and not self.rig.cameras:
+            object.__setattr__(self, "rig", replace(self.rig, cameras=("agentview", "wrist")))

@@ -1,0 +1,118 @@
+"""The fine-tune recipe study (:func:`run_recipe_study`): one base policy, one set of clips, each recipe."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from copilot.errors import ConfigError
+from copilot.jsonio import write_json
+from sim.experiment.config import ExperimentConfig
+from sim.experiment.jobs import _Jobs, _train_job, finetune_job
+from sim.experiment.protocol import _collect_demos, _copilot, _evaluate, _plain, _scores, provenance
+from sim.experiment.rig import Rig
+from sim.progress import Progress
+
+__all__ = ["run_recipe_study", "RECIPES"]
+
+RECIPES: dict[str, dict[str, Any]] = {
+    "fixed": {"clip_share_mode": "fixed"},
+    "proportional": {"clip_share_mode": "proportional"},
+    "loss_weight": {"clip_share_mode": "loss_weight"},
+    "fixed+holdout": {"clip_share_mode": "fixed", "holdout_check": True},
+    "proportional+holdout": {"clip_share_mode": "proportional", "holdout_check": True},
+}
+
+
+def run_recipe_study(cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIPES), *, progress: bool = True) -> dict[str, Any]:
+    """Compare fine-tune recipes on the same clips (meant for development seeds only).
+
+    The warm-up demos, the base policy and the copilot rollouts (Algorithm 1 with one fine-tune
+    at the end, K = 0: the rollouts run the base policy, so their clips do not depend on the
+    recipe) are made once; each recipe then fine-tunes the base policy on them, and the base
+    policy and every recipe's deployed policy are evaluated on the same ``rollouts`` seeds.
+    Writes ``<out>/recipes.json`` and returns what it holds.
+    """
+    if cfg.finetune_every:
+        raise ConfigError("the recipe study compares final fine-tunes: it needs finetune_every = 0")
+    unknown = [r for r in recipes if r not in RECIPES]
+    if unknown:
+        raise ConfigError(f"unknown recipe(s) {', '.join(unknown)}; known: {', '.join(RECIPES)}")
+    out = Path(cfg.out)
+    data, ckpt = out / "data", out / "checkpoints"
+    ckpt.mkdir(parents=True, exist_ok=True)
+    rig = Rig(cfg.task, cfg.rig)
+    sizes = dict(cfg.train.sizes) | ({"cameras": tuple(cfg.rig.cameras)} if cfg.rig.cameras else {})
+    log: list[dict[str, Any]] = []
+    t_start = time.perf_counter()
+    jobs = _Jobs(cfg.workers)
+    fts: dict[str, dict[str, Any]] = {}
+    try:
+        with Progress(progress) as bar:
+            bar.add("warmup", "warm-up demos", cfg.warmup)
+            bar.add("base", "train base policy", 1)
+            bar.add("copilot", "copilot rollouts", cfg.added)
+            bar.add("finetune", "fine-tune recipes", len(recipes))
+            bar.add("eval", f"evaluate base + {len(recipes)} recipes", (1 + len(recipes)) * cfg.rollouts)
+            bar.start("warmup")
+            _collect_demos(rig, cfg, cfg.warmup, 0, data / "demos" / "warmup", bar, "warmup", log)
+            bar.done("warmup")
+            bar.start("base")
+            base = jobs.submit(
+                _train_job,
+                [str(data / "demos" / "warmup")],
+                str(ckpt / "base.pt"),
+                cfg.train.steps,
+                cfg.train,
+                cfg.seed,
+                sizes,
+                None,
+            ).result()
+            bar.done("base", f"loss {base['train_loss']:.3f}")
+            copilot_res, _ = _copilot(rig, cfg, base["path"], data, ckpt, jobs, bar, log, final_finetune=False)
+            bar.start("finetune")
+            futures = {}
+            for name in recipes:
+                c = replace(cfg, train=replace(cfg.train, **RECIPES[name]))
+                futures[name] = jobs.submit(_recipe_job, c, str(data), str(ckpt / f"copilot-{name}.pt"), base["path"])
+            for name, f in futures.items():
+                fts[name] = f.result()
+                bar.advance("finetune", info=f"{name}: {fts[name]['verdict']}")
+            bar.done("finetune")
+            bar.start("eval")
+            evals = _evaluate(cfg, {"base_warmup": base["path"]} | {n: fts[n]["deployed"] for n in recipes}, jobs, bar)
+            bar.done("eval")
+    except BaseException:
+        jobs.abort()  # a signal or a failure: do not wait for a job that is running
+        raise
+    finally:
+        jobs.close()
+    result = {
+        "task": cfg.task,
+        "seed": cfg.seed,
+        "rollouts": cfg.rollouts,
+        "warmup": cfg.warmup,
+        "added": cfg.added,
+        "operator": cfg.rig.operator,
+        **provenance(),
+        "clips": sum(len(r.files) for r in copilot_res),
+        "corrected": sum(1 for r in copilot_res if r.files),
+        "copilot_rollouts": len(copilot_res),
+        "base_warmup": _scores(evals["base_warmup"]),
+        "recipes": {
+            n: _scores(evals[n])
+            | {"verdict": fts[n]["verdict"], "val_loss": fts[n]["val_loss"], "val_loss_before": fts[n]["val_loss_before"]}
+            for n in recipes
+        },
+        "seconds": round(time.perf_counter() - t_start, 1),
+    }
+    write_json(out / "recipes.json", _plain(result))
+    return result
+
+
+def _recipe_job(cfg: ExperimentConfig, data: str, out: str, start: str) -> dict[str, Any]:
+    """One recipe's fine-tune, in a worker process (it runs the training inline)."""
+    return finetune_job(cfg, Path(data), Path(data) / "clips", Path(out), start, 1, _Jobs(1))
