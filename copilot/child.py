@@ -107,7 +107,7 @@ def end_process(proc: mp.process.BaseProcess, join_s: float, kill_s: float) -> b
     return True
 
 
-async def start_off_loop(start: Callable[[], None], stop: Callable[[], None]) -> None:
+async def start_off_loop(start: Callable[[], object], stop: Callable[[], object]) -> None:
     """Run a blocking ``start`` (which spawns a child and waits for it) on a worker thread; if it
     fails or the caller is cancelled meanwhile, ``stop`` ends whatever it started before the
     error propagates.

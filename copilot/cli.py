@@ -15,7 +15,7 @@ import argparse
 import dataclasses
 import importlib
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from copilot.cliargs import Parser, non_negative_int, positive_float, positive_int, writable_dir, writable_file
@@ -87,7 +87,7 @@ def _run(args: argparse.Namespace) -> int:
         writable_file(args.stats_json, "--stats-json")
     if args.record:
         writable_dir(args.record, "--record")
-    log = lambda s: print(s, file=sys.stderr)  # noqa: E731
+    log: Callable[[str], None] = lambda s: print(s, file=sys.stderr)  # noqa: E731
 
     async def run() -> tuple[Any, dict[str, Any]]:
         stop = asyncio.Event()
@@ -181,7 +181,7 @@ def _bench_loop(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_run(sub: argparse._SubParsersAction) -> None:
+def _add_run(sub: argparse._SubParsersAction[Parser]) -> None:
     run = sub.add_parser(
         "run",
         help="run the controller headless on the configured devices (the simulated setup by default)",
@@ -246,7 +246,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     run.set_defaults(func=_run)
 
 
-def _add_bench(sub: argparse._SubParsersAction) -> argparse._SubParsersAction:
+def _add_bench(sub: argparse._SubParsersAction[Parser]) -> argparse._SubParsersAction[Parser]:
     bench = sub.add_parser("bench", help="benchmarks that print one JSON object")
     bsub = bench.add_subparsers(dest="bench", required=True)
 

@@ -18,7 +18,7 @@ import sys
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any, NoReturn, TypeVar
 
 from copilot.errors import ConfigError
 
@@ -37,7 +37,10 @@ __all__ = [
 
 
 # ----------------------------------------------------------------------------------- ranges
-def _number(text: str, kind: type) -> Any:
+_Number = TypeVar("_Number", int, float)
+
+
+def _number(text: str, kind: type[_Number]) -> _Number:
     try:
         return kind(text)
     except ValueError:

@@ -205,7 +205,14 @@ class LeaderConfig:
             raise ConfigError(f"counts_per_rev: must be positive integers, got {self.counts_per_rev!r}")
         if not all(s in (-1, 1) and not isinstance(s, bool) for s in self.joint_signs):
             raise ConfigError(f"joint_signs: each must be +1 or -1, got {self.joint_signs!r}")
-        per_joint = ("counts_per_rev", "gear_ratio", "joint_signs", "friction_coulomb", "friction_viscous", "torque_limits")
+        per_joint: tuple[str, ...] = (
+            "counts_per_rev",
+            "gear_ratio",
+            "joint_signs",
+            "friction_coulomb",
+            "friction_viscous",
+            "torque_limits",
+        )
         if self.reference_pose:
             per_joint += ("reference_pose",)
         sizes = {name: len(getattr(self, name)) for name in per_joint}

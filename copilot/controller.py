@@ -198,7 +198,7 @@ class Controller:
         self._policy_cmd: FollowerCommand | None = None
         self._policy_from: FloatArray = self._last_q
         self._pending_switch: tuple[Mode, Mode, str, FloatArray] | None = None
-        self._switch_window: list | None = None  # [from, to, reason, t0, last q, max step, max ee step]
+        self._switch_window: list[Any] | None = None  # [from, to, reason, t0, last q, max step, max ee step]
         self._operator = self.bus.operator.subscribe(maxsize=256)
         self._last_leader: LeaderState | None = None
         self._device_errors: dict[tuple[str, str], str] = {}  # the last failure published per device

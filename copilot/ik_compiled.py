@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import Literal, TypedDict
 
 import numpy as np
 import pinocchio as pin
@@ -130,12 +131,27 @@ class CompiledChain:
 # ------------------------------------------------------------------------------------------ kernels
 # The helpers are inlined into the entry points (numba IR inlining): no calls, no reference counting
 # inside an iteration. ``error_model="numpy"``: divisions follow IEEE rules instead of raising.
-_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
-_INLINE = {**_JIT, "inline": "always"}
+# The kernels' array types (the signatures' f8 / i8 arrays) and the work arrays of _work.
+_F8 = NDArray[np.float64]
+_I8 = NDArray[np.int64]
+_Work = tuple[_F8, ...]
+
+
+class _JitOptions(TypedDict, total=False):
+    """The njit options used here, typed so that ``njit(**options)`` matches numba's signature."""
+
+    cache: bool
+    nogil: bool
+    error_model: Literal["python", "numpy"]
+    inline: Literal["never", "always"]
+
+
+_JIT: _JitOptions = {"cache": True, "nogil": True, "error_model": "numpy"}
+_INLINE: _JitOptions = {**_JIT, "inline": "always"}
 
 
 @njit(**_INLINE)
-def _joints(chain, topo, q, rw, pw):  # pragma: no cover - compiled
+def _joints(chain: _F8, topo: _I8, q: _F8, rw: _F8, pw: _F8) -> None:  # pragma: no cover - compiled
     """Placement of every joint in the base frame: rotations ``rw`` (nj, 3, 3), origins ``pw`` (nj, 3)."""
     nj = topo.shape[0] - 1
     for j in range(nj):
@@ -179,7 +195,7 @@ def _joints(chain, topo, q, rw, pw):  # pragma: no cover - compiled
 
 
 @njit(**_INLINE)
-def _frame(chain, topo, rw, pw, r_out, p_out):  # pragma: no cover - compiled
+def _frame(chain: _F8, topo: _I8, rw: _F8, pw: _F8, r_out: _F8, p_out: _F8) -> None:  # pragma: no cover - compiled
     """The end-effector frame's rotation ``r_out`` (3, 3) and origin ``p_out`` (3,) from the joints."""
     f = topo.shape[0] - 1
     par = topo[f, 0]
@@ -196,7 +212,7 @@ def _frame(chain, topo, rw, pw, r_out, p_out):  # pragma: no cover - compiled
 
 
 @njit(**_INLINE)
-def _jacobian(chain, topo, rw, pw, p_ee, jac, m):  # pragma: no cover - compiled
+def _jacobian(chain: _F8, topo: _I8, rw: _F8, pw: _F8, p_ee: _F8, jac: _F8, m: int) -> None:  # pragma: no cover - compiled
     """First ``m`` rows of the (6, n) LOCAL_WORLD_ALIGNED frame Jacobian (v [m/s], omega [rad/s])."""
     nj = topo.shape[0] - 1
     for j in range(nj):
@@ -227,7 +243,7 @@ def _jacobian(chain, topo, rw, pw, p_ee, jac, m):  # pragma: no cover - compiled
 
 
 @njit(**_INLINE)
-def _log3(r, out):  # pragma: no cover - compiled
+def _log3(r: _F8, out: _F8) -> None:  # pragma: no cover - compiled
     """Rotation vector (axis * angle [rad], angle in [0, pi]) of ``r``, through its unit quaternion.
 
     Shepperd's branch choice keeps it accurate everywhere, the half-turn included.
@@ -253,7 +269,7 @@ def _log3(r, out):  # pragma: no cover - compiled
 
 
 @njit(**_INLINE)
-def _ldl(a, m, low, rd, inv):  # pragma: no cover - compiled
+def _ldl(a: _F8, m: int, low: _F8, rd: _F8, inv: _F8) -> float:  # pragma: no cover - compiled
     """LDL^T of the symmetric (m, m) top-left of ``a``: unit lower ``low``, reciprocal pivots ``rd``
     (0 for a zero pivot: that direction gets no step, as in Eigen's LDLT). Returns the reciprocal
     1-norm condition number 1 / (|A|_1 |A^-1|_1), 0 when A is not positive definite."""
@@ -302,7 +318,7 @@ def _ldl(a, m, low, rd, inv):  # pragma: no cover - compiled
 
 
 @njit(**_INLINE)
-def _ldl_solve(low, rd, m, x):  # pragma: no cover - compiled
+def _ldl_solve(low: _F8, rd: _F8, m: int, x: _F8) -> None:  # pragma: no cover - compiled
     """Solve L D L^T y = x in place."""
     for i in range(m):
         v = x[i]
@@ -319,7 +335,9 @@ def _ldl_solve(low, rd, m, x):  # pragma: no cover - compiled
 
 
 @njit(**_JIT)
-def _attempt(chain, topo, lim, opt, vec, full, q, budget, q_best, e2_best, w):  # pragma: no cover - compiled
+def _attempt(  # pragma: no cover - compiled
+    chain: _F8, topo: _I8, lim: _F8, opt: _F8, vec: _F8, full: bool, q: _F8, budget: int, q_best: _F8, e2_best: _F8, w: _Work
+) -> tuple[bool, float, int]:
     """One damped-least-squares attempt from ``q`` (modified); the best iterate into ``q_best``.
 
     ``w`` holds the work arrays (see :func:`_work`). Returns (converged, cost of the best iterate,
@@ -458,7 +476,7 @@ def work_size(nj: int, n: int) -> int:
 
 
 @njit(**_INLINE)
-def _start_cost(chain, topo, opt, vec, full, q, w):  # pragma: no cover - compiled
+def _start_cost(chain: _F8, topo: _I8, opt: _F8, vec: _F8, full: bool, q: _F8, w: _Work) -> float:  # pragma: no cover - compiled
     """The weighted squared task error at ``q`` (the attempt's cost), from FK alone."""
     rw, pw, r_ee, p_ee, r_err, rot = w[0], w[1], w[2], w[3], w[4], w[15]
     _joints(chain, topo, q, rw, pw)
@@ -478,7 +496,7 @@ def _start_cost(chain, topo, opt, vec, full, q, w):  # pragma: no cover - compil
 
 
 @njit(**_INLINE)
-def _work(buf, nj, n):  # pragma: no cover - compiled
+def _work(buf: _F8, nj: int, n: int) -> tuple[_Work, _F8, _F8, _F8]:  # pragma: no cover - compiled
     """Views into ``buf`` (no allocation in a control tick)."""
     o = 0
     rw = buf[o : o + 9 * nj].reshape((nj, 3, 3))
@@ -520,7 +538,20 @@ def _work(buf, nj, n):  # pragma: no cover - compiled
     "(f8[:, ::1], i8[:, ::1], f8[:, ::1], f8[::1], f8[::1], b1, b1, f8[:, ::1], i8, f8[::1], f8[::1], f8[::1])",
     **_JIT,
 )
-def solve(chain, topo, lim, opt, vec, full, first, starts, budget, q_best, state, buf):  # pragma: no cover - compiled
+def solve(  # pragma: no cover - compiled
+    chain: _F8,
+    topo: _I8,
+    lim: _F8,
+    opt: _F8,
+    vec: _F8,
+    full: bool,
+    first: bool,
+    starts: _F8,
+    budget: int,
+    q_best: _F8,
+    state: _F8,
+    buf: _F8,
+) -> tuple[int, bool, float, float, int, int]:
     """A whole IK solve: the attempt from the warm start (when ``first``), then one per row of
     ``starts`` while unconverged and within ``budget`` iterations in all.
 
@@ -590,7 +621,7 @@ def solve(chain, topo, lim, opt, vec, full, first, starts, budget, q_best, state
 
 
 @njit("void(f8[:, ::1], i8[:, ::1], f8[::1], f8[::1], f8[:, ::1])", **_JIT)
-def fk_into(chain, topo, q, p_out, r_out):  # pragma: no cover - compiled
+def fk_into(chain: _F8, topo: _I8, q: _F8, p_out: _F8, r_out: _F8) -> None:  # pragma: no cover - compiled
     """End-effector origin ``p_out`` (3,) [m] and rotation ``r_out`` (3, 3) at joints ``q``."""
     nj = topo.shape[0] - 1
     rw = np.empty((nj, 3, 3))
@@ -600,7 +631,7 @@ def fk_into(chain, topo, q, p_out, r_out):  # pragma: no cover - compiled
 
 
 @njit("void(f8[:, ::1], i8[:, ::1], f8[::1], f8[:, ::1])", **_JIT)
-def jacobian_into(chain, topo, q, jac):  # pragma: no cover - compiled
+def jacobian_into(chain: _F8, topo: _I8, q: _F8, jac: _F8) -> None:  # pragma: no cover - compiled
     """(6, n) LOCAL_WORLD_ALIGNED Jacobian of the end-effector frame at joints ``q`` into ``jac``."""
     nj = topo.shape[0] - 1
     rw = np.empty((nj, 3, 3))
@@ -613,7 +644,7 @@ def jacobian_into(chain, topo, q, jac):  # pragma: no cover - compiled
 
 
 @njit("void(f8[:, ::1], f8[::1])", **_JIT)
-def log3_into(r, out):  # pragma: no cover - compiled
+def log3_into(r: _F8, out: _F8) -> None:  # pragma: no cover - compiled
     """Rotation vector (axis * angle [rad]) of the rotation ``r`` (3, 3) into ``out`` (3,)."""
     _log3(r, out)
 

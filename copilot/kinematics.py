@@ -30,6 +30,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
+from typing import TYPE_CHECKING, cast
 
 import eigenpy
 import numpy as np
@@ -38,6 +39,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from copilot.errors import FrameNotFoundError, KinematicsError, URDFError
 from copilot.geometry import Pose, readonly
+
+if TYPE_CHECKING:
+    from copilot.ik_compiled import CompiledChain
 
 __all__ = [
     "IKOptions",
@@ -302,7 +306,10 @@ class _JointSpace:
     @staticmethod
     def of(model: pin.Model) -> _JointSpace:
         space = _JointSpace(nq=model.nq, trivial=model.nq == model.nv)
-        plain_v, plain_q, circ_v, circ_q = [], [], [], []
+        plain_v: list[int] = []
+        plain_q: list[int] = []
+        circ_v: list[int] = []
+        circ_q: list[int] = []
         for j in range(1, model.njoints):
             jm = model.joints[j]
             if jm.nq == jm.nv:
@@ -337,6 +344,10 @@ class _JointSpace:
         angles[self.angle_idx] = q[self.q_idx]
         angles[self.circ_v] = np.arctan2(q[self.circ_q + 1], q[self.circ_q])
         return angles
+
+
+# RobotModel._weights: w, w as a column, w * w, 1 / tol^2, damping * I, and the options they came from.
+_Weights = tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, IKOptions]
 
 
 class RobotModel:
@@ -390,8 +401,8 @@ class RobotModel:
         upper[upper > 1e10] = np.inf
         self.limits = JointLimits(readonly(lower), readonly(upper), readonly(m.velocityLimit), readonly(m.effortLimit))
         self._lo, self._hi = self.limits.lower, self.limits.upper
-        self._weight_cache: dict[tuple[int, bool], tuple[object, ...]] = {}
-        self._chain = None
+        self._weight_cache: dict[tuple[int, bool], _Weights] = {}
+        self._chain: CompiledChain | None = None
         self._setup_backend(backend)
         self.posture = self.limits.middle()
 
@@ -432,7 +443,7 @@ class RobotModel:
 
     @staticmethod
     def _locked_reference(full: pin.Model, locked: dict[str, float]) -> FloatArray:
-        q = pin.neutral(full)
+        q: FloatArray = pin.neutral(full)
         q = np.minimum(np.maximum(q, full.lowerPositionLimit), full.upperPositionLimit)
         for name, value in locked.items():
             if not full.existJointName(name):
@@ -667,7 +678,8 @@ class RobotModel:
             )
             cached = self._opt_cache[id(opts)] = (vec_o, opts)  # keeps opts alive: its id stays unique
         opt = cached[0]
-        vec, state, chain = self._vec, self._state, self._chain
+        # The compiled backend is chosen only once its chain is built (_setup_backend).
+        vec, state, chain = self._vec, self._state, cast("CompiledChain", self._chain)
         self._vec_p[...] = p_t
         full = r_t is not None
         if full:
@@ -768,7 +780,7 @@ class RobotModel:
             cost += float(w @ w) * o.rot_weight**2
         return cost
 
-    def _weights(self, o: IKOptions, full: bool) -> tuple[object, ...]:
+    def _weights(self, o: IKOptions, full: bool) -> _Weights:
         key = (id(o), full)
         cached = self._weight_cache.get(key)
         if cached is None:
@@ -801,7 +813,7 @@ class RobotModel:
             a += lam2 * (_EYE6 if a.shape[0] == 6 else _EYE3)
             ldlt = eigenpy.LDLT(a)
         if not posture:
-            return jac.T @ ldlt.solve(e)
+            return cast(FloatArray, jac.T @ ldlt.solve(e))  # eigenpy is untyped
         # Null-space posture pull: dq = pull + J^+ (e - J pull) moves towards the posture only in
         # directions that leave the task unchanged. A null-space motion is exact only to first
         # order, so the pull is capped (its second-order effect stays far below the tolerance).
@@ -809,7 +821,7 @@ class RobotModel:
         size2 = float(pull @ pull)
         if size2 > o.posture_step**2:
             pull *= o.posture_step / math.sqrt(size2)
-        return pull + jac.T @ ldlt.solve(e - jac @ pull)
+        return cast(FloatArray, pull + jac.T @ ldlt.solve(e - jac @ pull))
 
 
 _EYE6, _EYE3 = np.eye(6), np.eye(3)

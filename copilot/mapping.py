@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 from numbers import Real
+from typing import cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -198,11 +199,11 @@ class WorkspaceMap:
     @property
     def drift(self) -> float:
         """Distance of ``c_t`` from the configured ``c_t_config`` [m]."""
-        return float(np.linalg.norm(self.c_t - self.c_t_config))
+        return float(np.linalg.norm(self.c_t - cast(FloatArray, self.c_t_config)))  # set in __post_init__
 
     def recentred(self) -> WorkspaceMap:
         """A copy with ``c_t`` back at ``c_t_config`` (zero drift); the target jumps by the drift."""
-        return replace(self, c_t=self.c_t_config)
+        return replace(self, c_t=cast(FloatArray, self.c_t_config))  # set in __post_init__
 
 
 @dataclass(frozen=True, kw_only=True, slots=True, eq=False)

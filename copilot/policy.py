@@ -14,7 +14,7 @@ import importlib
 import os
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -102,6 +102,10 @@ class Policy(abc.ABC):
         """Take what an observation needs and the controller's do not carry: camera frames from
         ``bus.camera``, the task state from ``extra``. A policy that needs neither ignores both."""
 
+    def close(self) -> None:
+        """Release what the policy holds (an inference process, a fine-tune worker); a no-op by
+        default. Safe to call twice."""
+
     def swap_weights(self, checkpoint: str | os.PathLike[str]) -> str:
         """Stage new weights (a fine-tune's checkpoint) to take over at the next chance; returns
         their version. Only a :attr:`fine_tunable` policy can."""
@@ -135,7 +139,7 @@ def policy_from_config(cfg: Any) -> Policy:
     module, cls = POLICIES[cfg.kind]
     klass = getattr(importlib.import_module(module), cls)
     from_config = getattr(klass, "from_config", None)
-    return from_config(cfg) if from_config is not None else klass()
+    return cast(Policy, from_config(cfg) if from_config is not None else klass())
 
 
 class PolicyRunner:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 from copilot.config import CopilotConfig
 from copilot.devices import Follower, Leader
@@ -35,14 +35,14 @@ def _factory(table: dict[str, tuple[str, str]], kind: str, name: str) -> Callabl
     if name not in table:
         raise ConfigError(f"unknown {kind} driver {name!r}; known: {', '.join(sorted(table))}")
     module, func = table[name]
-    return getattr(importlib.import_module(module), func)
+    return cast("Callable[..., Any]", getattr(importlib.import_module(module), func))
 
 
 def make_leader(cfg: CopilotConfig, model: RobotModel, **options: Any) -> Leader:
     """The leader named by ``cfg.leader.driver``."""
-    return _factory(LEADERS, "leader", cfg.leader.driver)(cfg, model, **options)
+    return cast(Leader, _factory(LEADERS, "leader", cfg.leader.driver)(cfg, model, **options))
 
 
 def make_follower(cfg: CopilotConfig, model: RobotModel, **options: Any) -> Follower:
     """The follower named by ``cfg.follower.driver``."""
-    return _factory(FOLLOWERS, "follower", cfg.follower.driver)(cfg, model, **options)
+    return cast(Follower, _factory(FOLLOWERS, "follower", cfg.follower.driver)(cfg, model, **options))

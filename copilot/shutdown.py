@@ -27,7 +27,11 @@ import multiprocessing
 import os
 import signal
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from _typeshed import ConvertibleToInt
 
 __all__ = [
     "SIGNALS",
@@ -220,7 +224,8 @@ def shield_children() -> None:
         return
     original = util.spawnv_passfds
 
-    def spawnv_passfds(path: str, args: list[str], passfds: object) -> int:
+    # The signature typeshed gives multiprocessing.util.spawnv_passfds, which this wraps.
+    def spawnv_passfds(path: bytes, args: Sequence[ConvertibleToInt], passfds: Sequence[int]) -> int:
         old = signal.pthread_sigmask(signal.SIG_BLOCK, TERMINAL_SIGNALS)
         try:
             return original(path, args, passfds)

@@ -19,6 +19,7 @@ import struct
 import sys
 import threading
 from dataclasses import dataclass
+from typing import Any, cast
 
 import numpy as np
 
@@ -113,7 +114,7 @@ class PeriodicTimer:
 
     def _read(self) -> int:
         try:
-            return struct.unpack("=Q", os.read(self._fd, 8))[0]
+            return cast(int, struct.unpack("=Q", os.read(self._fd, 8))[0])  # "=Q": one unsigned int
         except BlockingIOError:
             return 0
 
@@ -199,10 +200,10 @@ class Ring:
     """A fixed-size ring of numeric samples (no per-sample allocation at 1 kHz)."""
 
     def __init__(self, size: int, dtype: type = np.int64) -> None:
-        self._buf = np.zeros(max(1, size), dtype=dtype)
+        self._buf: np.ndarray[Any, np.dtype[Any]] = np.zeros(max(1, size), dtype=dtype)
         self._n = 0
 
-    def append(self, v: int) -> None:
+    def append(self, v: float) -> None:
         self._buf[self._n % self._buf.size] = v
         self._n += 1
 

@@ -179,8 +179,8 @@ def fuzz_decoder(
     while i < len(data):
         k = int(rng.integers(1, 4097))
         try:
-            for f in dec.feed(data[i : i + k]):
-                decoded[f.seq] = f
+            for got in dec.feed(data[i : i + k]):
+                decoded[got.seq] = got  # type: ignore[union-attr]  # only state frames are sent: another kind raises, counted below
         except Exception:  # noqa: BLE001
             exceptions += 1
         i += k

@@ -289,9 +289,7 @@ def _loop_compare(checkpoints: dict[str, Path], seconds: float) -> dict[str, Any
     out: dict[str, Any] = {"duration_s": seconds}
     for name, cfg in runs.items():
         session, stats = asyncio.run(run_headless(cfg, seconds, scenario=False, log=lambda s: None, extra=feed))
-        close = getattr(session.controller.runner.policy, "close", None)
-        if close is not None:
-            close()
+        session.controller.runner.policy.close()
         c = stats["loops"]["control"]
         out[name] = {
             "period_ms_p50": c["period_ms_p50"],

@@ -11,7 +11,7 @@ pretrained ResNet-18 expects.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -48,6 +48,7 @@ class Normalizer:
     state_std: NDArray[np.float32]
     action_mean: NDArray[np.float32]
     action_std: NDArray[np.float32]
+    _t: dict[str, Tensor] = field(init=False, repr=False, compare=False)  # the statistics as tensors
 
     def __post_init__(self) -> None:
         for name in ("state_mean", "state_std", "action_mean", "action_std"):

@@ -32,6 +32,12 @@ class FrozenBatchNorm2d(nn.Module):
         eps: added to the variance [-].
     """
 
+    # the buffers registered in __init__
+    weight: Tensor
+    bias: Tensor
+    running_mean: Tensor
+    running_var: Tensor
+
     def __init__(self, channels: int, eps: float = 1e-5) -> None:
         super().__init__()
         self.eps = eps

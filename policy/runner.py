@@ -441,7 +441,7 @@ class ActPolicy(Policy):
 
         return [Finetuner(bus, self, FinetuneSettings.from_config(cfg)).run()]
 
-    def swap_weights(self, checkpoint: str | Path) -> str:
+    def swap_weights(self, checkpoint: str | Path) -> str:  # type: ignore[override]  # str or Path only: it reaches the policy process as str(path)
         """Load, check and stage ``checkpoint``; it takes over at the next chunk boundary.
 
         Blocks while the checkpoint loads: call it from a worker thread. Returns the staged version.

@@ -59,9 +59,9 @@ def _experiment(args: argparse.Namespace) -> int:
     ).with_operator(args.operator)
     echo = lambda s: print(s)  # noqa: E731 - the tables go to stdout, the progress to stderr
     if args.study == "alpha":
-        cfg = AlphaConfig(trials=args.trials, seed=args.seed, rig=rig, out=args.out or "runs/alpha")
-        run_alpha_study(cfg, progress=not args.quiet, echo=echo)
-        print(f"wrote {cfg.out}/alpha.json and {cfg.out}/alpha.png", file=sys.stderr)
+        alpha_cfg = AlphaConfig(trials=args.trials, seed=args.seed, rig=rig, out=args.out or "runs/alpha")
+        run_alpha_study(alpha_cfg, progress=not args.quiet, echo=echo)
+        print(f"wrote {alpha_cfg.out}/alpha.json and {alpha_cfg.out}/alpha.png", file=sys.stderr)
         return 0
     if args.task is None:
         raise ConfigError("copilot experiment needs --task (one of can, square, cubes, hanoi) or the 'alpha' study")

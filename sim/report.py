@@ -110,7 +110,7 @@ class Interval:
     ci_lo: float
     ci_hi: float
 
-    def to_dict(self) -> dict[str, float]:
+    def to_dict(self) -> dict[str, float | None]:
         return {"mean": _num(self.mean), "ci_lo": _num(self.ci_lo), "ci_hi": _num(self.ci_hi)}
 
 
@@ -513,8 +513,8 @@ def plot_report(report: Mapping[str, Any], path: str | Path) -> Path:
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-    except ImportError as err:
-        raise ConfigError("--png needs matplotlib: pip install 'copilot[plot]'") from err
+    except ImportError as exc:
+        raise ConfigError("--png needs matplotlib: pip install 'copilot[plot]'") from exc
     keys = list(report["tasks"])
     tasks = [report["tasks"][k] for k in keys]
     labels = _labels(tasks)

@@ -42,9 +42,9 @@ from copilot.messages import (
 )
 from copilot.policy import make_policy
 from copilot.recording.dataset import verify, verify_file
+from copilot.recording.episode import CameraSpec
 from copilot.recording.recorder import CameraFeed, Recorder
 from copilot.recording.schema import FILE_ATTRS, STEP_DATASETS
-from copilot.recording.writer import CameraSpec
 from drivers.camera import PatternCamera, pattern_seq
 from sim.factory import kinematic_follower, sim_leader
 from sim.leader import ScriptedHand
@@ -399,7 +399,7 @@ from pathlib import Path
 from copilot.bus import Bus
 from copilot.messages import Mode, OperatorAction, Source
 from tests.test_recorder import Feeder, make_recorder, CAM
-from copilot.recording.writer import CameraSpec
+from copilot.recording.episode import CameraSpec
 ROOT = Path(sys.argv[0]).parent / "rec"
 """
 

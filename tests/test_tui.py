@@ -33,7 +33,8 @@ from copilot.errors import ConfigError, CopilotError
 from copilot.messages import FinetuneStatus, Mode, OperatorAction, OperatorCommand, RecorderStatus, now_ns
 from tui import app as tui_app
 from tui.app import CopilotApp
-from tui.widgets import ConfirmQuit, ConsoleView, DeviceView, LoopView
+from tui.dialogs import ConfirmQuit
+from tui.view_model import ConsoleView, DeviceView, LoopView
 
 SIZE = (120, 36)
 KINEMATIC = CopilotConfig(follower=FollowerConfig(driver="kinematic"))
@@ -578,7 +579,7 @@ def test_fine_tune_and_policy_swap_are_logged_in_time_order() -> None:
 
 
 def test_event_log_keeps_time_order_when_events_arrive_late() -> None:
-    from tui.widgets import EventLog
+    from tui.sections import EventLog
 
     log = EventLog(keep=3)
     for t, text in ((0.005, "b"), (0.0, "a"), (0.2, "d"), (0.1, "c")):

@@ -7,7 +7,7 @@ Building the session (URDFs, the MuJoCo scene) blocks, so it runs in a thread fi
 The console only reads the bus's latest values, ``tui.refresh_hz`` times a second, and sends
 operator commands through :meth:`Controller.send`; events (mode changes, holds, faults) arrive
 through bus subscriptions relayed as Textual messages. Everything the screen shows is sampled once
-per refresh into a :class:`~tui.widgets.ConsoleView` (two small forward-kinematics calls, a few
+per refresh into a :class:`~tui.view_model.ConsoleView` (two small forward-kinematics calls, a few
 field reads), and only the screen lines whose text changed are repainted. The 1 kHz control loop
 shares this loop, so the refresh wakes on a kernel timer locked to the control loop's deadlines,
 just after a tick, and Textual renders the frame in the same gap: a refresh that landed on a
@@ -46,8 +46,10 @@ from copilot.errors import CopilotError
 from copilot.messages import Fault, FinetuneStatus, Hold, LoopStats, MapState, Mode, ModeChange, OperatorAction
 from copilot.shutdown import SHUTDOWN, exit_code, signal_name
 from copilot.timing import PeriodicTimer, Ring
+from tui.dashboard import Dashboard
+from tui.dialogs import ConfirmQuit
 from tui.view import ConsoleBody, ViewColumn
-from tui.widgets import ConfirmQuit, ConsoleView, Dashboard, DeviceView, LoopView
+from tui.view_model import ConsoleView, DeviceView, LoopView
 
 __all__ = [
     "CopilotApp",

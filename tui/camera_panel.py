@@ -176,7 +176,7 @@ class _HalfcellBand(Widget):
                 segs.append(seg)
             strips.append(Strip(segs, cols))
         self._strips = strips
-        self._padded: dict[tuple[int, int], Strip] = {}
+        self._padded = {}
         self.refresh(layout=not self.fixed)
 
     def render_line(self, y: int) -> Strip:
@@ -238,7 +238,8 @@ class CameraPanel(Vertical):
         if self.kind not in _BANDS:
             raise ConfigError(f"camera panel: kind must be one of {', '.join(_BANDS)}, got {self.kind!r}")
         cls = _BANDS[self.kind]
-        self.bands = [cls(classes="band") for _ in range(IMAGE_ROWS // BAND_ROWS)]
+        # widgets of the _BANDS kinds: each has .image and .fixed, which Widget does not declare
+        self.bands: list[Any] = [cls(classes="band") for _ in range(IMAGE_ROWS // BAND_ROWS)]
         self._last_draw_s = -math.inf
         self._cols = 0
         self._widths = [0] * len(self.bands)

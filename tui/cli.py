@@ -183,7 +183,7 @@ async def _headless_phase(cfg: Any, duration_s: float, warmup_s: float) -> tuple
     return out, periods
 
 
-def _sink_driver() -> type:
+def _sink_driver() -> type[Any]:  # a HeadlessDriver subclass with the class counters frames, bytes
     """A driver that renders every frame as for a terminal and counts it instead of writing it."""
     from textual.drivers.headless_driver import HeadlessDriver
 

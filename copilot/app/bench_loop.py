@@ -14,7 +14,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from typing import Any
+from typing import Any, cast
 
 from copilot.app.run import run_headless
 from copilot.config import CopilotConfig
@@ -118,6 +118,6 @@ def run_loop_bench_pair(
                 "hog_cpu_pct": round(100.0 * hogs.cpu_s() / wall, 1) if wall > 0 else 0.0,
             }
     else:
-        return out["quiet"] | {"realtime_mode": cfg.loops.realtime}
+        return cast("dict[str, Any]", out["quiet"]) | {"realtime_mode": cfg.loops.realtime}
     out["loaded"] = loaded
     return out

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import gc
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable, Coroutine
 from pathlib import Path
 from typing import IO, Any
 
@@ -36,7 +36,7 @@ async def run_headless(
     scenario: bool | None = None,
     resume: bool | None = None,
     log: Callable[[str], None] = print,
-    extra: Callable[[Session], Awaitable[None]] | None = None,
+    extra: Callable[[Session], Coroutine[Any, Any, None]] | None = None,
     record: str | Path | None = None,
     leader_options: dict[str, Any] | None = None,
     follower_options: dict[str, Any] | None = None,

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -62,7 +63,7 @@ def _path(cfg: MappingBenchConfig, c: np.ndarray, n: int) -> np.ndarray:
     # Arc length of one period of (a sin t, a sin 2t, a/2 sin 3t) is about 6.9 a.
     period_s = 6.9 * a / cfg.speed
     t = np.arange(n) * 1e-3 * 2 * np.pi / period_s
-    return c + np.stack([a * np.sin(t), a * np.sin(2 * t), 0.5 * a * np.sin(3 * t)], axis=1)
+    return cast(np.ndarray, c + np.stack([a * np.sin(t), a * np.sin(2 * t), 0.5 * a * np.sin(3 * t)], axis=1))
 
 
 def _imu(n: int, rng: np.random.Generator) -> list[np.ndarray]:

@@ -18,7 +18,16 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from copilot.cliargs import fraction, int_range, non_negative_int, positive_float, positive_int, writable_dir, writable_file
+from copilot.cliargs import (
+    Parser,
+    fraction,
+    int_range,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    writable_dir,
+    writable_file,
+)
 from copilot.errors import ConfigError
 from copilot.jsonio import dumps
 
@@ -79,8 +88,8 @@ def _verify(args: argparse.Namespace) -> int:
             print(f"ok    {f}")
     for p in problems:
         print(f"FAIL  {p}")
-    for p in incomplete:
-        print(f"skip  {p}: incomplete (never closed: a crash, or still being written)")
+    for path in incomplete:
+        print(f"skip  {path}: incomplete (never closed: a crash, or still being written)")
     print(f"{len(files) - len(bad)} ok, {len(bad)} with problems, {len(incomplete)} incomplete", file=sys.stderr)
     return 1 if problems else 0
 
@@ -129,7 +138,7 @@ def _plot(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_dataset(sub: argparse._SubParsersAction) -> None:
+def _add_dataset(sub: argparse._SubParsersAction[Parser]) -> None:
     ds = sub.add_parser("dataset", help="inspect, check and export recorded demos and clips")
     dsub = ds.add_subparsers(dest="dataset", required=True)
 
@@ -270,7 +279,7 @@ async def _segments(session: Any, rec_cfg: Any, cam: dict[str, Any], segment: fl
     controller = session.controller
     meter = controller.meters["control"]
     periods: dict[str, list[np.ndarray]] = {"without": [], "with": []}
-    totals = {"steps": 0, "missed": 0, "dropped": 0, "missing": 0, "peak": 0, "files": 0, "errors": []}
+    totals: dict[str, Any] = {"steps": 0, "missed": 0, "dropped": 0, "missing": 0, "peak": 0, "files": 0, "errors": []}
 
     cpu = {"without": [0.0, 0.0], "with": [0.0, 0.0]}  # process CPU time, wall time [s]
 
@@ -380,7 +389,7 @@ def _bench_record(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_bench(bench: argparse._SubParsersAction) -> None:
+def _add_bench(bench: argparse._SubParsersAction[Parser]) -> None:
     p = bench.add_parser("record", help="control-loop period p99 without and with the recorder, in one run")
     p.add_argument(
         "--duration",
@@ -400,7 +409,7 @@ def _add_bench(bench: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_bench_record)
 
 
-def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[Parser], bench: argparse._SubParsersAction[Parser]) -> None:
     """Add ``dataset`` to the top-level commands and ``record`` to ``bench``."""
     _add_dataset(sub)
     _add_bench(bench)

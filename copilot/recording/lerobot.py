@@ -161,13 +161,13 @@ def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
 
 
-def trained_steps(kind: str, source: NDArray, intervention: NDArray) -> NDArray[np.bool_]:
+def trained_steps(kind: str, source: NDArray[Any], intervention: NDArray[Any]) -> NDArray[np.bool_]:
     """The steps copilot trains on (``docs/dataset.md``): a demo's human steps, a clip's intervention."""
-    human = np.asarray(source).astype(np.int64) == _HUMAN
+    human: NDArray[np.bool_] = np.asarray(source).astype(np.int64) == _HUMAN
     return human & np.asarray(intervention).astype(bool) if kind == "clip" else human
 
 
-def feature_stats(x: NDArray, *, image: bool = False) -> dict[str, NDArray]:
+def feature_stats(x: NDArray[Any], *, image: bool = False) -> dict[str, NDArray[Any]]:
     """LeRobot's statistics of one feature.
 
     Args:
@@ -178,7 +178,7 @@ def feature_stats(x: NDArray, *, image: bool = False) -> dict[str, NDArray]:
         v = np.asarray(x, dtype=np.float64).reshape(-1, x.shape[-1]) / 255.0
     else:
         v = np.asarray(x, dtype=np.float64).reshape(x.shape[0], -1)
-    out: dict[str, NDArray] = {
+    out: dict[str, NDArray[Any]] = {
         "min": v.min(axis=0),
         "max": v.max(axis=0),
         "mean": v.mean(axis=0),
@@ -199,7 +199,7 @@ def pixel_histogram(frames: NDArray[np.uint8]) -> NDArray[np.int64]:
     return np.stack([np.bincount(flat[:, ch], minlength=256) for ch in range(3)]).astype(np.int64)
 
 
-def histogram_stats(hist: NDArray[np.int64], frames: int) -> dict[str, NDArray]:
+def histogram_stats(hist: NDArray[np.int64], frames: int) -> dict[str, NDArray[Any]]:
     """:func:`feature_stats` of images from their :func:`pixel_histogram` (exactly the same
     numbers, np.quantile's linear interpolation included), with ``count`` = ``frames``."""
     v = np.arange(256, dtype=np.float64) / 255.0
@@ -238,7 +238,7 @@ def _downsample(frames: NDArray[np.uint8]) -> NDArray[np.uint8]:
     return frames[:, ::s, ::s]
 
 
-def _jsonable(stats: dict[str, dict[str, NDArray]]) -> dict[str, dict[str, Any]]:
+def _jsonable(stats: dict[str, dict[str, NDArray[Any]]]) -> dict[str, dict[str, Any]]:
     return {k: {s: np.asarray(v).tolist() for s, v in d.items()} for k, d in stats.items()}
 
 
@@ -405,11 +405,11 @@ def _features(layout: dict[str, Any], cfg: LeRobotExportConfig) -> dict[str, dic
     return feats
 
 
-def _episode_columns(h: h5py.File, seg: _Segment, layout: dict[str, Any]) -> dict[str, NDArray]:
+def _episode_columns(h: h5py.File, seg: _Segment, layout: dict[str, Any]) -> dict[str, NDArray[Any]]:
     """The numeric and label columns of one segment (images apart)."""
     sl = slice(seg.start, seg.stop)
     n = seg.stop - seg.start
-    cols: dict[str, NDArray] = {
+    cols: dict[str, NDArray[Any]] = {
         STATE: np.concatenate([h["obs/q"][sl], h["obs/gripper"][sl][:, None]], axis=1).astype(np.float32),
         ACTION: np.concatenate([h["action/q"][sl], h["action/gripper"][sl][:, None]], axis=1).astype(np.float32),
     }
@@ -423,7 +423,7 @@ def _episode_columns(h: h5py.File, seg: _Segment, layout: dict[str, Any]) -> dic
     return cols
 
 
-def _arrow_column(pa: Any, a: NDArray, ft: dict[str, Any]) -> Any:
+def _arrow_column(pa: Any, a: NDArray[Any], ft: dict[str, Any]) -> Any:
     if ft["dtype"] == "string":
         return pa.array(list(a), type=pa.string())
     if ft["shape"] == [1]:
@@ -533,7 +533,7 @@ def _export(path: str | Path, out: Path, tmp: Path, cfg: LeRobotExportConfig) ->
     writer = None
     schema = None
     rows: list[dict[str, Any]] = []
-    all_cols: dict[str, list[NDArray]] = {}
+    all_cols: dict[str, list[NDArray[Any]]] = {}
     image_hist = {c: np.zeros((3, 256), np.int64) for c in cams}  # exact global image stats in constant memory
     image_count = {c: 0 for c in cams}
     total = 0
@@ -621,8 +621,8 @@ def _export(path: str | Path, out: Path, tmp: Path, cfg: LeRobotExportConfig) ->
         stack.close()
         if writer is not None:
             writer.close()
-        for v in videos.values():
-            v.close()
+        for video in videos.values():
+            video.close()
 
     # global stats over all the data
     stats = {k: feature_stats(np.concatenate(v).reshape(total, -1)) for k, v in all_cols.items() if feats[k]["dtype"] != "string"}
@@ -706,7 +706,7 @@ def is_lerobot_dataset(path: str | Path) -> bool:
 
 def _load_info(root: Path) -> dict[str, Any]:
     try:
-        info = json.loads((root / INFO_PATH).read_text())
+        info: dict[str, Any] = json.loads((root / INFO_PATH).read_text())
     except (OSError, json.JSONDecodeError) as err:
         raise DatasetError(f"{root / INFO_PATH}: cannot read: {err}") from err
     version = str(info.get("codebase_version", ""))
@@ -802,7 +802,7 @@ def read_lerobot(root: str | Path, *, cameras: Sequence[str] = ()) -> Iterator[L
         if n != ep["length"]:
             raise DatasetError(f"{p}: episode {ep['episode_index']} has {n} rows, its metadata says {ep['length']}")
 
-        def vec(key: str, dim: int | None = None, rows: pa.Table = rows, n: int = n) -> NDArray[np.float32]:
+        def vec(key: str, dim: int | None = None, rows: Any = rows, n: int = n) -> NDArray[np.float32]:  # rows: a pyarrow Table
             if key not in rows.column_names:
                 return np.zeros((n, dim or 0), np.float32)
             return np.asarray(

@@ -1,6 +1,6 @@
 """The recorder: demonstrations and takeover clips, sampled from the bus on one clock.
 
-At ``rate_hz`` (30 Hz by default) the recorder takes one :class:`~copilot.recording.writer.Step`:
+At ``rate_hz`` (30 Hz by default) the recorder takes one :class:`~copilot.recording.episode.Step`:
 the latest value of every topic it records (follower command, follower and leader state, map,
 the policy's proposal, one frame per camera), each keeping its own timestamp. The step goes to
 every open file:
@@ -28,7 +28,7 @@ import importlib
 import importlib.metadata
 import uuid
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -48,7 +48,8 @@ from copilot.messages import (
     OperatorCommand,
     RecorderStatus,
 )
-from copilot.recording.writer import CameraSpec, EpisodeMeta, Kinematics, Step, WriterEvent, WriterThread
+from copilot.recording.episode import CameraSpec, EpisodeMeta, Kinematics, Step
+from copilot.recording.writer import WriterEvent, WriterThread
 from copilot.timing import PeriodicTimer
 
 __all__ = ["Recorder", "RecorderCounters", "CameraFeed", "CAMERA_SOURCES", "make_camera", "software_version"]
@@ -493,7 +494,7 @@ def make_camera(cfg: CameraConfig, *, clock: Clock = MONOTONIC, **options: Any) 
     scheme, arg = _scheme(cfg.source)
     module, cls = CAMERA_SOURCES[scheme]
     try:
-        factory = getattr(importlib.import_module(module), cls)
+        factory: Callable[..., Camera] = getattr(importlib.import_module(module), cls)
     except ModuleNotFoundError as err:
         raise ConfigError(
             f"camera {cfg.name!r}: source {cfg.source!r} needs {module}, which is not available ({err}); "

@@ -184,7 +184,7 @@ def view(path: str | Path, *, episode: int = 0, save: str | Path | None = None) 
     n = ep.t.size
     steps = np.arange(n)
 
-    def column(entity: str, values: NDArray) -> None:
+    def column(entity: str, values: NDArray[Any]) -> None:
         rr.send_columns(
             entity,
             indexes=[rr.TimeColumn("time", duration=ep.t), rr.TimeColumn("step", sequence=steps)],
@@ -229,7 +229,7 @@ def _panel(
     img: NDArray[np.uint8],
     box: tuple[int, int, int, int],
     ep: EpisodeView,
-    series: list[tuple[NDArray, NDArray, tuple[int, int, int]]],
+    series: list[tuple[NDArray[Any], NDArray[Any], tuple[int, int, int]]],
     title: str,
     span: tuple[float, float] | None = None,
 ) -> None:
@@ -241,14 +241,14 @@ def _panel(
     n = ep.t.size
     tmax = float(ep.t[-1]) if n > 1 and ep.t[-1] > 0 else 1.0
 
-    def px(t: NDArray | float) -> NDArray:
+    def px(t: NDArray[np.float64] | float) -> NDArray[np.float64]:
         return x0 + np.asarray(t) / tmax * (x1 - x0)
 
     half = 0.5 * (x1 - x0) / max(n - 1, 1)
     for mask, colour in ((ep.mode == _HOLD, SHADE["hold"]), (ep.pre, SHADE["pre"]), (ep.intervention, SHADE["intervention"])):
         for a, b in _shade_runs(mask):
-            xa = int(max(x0, px(ep.t[a]) - half))
-            xb = int(min(x1, px(ep.t[b - 1]) + half))
+            xa = int(max(x0, float(px(ep.t[a]) - half)))
+            xb = int(min(x1, float(px(ep.t[b - 1]) + half)))
             cv2.rectangle(img, (xa, y0 + 1), (max(xa, xb), y1 - 1), colour, -1)
     vals = np.concatenate([np.concatenate([v.ravel(), c.ravel()]) for v, c, _ in series])
     vals = vals[np.isfinite(vals)]
@@ -260,7 +260,7 @@ def _panel(
     pad = 0.05 * (hi - lo)
     lo, hi = lo - pad, hi + pad
 
-    def py(v: NDArray) -> NDArray:
+    def py(v: NDArray[Any]) -> NDArray[np.float64]:
         return y1 - (np.asarray(v) - lo) / (hi - lo) * (y1 - y0)
 
     for v, c, rgb in series:

@@ -21,7 +21,7 @@ import asyncio
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -30,7 +30,7 @@ from copilot.devices import Follower
 from copilot.errors import ConfigError, DeviceError
 from copilot.kinematics import RobotModel
 from copilot.messages import FollowerCommand, FollowerState, vec
-from drivers.can_motors.bus import CanSettings, JointMotor, MotorBus, check_ranges
+from drivers.can_motors.bus import CanSettings, JointMotor, MotorBus, StampedReply, check_ranges
 from drivers.can_motors.mit import MitCommand, MotorLimits, motor_limits
 
 __all__ = ["CanArmJoint", "CanArmConfig", "CanArm"]
@@ -301,20 +301,22 @@ class CanArm(Follower):
 
     def _measured(self) -> tuple[np.ndarray, np.ndarray]:
         """Joint angles [rad] and velocities [rad/s] from the latest replies."""
-        reps = [self.motors.latest(j.motor_id) for j in self.joints]
-        if any(r is None for r in reps):
-            silent = [j.label for j, r in zip(self.joints, reps) if r is None]
+        latest = [self.motors.latest(j.motor_id) for j in self.joints]
+        if any(r is None for r in latest):
+            silent = [j.label for j, r in zip(self.joints, latest) if r is None]
             raise DeviceError(f"{self.name}: no reply yet from {', '.join(silent)}")
+        reps = cast("list[StampedReply]", latest)  # every motor has replied (checked above)
         q = np.array([j.joint_position(r.reply.position) for j, r in zip(self.joints, reps)])
         dq = np.array([j.joint_velocity(r.reply.velocity) for j, r in zip(self.joints, reps)])
         return q, dq
 
     async def _read(self) -> FollowerState:
         now = self.clock.now_ns()
-        reps = [self.motors.latest(j.motor_id) for j in self.joints]
-        if any(r is None for r in reps):
-            silent = [j.label for j, r in zip(self.joints, reps) if r is None]
+        latest = [self.motors.latest(j.motor_id) for j in self.joints]
+        if any(r is None for r in latest):
+            silent = [j.label for j, r in zip(self.joints, latest) if r is None]
             raise DeviceError(f"{self.name}: no reply yet from {', '.join(silent)}")
+        reps = cast("list[StampedReply]", latest)  # every motor has replied (checked above)
         stale = [(j, now - r.t_ns) for j, r in zip(self.joints, reps) if now - r.t_ns > self._stale_ns]
         key = tuple(r.count for r in reps) + (len(stale),)
         if self._state is not None and key == self._key and not stale:

@@ -561,7 +561,7 @@ def joint_motors(
     )
 
 
-def check_ranges(joints: Sequence[JointMotor], names: Sequence[str], lower: Sequence[float], upper: Sequence[float]) -> None:
+def check_ranges(joints: Sequence[JointMotor], names: Sequence[str], lower: Iterable[float], upper: Iterable[float]) -> None:
     """Every joint's position range [rad] must fit inside what its motor can report, else it wraps.
 
     Raises:

@@ -24,6 +24,7 @@ import asyncio
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -34,7 +35,7 @@ from copilot.errors import ConfigError, DeviceError
 from copilot.geometry import readonly
 from copilot.kinematics import RobotModel
 from copilot.messages import LeaderCommand, LeaderState, vec
-from drivers.can_motors.bus import JointMotor, MotorBus, check_ranges
+from drivers.can_motors.bus import JointMotor, MotorBus, StampedReply, check_ranges
 from drivers.can_motors.mit import MitCodecError, MitCommand
 
 __all__ = ["HandleSample", "OrientationSource", "FixedOrientation", "DeviceOrientation", "FrictionModel", "CanLeader"]
@@ -265,10 +266,11 @@ class CanLeader(Leader):
                 await asyncio.to_thread(self.motors.close)
 
     async def _read(self) -> LeaderState:
-        replies = [self.motors.latest(j.motor_id) for j in self.joints]
-        if any(r is None for r in replies):
-            silent = [j.label for j, r in zip(self.joints, replies) if r is None]
+        latest = [self.motors.latest(j.motor_id) for j in self.joints]
+        if any(r is None for r in latest):
+            silent = [j.label for j, r in zip(self.joints, latest) if r is None]
             raise DeviceError(f"{self.name}: no reply yet from {', '.join(silent)}")
+        replies = cast("list[StampedReply]", latest)  # every motor has replied (checked above)
         hs = await self.orientation.read()
         key = tuple(r.count for r in replies) + ((hs.t_ns,) if hs is not None else (-1,))
         if self._state is not None and key == self._key:
@@ -313,9 +315,10 @@ class CanLeader(Leader):
 
     def _float_frames(self) -> dict[int, MitCommand] | None:
         """The idle round (on the bus's idle thread): gravity compensation and damping only."""
-        reps = [self.motors.latest(j.motor_id) for j in self.joints]
-        if any(r is None for r in reps):
+        latest = [self.motors.latest(j.motor_id) for j in self.joints]
+        if any(r is None for r in latest):
             return None
+        reps = cast("list[StampedReply]", latest)  # every motor has replied (checked above)
         q = np.array([j.joint_position(r.reply.position) for j, r in zip(self.joints, reps)])
         tau = np.clip(self._idle_model.gravity(q), -self.torque_limits, self.torque_limits)
         return {j.motor_id: j.command(float(q[i]), 0.0, 0.0, self.idle_kd, float(tau[i])) for i, j in enumerate(self.joints)}

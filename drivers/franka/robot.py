@@ -57,7 +57,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -530,7 +530,8 @@ class FrankaFollower(Follower):
                     if hold_q is None:
                         hold_q = ref.q.copy()
                     target = hold_q
-            q_d = ref.step(target, target_v, dt)
+            # hold_q is set on the first stopping tick, and _stop stays set for the rest of the loop
+            q_d = ref.step(cast(FloatArray, target), target_v, dt)
             finish = stopping_since is not None and (ref.at_rest() or t0 - stopping_since > int(_STOP_TIMEOUT_S * 1e9))
             # ---- the command
             if impedance:

@@ -22,7 +22,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -201,16 +201,20 @@ def calibrate_from_frames(
         raise CalibrationError(f"the accelerometer does not read gravity at rest (|a| = {np.linalg.norm(accel):.2f} m/s^2)")
     align = gravity_alignment(accel)
     mag_ok = all(f.status & Status.MAG_OK for f in frames)
-    mag_ref = tuple(float(v) for v in align @ np.mean([f.mag for f in frames], axis=0)) if mag_ok else None
-    zero = tuple(int(v) for v in np.round(np.median(counts, axis=0)).astype(np.int64))
+    mag_ref = (
+        cast("tuple[float, float, float]", tuple(float(v) for v in align @ np.mean([f.mag for f in frames], axis=0)))
+        if mag_ok
+        else None
+    )
+    zero = tuple(int(v) for v in cast("NDArray[np.int64]", np.round(np.median(counts, axis=0)).astype(np.int64)))  # (n,)
     return Calibration(
         device_id=info.device_id,
         joints=info.joints,
         zero_counts=zero,
         reference_pose=ref,
-        imu_alignment=tuple(tuple(float(v) for v in row) for row in align),
-        gravity=tuple(float(v) for v in accel),
-        gyro_bias=tuple(float(v) for v in gyro),
+        imu_alignment=tuple(cast("tuple[float, float, float]", tuple(float(v) for v in row)) for row in align),
+        gravity=cast("tuple[float, float, float]", tuple(float(v) for v in accel)),
+        gyro_bias=cast("tuple[float, float, float]", tuple(float(v) for v in gyro)),
         mag_reference=mag_ref,
         samples=len(frames),
         created=_now_iso(),

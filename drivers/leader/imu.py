@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
@@ -89,7 +90,7 @@ class ImuNoise:
 # ---------------------------------------------------------------------------- rotation helpers
 def matrix_of_quat(q: ArrayLike) -> FloatArray:
     """Rotation matrix of a quaternion (w, x, y, z), normalised first."""
-    w, x, y, z = (float(v) for v in q)  # type: ignore[union-attr]
+    w, x, y, z = (float(v) for v in cast("tuple[float, float, float, float]", q))
     n = math.sqrt(w * w + x * x + y * y + z * z)
     w, x, y, z = w / n, x / n, y / n, z / n
     return np.array(
@@ -322,8 +323,8 @@ class OrientationEKF:
             dt: time since the previous sample [s]; non-positive or absurd values are ignored.
             mag: (3,) magnetic field in the IMU frame [uT], or None.
         """
-        gx, gy, gz = gyro  # type: ignore[misc]
-        ax, ay, az = accel  # type: ignore[misc]
+        gx, gy, gz = cast("tuple[float, float, float]", gyro)
+        ax, ay, az = cast("tuple[float, float, float]", accel)
         if not self.initialized:
             self._collect_init((ax, ay, az), mag)
             return
@@ -354,7 +355,7 @@ class OrientationEKF:
             psi = heading(self.mag_reference) - heading(level @ mag)
         else:
             psi = self._yaw_hint - yaw_of(level @ self.alignment.T)
-        self._q = tuple(float(v) for v in quat_of_matrix(rot_z(psi) @ level))
+        self._q = cast("tuple[float, float, float, float]", tuple(float(v) for v in quat_of_matrix(rot_z(psi) @ level)))
         kf = self._kf
         kf.x = np.array([*self._q, *self._b])
         # Tilt is well known from the averaged gravity; yaw less so; the bias as the prior says.
@@ -389,7 +390,7 @@ class OrientationEKF:
         a[2] += az
         if mag is not None:
             m = self._win_mag
-            mx, my, mz = mag  # type: ignore[misc]
+            mx, my, mz = cast("tuple[float, float, float]", mag)
             m[0] += mx
             m[1] += my
             m[2] += mz

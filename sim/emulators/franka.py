@@ -56,6 +56,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import TypeAlias
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -172,6 +173,8 @@ class Duration:
 
 class Errors:
     """The robot's error flags: true when set; ``bool()`` says whether any is; ``str()`` lists them."""
+
+    _active: tuple[str, ...]  # set in __init__
 
     def __init__(self, active: Sequence[str] = ()) -> None:
         unknown = set(active) - set(_ERROR_NAMES)
@@ -334,7 +337,7 @@ class FakeFranka:
     RealtimeException = RealtimeException
     InvalidOperationException = InvalidOperationException
     ControllerMode = ControllerMode
-    RealtimeConfig = RealtimeConfig
+    RealtimeConfig: TypeAlias = RealtimeConfig  # also the type of Robot()'s realtime_config
     RobotMode = RobotMode
     Duration = Duration
     Errors = Errors

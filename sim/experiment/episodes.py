@@ -148,8 +148,9 @@ class _Episode:
         data = self.follower.data
         self.task.attach(self.follower.model, self.follower.layout)
         self.layout = self.task.reset(data, np.random.default_rng(self.seed))
-        self.controller: Controller | None = None
-        self.operator = _operator_for(rig, self.task, data, lambda: self.controller, self.seed, planner=self.planner)
+        # The operator is built before the controller it commands: it reaches it through this slot.
+        self._controller: Controller | None = None
+        self.operator = _operator_for(rig, self.task, data, lambda: self._controller, self.seed, planner=self.planner)
         leader = SimLeader(self.rig.leader_model, self.operator, np.asarray(cfg.leader.home, dtype=np.float64), clock=self.clock)
         policy = self.policy
         if policy is None:
@@ -166,7 +167,8 @@ class _Episode:
             clock=self.clock,
             stats_window=1000,
         )
-        self.controller = controller
+        self.controller: Controller = controller
+        self._controller = controller
         self.gate = Gate(self.operator, self.operator.send, rig.cfg.gate)
         policy.attach(controller.bus if rig.cfg.cameras else None, extra=lambda: self.task.extra(data))
         if rig.cfg.cameras:
@@ -177,8 +179,8 @@ class _Episode:
             for cam in self.cameras:
                 await cam.connect()
         if self.root is not None:
+            from copilot.recording.episode import CameraSpec
             from copilot.recording.recorder import Recorder
-            from copilot.recording.writer import CameraSpec
 
             rec = RecordingConfig(dir=str(self.root), task=rig.task, rate_hz=rig.cfg.record_hz, pre_steps=rig.cfg.pre_steps)
             specs = [CameraSpec(name=c.name, width=c.width, height=c.height) for c in self.cameras]
@@ -406,7 +408,7 @@ async def _demo_realtime(rig: Rig, seed: int, root: Path | None) -> EpisodeResul
         recorder.start()
     goal = _Goal(task, ours.data, rig.cfg.settle_s)
     extras: dict[int, FloatArray] = {}
-    out = {"done": False, "t_s": 0.0, "resumed": 0.0}
+    out: dict[str, Any] = {"done": False, "t_s": 0.0, "resumed": 0.0}
 
     async def logic() -> None:
         from copilot.timing import PeriodicTimer

@@ -128,8 +128,8 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
         raise
     finally:
         jobs.close()
-    for name, results in evals.items():
-        log += [r.to_dict() | {"policy": name} for r in results]
+    for name, rs in evals.items():
+        log += [r.to_dict() | {"policy": name} for r in rs]
     interventions = [r for r in copilot_res if r.files]
     results = {
         "task": cfg.task,

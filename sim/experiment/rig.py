@@ -103,7 +103,8 @@ class Rig:
             ws = task.workspace
             self.start_tcp = (0.5 * (ws.x[0] + ws.x[1]), 0.5 * (ws.y[0] + ws.y[1]), self.cfg.start_height)
         else:
-            self.start_tcp = tuple(self.cfg.start_tcp)
+            x, y, z = self.cfg.start_tcp  # (x, y, height): a list from JSON becomes a tuple
+            self.start_tcp = (x, y, z)
         g = task.gripper
         assert g is not None
         home = np.asarray(base.follower.home, dtype=np.float64)

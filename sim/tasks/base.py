@@ -215,7 +215,7 @@ def _gripper_of(model: mujoco.MjModel, layout: SceneLayout) -> Gripper:
     return Gripper(b, tuple(fingers), tcp, axis / np.linalg.norm(axis), reach, palm)
 
 
-def _geom_points(model: mujoco.MjModel, data: mujoco.MjData, g: int) -> FloatArray:
+def _geom_points(model: mujoco.MjModel, data: mujoco.MjData, g: int | np.integer) -> FloatArray:
     """World points that bound geom ``g``: a mesh's vertices, a box's corners, else its centre
     pushed out by its bounding radius along each axis."""
     pos, rot = data.geom_xpos[g], data.geom_xmat[g].reshape(3, 3)
@@ -552,12 +552,12 @@ class Task(abc.ABC):
         safe = max(self.table_z + self.transit_height, z + 0.06)
         up = self.pick_above
         return (
-            Waypoint(target=[x, y, safe], yaw=yaw, alpha=2.0, tol=0.03, label="over"),
-            Waypoint(target=[x, y, z + up], yaw=yaw, alpha=2.0, tol=0.012, label="above"),
-            Waypoint(target=[x, y, z + self.pick_align], yaw=yaw, alpha=0.5, tol=0.004, label="align"),
-            Waypoint(target=[x, y, z], yaw=yaw, alpha=0.5, tol=0.005, label="descend"),
-            Waypoint(target=[x, y, z], gripper=1.0, alpha=0.5, tol=0.01, dwell_s=0.5, label="close"),
-            Waypoint(target=[x, y, z + up + 0.01], gripper=1.0, alpha=0.5, tol=0.006, label="lift"),
+            Waypoint(target=np.array([x, y, safe]), yaw=yaw, alpha=2.0, tol=0.03, label="over"),
+            Waypoint(target=np.array([x, y, z + up]), yaw=yaw, alpha=2.0, tol=0.012, label="above"),
+            Waypoint(target=np.array([x, y, z + self.pick_align]), yaw=yaw, alpha=0.5, tol=0.004, label="align"),
+            Waypoint(target=np.array([x, y, z]), yaw=yaw, alpha=0.5, tol=0.005, label="descend"),
+            Waypoint(target=np.array([x, y, z]), gripper=1.0, alpha=0.5, tol=0.01, dwell_s=0.5, label="close"),
+            Waypoint(target=np.array([x, y, z + up + 0.01]), gripper=1.0, alpha=0.5, tol=0.006, label="lift"),
         )
 
     def tipped(self, data: mujoco.MjData, max_tilt_rad: float = 0.8, rest_speed: float = 0.02) -> str | None:
@@ -603,16 +603,22 @@ class Task(abc.ABC):
         safe = max(self.table_z + self.transit_height, z + clearance + 0.04)
         alpha = 0.5 if fine is not None else 2.0
         wps = [
-            Waypoint(target=[x, y, safe], point=obj, yaw=yaw, gripper=1.0, alpha=2.0, tol=0.03, label="over"),
-            Waypoint(target=[x, y, z + clearance], point=obj, yaw=yaw, gripper=1.0, alpha=2.0, tol=0.012, label="above"),
+            Waypoint(target=np.array([x, y, safe]), point=obj, yaw=yaw, gripper=1.0, alpha=2.0, tol=0.03, label="over"),
+            Waypoint(
+                target=np.array([x, y, z + clearance]), point=obj, yaw=yaw, gripper=1.0, alpha=2.0, tol=0.012, label="above"
+            ),
         ]
         if fine is not None:
             up = 0.5 * clearance if align is None else align
-            wps.append(Waypoint(target=[x, y, z + up], point=obj, yaw=yaw, gripper=1.0, alpha=0.5, tol=fine, label="align"))
+            wps.append(
+                Waypoint(target=np.array([x, y, z + up]), point=obj, yaw=yaw, gripper=1.0, alpha=0.5, tol=fine, label="align")
+            )
         wps += [
-            Waypoint(target=[x, y, z], point=obj, yaw=yaw, gripper=1.0, alpha=alpha, tol=0.006, label="lower"),
-            Waypoint(target=[x, y, z], point=obj, gripper=0.0, alpha=alpha, tol=0.03, dwell_s=0.4, label="open"),
-            Waypoint(target=[x, y, z + 0.03 + 0.05 * (fine is None)], gripper=0.0, alpha=alpha, tol=0.01, label="retreat"),
+            Waypoint(target=np.array([x, y, z]), point=obj, yaw=yaw, gripper=1.0, alpha=alpha, tol=0.006, label="lower"),
+            Waypoint(target=np.array([x, y, z]), point=obj, gripper=0.0, alpha=alpha, tol=0.03, dwell_s=0.4, label="open"),
+            Waypoint(
+                target=np.array([x, y, z + 0.03 + 0.05 * (fine is None)]), gripper=0.0, alpha=alpha, tol=0.01, label="retreat"
+            ),
         ]
         return tuple(wps)
 
