@@ -15,7 +15,7 @@ from typing import Any
 
 import mujoco
 
-from copilot.errors import DeviceError
+from copilot.errors import DeviceError, DeviceTimeout
 from copilot.seqlock import BlockLayout, SharedBlock
 from sim.physics_server import JOIN_TIMEOUT_S, RequestPipe, stop_process
 from sim.render_server import frame_layout, render_main
@@ -75,10 +75,11 @@ class RenderProcess:
 
         Raises:
             DeviceError: no backend works (the message names each ``MUJOCO_GL`` value tried and
-                why it failed).
+                why it failed); a :class:`DeviceTimeout` when one of them did not answer in time.
         """
         ctx = mp.get_context("spawn")
         tried: list[str] = []
+        timed_out = False
         for backend in self.backends:
             parent, child = ctx.Pipe()
             proc = ctx.Process(
@@ -95,7 +96,7 @@ class RenderProcess:
                 if parent.poll(timeout):
                     status, value = parent.recv()
                 else:
-                    value = f"no answer within {timeout} s"
+                    value, timed_out = f"no answer within {timeout} s", True
             except EOFError:
                 proc.join(JOIN_TIMEOUT_S)
                 value = f"the render process exited (code {proc.exitcode})"
@@ -115,7 +116,9 @@ class RenderProcess:
             if status == "error":
                 raise value
             tried.append(f"MUJOCO_GL={backend}: {value}")
-        raise DeviceError(
+        # A backend that did not answer may work on a quieter machine: that is a timeout, not a
+        # missing backend (the caller may tell the two apart; both are DeviceErrors).
+        raise (DeviceTimeout if timed_out else DeviceError)(
             f"{self.name}: no OpenGL backend can render the cameras; tried "
             + "; ".join(tried)
             + ". Install EGL (libegl1, libgl1-mesa-dri) or OSMesa (libosmesa6), or set MUJOCO_GL."

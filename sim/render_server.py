@@ -7,7 +7,8 @@ core. A render thread in the physics process measured 400 to 1000 missed physics
 A process of its own, scheduled with ``SCHED_IDLE``, measured 21 missed ticks (p99 1.21 ms, as
 without rendering) while rendering 23 frames/s per camera: the kernel preempts it the moment the
 physics or the control loop wakes. Frames are best effort by design: when the CPUs are busy they
-come late or are skipped (counted), and the physics never waits for them.
+come late or are skipped (counted), and the physics never waits for them. What the parent waits
+for (the start-up, a camera's renderer and first frame) runs at the ordinary priority first.
 
 The process renders with :class:`mujoco.Renderer`, created here (a GL context belongs to the
 process, and the thread, that made it). ``MUJOCO_GL`` is fixed when ``mujoco`` is first imported,
@@ -21,12 +22,14 @@ absolute deadlines, into that camera's frame slot (a seqlock block).
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import os
 import pickle
 import signal
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
@@ -53,17 +56,22 @@ def frame_layout(width: int, height: int) -> BlockLayout:
     )
 
 
+def _threads() -> list[int]:
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]
+
+
 def _deprioritise() -> str:
     """Run at the lowest CPU priority there is: rendering only gets what nobody else wants.
 
     Linux schedules threads: every thread that exists already (numpy's BLAS pool, started when
-    "spawn" imported the parent's main module) is moved too; threads started later (Mesa's
-    rasterisers) inherit the policy from the thread that starts them.
+    "spawn" imported the parent's main module; Mesa's rasterisers, started by the first GL
+    context) is moved too; threads started later inherit the policy from the thread that starts
+    them.
     """
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        tids = [0]
+    tids = _threads()
     try:
         for tid in tids:
             os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
@@ -75,6 +83,30 @@ def _deprioritise() -> str:
             return "nice 19"
         except OSError:
             return "normal"
+
+
+@contextlib.contextmanager
+def _ordinary_priority(policy: str) -> Iterator[None]:
+    """Run the block at the ordinary priority, then go back to ``policy``'s.
+
+    Set-up work that someone waits for (a camera's renderer and first frame, while its
+    ``connect()`` waits) must not starve at ``SCHED_IDLE`` on a busy machine: it would take
+    minutes beside two CPU hogs. Leaving ``SCHED_IDLE`` needs ``RLIMIT_NICE`` (or root); where it
+    is refused the block runs at the low priority, as before.
+    """
+    if policy != "SCHED_IDLE":
+        yield
+        return
+    try:
+        for tid in _threads():
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        yield
+        return
+    try:
+        yield
+    finally:
+        _deprioritise()
 
 
 def _choose_backend(backend: str) -> None:
@@ -173,7 +205,8 @@ class _RenderLoop:
 
     def handle(self, op: str, args: tuple[Any, ...]) -> Any:
         if op == "add":
-            return self.add(*args)
+            with _ordinary_priority(self.policy):  # the camera's connect() waits for it
+                return self.add(*args)
         if op == "remove":
             return self.remove(*args)
         if op == "stats":
@@ -229,7 +262,9 @@ def render_main(conn: Connection, backend: str, model: bytes, state_name: str, s
         state_name, state_layout: the physics process's state block.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when rendering stops
-    policy = _deprioritise()
+    # The start-up (imports, the GL probe, the scene) runs at the ordinary priority: the parent
+    # waits for it, and at SCHED_IDLE beside two CPU hogs it took more than a minute. Rendering
+    # drops to the lowest priority once the process is ready.
     try:
         preloaded = "mujoco" in sys.modules
         _choose_backend(backend)
@@ -249,11 +284,12 @@ def render_main(conn: Connection, backend: str, model: bytes, state_name: str, s
         conn.close()
         return
     try:
-        loop = _RenderLoop(conn, pickle.loads(model), SharedBlock(state_layout, state_name), policy)
+        loop = _RenderLoop(conn, pickle.loads(model), SharedBlock(state_layout, state_name), "normal")
     except BaseException as err:  # noqa: BLE001
         conn.send(("error", portable(err)))
         conn.close()
         return
+    policy = loop.policy = _deprioritise()
     conn.send(("ready", {"policy": policy, "backend": backend, "pid": os.getpid()}))
     try:
         loop.run()

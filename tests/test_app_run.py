@@ -13,6 +13,7 @@ import io
 import json
 import os
 import sys
+import time
 import tomllib
 from pathlib import Path
 
@@ -77,6 +78,11 @@ def test_run_on_the_can_arm_over_the_virtual_bus_starts_in_hold_and_takes_stdin(
         rc = main(["run", "--config", str(path), "--duration", "2", "--stats-json", str(stats_path)])
         err = capsys.readouterr().err
         assert rc == 0, err
+        # The run's end sent every motor a disable; the emulator's thread takes them off the bus
+        # in its own time (later on a loaded machine): wait for it, with a deadline.
+        deadline = time.monotonic() + 10.0
+        while any(emu.motor(i).enabled for i in range(1, 7)) and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert not any(emu.motor(i).enabled for i in range(1, 7)), "the run's end disables the motors"
     stats = json.loads(stats_path.read_text())
     assert "'wave': not a command" in err  # a typo is answered, skipped, and moves nothing

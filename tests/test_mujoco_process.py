@@ -25,7 +25,7 @@ mujoco = pytest.importorskip("mujoco")
 from copilot.app.session import build_session  # noqa: E402
 from copilot.clock import SimClock  # noqa: E402
 from copilot.config import CopilotConfig  # noqa: E402
-from copilot.errors import ConfigError, ConnectionLost, DeviceError  # noqa: E402
+from copilot.errors import ConfigError, ConnectionLost, DeviceError, DeviceTimeout  # noqa: E402
 from copilot.messages import FollowerCommand, Mode, OperatorAction, Source  # noqa: E402
 from copilot.seqlock import BlockLayout, SharedBlock  # noqa: E402
 from copilot.timing import PeriodicTimer  # noqa: E402
@@ -320,6 +320,9 @@ def rendering_follower() -> Iterator[MujocoFollower]:
     asyncio.run(follower.connect())
     try:
         asyncio.run(asyncio.to_thread(follower.render_process))
+    except DeviceTimeout:
+        asyncio.run(follower.close())
+        raise  # a backend that did not answer in time is a failure, not a machine without GL
     except DeviceError as err:
         asyncio.run(follower.close())
         pytest.skip(f"no OpenGL backend renders here: {err}")
@@ -385,6 +388,43 @@ def test_realtime_cameras_render_the_moving_arm_without_slowing_the_physics(
             await cam.close()
 
     asyncio.run(scenario())
+
+
+def test_the_render_process_starts_and_adds_a_camera_beside_two_cpu_hogs() -> None:
+    # What a camera's connect() waits for (the start-up, the renderer, the first frame) runs at the
+    # ordinary priority; only the frames after it run at SCHED_IDLE. At SCHED_IDLE throughout,
+    # this start took more than the 60 s start-up timeout beside two hogs.
+    from copilot.app.bench_loop import CpuHogs
+
+    follower = MujocoFollower(robot("panda"), scene=SCENE)
+    asyncio.run(follower.connect())
+    try:
+        with CpuHogs(2):
+            try:
+                render = follower.render_process()
+            except DeviceTimeout:
+                raise
+            except DeviceError as err:
+                pytest.skip(f"no OpenGL backend renders here: {err}")
+            cam = MujocoCamera(follower, "wrist", width=64, height=48, fps=10)
+            asyncio.run(cam.connect())
+            try:
+                assert asyncio.run(cam.read()).image.shape == (48, 64, 3)
+            finally:
+                asyncio.run(cam.close())
+            policy = render.stats()["policy"]
+            assert policy in ("SCHED_IDLE", "nice 19", "normal")
+            if policy == "SCHED_IDLE":  # and back at the lowest priority after the add
+                pid = render.process.pid
+                policies = []
+                for t in os.listdir(f"/proc/{pid}/task"):
+                    try:
+                        policies.append(os.sched_getscheduler(int(t)))
+                    except ProcessLookupError:  # a renderer thread that ended meanwhile
+                        pass
+                assert policies and all(p == os.SCHED_IDLE for p in policies), policies
+    finally:
+        asyncio.run(follower.close())
 
 
 def test_camera_errors_name_the_choices(rendering_follower: MujocoFollower) -> None:

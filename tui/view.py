@@ -24,7 +24,7 @@ import asyncio
 import dataclasses
 import math
 import time
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol, cast
 
 import numpy as np
 from textual.containers import Horizontal, Vertical
@@ -39,7 +39,30 @@ from tui.camera_panel import CAMERA_HZ, CameraPanel, TextLine
 from tui.plots import DrawProcess, PlotPanel, PlotSample, PlotSampler
 
 if TYPE_CHECKING:
-    from tui.app import CopilotApp
+    from copilot.app.recording import SessionRecording
+    from copilot.app.session import Session
+    from copilot.config import CopilotConfig
+    from copilot.controller import Controller
+    from tui.view_model import ConsoleView
+
+
+class ConsoleHost(Protocol):
+    """What the view column reads of the app that hosts it (:class:`tui.app.CopilotApp`): the
+    session once it runs, its status, its configuration and latest view, and its notices."""
+
+    cfg: CopilotConfig
+    session: Session | None
+    recording: SessionRecording | None
+    status: str
+    view: ConsoleView
+
+    @property
+    def controller(self) -> Controller | None: ...
+
+    def notice(self, text: str, style: str = ...) -> None: ...
+
+    def key_name(self, action: str) -> str: ...
+
 
 __all__ = ["SAMPLE_S", "PLOT_HZ", "AUTO_MIN_WIDTH", "COLUMN_WIDTH", "panel_cameras", "ViewColumn", "ConsoleBody"]
 
@@ -122,8 +145,8 @@ class ViewColumn(Vertical):
         self.run_worker(self._run(), name="view", group="view", exit_on_error=False)
 
     @property
-    def _app(self) -> CopilotApp:
-        return self.app  # type: ignore[return-value]
+    def _app(self) -> ConsoleHost:
+        return cast(ConsoleHost, self.app)  # mounted only in CopilotApp
 
     def _key(self, action: str, default: str) -> str:
         try:
@@ -203,7 +226,7 @@ class ViewColumn(Vertical):
         finally:
             self.close()
 
-    def _start(self, app: CopilotApp) -> None:
+    def _start(self, app: ConsoleHost) -> None:
         """What the column costs starts the first time it shows: its own camera feed (without a
         recorder, whose feed already publishes) and the draw process (in the background: the
         camera panel draws meanwhile)."""
@@ -212,7 +235,7 @@ class ViewColumn(Vertical):
             self._start_feed(app)
         self._draw_start = asyncio.create_task(self._start_draw())
 
-    async def _run_viewer(self, app: CopilotApp) -> None:
+    async def _run_viewer(self, app: ConsoleHost) -> None:
         """Open MuJoCo's viewer once the follower is connected (or say why not); close it when
         the controller stops, before the follower closes."""
         from tui.viewer import ViewerProcess, display_missing
@@ -244,7 +267,7 @@ class ViewColumn(Vertical):
         except CopilotError as err:
             self.draw_error = str(err)
 
-    def _start_feed(self, app: CopilotApp) -> None:
+    def _start_feed(self, app: ConsoleHost) -> None:
         from copilot.recording.recorder import CameraFeed, make_camera
 
         c = app.controller
