@@ -6,7 +6,7 @@
   (:mod:`sim.render_server`, started on the first camera's ``connect``), at its ``fps`` on absolute
   deadlines, into a shared-memory frame slot per camera (a seqlock block, :mod:`copilot.seqlock`).
   ``read`` copies the latest frame out of the slot (about 0.1 ms for 320x240) and never waits for
-  a render. The render process runs at ``SCHED_IDLE`` priority: frames are best effort and never
+  a render. The render process renders at nice 19: frames are best effort and never
   cost the physics or the control loop a tick (see :mod:`sim.render_server` for the figures).
 - Non-realtime follower (lockstep runs): ``read`` renders the follower's current state on demand,
   in this process, on the camera's own render thread (a GL context is bound to the thread that

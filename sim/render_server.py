@@ -6,7 +6,7 @@ core. A render thread in the physics process measured 400 to 1000 missed physics
 (period p99 4.5 ms): it holds the GIL between MuJoCo calls and takes CPU the stepping loop needs.
 A process of its own, scheduled with ``SCHED_IDLE``, measured 21 missed ticks (p99 1.21 ms, as
 without rendering) while rendering 23 frames/s per camera: the kernel preempts it the moment the
-physics or the control loop wakes. Frames are best effort by design: when the CPUs are busy they
+physics or the control loop wakes. It now renders at nice 19 instead (see :func:`_deprioritise`). Frames are best effort by design: when the CPUs are busy they
 come late or are skipped (counted), and the physics never waits for them. What the parent waits
 for (the start-up, a camera's renderer and first frame) runs at the ordinary priority first.
 
@@ -63,26 +63,43 @@ def _threads() -> list[int]:
         return [0]
 
 
+_LOW_NICE = 19
+
+
 def _deprioritise() -> str:
-    """Run at the lowest CPU priority there is: rendering only gets what nobody else wants.
+    """Render frames at the lowest nice level: they get what the CPUs have left over.
+
+    Why nice 19 and not ``SCHED_IDLE``: where the physics and the control loop run
+    ``SCHED_FIFO`` (root, or ``RLIMIT_RTPRIO``) no ``SCHED_OTHER`` task delays them either way,
+    and where they do not, a nice-0 task that wakes preempts a nice-19 one at once. But beside
+    other CPU-bound work (two CPU hogs in CI) a ``SCHED_IDLE`` process gets about 0.3 % of a
+    CPU: no frame for more than 15 s, and an orphan that took more than 30 s to notice its
+    parent's death and exit. Nice 19 keeps a share about five times that, so frames come late
+    but come.
 
     Linux schedules threads: every thread that exists already (numpy's BLAS pool, started when
     "spawn" imported the parent's main module; Mesa's rasterisers, started by the first GL
-    context) is moved too; threads started later inherit the policy from the thread that starts
+    context) is set too; threads started later inherit the nice level of the thread that starts
     them.
     """
-    tids = _threads()
     try:
-        for tid in tids:
-            os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
-        return "SCHED_IDLE"
+        for tid in _threads():
+            os.setpriority(os.PRIO_PROCESS, tid, _LOW_NICE)
+        return f"nice {_LOW_NICE}"
     except (AttributeError, OSError):
-        try:
-            for tid in tids:
-                os.setpriority(os.PRIO_PROCESS, tid, 19)
-            return "nice 19"
-        except OSError:
-            return "normal"
+        return "normal"
+
+
+def _to_ordinary(policy: str) -> bool:
+    """Back to nice 0 from ``policy``; False where that is refused (it needs ``RLIMIT_NICE`` or root)."""
+    if policy == "normal":
+        return False
+    try:
+        for tid in _threads():
+            os.setpriority(os.PRIO_PROCESS, tid, 0)
+    except OSError:
+        return False
+    return True
 
 
 @contextlib.contextmanager
@@ -90,17 +107,10 @@ def _ordinary_priority(policy: str) -> Iterator[None]:
     """Run the block at the ordinary priority, then go back to ``policy``'s.
 
     Set-up work that someone waits for (a camera's renderer and first frame, while its
-    ``connect()`` waits) must not starve at ``SCHED_IDLE`` on a busy machine: it would take
-    minutes beside two CPU hogs. Leaving ``SCHED_IDLE`` needs ``RLIMIT_NICE`` (or root); where it
-    is refused the block runs at the low priority, as before.
+    ``connect()`` waits) must not queue behind other work at the lowest priority. Where leaving
+    it is refused the block runs at the low priority, as before.
     """
-    if policy != "SCHED_IDLE":
-        yield
-        return
-    try:
-        for tid in _threads():
-            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
-    except OSError:
+    if not _to_ordinary(policy):
         yield
         return
     try:
@@ -225,7 +235,7 @@ class _RenderLoop:
                 try:
                     rid, op, args = conn.recv()
                 except (EOFError, OSError):
-                    return  # the parent is gone
+                    return  # the parent is gone (or died): render_main leaves at once
                 try:
                     reply: tuple[str, Any] = ("ok", self.handle(op, args))
                 except Exception as err:  # noqa: BLE001 - every failure goes back to the caller
@@ -264,7 +274,7 @@ def render_main(conn: Connection, backend: str, model: bytes, state_name: str, s
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when rendering stops
     # The start-up (imports, the GL probe, the scene) runs at the ordinary priority: the parent
     # waits for it, and at SCHED_IDLE beside two CPU hogs it took more than a minute. Rendering
-    # drops to the lowest priority once the process is ready.
+    # drops to nice 19 once the process is ready.
     try:
         preloaded = "mujoco" in sys.modules
         _choose_backend(backend)
@@ -294,5 +304,8 @@ def render_main(conn: Connection, backend: str, model: bytes, state_name: str, s
     try:
         loop.run()
     finally:
+        # The way out (freeing the GL contexts, the interpreter's exit) at the ordinary priority:
+        # an orphan must not linger at the lowest one on a busy machine.
+        _to_ordinary(policy)
         loop.close()
         conn.close()

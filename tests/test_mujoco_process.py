@@ -233,7 +233,18 @@ def _running(pid: int) -> bool:
 
 
 def test_children_exit_when_their_parent_is_killed() -> None:
-    """A controller that crashes leaves no physics or render process running."""
+    """A controller that crashes leaves no physics or render process running, on a busy machine too.
+
+    Beside two CPU hogs: an orphaned render process at ``SCHED_IDLE`` once took more than the 30 s
+    below to notice its parent's death and exit.
+    """
+    from copilot.app.bench_loop import CpuHogs
+
+    with CpuHogs(2):
+        _kill_the_parent_and_wait_for_its_children()
+
+
+def _kill_the_parent_and_wait_for_its_children() -> None:
     parent = subprocess.Popen(
         [sys.executable, "-c", _ORPHAN],
         cwd=Path(__file__).parents[1],
@@ -392,8 +403,8 @@ def test_realtime_cameras_render_the_moving_arm_without_slowing_the_physics(
 
 def test_the_render_process_starts_and_adds_a_camera_beside_two_cpu_hogs() -> None:
     # What a camera's connect() waits for (the start-up, the renderer, the first frame) runs at the
-    # ordinary priority; only the frames after it run at SCHED_IDLE. At SCHED_IDLE throughout,
-    # this start took more than the 60 s start-up timeout beside two hogs.
+    # ordinary priority; only the frames after it run at nice 19. At SCHED_IDLE throughout (as
+    # once), this start took more than the 60 s start-up timeout beside two hogs.
     from copilot.app.bench_loop import CpuHogs
 
     follower = MujocoFollower(robot("panda"), scene=SCENE)
@@ -413,16 +424,16 @@ def test_the_render_process_starts_and_adds_a_camera_beside_two_cpu_hogs() -> No
             finally:
                 asyncio.run(cam.close())
             policy = render.stats()["policy"]
-            assert policy in ("SCHED_IDLE", "nice 19", "normal")
-            if policy == "SCHED_IDLE":  # and back at the lowest priority after the add
+            assert policy in ("nice 19", "normal")
+            if policy == "nice 19":  # and back at the lowest priority after the add
                 pid = render.process.pid
-                policies = []
+                nices = []
                 for t in os.listdir(f"/proc/{pid}/task"):
                     try:
-                        policies.append(os.sched_getscheduler(int(t)))
+                        nices.append(os.getpriority(os.PRIO_PROCESS, int(t)))
                     except ProcessLookupError:  # a renderer thread that ended meanwhile
                         pass
-                assert policies and all(p == os.SCHED_IDLE for p in policies), policies
+                assert nices and all(n == 19 for n in nices), nices
     finally:
         asyncio.run(follower.close())
 
