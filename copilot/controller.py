@@ -232,6 +232,36 @@ class Controller:
         """Queue an operator command (applied at the start of the next control tick)."""
         self.bus.operator.publish(OperatorCommand(self.clock.now_ns(), action, value, origin))
 
+    async def applied(self, act: Callable[[], None], timeout_s: float = 0.5) -> list[str]:
+        """Run ``act`` (operator commands, a move of the hand) and wait until the loop applied it.
+
+        Commands are applied at the start of the next control tick, so two ticks after ``act``
+        they have been; the wait ends after ``timeout_s`` [s] at most, or when the controller
+        stops. Returns the reasons the controller refused them with (the faults from the
+        operator's side raised meanwhile, e.g. a take-over in HOLD); empty when all applied.
+        """
+        faults = self.bus.faults.subscribe(maxsize=256)
+        try:
+            meter, loop = self.meters["control"], asyncio.get_running_loop()
+            ticks, deadline = meter.ticks, loop.time() + timeout_s
+            act()
+            while meter.ticks < ticks + 2 and loop.time() < deadline and not self.stopping.is_set():
+                await asyncio.sleep(0.001)
+            return [f.reason for f in faults.drain() if f.source == "operator"]
+        finally:
+            faults.close()
+
+    async def apply(
+        self, action: OperatorAction, value: float | None = None, origin: str = "operator", timeout_s: float = 0.5
+    ) -> list[str]:
+        """``send`` one command and wait until it is applied: the refusals, as :meth:`applied`."""
+        return await self.applied(lambda: self.send(action, value, origin), timeout_s)
+
+    async def ticking(self) -> None:
+        """Wait for the control loop's first tick (connecting the devices can take a while), or a stop."""
+        while self.meters["control"].ticks == 0 and not self.stopping.is_set():
+            await asyncio.sleep(0.005)
+
     async def run(self, duration_s: float | None = None) -> None:
         """Connect the devices and run every loop until ``stop()`` or ``duration_s`` elapses.
 

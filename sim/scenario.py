@@ -71,36 +71,20 @@ async def play(controller: Controller, hand: ScriptedHand, steps: list[Step], lo
     c = controller
     # The scenario's clock starts with the controller's first tick, as the run's duration does:
     # connecting the devices can take a while on a loaded machine.
-    meter = c.meters["control"]
-    while meter.ticks == 0 and not c.stopping.is_set():
-        await asyncio.sleep(0.005)
-    faults = c.bus.faults.subscribe(maxsize=256)
+    await c.ticking()
 
     async def apply(action: Callable[[Controller, ScriptedHand], None]) -> list[str]:
-        faults.drain()
-        ticks = meter.ticks
-        action(c, hand)
-        # The command is applied at the start of the next tick: two ticks later it has been.
-        deadline = loop.time() + REFUSAL_WAIT_S
-        while meter.ticks < ticks + 2 and loop.time() < deadline and not c.stopping.is_set():
-            await asyncio.sleep(0.001)
-        return [f.reason for f in faults.drain() if f.source == "operator"]
+        return await c.applied(lambda: action(c, hand), REFUSAL_WAIT_S)
 
-    try:
-        t0 = loop.time()
-        for t, label, action in steps:
-            await asyncio.sleep(max(0.0, t0 + t - loop.time()))
+    t0 = loop.time()
+    for t, label, action in steps:
+        await asyncio.sleep(max(0.0, t0 + t - loop.time()))
+        refused = await apply(action)
+        give_up = loop.time() + RESUME_RETRY_S
+        while (
+            refused and all(r.startswith("cannot resume") for r in refused) and loop.time() < give_up and not c.stopping.is_set()
+        ):
+            log(f"[{t:6.2f} s] {label}: refused: {'; '.join(refused)}; trying again")
+            await asyncio.sleep(RESUME_RETRY_EVERY_S)
             refused = await apply(action)
-            give_up = loop.time() + RESUME_RETRY_S
-            while (
-                refused
-                and all(r.startswith("cannot resume") for r in refused)
-                and loop.time() < give_up
-                and not c.stopping.is_set()
-            ):
-                log(f"[{t:6.2f} s] {label}: refused: {'; '.join(refused)}; trying again")
-                await asyncio.sleep(RESUME_RETRY_EVERY_S)
-                refused = await apply(action)
-            log(f"[{t:6.2f} s] {label}" + (f": refused: {'; '.join(refused)}" if refused else ""))
-    finally:
-        faults.close()
+        log(f"[{t:6.2f} s] {label}" + (f": refused: {'; '.join(refused)}" if refused else ""))

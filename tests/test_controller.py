@@ -360,3 +360,44 @@ def test_policy_background_services_run_beside_the_loops() -> None:
     )
     asyncio.run(c.run(0.2))
     assert seen == ["started", "stopped"]
+
+
+def test_apply_waits_for_the_loop_and_returns_its_refusals() -> None:
+    """``apply`` returns once the running loop applied a command: the refusal, or nothing."""
+    from copilot.clock import MONOTONIC
+
+    cfg = CopilotConfig()
+    lm, fm = robot("leader"), robot("panda")
+    c = Controller(
+        cfg,
+        leader=SimLeader(lm, ScriptedHand(), np.asarray(cfg.leader.home)),
+        follower=KinematicFollower(fm, cfg.follower.home),
+        leader_model=lm,
+        follower_model=fm,
+        policy=make_policy("replay"),
+        clock=MONOTONIC,
+    )
+
+    async def main() -> None:
+        run = asyncio.create_task(c.run())
+        try:
+            await asyncio.wait_for(c.ticking(), 30.0)
+            assert c.meters["control"].ticks > 0
+            assert await c.apply(OperatorAction.TAKE_OVER, timeout_s=10.0) == ["take over ignored in HOLD"]
+            assert await c.apply(OperatorAction.SET_ALPHA, float("nan"), timeout_s=10.0) == [
+                "alpha must be a finite number > 0, got nan"
+            ]
+            deadline = asyncio.get_running_loop().time() + 30.0
+            while (refused := await c.apply(OperatorAction.RESUME, timeout_s=10.0)) and (
+                asyncio.get_running_loop().time() < deadline  # the first states can be stale a while
+            ):
+                await asyncio.sleep(0.01)
+            assert refused == [] and c.mode is Mode.TELEOP
+            seen: list[int] = []
+            assert await c.applied(lambda: seen.append(c.meters["control"].ticks), timeout_s=10.0) == []
+            assert c.meters["control"].ticks >= seen[0] + 2  # two ticks later the loop had applied it
+        finally:
+            c.stop()
+            await asyncio.wait_for(run, 30.0)
+
+    asyncio.run(main())

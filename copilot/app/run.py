@@ -112,6 +112,9 @@ async def run_headless(
     return session, stats
 
 
+COMMAND_WAIT_S = 1.0  # longest wait for the controller to apply an operator line before printing it [s]
+
+
 async def _operator_commands(c: Controller, stream: IO[str], log: Callable[[str], None]) -> None:
     """Relay the operator's lines to the controller (``origin="stdin"``) once its loops run, one
     at a time, each printed once applied (or refused, with the controller's reason); ``quit``
@@ -124,28 +127,17 @@ async def _operator_commands(c: Controller, stream: IO[str], log: Callable[[str]
         lambda msg: log(f"copilot run: {msg}"),
         lambda: queue.put_nowait(None),
     )
-    meter = c.meters["control"]
-    faults = c.bus.faults.subscribe(maxsize=256)
-    try:
-        while meter.ticks == 0:
-            await asyncio.sleep(0.005)
-        while True:
-            cmd = await queue.get()
-            if cmd is None:
-                log("copilot run: quit: stopping (HOLD, closing the open files, stopping the devices)")
-                c.stop()
-                return
-            assert cmd.action is not None  # quit is the None above
-            faults.drain()
-            ticks = meter.ticks
-            c.send(cmd.action, cmd.value, origin="stdin")
-            while meter.ticks < ticks + 2 and not c.stopping.is_set():  # applied at the next tick
-                await asyncio.sleep(0.001)
-            refused = [f.reason for f in faults.drain() if f.source == "operator"]
-            what = cmd.action.value + ("" if cmd.value is None else f" {cmd.value:g}")
-            log(f"copilot run: {what}" + (f": refused: {'; '.join(refused)}" if refused else ""))
-    finally:
-        faults.close()
+    await c.ticking()
+    while not c.stopping.is_set():
+        cmd = await queue.get()
+        if cmd is None:
+            log("copilot run: quit: stopping (HOLD, closing the open files, stopping the devices)")
+            c.stop()
+            return
+        assert cmd.action is not None  # quit is the None above
+        refused = await c.apply(cmd.action, cmd.value, origin="stdin", timeout_s=COMMAND_WAIT_S)
+        what = cmd.action.value + ("" if cmd.value is None else f" {cmd.value:g}")
+        log(f"copilot run: {what}" + (f": refused: {'; '.join(refused)}" if refused else ""))
 
 
 async def _stop_on(event: asyncio.Event, controller: Controller) -> None:
