@@ -140,6 +140,12 @@ class _Jobs:
             self.pool = None
 
 
+def train_from_scratch(jobs: _Jobs, folders: list[Path], out: Path, cfg: ExperimentConfig, sizes: dict[str, Any]) -> Future:
+    """Train a base policy on ``folders`` with the run's budget and seed, in a worker: the
+    future of :func:`_train_job`'s figures."""
+    return jobs.submit(_train_job, [str(f) for f in folders], str(out), cfg.train.steps, cfg.train, cfg.seed, sizes, None)
+
+
 def finetune_job(
     cfg: ExperimentConfig, data: Path, clips_root: Path, out: Path, start: str, count: int, jobs: _Jobs
 ) -> dict[str, Any]:

@@ -19,7 +19,7 @@ from copilot.errors import CopilotError
 from copilot.jsonio import write_json
 from sim.experiment.config import ExperimentConfig, episode_seed
 from sim.experiment.episodes import EpisodeResult, _remove, collect_demo, run_rollout
-from sim.experiment.jobs import _act_policy, _copilot_job, _eval_job, _Jobs, _train_job, finetune_job
+from sim.experiment.jobs import _act_policy, _copilot_job, _eval_job, _Jobs, _train_job, finetune_job, train_from_scratch
 from sim.experiment.rig import Rig
 from sim.experiment.tables import format_tables
 from sim.progress import Progress
@@ -92,25 +92,14 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
             timings["warmup_demos_s"] = time.perf_counter() - t
             bar.done("warmup", f"{timings['warmup_demos_s']:.0f} s wall")
             bar.start("base", "in a worker process")
-            base_f = jobs.submit(
-                _train_job,
-                [str(data / "demos" / "warmup")],
-                str(ckpt / "base.pt"),
-                cfg.train.steps,
-                cfg.train,
-                cfg.seed,
-                sizes,
-                None,
-            )
+            base_f = train_from_scratch(jobs, [data / "demos" / "warmup"], ckpt / "base.pt", cfg, sizes)
             t = time.perf_counter()
             bar.start("added")
             added, _ = _collect_demos(rig, cfg, cfg.added, nxt, data / "demos" / "added", bar, "added", log)
             timings["added_demos_s"] = time.perf_counter() - t
             bar.done("added", f"{timings['added_demos_s']:.0f} s wall")
             bar.start("full", "in a worker process")
-            full_f = jobs.submit(
-                _train_job, [str(data / "demos")], str(ckpt / "base_full.pt"), cfg.train.steps, cfg.train, cfg.seed, sizes, None
-            )
+            full_f = train_from_scratch(jobs, [data / "demos"], ckpt / "base_full.pt", cfg, sizes)
             base = base_f.result()
             bar.done("base", f"loss {base['train_loss']:.3f}, {base['seconds']:.0f} s")
             t = time.perf_counter()

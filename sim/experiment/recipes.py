@@ -11,7 +11,7 @@ from typing import Any
 from copilot.errors import ConfigError
 from copilot.jsonio import write_json
 from sim.experiment.config import ExperimentConfig
-from sim.experiment.jobs import _Jobs, _train_job, finetune_job
+from sim.experiment.jobs import _Jobs, finetune_job, train_from_scratch
 from sim.experiment.protocol import _collect_demos, _copilot, _evaluate, _plain, _scores, provenance
 from sim.experiment.rig import Rig
 from sim.progress import Progress
@@ -61,16 +61,7 @@ def run_recipe_study(cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIP
             _collect_demos(rig, cfg, cfg.warmup, 0, data / "demos" / "warmup", bar, "warmup", log)
             bar.done("warmup")
             bar.start("base")
-            base = jobs.submit(
-                _train_job,
-                [str(data / "demos" / "warmup")],
-                str(ckpt / "base.pt"),
-                cfg.train.steps,
-                cfg.train,
-                cfg.seed,
-                sizes,
-                None,
-            ).result()
+            base = train_from_scratch(jobs, [data / "demos" / "warmup"], ckpt / "base.pt", cfg, sizes).result()
             bar.done("base", f"loss {base['train_loss']:.3f}")
             copilot_res, _ = _copilot(rig, cfg, base["path"], data, ckpt, jobs, bar, log, final_finetune=False)
             bar.start("finetune")
