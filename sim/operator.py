@@ -89,7 +89,8 @@ class HandConfig:
         resume_range: a takeover starts from the earliest step of the phase within this of where
             the scene is (a local correction), when the scene is at none of them [m].
         dwell_s: a person's pause at each waypoint reached, to check it before the next step [s]
-            (added to the waypoint's own dwell).
+            (after the waypoint's own dwell; the hand holds still meanwhile, and the step is
+            judged again after it, once).
         grab_s: after taking hold of the handle (a takeover, the start of a demo) the hand stays
             still this long: the time a person spends getting a grip and their bearings [s].
     """
@@ -200,7 +201,7 @@ def _profiles() -> dict[str, OperatorProfile]:
             max_yaw_rate=0.6,
             grip_s=0.8,
             retry_s=10.0,
-            dwell_s=0.5,
+            dwell_s=0.8,
             grab_s=0.8,
         ),
         gate=GateConfig(phase_s=24.0, idle_s=4.0, idle_speed=0.003, grace_s=1.5, settle_s=0.5, give_up_s=45.0, notice_s=0.6),
@@ -389,7 +390,8 @@ class ScriptedOperator(OperatorModel):
         self._last_t: float | None = None
         self._next_decision = 0.0
         self._grab: FloatArray | None = None  # handle position to grab at the next sample
-        self._still_until = 0.0  # the hand holds still until then, getting a grip [s]
+        self._still_until = 0.0  # the hand holds still until then (getting a grip, checking a step) [s]
+        self._checked: tuple[str, int] | None = None  # the (phase, step) the person paused to check
         self._target_vel = np.zeros(3)  # hand velocity the person means [m/s]
         self._motions: deque[tuple[float, FloatArray]] = deque()  # (t, intent): the efference copy
         self._target_omega = 0.0  # wrist yaw rate meant [rad/s]
@@ -525,7 +527,17 @@ class ScriptedOperator(OperatorModel):
         if reached:
             if self._reached_at is None:
                 self._reached_at = t_s
-            if t_s - self._reached_at >= wp.dwell_s + c.dwell_s and self.cursor < n - 1:
+            if t_s - self._reached_at >= wp.dwell_s and self.cursor < n - 1:
+                if c.dwell_s > 0 and self._checked != (self.key, self.cursor):
+                    # A person stops to check the step before the next one: the hand holds still
+                    # meanwhile (its tremor and drift go on), and the step is judged again after.
+                    # Once checked, the next time it is reached goes on at once: requiring the
+                    # pause itself within a 0.6 mm alignment kept a slow hand hunting for minutes.
+                    self._checked = (self.key, self.cursor)
+                    self._still_until = t_s + c.dwell_s
+                    self._target_vel = np.zeros(3)
+                    self._target_omega = 0.0
+                    return
                 self.cursor += 1
                 self._reached_at, self._wp_since = None, t_s
                 self.trace.append((t_s, plan.key, self.cursor))

@@ -305,6 +305,8 @@ def test_tiny_experiment_runs_the_whole_protocol(tmp_path: Path, capsys: pytest.
         "2",
         "2",
         "--quiet",
+        "--operator",
+        "fast",  # the protocol's mechanics; the human operator has its own tests
         *TINY,
     ]
     assert main(argv) == 0
@@ -350,7 +352,10 @@ def test_tiny_experiment_runs_the_whole_protocol(tmp_path: Path, capsys: pytest.
 
 def test_alpha_study_command(tmp_path: Path) -> None:
     out = tmp_path / "alpha"
-    assert main(["experiment", "alpha", "--out", str(out), "--trials", "1", "--control-hz", "125", "--quiet"]) == 0
+    assert (
+        main(["experiment", "alpha", "--out", str(out), "--trials", "1", "--control-hz", "125", "--quiet", "--operator", "fast"])
+        == 0
+    )
     res = json.loads((out / "alpha.json").read_text())
     coarse, fine = res["per_alpha"]["2.0"], res["per_alpha"]["0.5"]
     for s in (coarse, fine):

@@ -73,6 +73,8 @@ def test_sigterm_mid_run_stops_the_workers_and_exits_143_without_a_traceback(tmp
         "-m",
         "copilot.cli",
         "experiment",
+        "--operator",
+        "fast",
         "--task",
         "can",
         "--warmup",

@@ -44,6 +44,19 @@ def test_the_human_operator_demonstrates_a_can_at_the_papers_pace() -> None:
     assert 0.75 * PAPER_CAN_DEMO_S < r.sim_s < 1.25 * PAPER_CAN_DEMO_S
 
 
+@pytest.mark.parametrize("task", ["square", "cubes", "hanoi"])
+def test_the_human_operator_solves_every_task(task: str) -> None:
+    # Hanoi's 0.6 mm alignment over the pole once kept this hand hunting until the time limit: the
+    # person's check pause had to hold within the tolerance throughout; now the hand holds still
+    # for it and the step is judged again after.
+    rig = Rig(task, RigConfig(control_hz=125.0, policy_hz=25.0, record_hz=25.0).with_operator("human"))
+    fast = collect_demo(Rig(task, RigConfig(control_hz=125.0, policy_hz=25.0, record_hz=25.0)), episode_seed(0, "demo", 0))
+    r = collect_demo(rig, episode_seed(0, "demo", 0), None)
+    assert r.done and fast.done
+    assert r.sim_s > 2.0 * fast.sim_s  # a person's pace, not the scripted hand's
+    assert r.sim_s < rig.cfg.demo_limit_s(make_task(task))
+
+
 def _scene(gate_cfg: GateConfig, hand: HandConfig | None = None) -> tuple[object, MujocoFollower, ScriptedOperator, Gate, list]:
     task = make_task("can")
     f = MujocoFollower(robot("panda"), scene=SceneConfig(extend=task), realtime=False, clock=SimClock(start_ns=0))

@@ -169,6 +169,8 @@ def test_tiny_recipe_study_logs_progress_to_a_file(tmp_path: Path) -> None:
         "copilot.cli",
         "experiment",
         "recipes",
+        "--operator",
+        "fast",
         "--task",
         "can",
         "--warmup",
