@@ -31,6 +31,16 @@ def _recipes() -> tuple[str, ...]:
     return tuple(RECIPES)
 
 
+def _recipe(args: argparse.Namespace) -> tuple[str, bool]:
+    """(clip_share_mode, holdout_check): the frozen recipe's, with what the command line overrides."""
+    from sim.experiment import FROZEN_RECIPE, RECIPES
+
+    frozen = RECIPES[FROZEN_RECIPE]
+    mode = args.clip_share_mode if args.clip_share_mode is not None else str(frozen["clip_share_mode"])
+    check = args.holdout_check if args.holdout_check is not None else bool(frozen.get("holdout_check", False))
+    return mode, check
+
+
 def _experiment(args: argparse.Namespace) -> int:
     import os
 
@@ -73,8 +83,8 @@ def _experiment(args: argparse.Namespace) -> int:
         finetune_steps=args.finetune_steps,
         batch_size=args.batch_size,
         sizes=_sizes(args),
-        clip_share_mode=args.clip_share_mode,
-        holdout_check=args.holdout_check,
+        clip_share_mode=_recipe(args)[0],
+        holdout_check=_recipe(args)[1],
     )
     cfg = ExperimentConfig(
         task=args.task,
@@ -177,13 +187,15 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     ex.add_argument(
         "--clip-share-mode",
         choices=["fixed", "proportional", "loss_weight"],
-        default="fixed",
-        help="the fine-tune's clip weighting (default: %(default)s)",
+        default=None,
+        help="the fine-tune's clip weighting (default: the frozen recipe's, sim.experiment.FROZEN_RECIPE)",
     )
     ex.add_argument(
         "--holdout-check",
-        action="store_true",
-        help="keep the base policy when the fine-tuned one is worse on held-out clips and demos",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="keep the base policy when the fine-tuned one is worse on held-out clips and demos "
+        "(default: the frozen recipe's, sim.experiment.FROZEN_RECIPE)",
     )
     ex.add_argument("--recipes", default=None, help="recipes: comma-separated recipe names (default: all)")
     for name in ("chunk", "d_model", "ff_dim", "enc_layers", "dec_layers", "cvae_layers", "latent_dim", "heads"):

@@ -330,7 +330,11 @@ def test_tiny_experiment_runs_the_whole_protocol(tmp_path: Path, capsys: pytest.
     tr = d["train"]
     assert (tr["base"]["demos"], tr["base"]["clips"]) == (2, 0)
     assert (tr["base_full"]["demos"], tr["base_full"]["clips"]) == (4, 0)
-    assert (tr["copilot"]["demos"], tr["copilot"]["clips"]) == (2, d["clips"])
+    # The frozen recipe (fixed+holdout) fine-tunes on 80 % of D0 + the clips and checks the rest.
+    assert res["recipe"] == "fixed+holdout"
+    assert tr["copilot"]["recipe"] == "fixed+holdout" and tr["copilot"]["verdict"].startswith("held-out L1")
+    assert 1 <= tr["copilot"]["demos"] < 2 or 1 <= tr["copilot"]["clips"] < d["clips"]
+    assert tr["copilot"]["demos"] <= 2 and tr["copilot"]["clips"] <= d["clips"]
     demos = sorted((out / "data" / "demos").rglob("*.hdf5"))
     clips = sorted((out / "data" / "clips").rglob("*.hdf5"))
     assert len(demos) == 4 and len(clips) == d["clips"]

@@ -234,3 +234,18 @@ def test_tiny_recipe_study_logs_progress_to_a_file(tmp_path: Path) -> None:
     for r in res["recipes"].values():
         assert 0.0 <= r["total"] <= 100.0 and r["verdict"]
     assert res["corrected"] <= 1 and "fixed" in proc.stdout
+
+
+def test_copilot_experiment_fine_tunes_with_the_frozen_recipe_unless_told_otherwise() -> None:
+    from copilot.cli import build_parser
+    from sim.cli import _recipe
+    from sim.experiment import FROZEN_RECIPE
+
+    def recipe(*flags: str) -> tuple[str, bool]:
+        return _recipe(build_parser().parse_args(["experiment", "--task", "can", *flags]))
+
+    assert FROZEN_RECIPE == "fixed+holdout" and RECIPES[FROZEN_RECIPE] == {"clip_share_mode": "fixed", "holdout_check": True}
+    assert recipe() == ("fixed", True)
+    assert recipe("--no-holdout-check") == ("fixed", False)
+    assert recipe("--clip-share-mode", "proportional") == ("proportional", True)
+    assert recipe("--clip-share-mode", "loss_weight", "--no-holdout-check") == ("loss_weight", False)

@@ -41,7 +41,7 @@ from sim.experiment.alpha import AlphaConfig, alignment_phase, run_alpha_study
 from sim.experiment.config import ExperimentConfig, RigConfig, TrainSettings, episode_seed
 from sim.experiment.episodes import EpisodeResult, collect_demo, run_rollout
 from sim.experiment.protocol import run_experiment
-from sim.experiment.recipes import RECIPES, run_recipe_study
+from sim.experiment.recipes import FROZEN_RECIPE, RECIPES, run_recipe_study
 from sim.experiment.rig import Rig
 from sim.experiment.tables import format_tables
 
@@ -57,6 +57,7 @@ __all__ = [
     "run_experiment",
     "run_recipe_study",
     "RECIPES",
+    "FROZEN_RECIPE",
     "AlphaConfig",
     "run_alpha_study",
     "alignment_phase",

@@ -16,7 +16,7 @@ from sim.experiment.protocol import _collect_demos, _copilot, _evaluate, _plain,
 from sim.experiment.rig import Rig
 from sim.progress import Progress
 
-__all__ = ["run_recipe_study", "RECIPES"]
+__all__ = ["run_recipe_study", "RECIPES", "FROZEN_RECIPE"]
 
 RECIPES: dict[str, dict[str, Any]] = {
     "fixed": {"clip_share_mode": "fixed"},
@@ -25,6 +25,12 @@ RECIPES: dict[str, dict[str, Any]] = {
     "fixed+holdout": {"clip_share_mode": "fixed", "holdout_check": True},
     "proportional+holdout": {"clip_share_mode": "proportional", "holdout_check": True},
 }
+
+# The recipe the evaluation runs use, chosen on the development seeds 100-102 by the rule written
+# down before the last of them was seen (docs/experiment.md, "Fine-tune recipes"): the highest mean
+# success over the three seeds (96.0 %, tied with proportional+holdout). ``copilot experiment``
+# fine-tunes with it unless --clip-share-mode or --[no-]holdout-check say otherwise.
+FROZEN_RECIPE = "fixed+holdout"
 
 
 def run_recipe_study(cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIPES), *, progress: bool = True) -> dict[str, Any]:
