@@ -14,15 +14,28 @@ from __future__ import annotations
 import asyncio
 import multiprocessing as mp
 import pickle
+import signal
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import Any, Protocol
 
 from copilot.errors import DeviceError, DeviceTimeout
 
-__all__ = ["portable", "listen_for_shutdown", "await_start", "await_reply", "end_process", "start_off_loop", "shut_down"]
+__all__ = [
+    "portable",
+    "listen_for_shutdown",
+    "Opened",
+    "serve_child",
+    "answer_request",
+    "await_start",
+    "await_reply",
+    "end_process",
+    "start_off_loop",
+    "shut_down",
+]
 
 
 def portable(err: BaseException) -> BaseException:
@@ -49,6 +62,78 @@ def listen_for_shutdown(conn: Connection, on_stop: Callable[[], None], name: str
     t = threading.Thread(target=_listen, args=(conn, on_stop), name=name, daemon=True)
     t.start()
     return t
+
+
+class _Closable(Protocol):
+    def close(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class Opened:
+    """What a child's set-up hands :func:`serve_child`.
+
+    Attributes:
+        value: sent to the owner with ``"opened"`` (what its :func:`await_start` returns).
+        stop: asks the work to end; called on the listener thread, so it must only signal.
+        run: the work, until ``stop`` took effect; what it returns goes back with ``"closed"``.
+    """
+
+    value: Any
+    stop: Callable[[], None]
+    run: Callable[[], Any]
+
+
+def serve_child(conn: Connection, name: str, open_: Callable[[list[_Closable]], Opened]) -> None:
+    """The life of a device child that works until told to stop (the Franka RT loop, the Hand).
+
+    ``open_`` sets up (connects the device) and appends whatever must be closed at the end
+    (shared-memory blocks) to the list it is given, as it makes them: a set-up that fails half
+    way still closes what it made. Its failure, whatever it is, goes to the owner as
+    ``("error", exc)``; otherwise the owner gets ``("opened", value)``, a listener thread waits
+    for ``"shutdown"`` (or the owner's death) to call ``stop``, and ``run``'s result goes back as
+    ``("closed", result)`` if the owner is still there.
+    """
+    # Ctrl-C reaches the whole process group; the owner decides when the device stops.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    made: list[_Closable] = []
+    try:
+        try:
+            opened = open_(made)
+        except BaseException as err:  # noqa: BLE001 - the owner must learn why, whatever it was
+            conn.send(("error", portable(err)))
+            return
+        listen_for_shutdown(conn, opened.stop, f"{name}-listener")
+        conn.send(("opened", opened.value))
+        result = opened.run()
+        try:
+            conn.send(("closed", result))
+        except OSError:
+            pass  # the owner is gone
+    finally:
+        for thing in made:
+            thing.close()
+        conn.close()
+
+
+def answer_request(conn: Connection, handle: Callable[[str, tuple[Any, ...]], Any]) -> str | None:
+    """Answer one ``(rid, op, args)`` request on ``conn`` with ``(rid, "ok", handle(op, args))``,
+    or ``(rid, "error", exc)`` when ``handle`` raises (the caller re-raises it).
+
+    Returns the request's ``op``, or None when the owner is gone (its end of the pipe closed).
+    """
+    try:
+        rid, op, args = conn.recv()
+    except (EOFError, OSError):
+        return None
+    try:
+        reply: tuple[str, Any] = ("ok", handle(op, args))
+    except Exception as err:  # noqa: BLE001 - every failure goes back to the caller
+        reply = ("error", portable(err))
+    try:
+        conn.send((rid, *reply))
+    except (OSError, ValueError):
+        return None
+    return str(op)
 
 
 def await_start(

@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from copilot.child import await_start, end_process, portable
+from copilot.child import answer_request, await_start, end_process, portable
 from copilot.errors import ConfigError, ConnectionLost, DeviceError, DeviceTimeout
 from copilot.geometry import Pose, readonly
 from copilot.kinematics import RobotModel
@@ -273,23 +273,9 @@ class _Server:
 
     def serve_requests(self) -> None:
         """Answer the client's requests until ``shutdown`` or until its end of the pipe closes."""
-        conn = self.conn
-        while True:
-            try:
-                rid, op, args = conn.recv()
-            except (EOFError, OSError):
-                break  # the parent is gone
-            try:
-                reply: tuple[str, Any] = ("ok", self._handle(op, args))
-            except Exception as err:  # noqa: BLE001 - every failure goes back to the caller
-                reply = ("error", portable(err))
-            try:
-                conn.send((rid, *reply))
-            except (OSError, ValueError):
-                break
-            if op == "shutdown":
-                break
-        self.stop.set()
+        while answer_request(self.conn, self._handle) not in (None, "shutdown"):
+            pass
+        self.stop.set()  # told to, or the parent is gone
 
     def _handle(self, op: str, args: tuple[Any, ...]) -> Any:
         p = self.physics

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from copilot.child import portable
+from copilot.child import answer_request, portable
 from copilot.seqlock import BlockLayout, SharedBlock
 
 __all__ = ["render_main", "frame_layout"]
@@ -232,17 +232,8 @@ class _RenderLoop:
             timeout = None if due is None else max(0.0, (due - time.monotonic_ns()) * 1e-9)
             # Waiting on the pipe is the loop's timer: a request wakes it early, a deadline late.
             if conn.poll(timeout):
-                try:
-                    rid, op, args = conn.recv()
-                except (EOFError, OSError):
-                    return  # the parent is gone (or died): render_main leaves at once
-                try:
-                    reply: tuple[str, Any] = ("ok", self.handle(op, args))
-                except Exception as err:  # noqa: BLE001 - every failure goes back to the caller
-                    reply = ("error", portable(err))
-                conn.send((rid, *reply))
-                if op == "shutdown":
-                    return
+                if answer_request(conn, self.handle) in (None, "shutdown"):
+                    return  # told to, or the parent is gone (or died): render_main leaves at once
                 continue
             now = time.monotonic_ns()
             for cam in list(self.cams.values()):

@@ -366,10 +366,14 @@ def test_realtime_cameras_render_the_moving_arm_without_slowing_the_physics(
         await asyncio.sleep(2.0)  # the arm gets there; the cameras render on
         state = await follower.read()
         assert np.abs(state.q - target).max() < 0.01
+        reached_ns = time.monotonic_ns()
         stats1 = await asyncio.to_thread(follower.physics_stats)
         later = [await cam.read() for cam in cams]
-        deadline = time.monotonic() + 15.0  # a loaded machine may starve the render process a while
-        while any(b.seq <= a.seq for a, b in zip(first, later)) and time.monotonic() < deadline:
+        # A frame of the arm where it went: rendered from a state sampled after it got there (a
+        # frame that is merely newer than the first may show the arm before it moved, when the
+        # render process, at the lowest priority, is starved on a loaded machine).
+        deadline = time.monotonic() + 30.0
+        while any(b.t_ns <= reached_ns for b in later) and time.monotonic() < deadline:
             await asyncio.sleep(0.05)
             later = [await cam.read() for cam in cams]
         render = await asyncio.to_thread(follower.render_process().stats)

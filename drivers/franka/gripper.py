@@ -43,7 +43,6 @@ import importlib
 import json
 import multiprocessing as mp
 import re
-import signal
 import threading
 import time
 from dataclasses import dataclass, replace
@@ -52,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from copilot.child import await_reply, await_start, end_process, listen_for_shutdown, portable
+from copilot.child import Opened, await_reply, await_start, end_process, serve_child
 from copilot.config import FrankaConfig
 from copilot.errors import ConfigError, DeviceError, DriverUnavailable
 from copilot.seqlock import BlockLayout, SharedBlock
@@ -435,30 +434,16 @@ class _PublishingWorker(_GripperWorker):
 
 def serve(conn: Connection, spec: _HandSpec) -> None:
     """The gripper process's main function: connect the Hand, follow the goals until told to stop."""
-    # Ctrl-C reaches the whole process group; the owner decides when the Hand stops.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    blocks: list[SharedBlock] = []
-    try:
-        try:
-            blocks.append(goal := SharedBlock(goal_layout(), spec.goal_block))
-            blocks.append(status := SharedBlock(status_layout(), spec.status_block))
-            hand, max_width, state = open_hand(spec.backend.load(), spec.config, spec.name)
-            worker = _PublishingWorker(hand, spec, max_width, state, goal, status)
-            worker._changed()  # noqa: SLF001 - the first status, before the owner is told
-        except BaseException as err:  # noqa: BLE001 - the owner must learn why, whatever it was
-            conn.send(("error", portable(err)))
-            return
-        listen_for_shutdown(conn, worker.interrupt, f"{spec.name}-gripper-listener")
-        conn.send(("opened", max_width))
-        worker.run()
-        try:
-            conn.send(("closed", None))
-        except OSError:
-            pass  # the owner is gone
-    finally:
-        for block in blocks:
-            block.close()
-        conn.close()
+
+    def open_(made: list) -> Opened:
+        made.append(goal := SharedBlock(goal_layout(), spec.goal_block))
+        made.append(status := SharedBlock(status_layout(), spec.status_block))
+        hand, max_width, state = open_hand(spec.backend.load(), spec.config, spec.name)
+        worker = _PublishingWorker(hand, spec, max_width, state, goal, status)
+        worker._changed()  # noqa: SLF001 - the first status, before the owner is told
+        return Opened(max_width, worker.interrupt, worker.run)
+
+    serve_child(conn, f"{spec.name}-gripper", open_)
 
 
 # ------------------------------------------------------------------------------ the owner

@@ -57,7 +57,6 @@ from __future__ import annotations
 import asyncio
 import gc
 import multiprocessing as mp
-import signal
 import threading
 import time
 from dataclasses import dataclass, replace
@@ -67,7 +66,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from copilot.child import await_reply, await_start, end_process, listen_for_shutdown, portable, start_off_loop
+from copilot.child import Opened, await_reply, await_start, end_process, serve_child, start_off_loop
 from copilot.clock import MONOTONIC, Clock
 from copilot.config import FrankaConfig
 from copilot.devices import Follower
@@ -328,35 +327,25 @@ def _build(spec: _ChildSpec, command: SharedBlock, state: SharedBlock) -> _RTFol
 
 def serve(conn: Connection, spec: _ChildSpec) -> None:
     """The RT process's main function: connect, run the RT loop, stop cleanly when told."""
-    # Ctrl-C reaches the whole process group; the parent decides when the arm stops.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    blocks: list[SharedBlock] = []
-    try:
-        try:
-            blocks.append(command := SharedBlock(command_layout(), spec.command_block))
-            blocks.append(state := SharedBlock(state_layout(), spec.state_block))
-            follower = _build(spec, command, state)
-            follower._open()  # noqa: SLF001 - the same connect as thread mode, on this thread
-        except BaseException as err:  # noqa: BLE001 - the parent must learn why, whatever it was
-            conn.send(("error", portable(err)))
-            return
+
+    def open_(made: list) -> Opened:
+        made.append(command := SharedBlock(command_layout(), spec.command_block))
+        made.append(state := SharedBlock(state_layout(), spec.state_block))
+        follower = _build(spec, command, state)
+        follower._open()  # noqa: SLF001 - the same connect as thread mode, on this thread
         stop = follower._stop  # noqa: SLF001
-        listen_for_shutdown(conn, stop.set, f"{spec.name}-rt-listener")
-        conn.send(("opened", None))
-        # What set-up allocated stays: the collector then has little to scan at 1 kHz.
-        gc.collect()
-        gc.freeze()
-        follower.run()
-        stop.wait()
-        summary = follower.release()
-        try:
-            conn.send(("closed", summary))
-        except OSError:
-            pass  # the parent is gone
-    finally:
-        for block in blocks:
-            block.close()
-        conn.close()
+
+        def run() -> Any:
+            # What set-up allocated stays: the collector then has little to scan at 1 kHz.
+            gc.collect()
+            gc.freeze()
+            follower.run()
+            stop.wait()
+            return follower.release()
+
+        return Opened(None, stop.set, run)
+
+    serve_child(conn, f"{spec.name}-rt", open_)
 
 
 # -------------------------------------------------------------------------------- the parent
