@@ -10,22 +10,28 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import importlib
 import math
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, get_args, get_origin, get_type_hints
+from typing import Any, cast, get_args, get_origin, get_type_hints
 
 import numpy as np
 
+from copilot.checks import nonneg as _nonneg
+from copilot.checks import positive as _positive
+from copilot.checks import vector as _vector
 from copilot.errors import ConfigError
 from copilot.geometry import is_rotation
 
 __all__ = [
     "LeaderConfig",
     "FollowerConfig",
-    "FrankaConfig",
+    "FOLLOWER_SECTIONS",
+    "section_class",
+    "section_from_table",
     "MapConfig",
     "LoopConfig",
     "SafetyConfig",
@@ -42,25 +48,6 @@ __all__ = [
 
 PANDA_URDF = "panda_description/urdf/panda.urdf"
 PANDA_READY = (0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785)
-
-
-def _positive(name: str, value: float) -> None:
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-        raise ConfigError(f"{name}: must be a finite number > 0, got {value!r}")
-
-
-def _nonneg(name: str, value: float) -> None:
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-        raise ConfigError(f"{name}: must be a finite number >= 0, got {value!r}")
-
-
-def _vector(name: str, value: tuple[float, ...] | None, n: int | None = None) -> None:
-    if value is None:
-        return
-    a = np.asarray(value, dtype=np.float64)
-    if a.ndim != 1 or (n is not None and a.size != n) or not np.all(np.isfinite(a)):
-        want = f"{n} finite numbers" if n else "a list of finite numbers"
-        raise ConfigError(f"{name}: must be {want}, got {value!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -245,132 +232,32 @@ class LeaderConfig:
         return len(self.counts_per_rev)
 
 
-@dataclass(frozen=True, kw_only=True)
-class FrankaConfig:
-    """A Franka arm (Panda, FR3) through libfranka's FCI: the ``[follower.franka]`` table.
+# The settings a follower driver owns: a typed dataclass of its own package, named here by string
+# (the core imports no driver, as copilot.registry names the drivers themselves), read from the
+# ``[follower.<table>]`` table. A section class may have ``from_table(table, where)`` (otherwise
+# its fields are the table's keys), ``TABLE_REQUIRED`` (no defaults stand in for a missing table)
+# and ``check_chosen()`` (what must be set once its driver is the one chosen).
+FOLLOWER_SECTIONS: dict[str, str] = {
+    "franka": "drivers.franka.config:FrankaConfig",
+    "can": "drivers.can_motors.arm:CanArmConfig",
+}
 
-    Attributes:
-        ip: the robot's FCI address on the Control's network (e.g. "172.16.0.2"); required when
-            ``follower.driver = "franka"``.
-        control_mode: "position": joint positions streamed to the robot's internal joint impedance
-            controller (stiffness ``joint_impedance``); "impedance": joint torques from the driver's
-            joint impedance law (``kp``, ``kd``, Coriolis compensated; the robot compensates gravity).
-        realtime: libfranka refuses to run without a real-time kernel; False only for a first test.
-        rt_process: run libfranka's 1 kHz loop in a process of its own, exchanging command and state
-            through shared memory (pylibfranka 0.21 holds the GIL in readOnce, so an RT thread
-            starves the event loop); False: an RT thread in the controller's process.
-        lower_torque_thresholds: (7,) joint torques above which contact is flagged [N m].
-        upper_torque_thresholds: (7,) joint torques above which the collision reflex stops the arm [N m].
-        lower_force_thresholds: (6,) end-effector wrench contact thresholds [N, N, N, N m, N m, N m].
-        upper_force_thresholds: (6,) end-effector wrench reflex thresholds [N, N, N, N m, N m, N m].
-        joint_impedance: (7,) stiffness of the robot's internal controller in position mode [N m/rad].
-        kp: (7,) stiffness of the driver's impedance law [N m/rad].
-        kd: (7,) damping of the driver's impedance law [N m s/rad].
-        max_velocity: (7,) speed limit of the driver's 1 kHz reference [rad/s].
-        max_acceleration: (7,) acceleration limit of that reference [rad/s^2].
-        max_jerk: (7,) jerk limit of that reference [rad/s^3]; the robot aborts a motion whose
-            commands jump (velocity or acceleration discontinuities).
-        max_torque_rate: torque change limit of the impedance law [N m/s] (the robot allows 1000).
-        joint_margin: distance every command keeps from the URDF joint limits [rad].
-        force_deadband: external force magnitude reported as zero (the estimate's offset) [N].
-        wrench_sign: -1 or 1; libfranka reports the wrench the robot exerts on its environment, and
-            -1 turns it into the force acting on the hand (check it at the first power-on).
-        gripper: a Franka Hand is attached and driven by the gripper command.
-        gripper_process: run the Hand's blocking calls (move, grasp, homing) in a process of their
-            own, exchanging goal and width through shared memory (pylibfranka 0.21 holds the GIL in
-            them, so beside the RT loop they would stall it for a whole finger move); needs a
-            backend by name (a backend object can only live in this process and gets a worker
-            thread). False: a worker thread beside the RT loop, for bindings that release the GIL.
-        gripper_homing: home the hand on connect (its fingers move to calibrate).
-        gripper_speed: finger speed of moves and grasps [m/s].
-        grasp_force: force of a grasp [N].
-        grasp_threshold: a gripper command at or above this grasps instead of moving [-].
-        gripper_deadband: change of the gripper command that starts a new move [-].
-        auto_recovery: recover automatically after a reflex (the fault is still reported, so the
-            controller holds until the operator resumes).
-        max_recoveries: recoveries allowed within ``recovery_window_s``; one more is a permanent
-            fault that only a reconnect clears.
-        recovery_window_s: the window of ``max_recoveries`` [s].
-        fault_latch_s: how long a recovered fault stays on the state, so the controller sees it [s].
-    """
 
-    ip: str = ""
-    control_mode: str = "position"
-    realtime: bool = True
-    rt_process: bool = True
-    lower_torque_thresholds: tuple[float, ...] = (20.0, 20.0, 18.0, 18.0, 16.0, 14.0, 12.0)
-    upper_torque_thresholds: tuple[float, ...] = (40.0, 40.0, 36.0, 36.0, 32.0, 28.0, 24.0)
-    lower_force_thresholds: tuple[float, ...] = (20.0, 20.0, 20.0, 25.0, 25.0, 25.0)
-    upper_force_thresholds: tuple[float, ...] = (40.0, 40.0, 40.0, 50.0, 50.0, 50.0)
-    joint_impedance: tuple[float, ...] = (3000.0, 3000.0, 3000.0, 2500.0, 2500.0, 2000.0, 2000.0)
-    kp: tuple[float, ...] = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)
-    kd: tuple[float, ...] = (50.0, 50.0, 50.0, 20.0, 20.0, 20.0, 10.0)
-    max_velocity: tuple[float, ...] = (2.0, 2.0, 2.0, 2.0, 2.5, 2.5, 2.5)
-    max_acceleration: tuple[float, ...] = (10.0, 5.0, 6.5, 8.0, 10.0, 13.0, 13.0)
-    max_jerk: tuple[float, ...] = (5000.0, 2500.0, 3300.0, 4100.0, 5000.0, 6600.0, 6600.0)
-    max_torque_rate: float = 800.0
-    joint_margin: float = 0.01
-    force_deadband: float = 1.0
-    wrench_sign: int = -1
-    gripper: bool = True
-    gripper_process: bool = True
-    gripper_homing: bool = False
-    gripper_speed: float = 0.1
-    grasp_force: float = 40.0
-    grasp_threshold: float = 0.9
-    gripper_deadband: float = 0.05
-    auto_recovery: bool = True
-    max_recoveries: int = 3
-    recovery_window_s: float = 60.0
-    fault_latch_s: float = 0.5
+def section_class(path: str) -> type:
+    """The section dataclass ``"package.module:Class"`` names (imported now)."""
+    module, name = path.split(":")
+    return cast(type, getattr(importlib.import_module(module), name))
 
-    def __post_init__(self) -> None:
-        if not isinstance(self.ip, str):
-            raise ConfigError(f"ip: must be a string (the robot's FCI address), got {self.ip!r}")
-        if self.control_mode not in ("position", "impedance"):
-            raise ConfigError(f"control_mode: must be one of position, impedance; got {self.control_mode!r}")
-        for name in ("realtime", "rt_process", "gripper", "gripper_process", "gripper_homing", "auto_recovery"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"{name}: must be true or false, got {getattr(self, name)!r}")
-        for name, n in (
-            ("lower_torque_thresholds", 7),
-            ("upper_torque_thresholds", 7),
-            ("lower_force_thresholds", 6),
-            ("upper_force_thresholds", 6),
-            ("joint_impedance", 7),
-            ("kp", 7),
-            ("kd", 7),
-            ("max_velocity", 7),
-            ("max_acceleration", 7),
-            ("max_jerk", 7),
-        ):
-            value = getattr(self, name)
-            _vector(name, value, n)
-            if name != "kd" and min(value) <= 0:
-                raise ConfigError(f"{name}: every value must be > 0, got {value!r}")
-            if name == "kd" and min(value) < 0:
-                raise ConfigError(f"{name}: every value must be >= 0, got {value!r}")
-        for kind in ("torque", "force"):
-            lo, hi = getattr(self, f"lower_{kind}_thresholds"), getattr(self, f"upper_{kind}_thresholds")
-            if any(h < low for low, h in zip(lo, hi)):
-                raise ConfigError(f"upper_{kind}_thresholds: must not be below lower_{kind}_thresholds {lo}, got {hi}")
-        _positive("max_torque_rate", self.max_torque_rate)
-        if self.max_torque_rate > 1000.0:
-            raise ConfigError(f"max_torque_rate: the robot allows at most 1000 N m/s, got {self.max_torque_rate!r}")
-        _nonneg("joint_margin", self.joint_margin)
-        _nonneg("force_deadband", self.force_deadband)
-        if self.wrench_sign not in (-1, 1) or isinstance(self.wrench_sign, bool):
-            raise ConfigError(f"wrench_sign: must be -1 or 1, got {self.wrench_sign!r}")
-        _positive("gripper_speed", self.gripper_speed)
-        _positive("grasp_force", self.grasp_force)
-        if not 0.0 < self.grasp_threshold <= 1.0:
-            raise ConfigError(f"grasp_threshold: must be in (0, 1], got {self.grasp_threshold!r}")
-        if not 0.0 <= self.gripper_deadband < 1.0:
-            raise ConfigError(f"gripper_deadband: must be in [0, 1), got {self.gripper_deadband!r}")
-        if not (isinstance(self.max_recoveries, int) and self.max_recoveries >= 0):
-            raise ConfigError(f"max_recoveries: must be an integer >= 0, got {self.max_recoveries!r}")
-        _positive("recovery_window_s", self.recovery_window_s)
-        _nonneg("fault_latch_s", self.fault_latch_s)
+
+def _device_section(table: str, cls: type, value: Any, where: str) -> Any:
+    if isinstance(value, cls):
+        return value
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{table}: must be a table {where}, got {value!r}")
+    data = copy.deepcopy(dict(value))  # not aliased to the parsed TOML
+    from_table = getattr(cls, "from_table", None)
+    # Errors name the key as the other sections do ("franka.kp: ..."), or as the class's own reader does.
+    return from_table(data, where) if from_table is not None else section_from_table(cls, data, f"{table}.")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -383,9 +270,14 @@ class FollowerConfig:
         ee_frame: end-effector frame.
         gripper_joints: joints expected outside the arm chain (checked against the URDF when set).
         home: (n,) joint angles of the start pose [rad]; c_t defaults to its FK.
-        franka: the Franka driver's settings (a ``[follower.franka]`` table).
-        can: the CAN arm's bus and joint map (a ``[follower.can]`` table), validated by
-            ``drivers.can_motors.arm.CanArmConfig`` when the "can" driver is built; None otherwise.
+        franka: the Franka driver's settings, ``drivers.franka.config.FrankaConfig`` (a
+            ``[follower.franka]`` table; its defaults when the driver is "franka" and the file
+            has none); None otherwise.
+        can: the CAN arm's bus and joint map, ``drivers.can_motors.arm.CanArmConfig`` (a
+            ``[follower.can]`` table, required by the "can" driver); None otherwise.
+
+        A driver's table is validated when the configuration is built, with the driver's own
+        section class (``FOLLOWER_SECTIONS``), so a bad key fails at load, not at connect.
     """
 
     driver: str = "mujoco"
@@ -393,25 +285,29 @@ class FollowerConfig:
     ee_frame: str = "panda_hand"
     gripper_joints: tuple[str, ...] = ()
     home: tuple[float, ...] = PANDA_READY
-    franka: FrankaConfig = field(default_factory=FrankaConfig)
-    can: Mapping[str, Any] | None = None
+    franka: Any = None
+    can: Any = None
 
     def __post_init__(self) -> None:
         if not self.driver or not self.urdf or not self.ee_frame:
             raise ConfigError("driver, urdf and ee_frame must not be empty")
         _vector("home", self.home)
-        if self.can is not None:
-            if not isinstance(self.can, Mapping):
-                raise ConfigError(f"can: must be a table [follower.can], got {self.can!r}")
-            object.__setattr__(self, "can", copy.deepcopy(dict(self.can)))  # not aliased to the parsed TOML
-        if self.driver == "can" and self.can is None:
-            raise ConfigError("can: driver 'can' needs a [follower.can] table (bus and joint map)")
-        if isinstance(self.franka, dict):  # a [follower.franka] table from TOML
-            object.__setattr__(self, "franka", _section(FrankaConfig, self.franka, "franka."))
-        elif not isinstance(self.franka, FrankaConfig):
-            raise ConfigError(f"franka: must be a table [follower.franka], got {self.franka!r}")
-        if self.driver == "franka" and not self.franka.ip:
-            raise ConfigError("franka.ip: required when driver = 'franka' (the robot's FCI address, e.g. 172.16.0.2)")
+        for table, path in FOLLOWER_SECTIONS.items():
+            value, chosen = getattr(self, table), self.driver == table
+            if value is None and not chosen:
+                continue
+            cls, where = section_class(path), f"[follower.{table}]"
+            if value is None:
+                if getattr(cls, "TABLE_REQUIRED", False):
+                    raise ConfigError(f"{table}: driver {table!r} needs a {where} table ({(cls.__doc__ or '').splitlines()[0]})")
+                value = cls()
+            section = _device_section(table, cls, value, where)
+            if chosen and hasattr(section, "check_chosen"):
+                try:
+                    section.check_chosen()
+                except ConfigError as err:
+                    raise ConfigError(f"{table}.{err}") from err
+            object.__setattr__(self, table, section)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -688,7 +584,7 @@ class TuiConfig:
         if not (isinstance(self.log_lines, int) and self.log_lines >= 10):
             raise ConfigError(f"log_lines: must be an integer >= 10, got {self.log_lines!r}")
         if isinstance(self.keys, dict):  # a [tui.keys] table from TOML
-            object.__setattr__(self, "keys", _section(TuiKeys, self.keys, "keys."))
+            object.__setattr__(self, "keys", section_from_table(TuiKeys, self.keys, "keys."))
         elif not isinstance(self.keys, TuiKeys):
             raise ConfigError(f"keys: must be a table of action = key, got {self.keys!r}")
 
@@ -775,7 +671,8 @@ class RecordingConfig:
         if not isinstance(self.cameras, tuple):
             raise ConfigError(f"cameras: must be a list of [[recording.cameras]] tables, got {self.cameras!r}")
         cams = tuple(
-            _section(CameraConfig, c, f"cameras[{i}].") if isinstance(c, dict) else c for i, c in enumerate(self.cameras)
+            section_from_table(CameraConfig, c, f"cameras[{i}].") if isinstance(c, dict) else c
+            for i, c in enumerate(self.cameras)
         )
         for i, c in enumerate(cams):
             if not isinstance(c, CameraConfig):
@@ -817,7 +714,8 @@ def _convert(value: Any, hint: Any, key: str) -> Any:
     return value
 
 
-def _section(cls: type, data: dict[str, Any], where: str) -> Any:
+def section_from_table(cls: type, data: dict[str, Any], where: str) -> Any:
+    """A section dataclass from its parsed TOML table: unknown keys and bad values name the key."""
     hints = get_type_hints(cls)
     names = [f.name for f in dataclasses.fields(cls)]
     unknown = sorted(set(data) - set(names))
@@ -843,7 +741,7 @@ def config_from_dict(data: dict[str, Any], source: str = "<config>") -> CopilotC
     for name, value in data.items():
         if not isinstance(value, dict):
             raise ConfigError(f"{source}: {name}: must be a table [{name}]")
-        parts[name] = _section(hints[name], value, f"{source}: [{name}] ")
+        parts[name] = section_from_table(hints[name], value, f"{source}: [{name}] ")
     return CopilotConfig(**parts)
 
 

@@ -107,3 +107,37 @@ def test_unknown_driver_lists_known(tmp_path: Path) -> None:
     cfg = load_config(write(tmp_path, '[leader]\ndriver = "telepathy"\n'))
     with pytest.raises(ConfigError, match=r"unknown leader driver .telepathy.; known: .*sim"):
         make_leader(cfg, RobotModel(reference_leader_urdf(), "handle"))
+
+
+def test_a_follower_drivers_table_is_its_own_typed_section_checked_at_load(tmp_path: Path) -> None:
+    from drivers.can_motors.arm import CanArmConfig
+    from drivers.franka.config import FrankaConfig
+
+    cfg = load_config(
+        write(
+            tmp_path,
+            '[follower]\ndriver = "can"\n[follower.can]\ninterface = "virtual"\nchannel = "x"\n'
+            "[follower.can.joints]\npanda_joint1 = { id = 1, motor = \"DM4310\" }\n",
+        )
+    )
+    assert isinstance(cfg.follower.can, CanArmConfig) and cfg.follower.can.interface == "virtual"
+    assert cfg.follower.franka is None  # another driver's section is not made up
+    franka = load_config(write(tmp_path, '[follower]\ndriver = "franka"\n[follower.franka]\nip = "10.0.0.2"\n')).follower
+    assert isinstance(franka.franka, FrankaConfig) and franka.franka.ip == "10.0.0.2" and franka.can is None
+    # A bad key of the driver's own table fails when the file is loaded, not when the arm connects.
+    with pytest.raises(ConfigError, match=r"\[follower\.can\] bitrat"):
+        load_config(write(tmp_path, '[follower]\ndriver = "can"\n[follower.can]\nbitrat = 1000000\n'))
+    with pytest.raises(ConfigError, match=r"can: driver 'can' needs a \[follower.can\] table"):
+        load_config(write(tmp_path, '[follower]\ndriver = "can"\n'))
+
+
+def test_the_core_configuration_imports_no_driver_unless_one_is_chosen() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from copilot.config import load_config, CopilotConfig; load_config(None); CopilotConfig(); "
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('drivers', 'sim', 'policy', 'tui')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "[]", out.stdout

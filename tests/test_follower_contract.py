@@ -92,7 +92,7 @@ def mujoco_realtime() -> Subject:
 
 
 def franka_on_fake() -> Subject:
-    from copilot.config import FrankaConfig
+    from drivers.franka.config import FrankaConfig
     from drivers.franka.robot import FrankaFollower
     from sim.emulators.franka import FakeFranka, RobotMode
 
@@ -109,7 +109,7 @@ def franka_on_fake() -> Subject:
 
 def franka_process_on_fake() -> Subject:
     """The Franka driver with its RT loop in a process of its own, on the fake built there."""
-    from copilot.config import FrankaConfig
+    from drivers.franka.config import FrankaConfig
     from drivers.franka.process import FrankaProcessFollower
 
     model = robot("panda")

@@ -18,11 +18,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from copilot.config import FrankaConfig, load_config
+from copilot.config import load_config
 from copilot.errors import ConfigError, ConnectionLost, DeviceError, DriverUnavailable
 from copilot.kinematics import RobotModel
 from copilot.messages import FollowerCommand, FollowerState, Source
 from copilot.registry import make_follower
+from drivers.franka.config import FrankaConfig
 from drivers.franka.gripper import BackendSpec, GripperProcess, _GripperWorker
 from drivers.franka.robot import FrankaFollower, JointReference, external_force
 from sim.emulators import franka as franka_fake

@@ -21,8 +21,8 @@ from collections.abc import Awaitable, Callable
 import numpy as np
 import pytest
 
-from copilot.config import FrankaConfig
 from copilot.messages import FollowerCommand, Source
+from drivers.franka.config import FrankaConfig
 from drivers.franka.robot import FrankaFollower
 from tests.conftest import robot
 

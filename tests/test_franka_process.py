@@ -21,10 +21,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from copilot.config import CopilotConfig, FollowerConfig, FrankaConfig, load_config
+from copilot.config import CopilotConfig, FollowerConfig, load_config
 from copilot.errors import ConfigError, ConnectionLost, DeviceError, DriverUnavailable
 from copilot.messages import FollowerCommand, FollowerState, Source
 from copilot.registry import make_follower
+from drivers.franka.config import FrankaConfig
 from drivers.franka.gripper import GripperStatus
 from drivers.franka.process import LOST_AFTER_S, SILENT_S, BackendSpec, FrankaProcessFollower
 from drivers.franka.robot import FrankaFollower

@@ -21,7 +21,7 @@ import asyncio
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
-from typing import Any, cast
+from typing import Any, ClassVar, cast
 
 import numpy as np
 
@@ -114,6 +114,8 @@ class CanArmConfig:
             out (the newest target goes). A round costs one command and one reply per motor:
             six motors at 1 kHz would need 1.33 Mbit/s, so 500 Hz (67 % of 1 Mbit/s) by default.
     """
+
+    TABLE_REQUIRED: ClassVar[bool] = True  # the joint map has no defaults
 
     interface: str = "socketcan"
     channel: str = "can0"

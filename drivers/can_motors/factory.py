@@ -109,9 +109,9 @@ def can_arm(
     cfg: CopilotConfig, model: RobotModel, *, clock: Clock = MONOTONIC, can_bus: can.BusABC | None = None, **_: Any
 ) -> CanArm:
     """The follower arm of CAN motors that ``[follower.can]`` describes."""
-    if cfg.follower.can is None:
+    arm = cfg.follower.can  # validated at load (copilot.config.FOLLOWER_SECTIONS)
+    if not isinstance(arm, CanArmConfig):
         raise ConfigError("[follower] can: the 'can' driver needs a [follower.can] table (bus and joint map)")
-    arm = CanArmConfig.from_table(cfg.follower.can)
     rate = min(cfg.loops.control_hz, arm.max_rate_hz) if arm.max_rate_hz > 0 else cfg.loops.control_hz
     check_bus_load(len(arm.joints), rate, arm.bitrate, "[follower.can] max_rate_hz")
     motors = MotorBus(arm.motor_limits(), arm.settings, bus=can_bus, clock=clock)

@@ -52,9 +52,9 @@ from typing import Any
 import numpy as np
 
 from copilot.child import Opened, await_reply, await_start, end_process, serve_child
-from copilot.config import FrankaConfig
 from copilot.errors import ConfigError, DeviceError, DriverUnavailable
 from copilot.seqlock import BlockLayout, SharedBlock
+from drivers.franka.config import FrankaConfig
 
 __all__ = [
     "BackendSpec",

@@ -68,13 +68,13 @@ from numpy.typing import NDArray
 
 from copilot.child import Opened, await_reply, await_start, end_process, serve_child, start_off_loop
 from copilot.clock import MONOTONIC, Clock
-from copilot.config import FrankaConfig
 from copilot.devices import Follower
 from copilot.errors import ConfigError, ConnectionLost, DeviceError, DeviceTimeout
 from copilot.geometry import readonly
 from copilot.kinematics import RobotModel
 from copilot.messages import FollowerCommand, FollowerState, Source, vec
 from copilot.seqlock import BlockLayout, SharedBlock
+from drivers.franka.config import FrankaConfig
 from drivers.franka.gripper import BackendSpec, GripperProcess, GripperStatus, read_text, write_text
 from drivers.franka.robot import (
     _JOIN_TIMEOUT_S,

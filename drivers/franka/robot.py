@@ -63,13 +63,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from copilot.clock import MONOTONIC, Clock
-from copilot.config import FrankaConfig
 from copilot.devices import Follower
 from copilot.errors import ConfigError, ConnectionLost, DeviceError, DeviceTimeout
 from copilot.geometry import readonly
 from copilot.kinematics import RobotModel
 from copilot.messages import FollowerCommand, FollowerState, Source, vec
 from copilot.timing import LoopMeter
+from drivers.franka.config import FrankaConfig
 from drivers.franka.gripper import BackendSpec, GripperProcess, _GripperWorker, load_pylibfranka, open_hand
 
 __all__ = ["FrankaFollower", "JointReference", "external_force", "load_pylibfranka", "make_command", "check_arm", "DOF"]
