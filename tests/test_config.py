@@ -117,7 +117,7 @@ def test_a_follower_drivers_table_is_its_own_typed_section_checked_at_load(tmp_p
         write(
             tmp_path,
             '[follower]\ndriver = "can"\n[follower.can]\ninterface = "virtual"\nchannel = "x"\n'
-            "[follower.can.joints]\npanda_joint1 = { id = 1, motor = \"DM4310\" }\n",
+            '[follower.can.joints]\npanda_joint1 = { id = 1, motor = "DM4310" }\n',
         )
     )
     assert isinstance(cfg.follower.can, CanArmConfig) and cfg.follower.can.interface == "virtual"
