@@ -16,7 +16,7 @@ import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, cast, get_args, get_origin, get_type_hints
+from typing import Any, ClassVar, get_args, get_origin, get_type_hints
 
 import numpy as np
 
@@ -29,6 +29,8 @@ from copilot.geometry import is_rotation
 __all__ = [
     "LeaderConfig",
     "FollowerConfig",
+    "DeviceSection",
+    "LEADER_SECTIONS",
     "FOLLOWER_SECTIONS",
     "section_class",
     "section_from_table",
@@ -50,214 +52,111 @@ PANDA_URDF = "panda_description/urdf/panda.urdf"
 PANDA_READY = (0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785)
 
 
+# ---------------------------------------------------------------------------- device sections
+# The settings a driver owns: a typed frozen dataclass of its own package (a DeviceSection), read
+# from the ``[leader.<table>]`` or ``[follower.<table>]`` table, and named here by string (the core
+# imports no driver, as copilot.registry names the drivers themselves). A table is validated when
+# the configuration is built, so a bad key fails at load, not at connect; a driver's table that the
+# file leaves out takes the section's defaults, unless the section has none to give.
+LEADER_SECTIONS: dict[str, str] = {
+    "serial": "drivers.leader.config:SerialLeaderConfig",
+    "can": "drivers.can_motors.config:CanLeaderConfig",
+}
+LEADER_DRIVER_TABLES: dict[str, str] = {"serial": "serial", "emulated": "serial", "can": "can"}
+FOLLOWER_SECTIONS: dict[str, str] = {
+    "franka": "drivers.franka.config:FrankaConfig",
+    "can": "drivers.can_motors.arm:CanArmConfig",
+}
+FOLLOWER_DRIVER_TABLES: dict[str, str] = {"franka": "franka", "can": "can"}
+
+
+class DeviceSection:
+    """Base of a driver's own configuration section (a frozen, keyword-only dataclass).
+
+    The defaults here are what most sections need; a section overrides what it must.
+    """
+
+    TABLE_REQUIRED: ClassVar[bool] = False  # True: no defaults stand in for a missing table
+
+    @classmethod
+    def from_table(cls, table: dict[str, Any], where: str) -> Any:
+        """The section from its parsed TOML table ``where`` (``"[leader.serial]"``); errors start
+        with ``where`` and name the key."""
+        return section_from_table(cls, table, f"{where} ")
+
+    def check_chosen(self) -> None:
+        """Raise ConfigError for what must be set once this section's driver is the one chosen."""
+
+    def completed(self, device: Any) -> Any:
+        """This section with what it takes from its device's core settings (``LeaderConfig`` or
+        ``FollowerConfig``: the home pose, say) filled in."""
+        return self
+
+
+def section_class(path: str) -> type[DeviceSection]:
+    """The section class ``"package.module:Class"`` names (imported now)."""
+    module, name = path.split(":")
+    cls = getattr(importlib.import_module(module), name)
+    if not (isinstance(cls, type) and issubclass(cls, DeviceSection)):
+        raise ConfigError(f"{path}: not a DeviceSection")
+    return cls
+
+
+def _resolve_sections(device: Any, kind: str, sections: dict[str, str], chosen: str | None) -> None:
+    """Turn ``device``'s section fields (tables from TOML, instances or None) into typed sections."""
+    for table, path in sections.items():
+        value = getattr(device, table)
+        if value is None and table != chosen:
+            continue
+        cls, where = section_class(path), f"[{kind}.{table}]"
+        if value is None:
+            if cls.TABLE_REQUIRED:
+                what = (cls.__doc__ or "").strip().splitlines()[0]
+                raise ConfigError(f"{table}: driver {device.driver!r} needs a {where} table ({what})")
+            value = cls()
+        elif not isinstance(value, cls):
+            if not isinstance(value, Mapping):
+                raise ConfigError(f"{table}: must be a table {where}, got {value!r}")
+            value = cls.from_table(copy.deepcopy(dict(value)), where)  # not aliased to the parsed TOML
+        section = value.completed(device)
+        if table == chosen:
+            try:
+                section.check_chosen()
+            except ConfigError as err:
+                raise ConfigError(f"{where} {err}") from err
+        object.__setattr__(device, table, section)
+
+
 @dataclass(frozen=True, kw_only=True)
 class LeaderConfig:
     """The leader device.
 
     Attributes:
-        driver: "sim" (kinematic model moved by a scripted operator) or a driver name that later
-            issues add ("emulated", "serial", "can").
+        driver: "sim" (kinematic model moved by a scripted operator), "serial" (the device on its
+            serial link), "emulated" (the serial driver on the firmware emulator) or "can" (the
+            joints' motors on a CAN bus).
         urdf: the leader's URDF; empty means the reference leader shipped with copilot.
         ee_frame: the handle frame.
-        home: (n,) joint angles of the comfortable middle pose [rad]; c_l defaults to its FK.
-
-        The fields below serve the device drivers ("serial", "emulated"); per-joint tuples have one
-        value per motorised joint, in URDF chain order.
-        port: serial port path or pyserial URL of the device ("serial"; "emulated" makes its own).
-        baudrate: serial line rate [baud]; the 1 kHz state stream needs >= 1 Mbaud.
-        calibration: the calibration file ``copilot calibrate leader`` writes (JSON); required by
-            "serial"; "emulated" records one against its emulator when empty.
-        reference_pose: (n,) joint angles at the device's reference (docking) pose, where the
-            calibration records the encoder zeros [rad]; empty means ``home``.
-        counts_per_rev: (n,) encoder counts per motor revolution [-].
-        gear_ratio: (n,) motor revolutions per joint revolution [-].
-        joint_signs: (n,) +1 or -1: whether increasing counts mean increasing URDF joint angle.
-        friction_coulomb: (n,) Coulomb friction compensated in TELEOP [N m].
-        friction_viscous: (n,) viscous friction compensated in TELEOP [N m s/rad].
-        friction_smoothing: joint speed over which the Coulomb term ramps in (tanh), so that it
-            does not chatter at rest [rad/s].
-        torque_limits: (n,) largest torque sent to each motor [N m]; safety.
-        velocity_window: encoder samples spanned by the joint velocity estimate [-].
-        connect_timeout_s: how long ``connect`` waits for the device's answer to HELLO [s].
-        reconnect_interval_s: pause between attempts to reopen a port that went away [s].
-        use_magnetometer: correct yaw from the magnetometer when the device has one and the
-            calibration recorded a reference field.
-        imu_gyro_noise: gyro white-noise density [rad/s/sqrt(Hz)].
-        imu_gyro_bias_walk: gyro bias random walk [rad/s/sqrt(s)].
-        imu_gyro_bias_init: prior standard deviation of the gyro bias [rad/s].
-        imu_accel_noise: standard deviation of the gravity measurement [m/s^2].
-        imu_accel_gate: skip the gravity correction when | |accel| - g | exceeds this [m/s^2].
-        imu_mag_noise: magnetometer noise, one sample [uT].
-        imu_update_hz: rate of the orientation filter's corrections [Hz].
-        imu_rest_gyro: rate below which the handle counts as still [rad/s].
-        imu_rest_s: stillness needed before the gyro bias is re-estimated at rest [s].
-
-        The "can" driver (motors on a CAN bus in MIT mode, the IMU on its own link) also uses
-        gear_ratio, joint_signs, friction_*, torque_limits and reference_pose, and:
-        can_interface: python-can interface (socketcan, slcan, gs_usb, pcan, virtual, ...).
-        can_channel: the interface's channel ("can0", a serial port, a virtual channel name).
-        can_bitrate: CAN bit rate [bit/s] (socketcan takes it from ``ip link`` instead).
-        can_motor_ids: (n,) each joint's motor CAN id; required by "can".
-        can_motors: the motor model of every joint (one name) or of each joint (n names).
-        can_offsets: (n,) joint angle at each motor's zero [rad]; empty: the motors were zeroed
-            (set-zero) at the reference pose, so the offsets are ``reference_pose`` (or ``home``).
-        can_host_id: the arbitration id the motors reply on (their master id) [-].
-        can_id_bits: low bits of a reply's first byte that hold the motor id (8; Damiao: 4) [-].
+        home: (n,) joint angles of the comfortable middle pose [rad]; c_l defaults to its FK, and
+            a device's reference (docking) pose defaults to it.
+        serial: the serial leader's settings, ``drivers.leader.config.SerialLeaderConfig`` (a
+            ``[leader.serial]`` table; "serial" and "emulated" use it); None otherwise.
+        can: the CAN leader's settings, ``drivers.can_motors.config.CanLeaderConfig`` (a
+            ``[leader.can]`` table, required by "can"); None otherwise.
     """
 
     driver: str = "sim"
     urdf: str = ""
     ee_frame: str = "handle"
     home: tuple[float, ...] = (0.0, 0.3, -0.5)
-    port: str = ""
-    baudrate: int = 2_000_000
-    calibration: str = ""
-    reference_pose: tuple[float, ...] = ()
-    counts_per_rev: tuple[int, ...] = (16384, 16384, 16384)
-    gear_ratio: tuple[float, ...] = (1.0, 1.0, 1.0)
-    joint_signs: tuple[int, ...] = (1, 1, 1)
-    friction_coulomb: tuple[float, ...] = (0.02, 0.02, 0.015)
-    friction_viscous: tuple[float, ...] = (0.01, 0.01, 0.01)
-    friction_smoothing: float = 0.05
-    torque_limits: tuple[float, ...] = (2.0, 2.0, 1.5)
-    velocity_window: int = 8
-    connect_timeout_s: float = 2.0
-    reconnect_interval_s: float = 0.1
-    use_magnetometer: bool = True
-    imu_gyro_noise: float = 2.5e-4
-    imu_gyro_bias_walk: float = 1e-5
-    imu_gyro_bias_init: float = 0.02
-    imu_accel_noise: float = 0.3
-    imu_accel_gate: float = 2.0
-    imu_mag_noise: float = 1.0
-    imu_update_hz: float = 100.0
-    imu_rest_gyro: float = 0.01
-    imu_rest_s: float = 0.25
-    can_interface: str = "socketcan"
-    can_channel: str = "can0"
-    can_bitrate: int = 1_000_000
-    can_motor_ids: tuple[int, ...] = ()
-    can_motors: tuple[str, ...] = ("DM4310",)
-    can_offsets: tuple[float, ...] = ()
-    can_host_id: int = 0
-    can_id_bits: int = 8
+    serial: Any = None
+    can: Any = None
 
     def __post_init__(self) -> None:
         if not self.driver:
             raise ConfigError("driver: must not be empty")
         _vector("home", self.home)
-        self._check_device()
-        self._check_can()
-
-    def _check_can(self) -> None:
-        """The "can" driver's fields (the motor models are checked by the driver, which knows them)."""
-        for name in ("can_interface", "can_channel"):
-            if not (isinstance(getattr(self, name), str) and getattr(self, name)):
-                raise ConfigError(f"{name}: must be a non-empty string, got {getattr(self, name)!r}")
-        if not (isinstance(self.can_bitrate, int) and not isinstance(self.can_bitrate, bool) and self.can_bitrate > 0):
-            raise ConfigError(f"can_bitrate: must be a positive integer [bit/s], got {self.can_bitrate!r}")
-        if not (isinstance(self.can_id_bits, int) and 1 <= self.can_id_bits <= 8):
-            raise ConfigError(f"can_id_bits: must be an integer in 1..8, got {self.can_id_bits!r}")
-        if not (isinstance(self.can_host_id, int) and 0 <= self.can_host_id <= 0x7FF):
-            raise ConfigError(f"can_host_id: must be an 11-bit CAN id (0..2047), got {self.can_host_id!r}")
-        ids = self.can_motor_ids
-        if not all(isinstance(i, int) and not isinstance(i, bool) and 1 <= i < (1 << self.can_id_bits) for i in ids):
-            raise ConfigError(f"can_motor_ids: must be integers in 1..{(1 << self.can_id_bits) - 1}, got {ids!r}")
-        if len(set(ids)) != len(ids) or self.can_host_id in ids:
-            raise ConfigError(f"can_motor_ids: must be unique and differ from can_host_id {self.can_host_id}, got {ids!r}")
-        if self.driver == "can" and len(ids) != self.joints:
-            raise ConfigError(f"can_motor_ids: driver 'can' needs one motor id per joint ({self.joints}), got {ids!r}")
-        if not (self.can_motors and all(isinstance(m, str) and m for m in self.can_motors)):
-            raise ConfigError(f"can_motors: must be one or more motor model names, got {self.can_motors!r}")
-        if len(self.can_motors) not in (1, self.joints):
-            raise ConfigError(f"can_motors: one name for all joints or one per joint ({self.joints}), got {self.can_motors!r}")
-        if self.can_offsets:
-            _vector("can_offsets", self.can_offsets, self.joints)
-
-    def _check_device(self) -> None:
-        """The driver fields: types, ranges, and one value per joint in every per-joint tuple."""
-        if not (isinstance(self.baudrate, int) and self.baudrate >= 1_000_000):
-            raise ConfigError(f"baudrate: must be an integer >= 1000000 (the 1 kHz state stream needs it), got {self.baudrate!r}")
-        if self.reference_pose:
-            _vector("reference_pose", self.reference_pose)
-        for name in ("gear_ratio", "torque_limits"):
-            _vector(name, getattr(self, name))
-            if any(v <= 0 for v in getattr(self, name)):
-                raise ConfigError(f"{name}: every value must be > 0, got {getattr(self, name)!r}")
-        for name in ("friction_coulomb", "friction_viscous"):
-            _vector(name, getattr(self, name))
-            if any(v < 0 for v in getattr(self, name)):
-                raise ConfigError(f"{name}: every value must be >= 0, got {getattr(self, name)!r}")
-        if not all(isinstance(c, int) and not isinstance(c, bool) and c > 0 for c in self.counts_per_rev):
-            raise ConfigError(f"counts_per_rev: must be positive integers, got {self.counts_per_rev!r}")
-        if not all(s in (-1, 1) and not isinstance(s, bool) for s in self.joint_signs):
-            raise ConfigError(f"joint_signs: each must be +1 or -1, got {self.joint_signs!r}")
-        per_joint: tuple[str, ...] = (
-            "counts_per_rev",
-            "gear_ratio",
-            "joint_signs",
-            "friction_coulomb",
-            "friction_viscous",
-            "torque_limits",
-        )
-        if self.reference_pose:
-            per_joint += ("reference_pose",)
-        sizes = {name: len(getattr(self, name)) for name in per_joint}
-        if len(set(sizes.values())) != 1 or 0 in sizes.values():
-            listing = ", ".join(f"{k} has {v}" for k, v in sizes.items())
-            raise ConfigError(f"per-joint settings must all have one value per joint: {listing}")
-        if not (isinstance(self.velocity_window, int) and self.velocity_window >= 1):
-            raise ConfigError(f"velocity_window: must be an integer >= 1, got {self.velocity_window!r}")
-        if not isinstance(self.use_magnetometer, bool):
-            raise ConfigError(f"use_magnetometer: must be true or false, got {self.use_magnetometer!r}")
-        _positive("friction_smoothing", self.friction_smoothing)
-        _positive("connect_timeout_s", self.connect_timeout_s)
-        _positive("reconnect_interval_s", self.reconnect_interval_s)
-        for name in (
-            "imu_gyro_noise",
-            "imu_gyro_bias_init",
-            "imu_accel_noise",
-            "imu_accel_gate",
-            "imu_mag_noise",
-            "imu_update_hz",
-            "imu_rest_gyro",
-        ):
-            _positive(name, getattr(self, name))
-        _nonneg("imu_gyro_bias_walk", self.imu_gyro_bias_walk)
-        _nonneg("imu_rest_s", self.imu_rest_s)
-
-    @property
-    def joints(self) -> int:
-        """Number of motorised joints the per-joint driver settings describe."""
-        return len(self.counts_per_rev)
-
-
-# The settings a follower driver owns: a typed dataclass of its own package, named here by string
-# (the core imports no driver, as copilot.registry names the drivers themselves), read from the
-# ``[follower.<table>]`` table. A section class may have ``from_table(table, where)`` (otherwise
-# its fields are the table's keys), ``TABLE_REQUIRED`` (no defaults stand in for a missing table)
-# and ``check_chosen()`` (what must be set once its driver is the one chosen).
-FOLLOWER_SECTIONS: dict[str, str] = {
-    "franka": "drivers.franka.config:FrankaConfig",
-    "can": "drivers.can_motors.arm:CanArmConfig",
-}
-
-
-def section_class(path: str) -> type:
-    """The section dataclass ``"package.module:Class"`` names (imported now)."""
-    module, name = path.split(":")
-    return cast(type, getattr(importlib.import_module(module), name))
-
-
-def _device_section(table: str, cls: type, value: Any, where: str) -> Any:
-    if isinstance(value, cls):
-        return value
-    if not isinstance(value, Mapping):
-        raise ConfigError(f"{table}: must be a table {where}, got {value!r}")
-    data = copy.deepcopy(dict(value))  # not aliased to the parsed TOML
-    from_table = getattr(cls, "from_table", None)
-    # Errors name the key as the other sections do ("franka.kp: ..."), or as the class's own reader does.
-    return from_table(data, where) if from_table is not None else section_from_table(cls, data, f"{table}.")
+        _resolve_sections(self, "leader", LEADER_SECTIONS, LEADER_DRIVER_TABLES.get(self.driver))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -292,22 +191,7 @@ class FollowerConfig:
         if not self.driver or not self.urdf or not self.ee_frame:
             raise ConfigError("driver, urdf and ee_frame must not be empty")
         _vector("home", self.home)
-        for table, path in FOLLOWER_SECTIONS.items():
-            value, chosen = getattr(self, table), self.driver == table
-            if value is None and not chosen:
-                continue
-            cls, where = section_class(path), f"[follower.{table}]"
-            if value is None:
-                if getattr(cls, "TABLE_REQUIRED", False):
-                    raise ConfigError(f"{table}: driver {table!r} needs a {where} table ({(cls.__doc__ or '').splitlines()[0]})")
-                value = cls()
-            section = _device_section(table, cls, value, where)
-            if chosen and hasattr(section, "check_chosen"):
-                try:
-                    section.check_chosen()
-                except ConfigError as err:
-                    raise ConfigError(f"{table}.{err}") from err
-            object.__setattr__(self, table, section)
+        _resolve_sections(self, "follower", FOLLOWER_SECTIONS, FOLLOWER_DRIVER_TABLES.get(self.driver))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -711,13 +595,17 @@ def _convert(value: Any, hint: Any, key: str) -> Any:
         return tuple(tuple(v) if isinstance(v, list) else v for v in value)
     if hint in (str,) and not isinstance(value, str):
         raise ConfigError(f"{key}: must be a string, got {value!r}")
+    for kind in [hint, *args]:
+        if isinstance(kind, type) and dataclasses.is_dataclass(kind) and isinstance(value, dict):
+            return section_from_table(kind, value, f"{key}.")  # a sub-table ([leader.serial.imu])
     return value
 
 
 def section_from_table(cls: type, data: dict[str, Any], where: str) -> Any:
     """A section dataclass from its parsed TOML table: unknown keys and bad values name the key."""
     hints = get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
+    # A field with "from" metadata is filled in from elsewhere in the file, not a key of this table.
+    names = [f.name for f in dataclasses.fields(cls) if "from" not in f.metadata]
     unknown = sorted(set(data) - set(names))
     if unknown:
         raise ConfigError(f"{where}{unknown[0]}: unknown key; valid keys: {', '.join(names)}")

@@ -45,6 +45,12 @@ def _leader_config(path: str | None) -> Any:
     return load_config(path).leader
 
 
+def _serial_section(lc: Any) -> Any:
+    from drivers.leader.config import serial_settings
+
+    return serial_settings(lc)
+
+
 def _model(leader_cfg: Any) -> Any:
     from copilot.kinematics import RobotModel, reference_leader_urdf
 
@@ -64,7 +70,7 @@ def _emulate_leader(args: argparse.Namespace) -> int:
 
     lc = _leader_config(args.config)
     cfg = EmulatorConfig.for_leader(
-        lc,
+        _serial_section(lc),
         faults=fault_profile(args.faults),
         rate_hz=args.rate,
         docked=not args.undocked,
@@ -95,11 +101,12 @@ def _calibrate_leader(args: argparse.Namespace) -> int:
     from drivers.leader.calibration import record_calibration, save_calibration
 
     lc = _leader_config(args.config)
-    out = args.out or lc.calibration
+    sc = _serial_section(lc)
+    out = args.out or sc.calibration
     if not out:
-        raise CalibrationError("calibrate leader: no output file: pass --out PATH or set [leader] calibration")
-    writable_file(out, "--out" if args.out else "[leader] calibration", parents=True)
-    port = args.port or lc.port
+        raise CalibrationError("calibrate leader: no output file: pass --out PATH or set [leader.serial] calibration")
+    writable_file(out, "--out" if args.out else "[leader.serial] calibration", parents=True)
+    port = args.port or sc.port
 
     def say(text: str) -> None:
         print(f"{port}: {text}", file=sys.stderr, flush=True)
@@ -107,7 +114,7 @@ def _calibrate_leader(args: argparse.Namespace) -> int:
     if not args.wait_button:
         say(f"recording {args.seconds:.1f} s: keep the handle still in its reference pose")
     cal = record_calibration(
-        lc, port=port, duration_s=args.seconds, wait_button=args.wait_button, button_timeout_s=args.button_timeout, prompt=say
+        sc, port=port, duration_s=args.seconds, wait_button=args.wait_button, button_timeout_s=args.button_timeout, prompt=say
     )
     path = save_calibration(cal, out)
     print(
@@ -288,8 +295,8 @@ def bench_leader(
     from drivers.leader.serial_leader import SerialLeader
     from sim.emulators.leader import EmulatorConfig, LeaderEmulator, StillHand, fault_profile
 
-    lc = _leader_config(config)
-    model = _model(lc)
+    lead = _leader_config(config)
+    model, lc = _model(lead), _serial_section(lead)
     tmp = tempfile.mkdtemp(prefix="copilot-bench-leader-")
     link = Path(tmp) / "leader"
     emu = proc = None
@@ -407,10 +414,10 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     c.add_argument(
         "--config",
         default=None,
-        help="TOML configuration ([leader] port, calibration, reference_pose; default: the built-in [leader] settings)",
+        help="TOML configuration ([leader.serial] port, calibration, reference_pose; default: the built-in settings)",
     )
-    c.add_argument("--port", default=None, help="the device's port (default: [leader] port)")
-    c.add_argument("--out", default=None, help="calibration file to write (default: [leader] calibration)")
+    c.add_argument("--port", default=None, help="the device's port (default: [leader.serial] port)")
+    c.add_argument("--out", default=None, help="calibration file to write (default: [leader.serial] calibration)")
     c.add_argument("--seconds", type=positive_float, default=1.0, help="how long to record [s]")
     c.add_argument("--wait-button", action="store_true", help="start recording once the handle's button is pressed and released")
     c.add_argument("--button-timeout", type=positive_float, default=120.0, help="how long to wait for the button [s]")

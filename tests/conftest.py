@@ -41,6 +41,15 @@ def robot(name: str) -> RobotModel:
     return _CACHE[name].copy()
 
 
+def serial_config(**settings: object) -> object:
+    """A ``[leader.serial]`` section as a configuration file would give it (the reference pose
+    defaults to the leader's home): the serial leader's settings with ``settings`` changed."""
+    from copilot.config import LeaderConfig
+    from drivers.leader.config import SerialLeaderConfig
+
+    return LeaderConfig(driver="emulated", serial=SerialLeaderConfig(**settings)).serial  # type: ignore[arg-type]
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(int(os.environ.get("COPILOT_TEST_SEED", "1234")))

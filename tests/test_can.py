@@ -28,7 +28,7 @@ from copilot.policy import make_policy
 from copilot.registry import make_follower, make_leader
 from drivers.can_motors.arm import CanArm, CanArmConfig
 from drivers.can_motors.bus import CanSettings, MotorBus, bus_load, frame_bits, joint_motors
-from drivers.can_motors.factory import leader_joint_motors, leader_settings
+from drivers.can_motors.factory import leader_joint_motors
 from drivers.can_motors.leader import CanLeader, DeviceOrientation, FixedOrientation
 from drivers.can_motors.mit import MOTOR_MODELS, MitCommand, MotorReply, pack_reply
 from sim.emulators.can_motors import EmulatorConfig, JointPhysics, MotorEmulator
@@ -61,7 +61,7 @@ async def step(clock: SimClock, *buses: MotorBus, n: int = 1) -> None:
 
 # ---------------------------------------------------------------------------- the leader
 def leader_cfg(ch: str, **extra: Any) -> CopilotConfig:
-    table = {"driver": "can", "can_interface": "virtual", "can_channel": ch, "can_motor_ids": [1, 2, 3], **extra}
+    table = {"driver": "can", "can": {"bus": {"interface": "virtual", "channel": ch}, "motor_ids": [1, 2, 3], **extra}}
     return config_from_dict({"leader": table})
 
 
@@ -78,7 +78,7 @@ def leader_rig(
     cfg = leader_cfg(channel(), **extra)
     emu = MotorEmulator(
         leader_joint_motors(cfg, lm),
-        settings=leader_settings(cfg),
+        settings=cfg.leader.can.bus,
         model=lm,
         q0=cfg.leader.home,
         physics=LEADER_PHYSICS,
@@ -141,7 +141,7 @@ def test_leader_maps_joints_friction_and_torque_limits() -> None:
             clock,
             joint_signs=[1, -1, 1],
             gear_ratio=[1.0, 2.0, 1.0],
-            can_offsets=[0.0, 0.5, 0.0],
+            offsets=[0.0, 0.5, 0.0],
             torque_limits=[0.5, 0.5, 0.5],
             friction_coulomb=[0.1, 0.1, 0.1],
             friction_viscous=[0.0, 0.0, 0.0],
@@ -390,7 +390,7 @@ def test_the_handle_board_on_the_serial_stack() -> None:
     board = emulated_leader(cfg, lm)  # the serial device; only its orientation, trigger, buttons are used
     emu = MotorEmulator(
         leader_joint_motors(cfg, lm),
-        settings=leader_settings(cfg),
+        settings=cfg.leader.can.bus,
         model=lm,
         q0=[0.2, 0.3, -0.5],
         physics=LEADER_PHYSICS,
@@ -423,7 +423,7 @@ def test_leader_construction_opens_nothing_and_close_leaves_nothing_running() ->
     cfg = leader_cfg(channel())
     emu = MotorEmulator(
         leader_joint_motors(cfg, lm),
-        settings=leader_settings(cfg),
+        settings=cfg.leader.can.bus,
         model=lm,
         q0=cfg.leader.home,
         physics=LEADER_PHYSICS,
@@ -701,20 +701,28 @@ def test_motor_bus_open_errors() -> None:
 
 
 def test_leader_config_can_fields() -> None:
-    base = {"driver": "can", "can_motor_ids": [1, 2, 3]}
-    with pytest.raises(ConfigError, match=r"\[leader\] can_motor_ids: driver 'can' needs one motor id per joint \(3\)"):
-        config_from_dict({"leader": {**base, "can_motor_ids": [1, 2]}})
-    with pytest.raises(ConfigError, match=r"can_motor_ids: must be unique"):
-        config_from_dict({"leader": {**base, "can_motor_ids": [1, 2, 2]}})
-    with pytest.raises(ConfigError, match=r"can_motors: one name for all joints or one per joint"):
-        config_from_dict({"leader": {**base, "can_motors": ["DM4310", "DM4310"]}})
-    with pytest.raises(ConfigError, match=r"can_offsets: must be 3 finite numbers"):
-        config_from_dict({"leader": {**base, "can_offsets": [0.0]}})
-    cfg = config_from_dict({"leader": {**base, "can_motors": ["AK99"]}})
-    with pytest.raises(ConfigError, match=r"\[leader\] can_motors: unknown motor model 'AK99'"):
+    def load(**table: Any) -> CopilotConfig:
+        return config_from_dict({"leader": {"driver": "can", "can": {"motor_ids": [1, 2, 3], **table}}})
+
+    with pytest.raises(ConfigError, match=r"\[leader.can\] motor_ids: one motor id per joint \(3\) is required"):
+        load(motor_ids=[1, 2])
+    with pytest.raises(ConfigError, match=r"\[leader.can\] motor_ids: must be unique"):
+        load(motor_ids=[1, 2, 2])
+    with pytest.raises(ConfigError, match=r"\[leader.can\] motors: one name for all joints or one per joint"):
+        load(motors=["DM4310", "DM4310"])
+    with pytest.raises(ConfigError, match=r"\[leader.can\] offsets: must be 3 finite numbers"):
+        load(offsets=[0.0])
+    with pytest.raises(ConfigError, match=r"\[leader.can\] bus.bitrate: must be a positive integer"):
+        load(bus={"bitrate": 0})
+    with pytest.raises(ConfigError, match=r"\[leader.can\] bus.interfac: unknown key; valid keys: interface"):
+        load(bus={"interfac": "virtual"})
+    with pytest.raises(ConfigError, match=r"can: driver 'can' needs a \[leader.can\] table"):
+        config_from_dict({"leader": {"driver": "can"}})
+    cfg = load(motors=["AK99"])
+    with pytest.raises(ConfigError, match=r"\[leader.can\] motors: unknown motor model 'AK99'"):
         make_leader(cfg, robot("leader"))
     # Without offsets the motors were zeroed at the reference pose (home when none is set).
-    joints = leader_joint_motors(config_from_dict({"leader": base}), robot("leader"))
+    joints = leader_joint_motors(load(), robot("leader"))
     assert [j.offset for j in joints] == list(CopilotConfig().leader.home)
     assert [j.name for j in joints] == list(robot("leader").joint_names)
 

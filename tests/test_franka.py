@@ -706,16 +706,19 @@ def test_panda_config_and_registry_build_the_driver() -> None:
 @pytest.mark.parametrize(
     ("table", "message"),
     [
-        ('driver = "franka"', "franka.ip: required"),
-        ('driver = "franka"\n[follower.franka]\nip = "x"\ncontrol_mode = "torque"', "franka.control_mode: must be one of"),
-        ("[follower.franka]\nkp = [1, 2, 3]", "franka.kp: must be 7 finite numbers"),
+        ('driver = "franka"', r"\[follower.franka\] ip: required"),
+        (
+            'driver = "franka"\n[follower.franka]\nip = "x"\ncontrol_mode = "torque"',
+            r"\[follower.franka\] control_mode: must be one of",
+        ),
+        ("[follower.franka]\nkp = [1, 2, 3]", r"\[follower.franka\] kp: must be 7 finite numbers"),
         (
             "[follower.franka]\nupper_torque_thresholds = [1, 1, 1, 1, 1, 1, 1]",
-            "franka.upper_torque_thresholds: must not be below",
+            r"\[follower.franka\] upper_torque_thresholds: must not be below",
         ),
-        ("[follower.franka]\nmax_torque_rate = 2000", "franka.max_torque_rate: the robot allows at most 1000"),
-        ("[follower.franka]\nwrench_sign = 0", "franka.wrench_sign: must be -1 or 1"),
-        ('[follower.franka]\nrobot_ip = "x"', "franka.robot_ip: unknown key; valid keys: ip, control_mode"),
+        ("[follower.franka]\nmax_torque_rate = 2000", r"\[follower.franka\] max_torque_rate: the robot allows at most 1000"),
+        ("[follower.franka]\nwrench_sign = 0", r"\[follower.franka\] wrench_sign: must be -1 or 1"),
+        ('[follower.franka]\nrobot_ip = "x"', r"\[follower.franka\] robot_ip: unknown key; valid keys: ip, control_mode"),
     ],
 )
 def test_franka_config_errors_name_the_key(tmp_path: Path, table: str, message: str) -> None:

@@ -23,7 +23,7 @@ from drivers.leader.calibration import Calibration, record_calibration
 from sim.emulators.emulated_leader import emulated_leader
 from sim.emulators.leader import EmulatorConfig, LeaderEmulator
 from sim.leader import ScriptedHand, SimLeader
-from tests.conftest import robot
+from tests.conftest import robot, serial_config
 
 _CAL: dict[str, Calibration] = {}
 
@@ -31,8 +31,8 @@ _CAL: dict[str, Calibration] = {}
 def _emulated_calibration() -> Calibration:
     """One calibration of the emulated device (same seed, same device), recorded once."""
     if "cal" not in _CAL:
-        with LeaderEmulator(robot("leader"), None, EmulatorConfig.for_leader(LeaderConfig())) as emu:
-            _CAL["cal"] = record_calibration(LeaderConfig(), port=emu.port, duration_s=0.2)
+        with LeaderEmulator(robot("leader"), None, EmulatorConfig.for_leader(serial_config())) as emu:
+            _CAL["cal"] = record_calibration(serial_config(), port=emu.port, duration_s=0.2)
     return _CAL["cal"]
 
 
@@ -51,19 +51,20 @@ def can_on_emulator(hand: ScriptedHand) -> Leader:
     import weakref
 
     from copilot.registry import make_leader
-    from drivers.can_motors.factory import leader_joint_motors, leader_settings
+    from drivers.can_motors.bus import CanSettings
+    from drivers.can_motors.config import CanLeaderConfig
+    from drivers.can_motors.factory import leader_joint_motors
     from drivers.can_motors.leader import DeviceOrientation
     from sim.emulators.can_motors import EmulatorConfig as MotorEmulatorConfig
     from sim.emulators.can_motors import JointPhysics, MotorEmulator
 
     model = robot("leader")
-    lc = LeaderConfig(
-        driver="can", can_interface="virtual", can_channel=f"contract-{uuid.uuid4().hex[:8]}", can_motor_ids=(1, 2, 3)
-    )
+    bus = CanSettings(interface="virtual", channel=f"contract-{uuid.uuid4().hex[:8]}")
+    lc = LeaderConfig(driver="can", can=CanLeaderConfig(bus=bus, motor_ids=(1, 2, 3)))
     cfg = CopilotConfig(leader=lc)
     emu = MotorEmulator(
         leader_joint_motors(cfg, model),
-        settings=leader_settings(cfg),
+        settings=bus,
         model=model,
         q0=lc.home,
         physics=JointPhysics(inertia=0.002, viscous=0.01, coulomb=0.02),

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from copilot.config import CopilotConfig, FollowerConfig, LeaderConfig
+from copilot.config import CopilotConfig, FollowerConfig, LeaderConfig, config_from_dict
 from copilot.controller import Controller
 from copilot.errors import CalibrationError, ConfigError, DeviceError, DeviceTimeout, ProtocolError
 from copilot.geometry import rotation_angle
@@ -34,6 +34,7 @@ from drivers.leader.calibration import (
     record_calibration,
     save_calibration,
 )
+from drivers.leader.config import SerialLeaderConfig
 from drivers.leader.protocol import (
     CommandFrame,
     CommandMode,
@@ -47,7 +48,7 @@ from drivers.leader.protocol import (
 from drivers.leader.serial_leader import SerialLeader
 from sim.emulators.leader import EmulatorConfig, FaultProfile, ImuSimConfig, LeaderEmulator, StillHand
 from sim.kinematic_follower import KinematicFollower
-from tests.conftest import robot
+from tests.conftest import robot, serial_config
 
 DEVICE_ID = 0x1EAD0001
 
@@ -65,7 +66,7 @@ def calibration(n: int = 3, device_id: int = DEVICE_ID, zero: tuple[int, ...] = 
 
 # ---------------------------------------------------------------------------- calibration
 def test_encoder_map_converts_with_sign_gear_and_zero() -> None:
-    cfg = LeaderConfig(counts_per_rev=(4096, 4096, 1000), gear_ratio=(1.0, 2.0, 1.0), joint_signs=(1, -1, 1))
+    cfg = serial_config(counts_per_rev=(4096, 4096, 1000), gear_ratio=(1.0, 2.0, 1.0), joint_signs=(1, -1, 1))
     m = EncoderMap.of(cfg, calibration(zero=(100, -50, 7)))
     q = m.angles((100 + 1024, -50 - 4096, 7 + 250))
     assert np.allclose(q, [math.pi / 2, 0.3 + math.pi, -0.5 + math.pi / 2])
@@ -108,13 +109,13 @@ def test_calibration_waits_for_the_button_and_times_out_without_it() -> None:
         hand.press(after_s=0.3, hold_s=0.15)
         t0 = time.monotonic()
         cal = record_calibration(
-            LeaderConfig(), port=emu.port, duration_s=0.2, wait_button=True, settle_s=0.1, prompt=said.append
+            serial_config(), port=emu.port, duration_s=0.2, wait_button=True, settle_s=0.1, prompt=said.append
         )
         # It waited for the press (0.3 s) and its release (0.15 s), settled and recorded.
         assert time.monotonic() - t0 >= 0.3 + 0.15 + 0.1 + 0.2 - 0.05
         assert cal.samples >= 10 and len(said) == 2 and "button" in said[0] and "recording" in said[1]
         with pytest.raises(CalibrationError, match="button was not pressed"):
-            record_calibration(LeaderConfig(), port=emu.port, duration_s=0.2, wait_button=True, button_timeout_s=0.3)
+            record_calibration(serial_config(), port=emu.port, duration_s=0.2, wait_button=True, button_timeout_s=0.3)
 
 
 def test_calibration_refuses_a_moving_device() -> None:
@@ -131,17 +132,23 @@ def test_calibration_refuses_a_moving_device() -> None:
 
 def test_config_validates_the_driver_fields() -> None:
     with pytest.raises(ConfigError, match="baudrate"):
-        LeaderConfig(baudrate=115200)
+        SerialLeaderConfig(baudrate=115200)
     with pytest.raises(ConfigError, match="one value per joint"):
-        LeaderConfig(torque_limits=(1.0, 1.0))
+        SerialLeaderConfig(torque_limits=(1.0, 1.0))
     with pytest.raises(ConfigError, match="joint_signs"):
-        LeaderConfig(joint_signs=(1, 2, 1))
+        SerialLeaderConfig(joint_signs=(1, 2, 1))
+    with pytest.raises(ConfigError, match=r"\[leader.serial\] imu.gyro_nois: unknown key; valid keys: gyro_noise"):
+        config_from_dict({"leader": {"driver": "serial", "serial": {"imu": {"gyro_nois": 1.0}}}})
+    with pytest.raises(ConfigError, match=r"\[leader.serial\] imu.gyro_noise: must be a finite number > 0"):
+        config_from_dict({"leader": {"driver": "serial", "serial": {"imu": {"gyro_noise": -1.0}}}})
+    loaded = config_from_dict({"leader": {"driver": "serial", "home": [0.1, 0.2, 0.3], "serial": {"imu": {"rest_s": 1.0}}}})
+    assert loaded.leader.serial.imu.rest_s == 1.0 and loaded.leader.serial.reference == (0.1, 0.2, 0.3)
     with pytest.raises(ConfigError, match="port"):
-        SerialLeader(robot("leader"), LeaderConfig(), calibration())
+        SerialLeader(robot("leader"), serial_config(), calibration())
     with pytest.raises(ConfigError, match="4 joints"):
         SerialLeader(
             robot("leader"),
-            LeaderConfig(
+            SerialLeaderConfig(
                 counts_per_rev=(1,) * 4,
                 gear_ratio=(1.0,) * 4,
                 joint_signs=(1,) * 4,
@@ -213,8 +220,8 @@ class FakeDevice:
         self.push(encode_frame(StateFrame(seq=self.seq, t_us=1000 * self.seq, counts=counts, **fields)))  # type: ignore[arg-type]
 
 
-def fake_leader(dev: FakeDevice, cfg: LeaderConfig | None = None, cal: Calibration | None = None) -> SerialLeader:
-    cfg = cfg or LeaderConfig(connect_timeout_s=0.5)
+def fake_leader(dev: FakeDevice, cfg: SerialLeaderConfig | None = None, cal: Calibration | None = None) -> SerialLeader:
+    cfg = cfg or serial_config(connect_timeout_s=0.5)
     return SerialLeader(robot("leader"), cfg, cal or calibration(), port="fake://", opener=lambda: dev)
 
 
@@ -235,7 +242,7 @@ def test_handshake_refuses_other_versions_joints_and_devices() -> None:
             await fake_leader(FakeDevice(Info(nonce=0, device_id=7, joints=3))).connect()
         silent = FakeDevice(answer=False)
         with pytest.raises(DeviceTimeout, match="no answer to HELLO"):
-            await fake_leader(silent, LeaderConfig(connect_timeout_s=0.35)).connect()
+            await fake_leader(silent, serial_config(connect_timeout_s=0.35)).connect()
         assert silent.hellos >= 3 and silent.closed  # HELLO repeated every 100 ms; the port let go
 
     asyncio.run(main())
@@ -243,7 +250,7 @@ def test_handshake_refuses_other_versions_joints_and_devices() -> None:
 
 def test_torque_output_friction_clamp_and_device_coordinates() -> None:
     async def main() -> None:
-        cfg = LeaderConfig(
+        cfg = serial_config(
             joint_signs=(1, -1, 1),
             gear_ratio=(1.0, 2.0, 1.0),
             torque_limits=(1.0, 1.0, 0.5),
@@ -306,18 +313,18 @@ def test_state_from_counts_and_faults_go_stale() -> None:
 
 # ---------------------------------------------------------------------------- on the emulator
 def emulator(hand: object = None, **kw: object) -> LeaderEmulator:
-    cfg = EmulatorConfig.for_leader(LeaderConfig(), **kw)
+    cfg = EmulatorConfig.for_leader(serial_config(), **kw)
     return LeaderEmulator(robot("leader"), hand, cfg)  # type: ignore[arg-type]
 
 
 def test_full_path_on_the_emulator_matches_ground_truth() -> None:
     async def main() -> None:
         with emulator(StillHand(), imu=ImuSimConfig(magnetometer=True)) as emu:
-            cal = await asyncio.to_thread(record_calibration, LeaderConfig(), port=emu.port, duration_s=0.3)
+            cal = await asyncio.to_thread(record_calibration, serial_config(), port=emu.port, duration_s=0.3)
             # The gravity alignment recovers the emulated IMU's mounting tilt.
             assert math.degrees(rotation_angle(np.asarray(cal.imu_alignment), np.asarray(emu.cfg.imu.mount))) < 0.2
             assert cal.mag_reference is not None and cal.device_id == emu.cfg.device_id
-            leader = SerialLeader(robot("leader"), LeaderConfig(), cal, port=emu.port)
+            leader = SerialLeader(robot("leader"), serial_config(), cal, port=emu.port)
             await leader.connect()
             emu.undock()
             await asyncio.sleep(0.3)
@@ -342,8 +349,8 @@ def test_gravity_compensation_holds_the_arm_and_heartbeat_drops_it() -> None:
     async def main() -> None:
         model = robot("leader")
         with emulator(None) as emu:  # nobody holds the handle
-            cal = await asyncio.to_thread(record_calibration, LeaderConfig(), port=emu.port, duration_s=0.2)
-            leader = SerialLeader(model, LeaderConfig(), cal, port=emu.port)
+            cal = await asyncio.to_thread(record_calibration, serial_config(), port=emu.port, duration_s=0.2)
+            leader = SerialLeader(model, serial_config(), cal, port=emu.port)
             await leader.connect()
             zero, kd = vec([0.0] * 3), vec([0.02] * 3)
             s0 = await leader.read()
@@ -370,8 +377,8 @@ def test_noisy_link_every_corrupted_frame_rejected_every_intact_one_decoded() ->
     async def main() -> None:
         noisy = FaultProfile(name="noisy", bitflip_fraction=0.05, garbage_rate_hz=40.0)
         with emulator(StillHand(), faults=noisy) as emu:
-            cal = await asyncio.to_thread(record_calibration, LeaderConfig(), port=emu.port, duration_s=0.2)
-            leader = SerialLeader(robot("leader"), LeaderConfig(), cal, port=emu.port)
+            cal = await asyncio.to_thread(record_calibration, serial_config(), port=emu.port, duration_s=0.2)
+            leader = SerialLeader(robot("leader"), serial_config(), cal, port=emu.port)
             emu.silence()  # nothing in flight: both sides count the same frames from here
             await asyncio.sleep(0.01)
             c0 = dict(emu.stats.__dict__)
@@ -399,13 +406,13 @@ def test_disconnect_holds_the_follower_reconnects_and_waits_for_the_operator() -
     async def main() -> None:
         cfg = CopilotConfig(follower=FollowerConfig(driver="kinematic"))
         lm, fm = robot("leader"), robot("panda")
-        emu_cfg = EmulatorConfig.for_leader(cfg.leader, faults=FaultProfile(disconnect_at_s=0.6, disconnect_for_s=0.5))
+        emu_cfg = EmulatorConfig.for_leader(serial_config(), faults=FaultProfile(disconnect_at_s=0.6, disconnect_for_s=0.5))
         emu = LeaderEmulator(lm, StillHand(), emu_cfg)
         modes: dict[str, Mode] = {}
         with emu:
-            cal = await asyncio.to_thread(record_calibration, cfg.leader, port=emu.port, duration_s=0.2)
+            cal = await asyncio.to_thread(record_calibration, serial_config(), port=emu.port, duration_s=0.2)
             emu._t0_ns = time.monotonic_ns() + 3600 * 10**9  # hold the fault clock: the operator starts it in TELEOP
-            leader = SerialLeader(lm, cfg.leader, cal, port=emu.port)
+            leader = SerialLeader(lm, serial_config(), cal, port=emu.port)
             follower = KinematicFollower(fm, cfg.follower.home)
             c = Controller(
                 cfg, leader=leader, follower=follower, leader_model=lm, follower_model=fm, policy=make_policy("replay")
@@ -475,11 +482,11 @@ def test_headless_run_on_the_emulated_leader_reports_the_link() -> None:
 
 def test_registry_builds_the_serial_leader_only_with_a_calibration(tmp_path: Path) -> None:
     port = str(tmp_path / "port-that-is-never-opened")  # building a driver must not touch its port
-    cfg = CopilotConfig(leader=LeaderConfig(driver="serial", port=port))
+    cfg = CopilotConfig(leader=LeaderConfig(driver="serial", serial=SerialLeaderConfig(port=port)))
     with pytest.raises(CalibrationError, match="copilot calibrate leader"):
         make_leader(cfg, robot("leader"))
     path = save_calibration(calibration(), tmp_path / "cal.json")
-    cfg = CopilotConfig(leader=LeaderConfig(driver="serial", port=port, calibration=str(path)))
+    cfg = CopilotConfig(leader=LeaderConfig(driver="serial", serial=SerialLeaderConfig(port=port, calibration=str(path))))
     leader = make_leader(cfg, robot("leader"))
     assert isinstance(leader, SerialLeader) and not leader.connected  # nothing opened yet
 

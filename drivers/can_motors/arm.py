@@ -26,6 +26,7 @@ from typing import Any, ClassVar, cast
 import numpy as np
 
 from copilot.clock import MONOTONIC, Clock
+from copilot.config import DeviceSection
 from copilot.devices import Follower
 from copilot.errors import ConfigError, DeviceError
 from copilot.kinematics import RobotModel
@@ -93,15 +94,14 @@ class CanArmJoint:
 
 
 @dataclass(frozen=True, kw_only=True)
-class CanArmConfig:
+class CanArmConfig(CanSettings, DeviceSection):
     """The ``[follower.can]`` table: the bus, the joint map and the servo settings.
 
+    The bus fields are :class:`~drivers.can_motors.bus.CanSettings`'s (interface, channel, bitrate,
+    host_id, id_bits, rx_poll_s, tx_timeout_s, max_rate_hz), as the CAN leader's ``[leader.can.bus]``
+    are; only the rate limit's default differs (below).
+
     Attributes:
-        interface: python-can interface (socketcan, slcan, gs_usb, pcan, virtual, ...).
-        channel: the interface's channel (``can0``, a serial port, a virtual channel name).
-        bitrate: bus bit rate [bit/s].
-        host_id: the arbitration id the motors reply on [-].
-        id_bits: low bits of the reply's byte 0 that hold the motor id (8; Damiao: 4) [-].
         joints: one entry per URDF arm joint.
         stale_ms: a motor whose latest reply is older than this is a fault [ms].
         enable_timeout_s: how long ``connect`` waits for every motor to answer [s].
@@ -116,12 +116,6 @@ class CanArmConfig:
     """
 
     TABLE_REQUIRED: ClassVar[bool] = True  # the joint map has no defaults
-
-    interface: str = "socketcan"
-    channel: str = "can0"
-    bitrate: int = 1_000_000
-    host_id: int = 0
-    id_bits: int = 8
     joints: tuple[CanArmJoint, ...] = ()
     stale_ms: float = 30.0
     enable_timeout_s: float = 0.5
@@ -131,12 +125,11 @@ class CanArmConfig:
     max_rate_hz: float = 500.0
 
     def __post_init__(self) -> None:
-        _ = self.settings  # validates interface, channel, bitrate and the id convention
+        CanSettings.__post_init__(self)  # interface, channel, bitrate, the id convention, the rates
         _number("stale_ms", self.stale_ms, positive=True)
         _number("enable_timeout_s", self.enable_timeout_s, positive=True)
         _number("limit_tolerance", self.limit_tolerance, nonneg=True)
         _number("keepalive_ms", self.keepalive_ms, nonneg=True)
-        _number("max_rate_hz", self.max_rate_hz, nonneg=True)
         if not isinstance(self.gravity_comp, bool):
             raise ConfigError(f"gravity_comp: must be true or false, got {self.gravity_comp!r}")
         if not self.joints:
@@ -150,15 +143,8 @@ class CanArmConfig:
 
     @property
     def settings(self) -> CanSettings:
-        """The bus settings."""
-        return CanSettings(
-            interface=self.interface,
-            channel=self.channel,
-            bitrate=self.bitrate,
-            host_id=self.host_id,
-            id_bits=self.id_bits,
-            max_rate_hz=self.max_rate_hz,
-        )
+        """The bus settings (this section is one)."""
+        return self
 
     @classmethod
     def from_table(cls, table: Mapping[str, Any], where: str = "[follower.can]") -> CanArmConfig:

@@ -3,7 +3,7 @@
 Each builds an unconnected device from the configuration: nothing is opened until ``connect``.
 Options: ``clock`` (the time source), ``can_bus`` (an open python-can bus to use instead of the one
 the config names) and, for the leader, ``orientation`` (the handle's orientation source; by default
-the handle board on ``[leader] port`` when one is set, else the leader FK's orientation).
+the handle board of ``[leader.can.handle]`` when there is one, else the leader FK's orientation).
 """
 
 from __future__ import annotations
@@ -17,51 +17,43 @@ from copilot.config import CopilotConfig
 from copilot.errors import ConfigError
 from copilot.kinematics import RobotModel
 from drivers.can_motors.arm import CanArm, CanArmConfig
-from drivers.can_motors.bus import CanSettings, MotorBus, check_bus_load, joint_motors
+from drivers.can_motors.bus import MotorBus, check_bus_load, joint_motors
+from drivers.can_motors.config import CanLeaderConfig
 from drivers.can_motors.leader import CanLeader, DeviceOrientation, FrictionModel, OrientationSource
 from drivers.can_motors.mit import motor_limits
 
-__all__ = ["can_leader", "can_arm", "handle_board", "leader_settings", "leader_joint_motors"]
+__all__ = ["can_leader", "can_arm", "handle_board", "leader_joint_motors"]
 
 
-def leader_settings(cfg: CopilotConfig) -> CanSettings:
-    """The leader's bus settings from ``[leader] can_*``."""
-    lc = cfg.leader
-    try:
-        return CanSettings(
-            interface=lc.can_interface,
-            channel=lc.can_channel,
-            bitrate=lc.can_bitrate,
-            host_id=lc.can_host_id,
-            id_bits=lc.can_id_bits,
-        )
-    except ConfigError as err:
-        raise ConfigError(f"[leader] can_{err}") from err
+def _section(cfg: CopilotConfig) -> CanLeaderConfig:
+    lc = cfg.leader.can
+    if not isinstance(lc, CanLeaderConfig):
+        raise ConfigError("[leader] can: the 'can' driver needs a [leader.can] table (motor ids, bus)")
+    return lc
 
 
 def leader_joint_motors(cfg: CopilotConfig, model: RobotModel) -> tuple:
-    """The leader's joint-to-motor map from ``[leader]`` (ids, models, signs, gears, offsets)."""
-    lc = cfg.leader
+    """The leader's joint-to-motor map from ``[leader.can]`` (ids, models, signs, gears, offsets)."""
+    lc = _section(cfg)
     n = model.dof
-    if lc.joints != n or len(lc.can_motor_ids) != n:
+    if lc.joints != n:
         raise ConfigError(
-            f"[leader] the leader {model.name!r} has {n} joints ({', '.join(model.joint_names)}); the per-joint "
-            f"settings describe {lc.joints} and can_motor_ids lists {len(lc.can_motor_ids)}"
+            f"[leader.can] the leader {model.name!r} has {n} joints ({', '.join(model.joint_names)}); "
+            f"motor_ids and the per-joint settings describe {lc.joints}"
         )
-    names = lc.can_motors if len(lc.can_motors) == n else lc.can_motors * n
-    limits = [motor_limits(m, "[leader] can_motors") for m in names]
-    offsets = lc.can_offsets or lc.reference_pose or lc.home
+    names = lc.motors if len(lc.motors) == n else lc.motors * n
+    limits = [motor_limits(m, "[leader.can] motors") for m in names]
     try:
         return joint_motors(
-            lc.can_motor_ids,
+            lc.motor_ids,
             limits,
             signs=lc.joint_signs,
-            offsets=offsets,
+            offsets=lc.offsets or lc.reference,
             gears=lc.gear_ratio,
             names=model.joint_names,
         )
     except ConfigError as err:
-        raise ConfigError(f"[leader] {err}") from err
+        raise ConfigError(f"[leader.can] {err}") from err
 
 
 def can_leader(
@@ -73,13 +65,13 @@ def can_leader(
     orientation: OrientationSource | None = None,
     **_: Any,
 ) -> CanLeader:
-    """The leader with its motors on the CAN bus ``[leader] can_*`` names."""
-    lc = cfg.leader
+    """The leader with its motors on the CAN bus ``[leader.can]`` names."""
+    lc = _section(cfg)
     joints = leader_joint_motors(cfg, model)
-    check_bus_load(len(joints), cfg.loops.control_hz, lc.can_bitrate, "[leader] can_motor_ids / [loops] control_hz")
-    motors = MotorBus({j.motor_id: j.limits for j in joints}, leader_settings(cfg), bus=can_bus, clock=clock)
+    check_bus_load(len(joints), cfg.loops.control_hz, lc.bus.bitrate, "[leader.can] motor_ids / [loops] control_hz")
+    motors = MotorBus({j.motor_id: j.limits for j in joints}, lc.bus, bus=can_bus, clock=clock)
     friction = FrictionModel(coulomb=lc.friction_coulomb, viscous=lc.friction_viscous, velocity_eps=lc.friction_smoothing)
-    if orientation is None and lc.port:
+    if orientation is None and lc.handle is not None:
         orientation = handle_board(cfg, model)
     return CanLeader(
         motors,
@@ -93,16 +85,18 @@ def can_leader(
 
 
 def handle_board(cfg: CopilotConfig, model: RobotModel) -> OrientationSource:
-    """The handle's board on ``[leader] port``, read by the serial leader's driver (its IMU EKF,
-    calibration and reconnects): its orientation, trigger and buttons, its joints ignored.
+    """The handle's board on ``[leader.can.handle]``, read by the serial leader's driver (its IMU
+    EKF, calibration and reconnects): its orientation, trigger and buttons, its joints ignored.
 
     The board speaks docs/leader-protocol.md and reports the leader's joint count.
     """
     from drivers.leader.calibration import load_calibration
     from drivers.leader.serial_leader import SerialLeader
 
-    lc = cfg.leader
-    return DeviceOrientation(SerialLeader(model, lc, load_calibration(lc.calibration, joints=model.dof)))
+    board = _section(cfg).handle
+    if board is None:
+        raise ConfigError("[leader.can] handle: no handle board configured (a [leader.can.handle] table with its port)")
+    return DeviceOrientation(SerialLeader(model, board, load_calibration(board.calibration, joints=model.dof)))
 
 
 def can_arm(

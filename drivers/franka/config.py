@@ -6,13 +6,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from copilot.checks import nonneg, positive, vector
+from copilot.config import DeviceSection
 from copilot.errors import ConfigError
 
 __all__ = ["FrankaConfig"]
 
 
 @dataclass(frozen=True, kw_only=True)
-class FrankaConfig:
+class FrankaConfig(DeviceSection):
     """A Franka arm (Panda, FR3) through libfranka's FCI: the ``[follower.franka]`` table.
 
     Attributes:

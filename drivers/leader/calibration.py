@@ -1,7 +1,7 @@
 """Leader calibration: encoder zeros at the reference pose, IMU gravity alignment, yaw reference.
 
 ``copilot calibrate leader`` holds the device still in its reference (docking) pose, averages a
-second of state frames, and writes a JSON file that the config names (``[leader] calibration``).
+second of state frames, and writes a JSON file that the config names (``[leader.serial] calibration``).
 The file records which device it belongs to and how many joints it has; a driver refuses a file
 recorded for another device or joint count, and a missing file is an error, not a silent zero.
 
@@ -28,9 +28,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from copilot import jsonio
-from copilot.config import LeaderConfig
-from copilot.errors import CalibrationError
+from copilot.errors import CalibrationError, ConfigError
 from copilot.geometry import is_rotation
+from drivers.leader.config import SerialLeaderConfig
 from drivers.leader.imu import GRAVITY, gravity_alignment
 from drivers.leader.link import open_link
 from drivers.leader.protocol import Info, StateFrame, Status
@@ -126,7 +126,7 @@ class EncoderMap:
     reference: FloatArray
 
     @staticmethod
-    def of(cfg: LeaderConfig, cal: Calibration) -> EncoderMap:
+    def of(cfg: SerialLeaderConfig, cal: Calibration) -> EncoderMap:
         """The map for a configured device and its calibration."""
         cpr = np.asarray(cfg.counts_per_rev, dtype=np.float64)
         gear = np.asarray(cfg.gear_ratio, dtype=np.float64)
@@ -250,7 +250,7 @@ def load_calibration(path: str | os.PathLike[str], *, joints: int | None = None,
     """
     if not str(path):
         raise CalibrationError(
-            'no leader calibration configured: set [leader] calibration = "PATH" and record it with `copilot calibrate leader`'
+            'no leader calibration configured: set [leader.serial] calibration = "PATH" and record it with `copilot calibrate leader`'
         )
     p = Path(path)
     try:
@@ -295,7 +295,7 @@ def check_calibration(
 
 
 def record_calibration(
-    cfg: LeaderConfig,
+    cfg: SerialLeaderConfig,
     *,
     port: str | None = None,
     duration_s: float = 1.0,
@@ -307,7 +307,7 @@ def record_calibration(
 ) -> Calibration:
     """Record a calibration from the device on ``port`` (default ``cfg.port``); blocks for ``duration_s``.
 
-    The device must sit still in its reference pose (``cfg.reference_pose``, or ``cfg.home``).
+    The device must sit still in its reference pose (``cfg.reference``: ``reference_pose``, or the leader's home).
     With ``wait_button``, recording starts once the handle's button (bit 0) has been pressed and
     released, after ``settle_s`` more for the hand to leave the device at rest; ``prompt(text)``
     (if given) is told when the device waits and when it records.
@@ -317,7 +317,9 @@ def record_calibration(
             pressed within ``button_timeout_s``.
         ConnectionLost, DeviceTimeout, ProtocolError: the device could not be reached.
     """
-    ref = cfg.reference_pose or cfg.home
+    ref = cfg.reference  # reference_pose, or the leader's home
+    if not ref:
+        raise ConfigError("reference_pose: empty: use the section of a LeaderConfig (cfg.leader.serial), which has its home")
     link = open_link(port or cfg.port, cfg.baudrate, timeout_s=cfg.connect_timeout_s, opener=opener)
     frames: list[StateFrame] = [f for f in link.frames if isinstance(f, StateFrame)]
     try:

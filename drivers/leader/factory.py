@@ -1,6 +1,6 @@
 """The factory of the serial leader, referenced by name from ``copilot.registry``.
 
-``serial``: the real device on ``[leader] port`` with the calibration the config names. The same
+``serial``: the real device on ``[leader.serial] port`` with the calibration the section names. The same
 driver on the firmware emulator (``emulated``) is built by :mod:`sim.emulators.emulated_leader`.
 """
 
@@ -17,11 +17,12 @@ __all__ = ["serial_leader"]
 
 
 def serial_leader(cfg: CopilotConfig, model: RobotModel, *, port: str | None = None, **_: Any) -> SerialLeader:
-    """The leader on ``cfg.leader.port`` (or ``port``).
+    """The leader on ``[leader.serial] port`` (or ``port``).
 
     Raises:
         CalibrationError: no calibration configured, no such file, or one for another joint count.
         ConfigError: no port.
     """
-    cal = load_calibration(cfg.leader.calibration, joints=model.dof)
-    return SerialLeader(model, cfg.leader, cal, port=port)
+    sc = cfg.leader.serial
+    cal = load_calibration(sc.calibration, joints=model.dof)
+    return SerialLeader(model, sc, cal, port=port)

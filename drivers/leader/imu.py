@@ -22,14 +22,13 @@ after each correction); the yaw correction acts along the rotation about the bas
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import cast
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import ArrayLike, NDArray
 
-from copilot.errors import ConfigError
+from drivers.leader.config import ImuNoise
 
 __all__ = [
     "GRAVITY",
@@ -46,45 +45,6 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 GRAVITY = 9.80665  # standard gravity [m/s^2]
 _Z = np.array([0.0, 0.0, 1.0])
-
-
-@dataclass(frozen=True, kw_only=True)
-class ImuNoise:
-    """Noise model and tuning of the orientation filter.
-
-    Attributes:
-        gyro_noise: gyro white-noise density [rad/s/sqrt(Hz)] (datasheet "rate noise density").
-        gyro_bias_walk: gyro bias random walk [rad/s/sqrt(s)] (how fast the bias may wander).
-        gyro_bias_init: prior standard deviation of the bias before any correction [rad/s].
-        accel_noise: standard deviation of one window's mean accelerometer reading as a gravity
-            measurement [m/s^2]; hand accelerations, not the sensor, dominate it.
-        accel_gate: skip the gravity correction when | |f| - g | exceeds this [m/s^2].
-        mag_noise: magnetometer noise, one sample [uT].
-        update_hz: rate of the covariance prediction and the corrections [Hz].
-        rest_gyro: the handle counts as still while the bias-corrected mean rate of a window stays
-            below this, plus three standard deviations of the bias estimate [rad/s].
-        rest_s: how long it must stay still before the rest correction starts [s].
-    """
-
-    gyro_noise: float = 2.5e-4
-    gyro_bias_walk: float = 1e-5
-    gyro_bias_init: float = 0.02
-    accel_noise: float = 0.3
-    accel_gate: float = 2.0
-    mag_noise: float = 1.0
-    update_hz: float = 100.0
-    rest_gyro: float = 0.01
-    rest_s: float = 0.25
-
-    def __post_init__(self) -> None:
-        for name in ("gyro_noise", "gyro_bias_init", "accel_noise", "accel_gate", "mag_noise", "update_hz", "rest_gyro"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"imu {name}: must be a finite number > 0, got {v!r}")
-        for name in ("gyro_bias_walk", "rest_s"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ConfigError(f"imu {name}: must be a finite number >= 0, got {v!r}")
 
 
 # ---------------------------------------------------------------------------- rotation helpers

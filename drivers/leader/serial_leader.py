@@ -24,14 +24,14 @@ from typing import Any
 
 import numpy as np
 
-from copilot.config import LeaderConfig
 from copilot.devices import Leader
 from copilot.errors import ConfigError, CopilotError, DeviceError, DeviceTimeout, ProtocolError
 from copilot.kinematics import RobotModel
 from copilot.messages import LeaderCommand, LeaderState
 from copilot.realtime import helper_thread
 from drivers.leader.calibration import Calibration, EncoderMap, check_calibration
-from drivers.leader.imu import ImuNoise, OrientationEKF, yaw_of
+from drivers.leader.config import SerialLeaderConfig
+from drivers.leader.imu import OrientationEKF, yaw_of
 from drivers.leader.link import PORT_ERRORS, Link, open_link, serial_port
 from drivers.leader.protocol import (
     CommandFrame,
@@ -48,25 +48,10 @@ from drivers.leader.protocol import (
     encode_frame,
 )
 
-__all__ = ["SerialLeader", "imu_noise_of"]
+__all__ = ["SerialLeader"]
 
 _STALL_S = 0.25  # no state frame for this long on an open port: ask for the stream again
 _IMU_OK, _MAG_OK = int(Status.IMU_OK), int(Status.MAG_OK)  # plain ints: IntFlag arithmetic is slow
-
-
-def imu_noise_of(cfg: LeaderConfig) -> ImuNoise:
-    """The orientation filter's noise model from the leader config."""
-    return ImuNoise(
-        gyro_noise=cfg.imu_gyro_noise,
-        gyro_bias_walk=cfg.imu_gyro_bias_walk,
-        gyro_bias_init=cfg.imu_gyro_bias_init,
-        accel_noise=cfg.imu_accel_noise,
-        accel_gate=cfg.imu_accel_gate,
-        mag_noise=cfg.imu_mag_noise,
-        update_hz=cfg.imu_update_hz,
-        rest_gyro=cfg.imu_rest_gyro,
-        rest_s=cfg.imu_rest_s,
-    )
 
 
 class _Velocity:
@@ -119,7 +104,7 @@ class SerialLeader(Leader):
     def __init__(
         self,
         model: RobotModel,
-        config: LeaderConfig,
+        config: SerialLeaderConfig,
         calibration: Calibration,
         *,
         port: str | None = None,
@@ -129,11 +114,13 @@ class SerialLeader(Leader):
         super().__init__()
         self.dof = model.dof
         if config.joints != model.dof:
-            raise ConfigError(f"[leader] per-joint settings describe {config.joints} joints, the leader URDF has {model.dof}")
+            raise ConfigError(
+                f"[leader.serial] per-joint settings describe {config.joints} joints, the leader URDF has {model.dof}"
+            )
         check_calibration(calibration, joints=model.dof, source="leader calibration")
         self.url = port or config.port
         if not self.url and opener is None:
-            raise ConfigError("[leader] port: required for the serial leader (a device path or pyserial URL)")
+            raise ConfigError("[leader.serial] port: required for the serial leader (a device path or pyserial URL)")
         self.cfg = config
         self.calibration = calibration
         self._opener = opener or partial(serial_port, self.url, config.baudrate)
@@ -148,7 +135,7 @@ class SerialLeader(Leader):
         self._cmd_buf[4] = self._limits
         mag_ref = calibration.mag_reference if config.use_magnetometer else None
         self.ekf = OrientationEKF(
-            imu_noise_of(config), alignment=calibration.imu_alignment, mag_reference=mag_ref, gyro_bias=calibration.gyro_bias
+            config.imu, alignment=calibration.imu_alignment, mag_reference=mag_ref, gyro_bias=calibration.gyro_bias
         )
         self._velocity = _Velocity(self.dof, config.velocity_window)
         self._decoder = StreamDecoder()

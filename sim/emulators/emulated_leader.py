@@ -15,11 +15,12 @@ import os
 from typing import Any
 
 from copilot.child import start_off_loop
-from copilot.config import CopilotConfig, LeaderConfig
+from copilot.config import CopilotConfig
 from copilot.devices import Leader
 from copilot.kinematics import RobotModel
 from copilot.messages import LeaderCommand, LeaderState
 from drivers.leader.calibration import Calibration, load_calibration, record_calibration
+from drivers.leader.config import SerialLeaderConfig, serial_settings
 from drivers.leader.serial_leader import SerialLeader
 from sim.emulators.leader import EmulatorConfig, LeaderEmulator, fault_profile
 from sim.emulators.leader_process import EmulatorProcess
@@ -47,7 +48,7 @@ class EmulatedLeader(Leader):
     def __init__(
         self,
         model: RobotModel,
-        config: LeaderConfig,
+        config: SerialLeaderConfig,
         emulator: LeaderEmulator | EmulatorProcess,
         calibration: Calibration | None = None,
     ) -> None:
@@ -127,7 +128,7 @@ def emulated_leader(
         process: run the emulator in a process of its own (the operator is pickled into it and
             kept in step with this one's ``engaged`` and ``gripper``).
     """
-    lc = cfg.leader
+    lc = serial_settings(cfg.leader)  # the emulated device is a serial leader ([leader.serial])
     if lc.calibration and calibration is None:
         calibration = load_calibration(lc.calibration, joints=model.dof)
     emu_cfg = EmulatorConfig.for_leader(lc, faults=fault_profile(faults), seed=seed)

@@ -43,11 +43,11 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from copilot.config import LeaderConfig
 from copilot.errors import ConfigError, DeviceError
 from copilot.kinematics import RobotModel
 from copilot.realtime import as_helper
 from copilot.timing import PeriodicTimer
+from drivers.leader.config import SerialLeaderConfig
 from drivers.leader.imu import GRAVITY
 from drivers.leader.protocol import (
     CommandFrame,
@@ -231,7 +231,7 @@ class EmulatorConfig:
         device_id: serial number reported in INFO.
         firmware: firmware version reported in INFO.
         heartbeat_ms: torques drop after this long without a valid command [ms].
-        counts_per_rev, gear_ratio, joint_signs: encoder geometry per joint (as in LeaderConfig).
+        counts_per_rev, gear_ratio, joint_signs: encoder geometry per joint (as in SerialLeaderConfig).
         encoder_offsets: (n,) raw counts at joint angle 0; None draws them from ``seed`` (absolute
             encoders are mounted at arbitrary zeros).
         friction_coulomb: (n,) the joints' Coulomb friction [N m].
@@ -277,7 +277,7 @@ class EmulatorConfig:
             raise ConfigError("heartbeat_ms must be >= 1 and substep_s > 0")
 
     @staticmethod
-    def for_leader(cfg: LeaderConfig, **overrides: object) -> EmulatorConfig:
+    def for_leader(cfg: SerialLeaderConfig, **overrides: object) -> EmulatorConfig:
         """The device that ``cfg`` describes: same encoders, friction, and reference pose."""
         base: dict[str, object] = {
             "counts_per_rev": cfg.counts_per_rev,
@@ -285,7 +285,7 @@ class EmulatorConfig:
             "joint_signs": cfg.joint_signs,
             "friction_coulomb": cfg.friction_coulomb,
             "friction_viscous": cfg.friction_viscous,
-            "reference_pose": cfg.reference_pose or cfg.home,
+            "reference_pose": cfg.reference,
         }
         base.update(overrides)
         return EmulatorConfig(**base)  # type: ignore[arg-type]
