@@ -152,6 +152,22 @@ class LeaderConfig:
     serial: Any = None
     can: Any = None
 
+    # Where the device keys of files written before the sections (session 6) went.
+    MOVED_KEYS: ClassVar[dict[str, str]] = {
+        **{k: f"[leader.serial] {k}" for k in ("port", "baudrate", "calibration", "counts_per_rev", "velocity_window")},
+        **{k: f"[leader.serial] {k}" for k in ("connect_timeout_s", "reconnect_interval_s", "use_magnetometer")},
+        **{
+            k: f"[leader.serial] {k} (or [leader.can] {k})"
+            for k in ("reference_pose", "gear_ratio", "joint_signs", "torque_limits")
+            + ("friction_coulomb", "friction_viscous", "friction_smoothing")
+        },
+        **{f"imu_{k}": f"[leader.serial.imu] {k}" for k in ("gyro_noise", "gyro_bias_walk", "gyro_bias_init")},
+        **{f"imu_{k}": f"[leader.serial.imu] {k}" for k in ("accel_noise", "accel_gate", "mag_noise")},
+        **{f"imu_{k}": f"[leader.serial.imu] {k}" for k in ("update_hz", "rest_gyro", "rest_s")},
+        **{f"can_{k}": f"[leader.can.bus] {k}" for k in ("interface", "channel", "bitrate", "host_id", "id_bits")},
+        **{f"can_{k}": f"[leader.can] {k}" for k in ("motor_ids", "motors", "offsets")},
+    }
+
     def __post_init__(self) -> None:
         if not self.driver:
             raise ConfigError("driver: must not be empty")
@@ -607,6 +623,9 @@ def section_from_table(cls: type, data: dict[str, Any], where: str) -> Any:
     # A field with "from" metadata is filled in from elsewhere in the file, not a key of this table.
     names = [f.name for f in dataclasses.fields(cls) if "from" not in f.metadata]
     unknown = sorted(set(data) - set(names))
+    moved: dict[str, str] = getattr(cls, "MOVED_KEYS", {})
+    if unknown and unknown[0] in moved:
+        raise ConfigError(f"{where}{unknown[0]}: moved to {moved[unknown[0]]}")
     if unknown:
         raise ConfigError(f"{where}{unknown[0]}: unknown key; valid keys: {', '.join(names)}")
     kwargs = {k: _convert(v, hints[k], f"{where}{k}") for k, v in data.items()}
