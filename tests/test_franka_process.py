@@ -441,7 +441,7 @@ def test_gripper_process_must_be_a_boolean(tmp_path: Path) -> None:
     assert FrankaConfig().gripper_process and load_config(ROOT / "configs" / "panda.toml").follower.franka.gripper
     p = tmp_path / "setup.toml"
     p.write_text("[follower.franka]\ngripper_process = 1\n")
-    with pytest.raises(ConfigError, match="franka.gripper_process: must be true or false"):
+    with pytest.raises(ConfigError, match=r"\[follower.franka\] gripper_process: must be true or false"):
         load_config(p)
 
 
@@ -476,5 +476,5 @@ def test_the_factory_picks_the_rt_process_for_named_backends() -> None:
 def test_rt_process_must_be_a_boolean(tmp_path: Path) -> None:
     p = tmp_path / "setup.toml"
     p.write_text('[follower.franka]\nrt_process = "yes"\n')
-    with pytest.raises(ConfigError, match="franka.rt_process: must be true or false"):
+    with pytest.raises(ConfigError, match=r"\[follower.franka\] rt_process: must be true or false"):
         load_config(p)
