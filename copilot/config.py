@@ -67,7 +67,6 @@ FOLLOWER_SECTIONS: dict[str, str] = {
     "franka": "drivers.franka.config:FrankaConfig",
     "can": "drivers.can_motors.arm:CanArmConfig",
 }
-FOLLOWER_DRIVER_TABLES: dict[str, str] = {"franka": "franka", "can": "can"}
 
 
 class DeviceSection:
@@ -207,7 +206,7 @@ class FollowerConfig:
         if not self.driver or not self.urdf or not self.ee_frame:
             raise ConfigError("driver, urdf and ee_frame must not be empty")
         _vector("home", self.home)
-        _resolve_sections(self, "follower", FOLLOWER_SECTIONS, FOLLOWER_DRIVER_TABLES.get(self.driver))
+        _resolve_sections(self, "follower", FOLLOWER_SECTIONS, self.driver if self.driver in FOLLOWER_SECTIONS else None)
 
 
 @dataclass(frozen=True, kw_only=True)

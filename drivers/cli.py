@@ -46,7 +46,7 @@ def _leader_config(path: str | None) -> Any:
 
 
 def _serial_section(lc: Any) -> Any:
-    from drivers.leader.config import serial_settings
+    from drivers.leader.config import serial_settings  # pyserial-free, but only when a command runs
 
     return serial_settings(lc)
 

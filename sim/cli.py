@@ -78,13 +78,14 @@ def _experiment(args: argparse.Namespace) -> int:
     from copilot.cliargs import writable_dir
 
     writable_dir(args.out or f"runs/experiment-{args.task}-{args.seed}", "--out", create=False)
+    mode, check = _recipe(args)
     train = TrainSettings(
         steps=args.train_steps,
         finetune_steps=args.finetune_steps,
         batch_size=args.batch_size,
         sizes=_sizes(args),
-        clip_share_mode=_recipe(args)[0],
-        holdout_check=_recipe(args)[1],
+        clip_share_mode=mode,
+        holdout_check=check,
     )
     cfg = ExperimentConfig(
         task=args.task,

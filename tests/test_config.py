@@ -145,7 +145,7 @@ def test_the_core_configuration_imports_no_driver_unless_one_is_chosen() -> None
 
 def test_a_leader_key_from_before_the_device_sections_says_where_it_went(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"\[leader\] port: moved to \[leader.serial\] port"):
-        load_config(write(tmp_path, '[leader]\ndriver = "serial"\nport = "/dev/ttyACM0"\n'))
+        load_config(write(tmp_path, '[leader]\ndriver = "serial"\nport = "leader-port"\n'))
     with pytest.raises(ConfigError, match=r"\[leader\] can_motor_ids: moved to \[leader.can\] motor_ids"):
         load_config(write(tmp_path, "[leader]\ncan_motor_ids = [1, 2, 3]\n"))
     with pytest.raises(ConfigError, match=r"\[leader\] imu_rest_s: moved to \[leader.serial.imu\] rest_s"):

@@ -87,6 +87,23 @@ def steps_ok(c: Controller, cmds: list) -> tuple[float, float]:
     return float(dq.max(initial=0.0)), float(np.linalg.norm(np.diff(ee, axis=0), axis=1).max(initial=0.0) * 1e3)
 
 
+def realtime(policy: Policy) -> Controller:
+    """A controller on the monotonic clock with the simulated leader and the kinematic Panda."""
+    from copilot.clock import MONOTONIC
+
+    cfg = CopilotConfig()
+    lm, fm = robot("leader"), robot("panda")
+    return Controller(
+        cfg,
+        leader=SimLeader(lm, ScriptedHand(), np.asarray(cfg.leader.home)),
+        follower=KinematicFollower(fm, cfg.follower.home),
+        leader_model=lm,
+        follower_model=fm,
+        policy=policy,
+        clock=MONOTONIC,
+    )
+
+
 def test_starts_in_hold_and_resume_enters_teleop() -> None:
     async def main() -> None:
         c, *_ = make()
@@ -345,38 +362,14 @@ def test_policy_background_services_run_beside_the_loops() -> None:
 
             return [watch()]
 
-    from copilot.clock import MONOTONIC
-
-    cfg = CopilotConfig()
-    lm, fm = robot("leader"), robot("panda")
-    c = Controller(
-        cfg,
-        leader=SimLeader(lm, ScriptedHand(), np.asarray(cfg.leader.home)),
-        follower=KinematicFollower(fm, cfg.follower.home),
-        leader_model=lm,
-        follower_model=fm,
-        policy=ServicePolicy(),
-        clock=MONOTONIC,
-    )
+    c = realtime(ServicePolicy())
     asyncio.run(c.run(0.2))
     assert seen == ["started", "stopped"]
 
 
 def test_apply_waits_for_the_loop_and_returns_its_refusals() -> None:
     """``apply`` returns once the running loop applied a command: the refusal, or nothing."""
-    from copilot.clock import MONOTONIC
-
-    cfg = CopilotConfig()
-    lm, fm = robot("leader"), robot("panda")
-    c = Controller(
-        cfg,
-        leader=SimLeader(lm, ScriptedHand(), np.asarray(cfg.leader.home)),
-        follower=KinematicFollower(fm, cfg.follower.home),
-        leader_model=lm,
-        follower_model=fm,
-        policy=make_policy("replay"),
-        clock=MONOTONIC,
-    )
+    c = realtime(make_policy("replay"))
 
     async def main() -> None:
         run = asyncio.create_task(c.run())
