@@ -88,11 +88,16 @@ class HandConfig:
         fine_range: fine work farther than this from its goal starts the phase over [m].
         resume_range: a takeover starts from the earliest step of the phase within this of where
             the scene is (a local correction), when the scene is at none of them [m].
-        dwell_s: a person's pause at each waypoint reached, to check it before the next step [s]
-            (after the waypoint's own dwell; the hand holds still meanwhile, and the step is
-            judged again after it, once).
-        grab_s: after taking hold of the handle (a takeover, the start of a demo) the hand stays
-            still this long: the time a person spends getting a grip and their bearings [s].
+        dwell_s: after each waypoint reached (and its own dwell), the person checks the step
+            while going on to the next one slowly: for this long the hand moves at no more than
+            ``check_speed`` of its top speed [s]. Not a dead stop: a hold teaches the policy
+            "in this state, stay" for a whole chunk, and the policy then stalls there (measured,
+            docs/experiment.md).
+        grab_s: after taking hold of the handle (a takeover, the start of a demo) the hand starts
+            as slowly, for this long: the time a person spends getting a grip and their
+            bearings [s].
+        check_speed: the fraction of ``max_speed`` (and ``max_yaw_rate``) the hand keeps to while
+            it checks a step or gets its grip [-].
     """
 
     reaction_s: float = 0.15
@@ -119,6 +124,7 @@ class HandConfig:
     resume_range: float = 0.04
     dwell_s: float = 0.0
     grab_s: float = 0.0
+    check_speed: float = 0.3
 
     def __post_init__(self) -> None:
         for name in (
@@ -137,6 +143,7 @@ class HandConfig:
             "coarse_alpha",
             "fine_range",
             "resume_range",
+            "check_speed",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -155,6 +162,8 @@ class HandConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"HandConfig.{name} must be a finite number >= 0, got {v!r}")
+        if self.check_speed > 1:
+            raise ConfigError(f"HandConfig.check_speed is a fraction of max_speed in (0, 1], got {self.check_speed!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -187,9 +196,10 @@ def _profiles() -> dict[str, OperatorProfile]:
     )
     # A person on the small leader, calibrated to the paper's collection times (can: 501.7 s for
     # 20 demonstrations, 25 s each; square: 713.7 s, 36 s each; docs/experiment.md): reaching at a
-    # third of the scripted hand's speed and acceleration, a teleoperation reaction of 0.35 s, a
-    # pause to check each step, 0.8 s to get a grip on the handle after taking over, and 0.6 s
-    # from seeing that the policy is going wrong to pressing the key.
+    # third of the scripted hand's speed and acceleration, a teleoperation reaction of 0.35 s, 2 s
+    # of moving on at a quarter speed while checking each step, 1 s as slow while getting a grip on
+    # the handle after taking over, and 0.6 s from seeing that the policy is going wrong to
+    # pressing the key.
     human = OperatorProfile(
         name="human",
         hand=HandConfig(
@@ -201,8 +211,9 @@ def _profiles() -> dict[str, OperatorProfile]:
             max_yaw_rate=0.6,
             grip_s=0.8,
             retry_s=10.0,
-            dwell_s=0.8,
-            grab_s=0.8,
+            dwell_s=2.0,
+            grab_s=1.0,
+            check_speed=0.25,
         ),
         gate=GateConfig(phase_s=24.0, idle_s=4.0, idle_speed=0.003, grace_s=1.5, settle_s=0.5, give_up_s=45.0, notice_s=0.6),
         time_scale=3.0,
@@ -390,8 +401,7 @@ class ScriptedOperator(OperatorModel):
         self._last_t: float | None = None
         self._next_decision = 0.0
         self._grab: FloatArray | None = None  # handle position to grab at the next sample
-        self._still_until = 0.0  # the hand holds still until then (getting a grip, checking a step) [s]
-        self._checked: tuple[str, int] | None = None  # the (phase, step) the person paused to check
+        self._careful_until = 0.0  # the hand moves slowly until then (getting a grip, checking a step) [s]
         self._target_vel = np.zeros(3)  # hand velocity the person means [m/s]
         self._motions: deque[tuple[float, FloatArray]] = deque()  # (t, intent): the efference copy
         self._target_omega = 0.0  # wrist yaw rate meant [rad/s]
@@ -442,7 +452,7 @@ class ScriptedOperator(OperatorModel):
         if self._grab is None:
             self._grab = np.array(handle, dtype=np.float64)
             self._intent = self._grab - noise  # the hand closes on the handle without moving it
-            self._still_until = t_s + self.cfg.grab_s
+            self._careful_until = t_s + self.cfg.grab_s
         if t_s + 1e-12 >= self._next_decision:
             self._decide(t_s)
             self._next_decision = t_s + 1.0 / self.cfg.decision_hz
@@ -459,12 +469,6 @@ class ScriptedOperator(OperatorModel):
     # ------------------------------------------------------------------ the person's loop
     def _decide(self, t_s: float) -> None:
         p = self.perceive(t_s)
-        if t_s < self._still_until:
-            # Still getting a grip: the hand holds (and keeps the trigger where it is).
-            self._target_vel = np.zeros(3)
-            self._target_omega = 0.0
-            self._gripper_goal = self.trigger
-            return
         plan = p.plan
         if plan.key != self.key:
             # Taking over in the middle of a phase, a person carries on from where the follower
@@ -515,31 +519,24 @@ class ScriptedOperator(OperatorModel):
         dist = float(np.linalg.norm(gap + sd * self._misjudge))
         v = c.gain * (self.alignment.T @ seen_err)
         speed = float(np.linalg.norm(v))
-        if speed > c.max_speed:
-            v *= c.max_speed / speed
-            speed = c.max_speed
+        careful = c.check_speed if t_s < self._careful_until else 1.0
+        if speed > careful * c.max_speed:
+            v *= careful * c.max_speed / speed
+            speed = careful * c.max_speed
         v = v + c.motor_noise * speed * self.rng.standard_normal(3)
         self._target_vel = v
         yaw_err = 0.0 if wp.yaw is None else wrap_angle(wp.yaw - p.closing_yaw, math.pi)
-        self._target_omega = float(np.clip(c.yaw_gain * yaw_err, -c.max_yaw_rate, c.max_yaw_rate))
+        top_yaw = careful * c.max_yaw_rate
+        self._target_omega = float(np.clip(c.yaw_gain * yaw_err, -top_yaw, top_yaw))
         # The trigger goes where the waypoint wants it.
         reached = dist <= wp.tol and abs(yaw_err) <= c.yaw_tol and abs(self.trigger - wp.gripper) < 0.02
         if reached:
             if self._reached_at is None:
                 self._reached_at = t_s
             if t_s - self._reached_at >= wp.dwell_s and self.cursor < n - 1:
-                if c.dwell_s > 0 and self._checked != (self.key, self.cursor):
-                    # A person stops to check the step before the next one: the hand holds still
-                    # meanwhile (its tremor and drift go on), and the step is judged again after.
-                    # Once checked, the next time it is reached goes on at once: requiring the
-                    # pause itself within a 0.6 mm alignment kept a slow hand hunting for minutes.
-                    self._checked = (self.key, self.cursor)
-                    self._still_until = t_s + c.dwell_s
-                    self._target_vel = np.zeros(3)
-                    self._target_omega = 0.0
-                    return
                 self.cursor += 1
                 self._reached_at, self._wp_since = None, t_s
+                self._careful_until = t_s + c.dwell_s  # checking the step just done, moving on slowly
                 self.trace.append((t_s, plan.key, self.cursor))
         else:
             self._reached_at = None
