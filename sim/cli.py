@@ -180,12 +180,10 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     ex.add_argument(
         "--operator",
         choices=["fast", "human"],
-        # Back to fast after can seed 0: the human hand's dead-still pauses make every policy
-        # stall (docs/experiment.md, "Evaluation runs"); human is the default again once mended.
-        default="fast",
-        help="the scripted operator: fast (a deft hand, ~8 s a can demo) or human (calibrated to the "
-        "paper's people: ~25 s a can demo, a reaction delay before each takeover; its policies stall "
-        "for now, docs/experiment.md) (default: %(default)s)",
+        default="human",
+        help="the scripted operator: human (calibrated to the paper's people: ~25 s a can demo, a "
+        "reaction delay before each takeover; docs/experiment.md) or fast (a deft hand, ~8 s a can "
+        "demo) (default: %(default)s)",
     )
     ex.add_argument(
         "--clip-share-mode",
