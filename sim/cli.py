@@ -2,7 +2,7 @@
 
     copilot experiment --task can --warmup 20 --added 20 --rollouts 50 --seed 0 --out runs/can
     copilot experiment alpha --out runs/alpha
-    copilot experiment report results/ [--json] [--png FILE] [--interval bootstrap|wilson]
+    copilot experiment report results/ [--json] [--png FILE] [--readme FILE] [--interval bootstrap|wilson]
 
 Registering is cheap: :mod:`sim.experiment` (MuJoCo, torch) is imported only when a command runs.
 """
@@ -44,7 +44,7 @@ def _recipe(args: argparse.Namespace) -> tuple[str, bool]:
 def _experiment(args: argparse.Namespace) -> int:
     import os
 
-    if args.study == "report" or args.dir is not None or args.json or args.png or args.interval:
+    if args.study == "report" or args.dir is not None or args.json or args.png or args.readme or args.interval:
         from sim.report import command_from_args
 
         return command_from_args(args)
@@ -146,6 +146,12 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     ex.add_argument("dir", nargs="?", metavar="DIR", help="report: the folder searched for results.json")
     ex.add_argument("--json", action="store_true", help="report: print one JSON object instead of the tables")
     ex.add_argument("--png", default=None, metavar="FILE", help="report: draw the figure (needs the [plot] extra)")
+    ex.add_argument(
+        "--readme",
+        default=None,
+        metavar="FILE",
+        help="report: rewrite FILE's section between its experiment-report markers from the results (with --png, the figure too)",
+    )
     ex.add_argument(
         "--interval",
         choices=["bootstrap", "wilson"],

@@ -575,13 +575,28 @@ def plot_report(report: Mapping[str, Any], path: str | Path) -> Path:
 
 
 # ------------------------------------------------------------------------------------- the CLI
-def report_command(root: str | Path, *, as_json: bool = False, png: str | Path | None = None, interval: str = "bootstrap") -> int:
-    """``copilot experiment report``: print the tables (or the JSON), optionally draw the figure."""
+def report_command(
+    root: str | Path,
+    *,
+    as_json: bool = False,
+    png: str | Path | None = None,
+    interval: str = "bootstrap",
+    readme: str | Path | None = None,
+) -> int:
+    """``copilot experiment report``: print the tables (or the JSON), optionally draw the figure and
+    rewrite the README's generated section (:mod:`sim.report_readme`)."""
     loaded = load_results(root, warn=lambda s: print(f"copilot: warning: {s}", file=sys.stderr))
     report = build_report(loaded, interval)
     if png is not None:
         written = plot_report(report, png)
         print(f"wrote {written}", file=sys.stderr)
+    if readme is not None:
+        import os
+
+        from sim.report_readme import format_markdown, update_readme
+
+        figure = None if png is None else Path(os.path.relpath(Path(png).resolve(), Path(readme).resolve().parent)).as_posix()
+        print(f"wrote {update_readme(readme, format_markdown(report, figure))}", file=sys.stderr)
     if as_json:
         print(json.dumps(report, indent=2, allow_nan=False))
     else:
@@ -591,11 +606,11 @@ def report_command(root: str | Path, *, as_json: bool = False, png: str | Path |
 
 def command_from_args(args: Any) -> int:
     """The ``copilot experiment`` namespace's report (``study == "report"``); :class:`ConfigError` on misuse."""
-    usage = "copilot experiment report DIR [--json] [--png FILE] [--interval bootstrap|wilson]"
+    usage = "copilot experiment report DIR [--json] [--png FILE] [--readme FILE] [--interval bootstrap|wilson]"
     if args.study != "report":
-        raise ConfigError(f"DIR, --json, --png and --interval belong to the report: {usage}")
+        raise ConfigError(f"DIR, --json, --png, --readme and --interval belong to the report: {usage}")
     if args.dir is None:
         raise ConfigError(f"copilot experiment report needs DIR: {usage}")
     if args.task is not None:
         raise ConfigError(f"copilot experiment report takes no --task (it reports every task under DIR): {usage}")
-    return report_command(args.dir, as_json=args.json, png=args.png, interval=args.interval or "bootstrap")
+    return report_command(args.dir, as_json=args.json, png=args.png, interval=args.interval or "bootstrap", readme=args.readme)
