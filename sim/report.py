@@ -58,6 +58,7 @@ __all__ = [
     "load_results",
     "load_run",
     "plot_report",
+    "policy_labels",
     "report_command",
     "wilson_interval",
 ]
@@ -439,7 +440,7 @@ def format_report(report: Mapping[str, Any], width: int = 140) -> str:
     t1.add_column("Num of Traj")
     for head in ("Base S1", "Base S2", "Base Total", "Proposed S1", "Proposed S2", "Proposed Total"):
         t1.add_column(head, justify="right")
-    labels = _labels(list(report["tasks"].values()))
+    labels = policy_labels(list(report["tasks"].values()))
     t3 = Table(
         title="Data collection time (s), mean over seeds (paper's Table III)",
         min_width=72,
@@ -490,7 +491,7 @@ def format_report(report: Mapping[str, Any], width: int = 140) -> str:
     return buf.getvalue()
 
 
-def _labels(tasks: Sequence[Mapping[str, Any]]) -> dict[str, str]:
+def policy_labels(tasks: Sequence[Mapping[str, Any]]) -> dict[str, str]:
     """The paper's names, base(20) and base(40), where every task ran the same protocol."""
     warm = {t["warmup"] for t in tasks}
     full = {t["warmup"] + t["added"] if t["warmup"] is not None and t["added"] is not None else None for t in tasks}
@@ -517,7 +518,7 @@ def plot_report(report: Mapping[str, Any], path: str | Path) -> Path:
         raise ConfigError("--png needs matplotlib: pip install 'copilot[plot]'") from exc
     keys = list(report["tasks"])
     tasks = [report["tasks"][k] for k in keys]
-    labels = _labels(tasks)
+    labels = policy_labels(tasks)
     x = np.arange(len(keys), dtype=float)
     fig, (left, right) = plt.subplots(1, 2, figsize=(max(9.0, 2.6 * len(keys) + 4.0), 4.2))
     width = 0.26
@@ -591,12 +592,9 @@ def report_command(
         written = plot_report(report, png)
         print(f"wrote {written}", file=sys.stderr)
     if readme is not None:
-        import os
+        from sim.report_readme import write_section
 
-        from sim.report_readme import format_markdown, update_readme
-
-        figure = None if png is None else Path(os.path.relpath(Path(png).resolve(), Path(readme).resolve().parent)).as_posix()
-        print(f"wrote {update_readme(readme, format_markdown(report, figure))}", file=sys.stderr)
+        print(f"wrote {write_section(readme, report, png)}", file=sys.stderr)
     if as_json:
         print(json.dumps(report, indent=2, allow_nan=False))
     else:
