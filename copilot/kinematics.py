@@ -437,6 +437,7 @@ class RobotModel:
         self._work = np.zeros(compiled.work_size(self._model.njoints - 1, n))
         self._no_starts = np.empty((0, n))
         self._fk_q = np.empty(n)
+        self._fk_r = np.empty((3, 3))  # fk_position's scratch rotation
         self._sampling = self.limits.sampling_bounds()
         self._opt_cache: dict[int, tuple[FloatArray, IKOptions]] = {}
         self.ik_backend = "compiled"
@@ -522,12 +523,19 @@ class RobotModel:
             raise KinematicsError(f"{self.name}: expected {self.dof} joint values, got shape {a.shape}")
         return a
 
+    def _fk_input(self, q: ArrayLike) -> FloatArray:
+        """``q`` copied into the compiled FK's own contiguous input buffer (shape checked)."""
+        # The per-tick caller hands a float64 (n,) array: one check instead of _q's asarray.
+        if not (type(q) is np.ndarray and q.shape == self._fk_q.shape):
+            q = self._q(q)
+        self._fk_q[...] = q
+        return self._fk_q
+
     def fk(self, q: ArrayLike) -> Pose:
         """End-effector pose in the base frame at joints ``q``."""
         if self._chain is not None:
-            self._fk_q[...] = self._q(q)
             p, r = np.empty(3), np.empty((3, 3))
-            self._kc.fk_into(self._chain.chain, self._chain.topo, self._fk_q, p, r)
+            self._kc.fk_into(self._chain.chain, self._chain.topo, self._fk_input(q), p, r)
             p.setflags(write=False)
             r.setflags(write=False)
             return Pose(p, r)
@@ -535,6 +543,19 @@ class RobotModel:
         pin.forwardKinematics(self._model, self._data, qp)
         m = pin.updateFramePlacement(self._model, self._data, self._fid)
         return Pose.of(m.translation, m.rotation)
+
+    def fk_position(self, q: ArrayLike) -> FloatArray:
+        """End-effector origin (3,) in the base frame at joints ``q`` [m], read-only.
+
+        :meth:`fk` without the rotation handed out: a leader that measures its handle's orientation
+        with an IMU needs only this on every tick.
+        """
+        if self._chain is not None:
+            p = np.empty(3)
+            self._kc.fk_into(self._chain.chain, self._chain.topo, self._fk_input(q), p, self._fk_r)
+            p.setflags(write=False)
+            return p
+        return self.fk(q).position
 
     def frame_pose(self, q: ArrayLike, frame: str) -> Pose:
         """Pose of any frame of the model at joints ``q``."""
@@ -649,65 +670,78 @@ class RobotModel:
         seed: int,
     ) -> IKResult:
         """:meth:`_solve` in compiled code: one call for the warm-started attempt and each batch of
-        restarts (their random starts are drawn here, the same stream as the Pinocchio solver's)."""
-        n = self.dof
-        q0a = np.asarray(q0, dtype=np.float64)
-        if q0a.shape != (n,):
-            raise KinematicsError(f"{self.name}: expected {n} joint values, got shape {q0a.shape}")
+        restarts (their random starts are drawn here, the same stream as the Pinocchio solver's).
+
+        This runs twice a control tick (teleop and mirror), so the common case, a tracking solve
+        without restarts, costs a few attribute lookups and copies around the one compiled call.
+        """
         if p_t.shape != (3,) or (r_t is not None and r_t.shape != (3, 3)):
             raise KinematicsError(f"{self.name}: IK target must be a finite (3,) position and (3, 3) rotation, got {p_t} / {r_t}")
+        vec_q = self._vec_q
+        if not (type(q0) is np.ndarray and q0.shape == vec_q.shape):
+            q0 = self._q(q0)
         cached = self._opt_cache.get(id(opts))
-        if cached is None:
-            if len(self._opt_cache) > 16:
-                self._opt_cache.clear()
-            o = opts
-            vec_o = self._kc.opt_vector(
-                o.pos_weight,
-                o.rot_weight,
-                o.pos_tol,
-                o.rot_tol,
-                o.damping,
-                o.singular_damping,
-                o.singular_threshold,
-                o.max_step,
-                o.posture_gain,
-                o.posture_step,
-                o.stall_iters,
-                o.max_iters,
-                o.restart_candidates,
-            )
-            cached = self._opt_cache[id(opts)] = (vec_o, opts)  # keeps opts alive: its id stays unique
-        opt = cached[0]
-        # The compiled backend is chosen only once its chain is built (_setup_backend).
-        vec, state, chain = self._vec, self._state, cast("CompiledChain", self._chain)
+        opt = cached[0] if cached is not None else self._opt_vector(opts)
         self._vec_p[...] = p_t
         full = r_t is not None
         if full:
             self._vec_r[...] = r_t
-        self._vec_q[...] = q0a
+        vec_q[...] = q0
         budget = iter_budget if iter_budget is not None else opts.max_iters * (1 + restarts)
-        q = np.empty(n)
+        q = np.empty(self.dof)
+        # The compiled backend is chosen only once its chain is built (_setup_backend).
+        chain = cast("CompiledChain", self._chain)
         status, converged, pos_err, rot_err, iters, _ = self._kc.solve(
-            chain.chain, chain.topo, chain.lim, opt, vec, full, True, self._no_starts, budget, q, state, self._work
+            chain.chain, chain.topo, chain.lim, opt, self._vec, full, True, self._no_starts, budget, q, self._state, self._work
         )
         if status:
             if status == 1:
                 raise KinematicsError(f"{self.name}: IK target must be finite, got {p_t} / {r_t}")
-            raise KinematicsError(f"{self.name}: IK warm start must be finite, got {q0a}")
+            raise KinematicsError(f"{self.name}: IK warm start must be finite, got {q0}")
         if restarts > 0 and not converged and iters < budget:
-            rng = np.random.default_rng(seed)
-            lo, hi = self._sampling
-            done = 0
-            while not converged and done < restarts and iters < budget:
-                # Row by row the same draws as one random_q() per candidate.
-                rows = min(restarts - done, _RESTART_BATCH) * opts.restart_candidates
-                starts = rng.uniform(lo, hi, size=(rows, n))
-                _, converged, pos_err, rot_err, iters, used = self._kc.solve(
-                    chain.chain, chain.topo, chain.lim, opt, vec, full, False, starts, budget, q, state, self._work
-                )
-                done += used
+            converged, pos_err, rot_err, iters = self._restarts_compiled(opt, full, opts, restarts, budget, seed, q, iters)
         q.setflags(write=False)
         return IKResult(q, converged, pos_err, rot_err, iters)
+
+    def _opt_vector(self, o: IKOptions) -> FloatArray:
+        """The compiled solver's option vector for ``o``, cached by the options object's identity."""
+        if len(self._opt_cache) > 16:
+            self._opt_cache.clear()
+        vec_o: FloatArray = self._kc.opt_vector(
+            o.pos_weight,
+            o.rot_weight,
+            o.pos_tol,
+            o.rot_tol,
+            o.damping,
+            o.singular_damping,
+            o.singular_threshold,
+            o.max_step,
+            o.posture_gain,
+            o.posture_step,
+            o.stall_iters,
+            o.max_iters,
+            o.restart_candidates,
+        )
+        self._opt_cache[id(o)] = (vec_o, o)  # keeps o alive: its id stays unique
+        return vec_o
+
+    def _restarts_compiled(
+        self, opt: FloatArray, full: bool, opts: IKOptions, restarts: int, budget: int, seed: int, q: FloatArray, iters: int
+    ) -> tuple[bool, float, float, int]:
+        """The restarts after an unconverged warm-started attempt; ``q`` holds the best solution."""
+        chain = cast("CompiledChain", self._chain)
+        rng = np.random.default_rng(seed)
+        lo, hi = self._sampling
+        converged, pos_err, rot_err, done = False, 0.0, 0.0, 0
+        while not converged and done < restarts and iters < budget:
+            # Row by row the same draws as one random_q() per candidate.
+            rows = min(restarts - done, _RESTART_BATCH) * opts.restart_candidates
+            starts = rng.uniform(lo, hi, size=(rows, self.dof))
+            _, converged, pos_err, rot_err, iters, used = self._kc.solve(
+                chain.chain, chain.topo, chain.lim, opt, self._vec, full, False, starts, budget, q, self._state, self._work
+            )
+            done += used
+        return converged, pos_err, rot_err, iters
 
     def _attempt(self, p_t: FloatArray, r_t: FloatArray | None, q: FloatArray, o: IKOptions, budget: int) -> _Attempt:
         # The hot path of every control tick: few numpy calls, squared norms, in-place updates.

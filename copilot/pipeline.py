@@ -30,11 +30,14 @@ class MirrorResult:
 
     Attributes:
         ik: the leader IK solution (``ik.q`` are the joint targets [rad]).
-        handle_target: where the handle should be, in the leader base frame.
+        handle_position: (3,) where the handle should be, leader base frame [m].
+        handle_rotation: (3, 3) the handle orientation solved for, for a leader with a wrist; None
+            for a position-only leader, whose orientation nothing commands (its IMU measures it).
     """
 
     ik: IKResult
-    handle_target: Pose
+    handle_position: FloatArray
+    handle_rotation: FloatArray | None
 
 
 class KinematicPipeline:
@@ -67,10 +70,9 @@ class KinematicPipeline:
 
     def handle_pose(self, q_l: ArrayLike, imu_rotation: ArrayLike | None) -> Pose:
         """The handle's pose in the leader base frame: FK position, IMU (or FK) orientation."""
-        pose = self.leader.fk(q_l)
         if imu_rotation is None or self.leader_has_wrist:
-            return pose
-        return Pose(pose.position, np.asarray(imu_rotation, dtype=np.float64))
+            return self.leader.fk(q_l)
+        return Pose(self.leader.fk_position(q_l), np.asarray(imu_rotation, dtype=np.float64))
 
     def follower_target(self, handle: Pose) -> Pose:
         """The follower end-effector target for a handle pose (clamped to the workspace box)."""
@@ -82,17 +84,18 @@ class KinematicPipeline:
 
     def teleop(self, q_l: ArrayLike, imu_rotation: ArrayLike | None, q_f_warm: ArrayLike) -> tuple[Pose, IKResult]:
         """One teleop tick: the follower target and its IK solution."""
-        target = self.follower_target(self.handle_pose(q_l, imu_rotation))
-        return target, self.solve_follower(target, q_f_warm)
+        target = self.mapping.to_follower(self.handle_pose(q_l, imu_rotation))
+        return target, self.follower.ik(target, q_f_warm, self.follower_ik)
 
     def mirror(self, q_f: ArrayLike, q_l_warm: ArrayLike) -> MirrorResult:
         """One mirror tick: leader joint targets that put the handle where the follower is."""
-        handle = self.mapping.to_leader(self.follower.fk(q_f))
         if self.leader_has_wrist:
-            res = self.leader.ik(handle, q_l_warm, self.leader_ik)
-        else:
-            res = self.leader.ik_position(handle.position, q_l_warm, self.leader_ik)
-        return MirrorResult(res, handle)
+            handle = self.mapping.to_leader(self.follower.fk(q_f))
+            return MirrorResult(self.leader.ik(handle, q_l_warm, self.leader_ik), handle.position, handle.rotation)
+        # Position only: the follower's orientation is not mapped back (about a third of the tick).
+        x_l = self.mapping.position.to_leader(self.follower.fk_position(q_f))
+        x_l.setflags(write=False)
+        return MirrorResult(self.leader.ik_position(x_l, q_l_warm, self.leader_ik), x_l, None)
 
     def with_mapping(self, mapping: LeaderFollowerMap) -> KinematicPipeline:
         """The same pipeline with a new map (after an alpha change or a re-anchor)."""

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from copilot.kinematics import RobotModel, reference_leader_urdf
 
@@ -26,6 +27,12 @@ EXTRA_ARMS = {
     "ur10": ("ur_description/urdf/ur10_robot.urdf", "tool0"),
     "z1": ("z1_description/urdf/z1.urdf", "gripperStator"),
 }
+
+# Property tests check behaviour, not speed: Hypothesis's 200 ms deadline per example fails them on a
+# loaded 2-core machine (a mapping round trip did, beside an experiment run). In CI the examples are
+# drawn from a fixed seed, so a red run can be replayed and no run differs from the last by chance.
+settings.register_profile("copilot", deadline=None, derandomize=bool(os.environ.get("CI")))
+settings.load_profile("copilot")
 
 _CACHE: dict[str, RobotModel] = {}
 

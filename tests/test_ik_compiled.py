@@ -139,6 +139,10 @@ def test_fk_and_jacobian_match_pinocchio(name: str, mixed_dir: Path, rng: np.ran
         np.testing.assert_allclose(pose.position, pose_ref.position, rtol=0, atol=1e-10)
         np.testing.assert_allclose(pose.rotation, pose_ref.rotation, rtol=0, atol=1e-10)
         assert not pose.position.flags.writeable and not pose.rotation.flags.writeable
+        for model in (fast, ref):  # the position alone (what an IMU leader's tick asks for)
+            position = model.fk_position(q)
+            np.testing.assert_allclose(position, pose_ref.position, rtol=0, atol=1e-10)
+            assert not position.flags.writeable
 
 
 def test_log3_matches_pinocchio(rng: np.random.Generator) -> None:
@@ -296,6 +300,11 @@ def test_errors_are_the_same_on_both_backends() -> None:
             panda.ik_position([0.3, 0.0], panda.limits.middle())
         with pytest.raises(KinematicsError, match="7 joint values"):
             panda.ik(panda.fk(panda.limits.middle()), np.zeros(6))
+        for fk in (panda.fk, panda.fk_position):
+            with pytest.raises(KinematicsError, match="7 joint values"):
+                fk(np.zeros(6))
+            with pytest.raises(KinematicsError, match="7 joint values"):
+                fk(0.0)  # a scalar is not broadcast into the joint buffer
 
 
 def test_inputs_of_any_layout_and_flags(rng: np.random.Generator) -> None:
@@ -310,6 +319,7 @@ def test_inputs_of_any_layout_and_flags(rng: np.random.Generator) -> None:
         res = panda.ik(Pose(target.position, r_t), q0)
         assert res.converged and res.iterations == 1
     assert panda.fk(wide[::2]).position == pytest.approx(target.position, abs=1e-12)
+    assert panda.fk_position(list(q)) == pytest.approx(target.position, abs=1e-12)
     leader = _model("leader", "compiled")
     assert leader.ik_position([0, 0, 0], np.array([0, 0, 0])).q.shape == (3,)
 
