@@ -37,7 +37,9 @@ def verdict(entry: Mapping[str, Any], base_label: str) -> str:
         return f"copilot beats {base_label} ({span})"
     if d["ci_hi"] < 0:
         return f"copilot loses to {base_label} ({span})"
-    ahead = "ahead" if d["mean"] > 0 else "behind" if d["mean"] < 0 else "level"
+    if d["mean"] == 0:
+        return f"no clear difference: copilot is level with {base_label} ({span}), an interval that includes zero"
+    ahead = "ahead" if d["mean"] > 0 else "behind"
     return f"no clear difference: copilot is {ahead} of {base_label} by {span}, an interval that includes zero"
 
 

@@ -50,7 +50,7 @@ def test_the_verdict_follows_the_paired_interval(tmp_path: Path) -> None:
     assert can["copilot_minus_base_full"]["ci_lo"] > 0
     assert verdict(can, "base(40)").startswith("copilot beats base(40) (+20.0 points")
     assert square["copilot_minus_base_full"]["ci_lo"] < 0 < square["copilot_minus_base_full"]["ci_hi"]
-    assert verdict(square, "base(40)").startswith("no clear difference: copilot is level of base(40)")
+    assert verdict(square, "base(40)").startswith("no clear difference: copilot is level with base(40) (+0.0 points")
     lost = dict(square, copilot_minus_base_full={"mean": -10.0, "ci_lo": -18.0, "ci_hi": -2.0})
     assert verdict(lost, "base(40)").startswith("copilot loses to base(40) (-10.0 points")
 
