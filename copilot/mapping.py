@@ -117,10 +117,15 @@ class WorkspaceBox:
         """Volume of the box [m^3]."""
         return float(np.prod(self.hi - self.lo))
 
-    def clamp(self, p: ArrayLike) -> FloatArray:
-        """The point of the box nearest to ``p`` (3,) [m]: ``p`` itself when inside, else on a face."""
-        # Per-axis clipping is the Euclidean projection onto an axis-aligned box.
-        return np.clip(np.asarray(p, dtype=np.float64), self.lo, self.hi)
+    def clamp(self, p: ArrayLike, out: FloatArray | None = None) -> FloatArray:
+        """The point of the box nearest to ``p`` (3,) [m]: ``p`` itself when inside, else on a face.
+
+        ``out``: a float64 (3,) array to write the result into (it may be ``p`` itself).
+        """
+        # Per-axis clipping is the Euclidean projection onto an axis-aligned box; minimum/maximum
+        # rather than np.clip for its call overhead (see the module docstring).
+        a = np.maximum(np.asarray(p, dtype=np.float64), self.lo, out=out)
+        return np.minimum(a, self.hi, out=a)
 
     def contains(self, p: ArrayLike, tol: float = 0.0) -> bool:
         """True when ``p`` (3,) [m] lies in the box widened by ``tol`` [m] on every side (NaN: False)."""
@@ -182,8 +187,7 @@ class WorkspaceMap:
         """What the follower is sent for leader position ``x_l`` (3,) [m]: the mapped point, clamped."""
         x_f = self.to_follower(x_l)
         if self.box is not None:
-            # In place (x_f is our own fresh array); the same per-axis projection as box.clamp.
-            np.minimum(np.maximum(x_f, self.box.lo, out=x_f), self.box.hi, out=x_f)
+            self.box.clamp(x_f, out=x_f)  # in place: x_f is our own fresh array
         return x_f
 
     def to_leader(self, x_f: ArrayLike) -> FloatArray:
