@@ -34,7 +34,7 @@ import numpy as np
 
 from copilot.errors import DeviceError
 
-__all__ = ["Field", "BlockLayout", "SharedBlock", "Snapshot", "READ_TRIES"]
+__all__ = ["Field", "BlockLayout", "SharedBlock", "Snapshot", "READ_TRIES", "write_text", "read_text"]
 
 HEADER_BYTES = 16
 READ_TRIES = 200  # attempts before a read gives up; one attempt is ~1 us for a state block
@@ -218,3 +218,15 @@ class SharedBlock:
             self._shm.unlink()
         except FileNotFoundError:
             pass
+
+
+def write_text(field: np.ndarray, text: str) -> int:
+    """Store ``text`` (UTF-8, cut to the field) in a byte field; returns the bytes stored."""
+    raw = text.encode("utf-8", errors="replace")[: field.size]
+    field[: len(raw)] = np.frombuffer(raw, dtype=np.uint8)
+    return len(raw)
+
+
+def read_text(field: np.ndarray, n: int) -> str:
+    """The first ``n`` bytes of a byte field as text."""
+    return bytes(field[:n]).decode("utf-8", errors="replace")

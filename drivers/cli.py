@@ -8,6 +8,7 @@ Registering is cheap: every implementation is imported when its command runs.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import signal
@@ -283,20 +284,29 @@ def bench_leader(
     faults: str = "none",
     inprocess: bool = False,
     config: str | None = None,
+    reader: str | None = None,
 ) -> dict[str, Any]:
     """Emulator to bus at ``rate_hz``: latency of each frame from its write to the leader state being
-    readable, and on the bus after a control loop at ``rate_hz`` published it; the driver's CPU."""
+    readable in this process, and on the bus after a control loop at ``rate_hz`` published it; the
+    driver's CPU in this process (under the loop's GIL) and, with the reader in a process of its
+    own, that process's CPU.
+
+    Args:
+        reader: "process" or "thread" (default: the configuration's ``[leader.serial] reader``).
+    """
     import asyncio
 
     from copilot.bus import Bus
     from copilot.messages import LeaderCommand, vec
     from copilot.timing import PeriodicTimer
     from drivers.leader.calibration import record_calibration
-    from drivers.leader.serial_leader import SerialLeader
+    from drivers.leader.factory import serial_driver
     from sim.emulators.leader import EmulatorConfig, LeaderEmulator, StillHand, fault_profile
 
     lead = _leader_config(config)
     model, lc = _model(lead), _serial_section(lead)
+    if reader is not None:
+        lc = dataclasses.replace(lc, reader=reader)
     tmp = tempfile.mkdtemp(prefix="copilot-bench-leader-")
     link = Path(tmp) / "leader"
     emu = proc = None
@@ -310,7 +320,7 @@ def bench_leader(
     bus_rows: list[tuple[int, int]] = []
     try:
         cal = record_calibration(lc, port=str(link), duration_s=0.5)
-        leader = SerialLeader(model, lc, cal, port=str(link), probe=probe)
+        leader = serial_driver(model, lc, cal, port=str(link), probe=probe)
 
         async def run() -> dict[str, float]:
             bus = Bus()
@@ -331,12 +341,8 @@ def bench_leader(
             cpu1, wall = leader.cpu_seconds(), time.monotonic() - wall0
             proc_cpu = time.process_time() - proc0
             await leader.close()
-            return {
-                "reader": (cpu1["reader"] - cpu0["reader"]) / wall * 100,
-                "command": (cpu1["command"] - cpu0["command"]) / wall * 100,
-                "process": proc_cpu / wall * 100,
-                "wall": wall,
-            }
+            pct = {k: (cpu1[k] - cpu0[k]) / wall * 100 for k in cpu1}
+            return {**pct, "process": proc_cpu / wall * 100, "wall": wall}
 
         cpu = asyncio.run(run())
     finally:
@@ -374,9 +380,13 @@ def bench_leader(
         "latency_ms_write_to_arrival": _pcts(arrival_ms),
         "latency_ms_write_to_state": _pcts(available_ms),
         "latency_ms_write_to_bus": _pcts(bus_ms),
-        "driver_cpu_pct": round(cpu["reader"] + cpu["command"], 2),
+        "reader": lc.reader,
+        # The driver's CPU in the controller's process: what it takes from the loop's GIL.
+        "driver_cpu_pct": round(cpu["command"] + (cpu["read"] if lc.reader == "process" else cpu["reader"]), 2),
         "reader_cpu_pct": round(cpu["reader"], 2),
         "command_cpu_pct": round(cpu["command"], 2),
+        "read_cpu_pct": round(cpu.get("read", 0.0), 2),
+        "reader_process_cpu_pct": round(cpu["reader_process"], 2) if "reader_process" in cpu else None,
         "process_cpu_pct": round(cpu["process"], 2),
         "commands_sent": c["commands_sent"],
         "emulator_stats": emu_stats,
@@ -384,7 +394,7 @@ def bench_leader(
 
 
 def _bench_leader(args: argparse.Namespace) -> int:
-    result = bench_leader(args.duration, args.rate, args.faults, args.inprocess, args.config)
+    result = bench_leader(args.duration, args.rate, args.faults, args.inprocess, args.config, args.reader)
     print(dumps(result) if args.json else dumps(result, indent=2))
     return 0
 
@@ -428,6 +438,12 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     b.add_argument("--rate", type=positive_float, default=1000.0, help="state and control rate [Hz]")
     b.add_argument("--faults", default="none", help="emulator fault profile")
     b.add_argument("--inprocess", action="store_true", help="run the emulator as a thread of this process")
+    b.add_argument(
+        "--reader",
+        choices=("process", "thread"),
+        default=None,
+        help="where the driver's port reader runs (default: [leader.serial] reader, a process of its own)",
+    )
     b.add_argument("--config", default=None, help="TOML configuration (default: the reference leader)")
     b.add_argument("--json", action="store_true", help="print compact JSON on one line")
     b.set_defaults(func=_bench_leader)

@@ -41,7 +41,14 @@ def sim(hand: ScriptedHand) -> Leader:
 
 
 def serial_on_emulator(hand: ScriptedHand) -> Leader:
+    """The serial driver as configured by default: its port reader in a process of its own."""
     return emulated_leader(CopilotConfig(), robot("leader"), operator=hand, calibration=_emulated_calibration())
+
+
+def serial_thread_on_emulator(hand: ScriptedHand) -> Leader:
+    """The serial driver with its port reader in a thread of this process (``reader = "thread"``)."""
+    cfg = CopilotConfig(leader=LeaderConfig(driver="emulated", serial=serial_config(reader="thread")))
+    return emulated_leader(cfg, robot("leader"), operator=hand, calibration=_emulated_calibration())
 
 
 def can_on_emulator(hand: ScriptedHand) -> Leader:
@@ -78,6 +85,7 @@ def can_on_emulator(hand: ScriptedHand) -> Leader:
 LEADERS: dict[str, Callable[[ScriptedHand], Leader]] = {
     "sim": sim,
     "serial-emulated": serial_on_emulator,
+    "serial-emulated-thread": serial_thread_on_emulator,
     "can-emulated": can_on_emulator,
 }
 

@@ -45,6 +45,7 @@ from drivers.leader.protocol import (
     StreamDecoder,
     encode_frame,
 )
+from drivers.leader.reader_process import SerialLeaderProcess
 from drivers.leader.serial_leader import SerialLeader
 from sim.emulators.leader import EmulatorConfig, FaultProfile, ImuSimConfig, LeaderEmulator, StillHand
 from sim.kinematic_follower import KinematicFollower
@@ -488,7 +489,11 @@ def test_registry_builds_the_serial_leader_only_with_a_calibration(tmp_path: Pat
     path = save_calibration(calibration(), tmp_path / "cal.json")
     cfg = CopilotConfig(leader=LeaderConfig(driver="serial", serial=SerialLeaderConfig(port=port, calibration=str(path))))
     leader = make_leader(cfg, robot("leader"))
-    assert isinstance(leader, SerialLeader) and not leader.connected  # nothing opened yet
+    # The default puts the port's reader in a process of its own; nothing is started or opened yet.
+    assert isinstance(leader, SerialLeaderProcess) and not leader.connected and leader._process is None
+    threaded = dataclasses.replace(cfg.leader.serial, reader="thread")
+    cfg = CopilotConfig(leader=LeaderConfig(driver="serial", serial=threaded))
+    assert isinstance(make_leader(cfg, robot("leader")), SerialLeader)
 
 
 def test_calibrate_and_emulate_commands(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -91,12 +91,13 @@ def handle_board(cfg: CopilotConfig, model: RobotModel) -> OrientationSource:
     The board speaks docs/leader-protocol.md and reports the leader's joint count.
     """
     from drivers.leader.calibration import load_calibration
-    from drivers.leader.serial_leader import SerialLeader
+    from drivers.leader.factory import serial_driver
 
     board = _section(cfg).handle
     if board is None:
         raise ConfigError("[leader.can] handle: no handle board configured (a [leader.can.handle] table with its port)")
-    return DeviceOrientation(SerialLeader(model, board, load_calibration(board.calibration, joints=model.dof)))
+    # Its reader where [leader.can.handle] reader says: a process of its own by default.
+    return DeviceOrientation(serial_driver(model, board, load_calibration(board.calibration, joints=model.dof)))
 
 
 def can_arm(

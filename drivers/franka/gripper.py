@@ -49,11 +49,9 @@ from dataclasses import dataclass, replace
 from multiprocessing.connection import Connection
 from typing import Any
 
-import numpy as np
-
 from copilot.child import Opened, await_reply, await_start, end_process, serve_child
 from copilot.errors import ConfigError, DeviceError, DriverUnavailable
-from copilot.seqlock import BlockLayout, SharedBlock
+from copilot.seqlock import BlockLayout, SharedBlock, read_text, write_text
 from drivers.franka.config import FrankaConfig
 
 __all__ = [
@@ -155,18 +153,6 @@ class BackendSpec:
             return factory(**self.kwargs)
         except (TypeError, ValueError) as err:
             raise ConfigError(f"franka: the backend {self.target} rejects its arguments {self.kwargs_json}: {err}") from err
-
-
-def write_text(field: np.ndarray, text: str) -> int:
-    """Store ``text`` (UTF-8, cut to the field) in a byte field; returns the bytes stored."""
-    raw = text.encode("utf-8", errors="replace")[: field.size]
-    field[: len(raw)] = np.frombuffer(raw, dtype=np.uint8)
-    return len(raw)
-
-
-def read_text(field: np.ndarray, n: int) -> str:
-    """The first ``n`` bytes of a byte field as text."""
-    return bytes(field[:n]).decode("utf-8", errors="replace")
 
 
 def _opening(width: float, max_width: float) -> float:

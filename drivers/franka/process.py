@@ -73,9 +73,9 @@ from copilot.errors import ConfigError, ConnectionLost, DeviceError, DeviceTimeo
 from copilot.geometry import readonly
 from copilot.kinematics import RobotModel
 from copilot.messages import FollowerCommand, FollowerState, Source, vec
-from copilot.seqlock import BlockLayout, SharedBlock
+from copilot.seqlock import BlockLayout, SharedBlock, read_text, write_text
 from drivers.franka.config import FrankaConfig
-from drivers.franka.gripper import BackendSpec, GripperProcess, GripperStatus, read_text, write_text
+from drivers.franka.gripper import BackendSpec, GripperProcess, GripperStatus
 from drivers.franka.robot import (
     _JOIN_TIMEOUT_S,
     _STOP_TIMEOUT_S,

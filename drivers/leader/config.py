@@ -125,6 +125,9 @@ class LeaderJoints(DeviceSection):
         return dataclasses.replace(self, home=tuple(device.home))
 
 
+READERS = ("process", "thread")  # where the serial leader's port reader runs
+
+
 @dataclass(frozen=True, kw_only=True)
 class SerialLeaderConfig(LeaderJoints):
     """The serial leader: the device on its serial link (``[leader.serial]``).
@@ -141,6 +144,10 @@ class SerialLeaderConfig(LeaderJoints):
         use_magnetometer: correct yaw from the magnetometer when the device has one and the
             calibration recorded a reference field.
         imu: the orientation filter's noise model (``[leader.serial.imu]``).
+        reader: where the port's reader runs: "process" (default), a process of its own that
+            hands each state over through shared memory, so that decoding and the orientation
+            filter at 1 kHz never take the control loop's GIL; "thread", a thread of the
+            controller's process (one process fewer; tests reach into it).
     """
 
     port: str = ""
@@ -152,8 +159,11 @@ class SerialLeaderConfig(LeaderJoints):
     reconnect_interval_s: float = 0.1
     use_magnetometer: bool = True
     imu: ImuNoise = field(default_factory=ImuNoise)
+    reader: str = "process"
 
     def __post_init__(self) -> None:
+        if self.reader not in READERS:
+            raise ConfigError(f"reader: must be one of {', '.join(READERS)}, got {self.reader!r}")
         if not (isinstance(self.baudrate, int) and self.baudrate >= 1_000_000):
             raise ConfigError(f"baudrate: must be an integer >= 1000000 (the 1 kHz state stream needs it), got {self.baudrate!r}")
         if not all(isinstance(c, int) and not isinstance(c, bool) and c > 0 for c in self.counts_per_rev):

@@ -2,21 +2,41 @@
 
 ``serial``: the real device on ``[leader.serial] port`` with the calibration the section names. The same
 driver on the firmware emulator (``emulated``) is built by :mod:`sim.emulators.emulated_leader`.
+Both take the driver from :func:`serial_driver`, which puts the port's reader where
+``[leader.serial] reader`` says: a process of its own (the default) or a thread of this one.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from copilot.config import CopilotConfig
 from copilot.kinematics import RobotModel
-from drivers.leader.calibration import load_calibration
+from drivers.leader.calibration import Calibration, load_calibration
+from drivers.leader.config import SerialLeaderConfig
+from drivers.leader.reader_process import SerialLeaderProcess
 from drivers.leader.serial_leader import SerialLeader
 
-__all__ = ["serial_leader"]
+__all__ = ["serial_leader", "serial_driver"]
 
 
-def serial_leader(cfg: CopilotConfig, model: RobotModel, *, port: str | None = None, **_: Any) -> SerialLeader:
+def serial_driver(
+    model: RobotModel,
+    config: SerialLeaderConfig,
+    calibration: Calibration,
+    *,
+    port: str | None = None,
+    probe: Callable[[int, int, int, int], None] | None = None,
+) -> SerialLeader | SerialLeaderProcess:
+    """The serial driver with its reader in a process of its own or in a thread (``config.reader``)."""
+    kind = SerialLeaderProcess if config.reader == "process" else SerialLeader
+    return kind(model, config, calibration, port=port, probe=probe)
+
+
+def serial_leader(
+    cfg: CopilotConfig, model: RobotModel, *, port: str | None = None, **_: Any
+) -> SerialLeader | SerialLeaderProcess:
     """The leader on ``[leader.serial] port`` (or ``port``).
 
     Raises:
@@ -25,4 +45,4 @@ def serial_leader(cfg: CopilotConfig, model: RobotModel, *, port: str | None = N
     """
     sc = cfg.leader.serial
     cal = load_calibration(sc.calibration, joints=model.dof)
-    return SerialLeader(model, sc, cal, port=port)
+    return serial_driver(model, sc, cal, port=port)

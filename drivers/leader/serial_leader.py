@@ -30,12 +30,11 @@ from copilot.kinematics import RobotModel
 from copilot.messages import LeaderCommand, LeaderState
 from copilot.realtime import helper_thread
 from drivers.leader.calibration import Calibration, EncoderMap, check_calibration
+from drivers.leader.command import CommandEncoder
 from drivers.leader.config import SerialLeaderConfig
 from drivers.leader.imu import OrientationEKF, yaw_of
 from drivers.leader.link import PORT_ERRORS, Link, open_link, serial_port
 from drivers.leader.protocol import (
-    CommandFrame,
-    CommandMode,
     FaultBits,
     Feature,
     Frame,
@@ -44,12 +43,22 @@ from drivers.leader.protocol import (
     StateFrame,
     Status,
     StreamDecoder,
-    encode_command,
     encode_frame,
 )
 
-__all__ = ["SerialLeader"]
+__all__ = ["SerialLeader", "LINK_COUNTERS"]
 
+# The driver's own counters, beside the decoder's (``Leader.counters`` lists both, then commands_invalid).
+LINK_COUNTERS = (
+    "reconnects",
+    "link_losses",
+    "commands_sent",
+    "commands_dropped",
+    "device_fault_frames",
+    "imu_invalid_frames",
+    "stream_restarts",
+    "reader_errors",
+)
 _STALL_S = 0.25  # no state frame for this long on an open port: ask for the stream again
 _IMU_OK, _MAG_OK = int(Status.IMU_OK), int(Status.MAG_OK)  # plain ints: IntFlag arithmetic is slow
 
@@ -127,12 +136,7 @@ class SerialLeader(Leader):
         self._probe = probe
         self._enc = EncoderMap.of(config, calibration)
         self._rad_per_count = self._enc.sign * self._enc.scale
-        self._limits = np.asarray(config.torque_limits, dtype=np.float64)
-        self._fc = np.asarray(config.friction_coulomb, dtype=np.float64)
-        self._fv = np.asarray(config.friction_viscous, dtype=np.float64)
-        self._theta_zero = self._enc.scale * self._enc.zero  # device angle at the reference pose [rad]
-        self._cmd_buf = np.zeros((5, model.dof))  # wire order: tau_ff, q_target, kp, kd, tau_max
-        self._cmd_buf[4] = self._limits
+        self.encoder = CommandEncoder(config, self._enc)
         mag_ref = calibration.mag_reference if config.use_magnetometer else None
         self.ekf = OrientationEKF(
             config.imu, alignment=calibration.imu_alignment, mag_reference=mag_ref, gyro_bias=calibration.gyro_bias
@@ -148,7 +152,6 @@ class SerialLeader(Leader):
         self._prev_t_us: int | None = None
         self._last_frame_ns = 0
         self._last_hello_ns = 0
-        self._seq = 0
         self._cpu_clock: int | None = None
         self._reader_cpu_final = 0.0  # the reader's CPU time once it has ended [s]
         self.info: Info | None = None
@@ -156,17 +159,7 @@ class SerialLeader(Leader):
         self.device_fault = ""
         self.link_lost_ns: list[int] = []
         self.link_back_ns: list[int] = []
-        self._n = {
-            "reconnects": 0,
-            "link_losses": 0,
-            "commands_sent": 0,
-            "commands_dropped": 0,
-            "commands_invalid": 0,
-            "device_fault_frames": 0,
-            "imu_invalid_frames": 0,
-            "stream_restarts": 0,
-            "reader_errors": 0,
-        }
+        self._n = dict.fromkeys(LINK_COUNTERS, 0)
         self._command_cpu_ns = 0
 
     # ------------------------------------------------------------------ Leader
@@ -203,7 +196,7 @@ class SerialLeader(Leader):
     @property
     def counters(self) -> dict[str, int]:
         """Decoder counters (frames_ok, frames_bad_crc, bytes_skipped, seq_gaps, ...) and link counters."""
-        return {**self._decoder.stats.as_dict(), **self._n}
+        return {**self._decoder.stats.as_dict(), **self._n, "commands_invalid": self.encoder.invalid}
 
     @property
     def link_up(self) -> bool:
@@ -212,7 +205,7 @@ class SerialLeader(Leader):
 
     def cpu_seconds(self) -> dict[str, float]:
         """CPU time the driver used: its reader thread, and the command path on the caller's thread [s]."""
-        reader = 0.0
+        reader = self._reader_cpu_final  # once the thread has ended (0 before it started)
         if self._cpu_clock is not None:
             try:
                 reader = time.clock_gettime(self._cpu_clock)
@@ -223,47 +216,27 @@ class SerialLeader(Leader):
     # ------------------------------------------------------------------ torque output
     def friction(self, dq: np.ndarray) -> np.ndarray:
         """(n,) Coulomb + viscous friction torque at joint velocity ``dq`` [N m]."""
-        return self._fc * np.tanh(dq / self.cfg.friction_smoothing) + self._fv * dq
+        return self.encoder.friction(dq)
 
     def _command_frame(self, cmd: LeaderCommand) -> bytes:
-        """tau_ff (+ friction in TELEOP), clamped; PD target and torques in device coordinates."""
-        tau = cmd.tau_ff
         state = self._state
-        if cmd.friction_comp and state is not None:
-            tau = tau + self.friction(state.dq)
-        buf, enc, lim = self._cmd_buf, self._enc, self._limits
-        np.clip(tau, -lim, lim, out=buf[0])
-        buf[0] *= enc.sign  # the device applies torque towards increasing counts
-        np.subtract(cmd.q_target, enc.reference, out=buf[1])
-        buf[1] *= enc.sign
-        buf[1] += self._theta_zero
-        np.maximum(cmd.kp, 0.0, out=buf[2])
-        np.maximum(cmd.kd, 0.0, out=buf[3])
-        self._seq += 1
-        try:
-            return encode_command(
-                self._seq, CommandMode.TELEOP if cmd.friction_comp else CommandMode.MIRROR, buf.ravel().tolist()
-            )
-        except ProtocolError:  # NaN or inf somewhere in the command: torques off, and count it
-            self._n["commands_invalid"] += 1
-            return self._off_frame()
+        return self.encoder.frame(cmd, state.dq if state is not None else None)
 
     def _off_frame(self) -> bytes:
-        self._seq += 1
-        z = (0.0,) * self.dof
-        return encode_frame(CommandFrame(seq=self._seq, mode=CommandMode.OFF, tau_ff=z, q_target=z, kp=z, kd=z, tau_max=z))
+        return self.encoder.off()
 
-    def _send(self, data: bytes) -> None:
+    def _send(self, data: bytes, frames: int = 1) -> None:
+        """Write ``data`` (``frames`` command frames) to the port without blocking, counting them."""
         with self._lock:
             link = self._link
             if link is None:
-                self._n["commands_dropped"] += 1
+                self._n["commands_dropped"] += frames
                 return
             try:
                 ok = link.write(data)
             except PORT_ERRORS:
                 ok = False  # the reader finds out and reconnects; the control loop must not
-        self._n["commands_sent" if ok else "commands_dropped"] += 1
+        self._n["commands_sent" if ok else "commands_dropped"] += frames
 
     # ------------------------------------------------------------------ link management
     def _open_checked(self, timeout_s: float) -> Link:
@@ -408,12 +381,17 @@ class SerialLeader(Leader):
         rot = self.ekf.handle_rotation()
         for a in (q, dq, rot):
             a.setflags(write=False)  # fresh arrays: freezing them is the read-only copy
-        self._state = LeaderState(t, q, dq, rot, float(f.gripper), int(f.buttons), int(f.seq))
+        self._state = state = LeaderState(t, q, dq, rot, float(f.gripper), int(f.buttons), int(f.seq))
+        self._on_state(state, f)
         self.device_fault = ""
         if not self._ready.is_set():  # Event.set takes a lock: once per connect, not per frame
             self._ready.set()
         if self._probe is not None:
             self._probe(f.seq, f.t_us, t, time.monotonic_ns())
+
+    def _on_state(self, state: LeaderState, frame: StateFrame) -> None:
+        """Called on the reader thread with each state as it is published (before ``connect``
+        returns for the first); the reader process's child hands it over here."""
 
     @property
     def has_magnetometer(self) -> bool:

@@ -21,6 +21,8 @@ from copilot.kinematics import RobotModel
 from copilot.messages import LeaderCommand, LeaderState
 from drivers.leader.calibration import Calibration, load_calibration, record_calibration
 from drivers.leader.config import SerialLeaderConfig, serial_settings
+from drivers.leader.factory import serial_driver
+from drivers.leader.reader_process import SerialLeaderProcess
 from drivers.leader.serial_leader import SerialLeader
 from sim.emulators.leader import EmulatorConfig, LeaderEmulator, fault_profile
 from sim.emulators.leader_process import EmulatorProcess
@@ -40,7 +42,7 @@ class EmulatedLeader(Leader):
             while it sits in its cradle, exactly as ``copilot calibrate leader`` does.
 
     Attributes:
-        driver: the :class:`SerialLeader` once connected.
+        driver: the serial driver once connected (its reader where ``[leader.serial] reader`` says).
     """
 
     name = "emulated-leader"
@@ -58,7 +60,7 @@ class EmulatedLeader(Leader):
         self.cfg = config
         self.emulator = emulator
         self.calibration = calibration
-        self.driver: SerialLeader | None = None
+        self.driver: SerialLeader | SerialLeaderProcess | None = None
 
     async def _connect(self) -> None:
         emu = self.emulator
@@ -70,7 +72,7 @@ class EmulatedLeader(Leader):
         try:
             if self.calibration is None:
                 self.calibration = await asyncio.to_thread(record_calibration, self.cfg, port=port, duration_s=0.5)
-            self.driver = SerialLeader(self.model, self.cfg, self.calibration, port=port)
+            self.driver = serial_driver(self.model, self.cfg, self.calibration, port=port)
             await self.driver.connect()
         except BaseException:
             await self._stop_emulator()
