@@ -71,6 +71,16 @@ def test_bench_mapping_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert out["backend"] == "compiled"
 
 
+def test_bench_leader_json_accounts_for_the_driver_where_its_reader_runs(capsys: pytest.CaptureFixture[str]) -> None:
+    out = _run(capsys, ["bench", "leader", "--duration", "0.5", "--json"])
+    assert out["reader"] == "process" and out["emulator"] == "process" and out["frames_bad"] == 0
+    assert out["states_published"] > 0 and out["commands_sent"] > 0
+    assert {"p50", "p99", "max"} == set(out["latency_ms_write_to_bus"])
+    # The controller's process pays for the read and the command only; the reader has its own.
+    assert out["reader_process_cpu_pct"] > 0
+    assert out["driver_cpu_pct"] == pytest.approx(out["command_cpu_pct"] + out["read_cpu_pct"], abs=0.02)
+
+
 def test_console_script_runs() -> None:
     proc = subprocess.run([sys.executable, "-m", "copilot.cli", "--help"], capture_output=True, text=True, check=True)
     assert "bench" in proc.stdout
