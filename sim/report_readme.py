@@ -39,8 +39,8 @@ def verdict(entry: Mapping[str, Any], base_label: str) -> str:
         return f"copilot loses to {base_label} ({span})"
     if d["mean"] == 0:
         return f"no clear difference: copilot is level with {base_label} ({span}), an interval that includes zero"
-    ahead = "ahead" if d["mean"] > 0 else "behind"
-    return f"no clear difference: copilot is {ahead} of {base_label} by {span}, an interval that includes zero"
+    ahead = "ahead of" if d["mean"] > 0 else "behind"
+    return f"no clear difference: copilot is {ahead} {base_label} ({span}), an interval that includes zero"
 
 
 def format_markdown(report: Mapping[str, Any], figure: str | None = None) -> str:

@@ -53,6 +53,10 @@ def test_the_verdict_follows_the_paired_interval(tmp_path: Path) -> None:
     assert verdict(square, "base(40)").startswith("no clear difference: copilot is level with base(40) (+0.0 points")
     lost = dict(square, copilot_minus_base_full={"mean": -10.0, "ci_lo": -18.0, "ci_hi": -2.0})
     assert verdict(lost, "base(40)").startswith("copilot loses to base(40) (-10.0 points")
+    behind = dict(square, copilot_minus_base_full={"mean": -1.0, "ci_lo": -24.0, "ci_hi": 25.0})
+    assert verdict(behind, "base(40)").startswith("no clear difference: copilot is behind base(40) (-1.0 points")
+    ahead = dict(square, copilot_minus_base_full={"mean": 3.0, "ci_lo": -4.0, "ci_hi": 9.0})
+    assert verdict(ahead, "base(40)").startswith("no clear difference: copilot is ahead of base(40) (+3.0 points")
 
 
 def test_the_readme_section_is_replaced_and_the_rest_kept(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
