@@ -39,7 +39,7 @@ import torch
 from torch import Tensor, nn
 
 from copilot.errors import ConfigError
-from policy.resnet import FEATURE_CHANNELS, ResNet18, load_torchvision_weights
+from policy.resnet import TORCHVISION_WIDTH, ResNet18, load_torchvision_weights
 
 __all__ = ["ActConfig", "ActModel", "ActOutput", "kl_divergence", "count"]
 
@@ -70,6 +70,8 @@ class ActConfig:
         backbone_weights: a torchvision-format ResNet-18 state dict to start the backbone from
             (empty: random initialisation). Read when the model is built for training; a checkpoint
             carries the trained backbone itself.
+        backbone_width: channels of the backbone's first stage: 64 is ResNet-18 (the only width
+            pretrained weights fit); the tests' tiny image runs use a narrower one.
     """
 
     joints: int
@@ -86,6 +88,7 @@ class ActConfig:
     latent_dim: int = 16
     dropout: float = 0.1
     backbone_weights: str = ""
+    backbone_width: int = TORCHVISION_WIDTH
 
     def __post_init__(self) -> None:
         _posint("joints", self.joints)
@@ -102,6 +105,9 @@ class ActConfig:
             raise ConfigError(f"cameras: must be distinct non-empty names, got {self.cameras!r}")
         if len(self.image_hw) != 2 or any(not isinstance(v, int) or v < 32 for v in self.image_hw):
             raise ConfigError(f"image_hw: must be two integers >= 32 [px], got {self.image_hw!r}")
+        _posint("backbone_width", self.backbone_width, 4)
+        if self.backbone_weights and self.backbone_width != TORCHVISION_WIDTH:
+            raise ConfigError(f"backbone_width: pretrained ResNet-18 weights need {TORCHVISION_WIDTH}, got {self.backbone_width}")
 
     @property
     def state_dim(self) -> int:
@@ -185,10 +191,10 @@ class ActModel(nn.Module):
         self.token_pos = nn.Parameter(torch.randn(1, 2, d) * 0.02)
         self.backbone: ResNet18 | None = None
         if cfg.cameras:
-            self.backbone = ResNet18()
+            self.backbone = ResNet18(cfg.backbone_width)
             if cfg.backbone_weights:
                 load_torchvision_weights(self.backbone, cfg.backbone_weights)
-            self.feature_proj = nn.Conv2d(FEATURE_CHANNELS, d, 1)
+            self.feature_proj = nn.Conv2d(self.backbone.feature_channels, d, 1)
             fh, fw = ResNet18.feature_hw(*cfg.image_hw)
             self.image_pos = nn.Parameter(torch.randn(1, fh * fw, d) * 0.02)
             self.camera_embed = nn.Parameter(torch.randn(len(cfg.cameras), 1, d) * 0.02)

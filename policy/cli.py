@@ -86,7 +86,18 @@ def _train(args: argparse.Namespace) -> int:
 
     sizes = {
         k: getattr(args, k)
-        for k in ("chunk", "d_model", "heads", "ff_dim", "enc_layers", "dec_layers", "cvae_layers", "latent_dim", "dropout")
+        for k in (
+            "chunk",
+            "d_model",
+            "heads",
+            "ff_dim",
+            "enc_layers",
+            "dec_layers",
+            "cvae_layers",
+            "latent_dim",
+            "dropout",
+            "backbone_width",
+        )
         if getattr(args, k) is not None
     }
     if args.cameras:
@@ -201,6 +212,12 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
         )
     tr.add_argument(
         "--dropout", type=float_in(0.0, 1.0, hi_open=True), default=None, help="dropout in the transformer layers (default: 0.1)"
+    )
+    tr.add_argument(
+        "--backbone-width",
+        type=positive_int,
+        default=None,
+        help="channels of the image backbone's first stage (default: 64, ResNet-18, the width pretrained weights fit)",
     )
     tr.set_defaults(func=_train)
 

@@ -18,9 +18,10 @@ from torch import Tensor, nn
 
 from copilot.errors import CheckpointError
 
-__all__ = ["FrozenBatchNorm2d", "BasicBlock", "ResNet18", "load_torchvision_weights", "FEATURE_CHANNELS"]
+__all__ = ["FrozenBatchNorm2d", "BasicBlock", "ResNet18", "load_torchvision_weights", "FEATURE_CHANNELS", "TORCHVISION_WIDTH"]
 
-FEATURE_CHANNELS = 512  # channels of the last stage's feature map
+FEATURE_CHANNELS = 512  # channels of the last stage's feature map at ResNet-18's own width (64)
+TORCHVISION_WIDTH = 64  # channels of ResNet-18's first stage: what torchvision's weights have
 _STRIDE = 32  # input pixels per feature-map cell
 
 
@@ -79,21 +80,31 @@ class BasicBlock(nn.Module):
 
 
 class ResNet18(nn.Module):
-    """The ResNet-18 trunk without its classifier: (B, 3, H, W) -> (B, 512, ceil(H/32), ceil(W/32)).
+    """The ResNet-18 trunk without its classifier: (B, 3, H, W) -> (B, 8 w, ceil(H/32), ceil(W/32)).
 
     The input is an ImageNet-normalised RGB image (see ``policy.normalize``).
+
+    Args:
+        width: w, channels of the first stage (the stages have w, 2 w, 4 w, 8 w). ResNet-18's is
+            64, the only width torchvision's weights fit; a narrower trunk (8) keeps the tests'
+            image runs fast with the same structure.
+
+    Attributes:
+        feature_channels: 8 w, channels of the last stage's feature map.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, width: int = TORCHVISION_WIDTH) -> None:
         super().__init__()
-        self.conv1 = nn.Conv2d(3, 64, 7, stride=2, padding=3, bias=False)
-        self.bn1 = FrozenBatchNorm2d(64)
+        w = width
+        self.width, self.feature_channels = w, 8 * w
+        self.conv1 = nn.Conv2d(3, w, 7, stride=2, padding=3, bias=False)
+        self.bn1 = FrozenBatchNorm2d(w)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
-        self.layer1 = nn.Sequential(BasicBlock(64, 64), BasicBlock(64, 64))
-        self.layer2 = nn.Sequential(BasicBlock(64, 128, 2), BasicBlock(128, 128))
-        self.layer3 = nn.Sequential(BasicBlock(128, 256, 2), BasicBlock(256, 256))
-        self.layer4 = nn.Sequential(BasicBlock(256, 512, 2), BasicBlock(512, 512))
+        self.layer1 = nn.Sequential(BasicBlock(w, w), BasicBlock(w, w))
+        self.layer2 = nn.Sequential(BasicBlock(w, 2 * w, 2), BasicBlock(2 * w, 2 * w))
+        self.layer3 = nn.Sequential(BasicBlock(2 * w, 4 * w, 2), BasicBlock(4 * w, 4 * w))
+        self.layer4 = nn.Sequential(BasicBlock(4 * w, 8 * w, 2), BasicBlock(8 * w, 8 * w))
         for m in self.modules():
             if isinstance(m, nn.Conv2d):  # torchvision's initialisation, for training from scratch
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")

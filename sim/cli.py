@@ -18,7 +18,17 @@ __all__ = ["register"]
 
 def _sizes(args: argparse.Namespace) -> tuple[tuple[str, object], ...]:
     out = []
-    for name in ("chunk", "d_model", "ff_dim", "enc_layers", "dec_layers", "cvae_layers", "latent_dim", "heads"):
+    for name in (
+        "chunk",
+        "d_model",
+        "ff_dim",
+        "enc_layers",
+        "dec_layers",
+        "cvae_layers",
+        "latent_dim",
+        "heads",
+        "backbone_width",
+    ):
         v = getattr(args, name)
         if v is not None:
             out.append((name, v))
@@ -207,6 +217,12 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     ex.add_argument("--recipes", default=None, help="recipes: comma-separated recipe names (default: all)")
     for name in ("chunk", "d_model", "ff_dim", "enc_layers", "dec_layers", "cvae_layers", "latent_dim", "heads"):
         ex.add_argument(f"--{name.replace('_', '-')}", dest=name, type=positive_int, default=None, help="ACT size")
+    ex.add_argument(
+        "--backbone-width",
+        type=positive_int,
+        default=None,
+        help="channels of the image backbone's first stage (default: 64, ResNet-18; narrower only for quick tests)",
+    )
     ex.add_argument("--image-size", nargs=2, type=positive_int, default=None, metavar=("W", "H"), help="recorded image size [px]")
     ex.add_argument("--control-hz", type=positive_float, default=250.0, help="simulated control rate [Hz]")
     ex.add_argument("--record-hz", type=positive_float, default=25.0, help="recording (and chunk) rate [Hz]")

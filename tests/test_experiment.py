@@ -354,6 +354,66 @@ def test_tiny_experiment_runs_the_whole_protocol(tmp_path: Path, capsys: pytest.
     assert "2 (warmup)" in text and "Data collection time" in text
 
 
+def test_tiny_image_experiment_sees_both_cameras_and_no_object_state(tmp_path: Path) -> None:
+    """``--obs image``: the paper's setting. The recordings carry both cameras and no object state,
+    and every policy is trained on joints and images alone (a narrow backbone keeps it quick)."""
+    from policy.checkpoint import load_checkpoint
+
+    out = tmp_path / "run"
+    argv = [
+        "experiment",
+        "--task",
+        "can",
+        "--warmup",
+        "2",
+        "--added",
+        "1",
+        "--rollouts",
+        "1",
+        "--seed",
+        "3",
+        "--out",
+        str(out),
+        "--workers",
+        "1",
+        "--train-steps",
+        "2",
+        "--finetune-steps",
+        "1",
+        "--control-hz",
+        "125",
+        "--record-hz",
+        "10",  # each recorded step renders both cameras: fewer of them keep the test short
+        "--stage-limits",
+        "1",
+        "1",
+        "--quiet",
+        "--operator",
+        "fast",
+        "--obs",
+        "image",
+        "--image-size",
+        "32",
+        "24",
+        "--backbone-width",
+        "8",
+        *TINY,
+    ]
+    assert main(argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["obs"] == "image" and res["details"]["config"]["rig"]["object_state"] is False
+    demos = sorted((out / "data" / "demos").rglob("*.hdf5"))
+    assert len(demos) == 3
+    with h5py.File(demos[0]) as h:
+        assert h["images/agentview"].shape[1:] == (24, 32, 3) and h["images/wrist"].shape[1:] == (24, 32, 3)
+        assert "obs/extra" not in h  # what a real robot records: no object poses
+    for name in ("base.pt", "base_full.pt", "copilot.pt"):
+        cfg = load_checkpoint(out / "checkpoints" / name).config
+        assert cfg.cameras == ("agentview", "wrist") and cfg.extra_dim == 0 and cfg.backbone_width == 8
+    evals = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert sorted(e["policy"] for e in evals if e["kind"] == "eval") == ["base_full", "base_warmup", "copilot"]
+
+
 def test_alpha_study_command(tmp_path: Path) -> None:
     out = tmp_path / "alpha"
     assert (

@@ -54,6 +54,9 @@ class RigConfig:
         gate: the operator's takeover decision.
         cameras: cameras of the scene recorded and seen by an image policy (none: state only).
         image_size: (width, height) of recorded images [px].
+        object_state: whether the recordings carry the task's object state (``obs/extra``) and the
+            policy sees it: the simulation's privileged state, which a real robot does not have;
+            an image run (``obs = "image"``) leaves it out, so its policy sees joints and cameras only.
         settle_s: a goal counts once it has held this long [s].
         stage_limits_s: (stage 1, stage 2) time a policy gets in an evaluation [s]; None: the
             task's own, times ``time_scale``.
@@ -75,6 +78,7 @@ class RigConfig:
     gate: GateConfig = field(default_factory=GateConfig)
     cameras: tuple[str, ...] = ()
     image_size: tuple[int, int] = (128, 96)
+    object_state: bool = True
     settle_s: float = 0.3
     stage_limits_s: tuple[float, float] | None = None
     operator: str = "fast"
@@ -226,5 +230,6 @@ class ExperimentConfig:
         for name in ("finetune_every", "max_copilot_rollouts"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 0):
                 raise ConfigError(f"{name}: must be an integer >= 0, got {getattr(self, name)!r}")
-        if self.obs == "image" and not self.rig.cameras:
-            object.__setattr__(self, "rig", replace(self.rig, cameras=("agentview", "wrist")))
+        if self.obs == "image":  # the paper's setting: both cameras, and no object state
+            cams = self.rig.cameras or ("agentview", "wrist")
+            object.__setattr__(self, "rig", replace(self.rig, cameras=cams, object_state=False))

@@ -170,7 +170,9 @@ class _Episode:
         self.controller: Controller = controller
         self._controller = controller
         self.gate = Gate(self.operator, self.operator.send, rig.cfg.gate)
-        policy.attach(controller.bus if rig.cfg.cameras else None, extra=lambda: self.task.extra(data))
+        # The object state only where the run lets the policy see it (never in an image run).
+        extra = (lambda: self.task.extra(data)) if rig.cfg.object_state else None
+        policy.attach(controller.bus if rig.cfg.cameras else None, extra=extra)
         if rig.cfg.cameras:
             from sim.mujoco_camera import MujocoCamera
 
@@ -211,22 +213,25 @@ class _Episode:
         for cam in self.cameras:
             self.controller.bus.camera.publish(await cam.read())
         if self.recorder is not None:
-            self.extras[t_ns] = self.task.extra(self.follower.data)
+            if self.rig.cfg.object_state:
+                self.extras[t_ns] = self.task.extra(self.follower.data)
             self.recorder.step(t_ns)
 
     async def run(self, horizon_s: float) -> None:
         await self.controller.run_lockstep(horizon_s, self._advance)
 
     async def finish(self) -> tuple[str, ...]:
-        """Close the recorder and cameras; returns the files written, with ``obs/extra`` added."""
+        """Close the recorder and cameras; returns the files written, with ``obs/extra`` added
+        where the run records the object state."""
         for cam in self.cameras:
             await cam.close()
         if self.recorder is None:
             return ()
         await self.recorder.aclose()
         files = tuple(str(p) for p in self.recorder.counters.files)
-        for f in files:
-            _add_extra(Path(f), self.extras, len(self.task.extra_names))
+        if self.rig.cfg.object_state:
+            for f in files:
+                _add_extra(Path(f), self.extras, len(self.task.extra_names))
         return files
 
     def stop(self) -> None:
@@ -433,7 +438,8 @@ async def _demo_realtime(rig: Rig, seed: int, root: Path | None) -> EpisodeResul
                     controller.send(OperatorAction.RESUME, origin="operator")
                     out["resumed"] = t_s
                 if recorder is not None:
-                    extras[t_ns] = task.extra(data)
+                    if rig.cfg.object_state:
+                        extras[t_ns] = task.extra(data)
                     recorder.step(t_ns)
                 out["t_s"] = t_s
                 if goal.update(t_s):
@@ -456,8 +462,9 @@ async def _demo_realtime(rig: Rig, seed: int, root: Path | None) -> EpisodeResul
     if recorder is not None:
         await recorder.aclose()
         files = tuple(str(p) for p in recorder.counters.files)
-        for f in files:
-            _add_extra(Path(f), extras, len(task.extra_names))
+        if rig.cfg.object_state:
+            for f in files:
+                _add_extra(Path(f), extras, len(task.extra_names))
     if not out["done"]:
         _remove(files)
         files = ()
