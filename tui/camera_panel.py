@@ -9,9 +9,11 @@ otherwise.
 Drawing shares the event loop with the 1 kHz control loop, and a half-cell image costs one styled
 segment per cell. So the frame is shrunk to the panel's cells first (OpenCV, a few microseconds),
 the half-cell blocks reuse cached styles (:class:`_HalfcellBand`), and the image is drawn as
-horizontal bands of :data:`BAND_ROWS` rows, each its own widget, a frame in one slot of the
-console's view timer (:mod:`tui.view`, on the dashboard's refresh grid), so that it shares the
-refresh's frame and adds no wake-up of its own between control ticks.
+horizontal bands of :data:`BAND_ROWS` rows, each its own widget. A frame's costly part (shrinking
+it, building each band's rows) runs in one slot of the console's view timer, half a refresh period
+away from the dashboard's refresh (:meth:`CameraPanel.prepare`); showing it is a reference swap in
+the slot on the dashboard's refresh grid (:meth:`CameraPanel.commit`), so that Textual draws it
+in the refresh's own frame and the refresh's slot gets no longer (:mod:`tui.view`).
 """
 
 from __future__ import annotations
@@ -157,7 +159,12 @@ class _HalfcellBand(Widget):
 
     @image.setter
     def image(self, pixels: np.ndarray) -> None:
-        self._pixels = pixels
+        self.show(pixels, self.strips_of(pixels))
+
+    @staticmethod
+    def strips_of(pixels: np.ndarray) -> list[Strip]:
+        """The rows of half-cell blocks of ``pixels`` (2 rows, cols, 3) uint8: the costly part of
+        drawing a band, which :class:`CameraPanel` does in a slot of its own (:meth:`CameraPanel.prepare`)."""
         q = (pixels >> (8 - _LEVEL_BITS)).astype(np.int64)
         key = (q[..., 0] << (2 * _LEVEL_BITS)) | (q[..., 1] << _LEVEL_BITS) | q[..., 2]
         pairs = (key[0::2] << (3 * _LEVEL_BITS)) | key[1::2]  # (rows, cols): upper pixel, lower pixel
@@ -175,6 +182,11 @@ class _HalfcellBand(Widget):
                     seg = cache[pair] = Segment("▀", Style(color=_color(upper), bgcolor=_color(lower)))
                 segs.append(seg)
             strips.append(Strip(segs, cols))
+        return strips
+
+    def show(self, pixels: np.ndarray, strips: list[Strip]) -> None:
+        """Show ``pixels`` drawn as ``strips`` (from :meth:`strips_of`): a reference swap and a repaint."""
+        self._pixels = pixels
         self._strips = strips
         self._padded = {}
         self.refresh(layout=not self.fixed)
@@ -243,6 +255,8 @@ class CameraPanel(Vertical):
         self._last_draw_s = -math.inf
         self._cols = 0
         self._widths = [0] * len(self.bands)
+        # A frame made ready by prepare() for commit(): (camera, seq, cols, [(band, pixels, strips)]).
+        self._prepared: tuple[str, int, int, list[tuple[int, Any, list[Strip] | None]]] | None = None
 
     def compose(self) -> Any:
         yield self.title
@@ -272,6 +286,7 @@ class CameraPanel(Vertical):
             self.selected = -1
         self.display = self.selected >= 0
         self._last_draw_s = -math.inf
+        self._prepared = None
         self.update_title()
         return self.camera
 
@@ -313,29 +328,52 @@ class CameraPanel(Vertical):
             return list(enumerate(bands))
         return [(i, PILImage.fromarray(b)) for i, b in enumerate(bands)]
 
-    def step(self, now_s: float) -> bool:
-        """Draw the selected camera's newest frame when one is due (at most :data:`CAMERA_HZ`
-        frames a second): shrunk, cut into bands, every band set. True when it drew."""
+    def prepare(self, now_s: float) -> bool:
+        """Make the selected camera's newest frame ready to show when one is due (at most
+        :data:`CAMERA_HZ` frames a second): shrunk, cut into bands, each band's rows built. The
+        costly part of a frame, done in a slot of its own; :meth:`commit` then shows it in the
+        slot whose frame Textual draws with the dashboard's refresh. True when it prepared one."""
         cam = self.camera
-        if cam is None or not self.display:
+        if cam is None or not self.display or self._prepared is not None:
             return False
         frame = self.latest.get(cam)
         if frame is None or self.shown_seq.get(cam) == frame.seq or now_s - self._last_draw_s < 1.0 / CAMERA_HZ:
             return False
         self._last_draw_s = now_s
+        bands = self._split(frame)
+        made = [(i, b, _HalfcellBand.strips_of(b) if self.kind == "halfcell" else None) for i, b in bands]
+        self._prepared = (cam, frame.seq, self._cols, made)
+        return True
+
+    def commit(self) -> bool:
+        """Show the prepared frame, every band at once (cheap: the rows are built). True when it did."""
+        prepared, self._prepared = self._prepared, None
+        if prepared is None:
+            return False
+        cam, seq, cols, made = prepared
+        if cam != self.camera or not self.display:
+            return False  # the camera changed or the panel hid meanwhile
         first = cam not in self.shown_seq
-        for i, band in self._split(frame):
+        for i, band, strips in made:
             widget = self.bands[i]
-            if self._widths[i] != self._cols:  # a new size: this once, the layout changes
+            if self._widths[i] != cols:  # a new size: this once, the layout changes
                 widget.fixed = False
                 if self.kind != "halfcell":  # the half-cell bands span the panel and centre the image
-                    widget.styles.width = self._cols
-                self._widths[i] = self._cols
-            widget.image = band
+                    widget.styles.width = cols
+                self._widths[i] = cols
+            if strips is not None:
+                widget.show(band, strips)
+            else:
+                widget.image = band
             widget.fixed = True
             self.bands_drawn += 1
-        self.shown_seq[cam] = frame.seq
+        self.shown_seq[cam] = seq
         self.frames_drawn += 1
         if first:
             self.update_title()
         return True
+
+    def step(self, now_s: float) -> bool:
+        """:meth:`prepare` and :meth:`commit` in one go: draw the newest frame when one is due."""
+        self.prepare(now_s)
+        return self.commit()

@@ -375,6 +375,8 @@ class PlotPanel(Widget):
         self.drawn = 0
         self._rows: list[Strip | None] = []
         self._source: list[list[tuple[str, str]]] = []
+        # Laid out by prepare_plots, shown by commit: ((rows, strips, changed rows), plots or numbers).
+        self._pending: tuple[tuple[Rows, list[Strip | None], list[int]], bool] | None = None
 
     @property
     def sizes(self) -> dict[str, tuple[int, int]]:
@@ -384,7 +386,13 @@ class PlotPanel(Widget):
         return {"xy": (w, top), "period": (w, max(0, h - 1 - top))}
 
     def show_plots(self, plots: dict[str, Rows]) -> None:
-        """Show the plots' rows (from :func:`draw_plots`)."""
+        """Show the plots' rows (from :func:`draw_plots`): :meth:`prepare_plots`, then :meth:`commit`."""
+        self.prepare_plots(plots)
+        self.commit()
+
+    def prepare_plots(self, plots: dict[str, Rows]) -> None:
+        """Lay the plots' rows out and find the rows that changed (the costly part), to show at
+        the next :meth:`commit`."""
         sizes = self.sizes
         rows: Rows = []
         for name in ("xy", "period"):
@@ -392,16 +400,36 @@ class PlotPanel(Widget):
             rows += got + [[]] * max(0, sizes[name][1] - len(got))
             if name == "xy":
                 rows.append([])
-        self._set(rows)
-        self.drawn += 1
+        self._pending = (self._diff(rows), True)
+
+    def commit(self) -> bool:
+        """Show what :meth:`prepare_plots` laid out: a swap of rows and a repaint of those that
+        changed. True when there was something to show."""
+        pending, self._pending = self._pending, None
+        if pending is None:
+            return False
+        (rows, strips, changed), plotted = pending
+        self._source, self._rows = rows, strips
+        if changed:
+            from textual.geometry import Region
+
+            self.refresh(*(Region(0, y, self.size.width, 1) for y in changed))
+        if plotted:
+            self.drawn += 1
+        return True
 
     def show_numbers(self, fig: PlotFigures) -> None:
-        """Show the figures as numbers."""
-        self._set(numbers_rows(fig))
+        """Show the figures as numbers: :meth:`prepare_numbers`, then :meth:`commit`."""
+        self.prepare_numbers(fig)
+        self.commit()
 
-    def _set(self, rows: Rows) -> None:
+    def prepare_numbers(self, fig: PlotFigures) -> None:
+        """Lay the figures out as numbers, to show at the next :meth:`commit`."""
+        self._pending = (self._diff(numbers_rows(fig)), False)
+
+    def _diff(self, rows: Rows) -> tuple[Rows, list[Strip | None], list[int]]:
+        """(rows, the strips kept for the rows that did not change, the rows that changed)."""
         old, strips = self._source, self._rows
-        self._source = rows
         changed = [
             y
             for y in range(max(len(old), len(rows)))
@@ -409,11 +437,7 @@ class PlotPanel(Widget):
         ]
         # Only the rows that changed are built again (when Textual asks for them).
         keep = set(range(len(rows))) - set(changed)
-        self._rows = [strips[y] if y in keep and y < len(strips) else None for y in range(len(rows))]
-        if changed:
-            from textual.geometry import Region
-
-            self.refresh(*(Region(0, y, self.size.width, 1) for y in changed))
+        return rows, [strips[y] if y in keep and y < len(strips) else None for y in range(len(rows))], changed
 
     def text(self) -> str:
         """The panel's text as drawn (for tests)."""

@@ -1,12 +1,14 @@
 """The console's view column: the camera panel above the live plots, right of the dashboard.
 
-:class:`ViewColumn` runs one worker on a kernel timer on the dashboard's refresh grid (locked to
-the control loop's deadlines: each slot lands in the same gap after a tick as a refresh, and
-Textual draws both in one frame, so the column adds no wake-up of its own), and each slot does
-at most one piece of drawing: a band of a camera frame, or a plot's rows. Everything else it does
-is cheap: draining the camera and mode subscriptions, one plot sample every
+:class:`ViewColumn` runs one worker with two slots per refresh period, on kernel timers locked to
+the control loop's deadlines. The commit slot is on the dashboard's refresh grid: it lands in the
+same gap after a tick as a refresh and only swaps in what is ready (a camera frame's bands, the
+plots' rows), so Textual draws them in the refresh's own frame and the column adds no frame and no
+length to the refresh's slot. The work slot, half a period later, in a gap with no refresh and no
+frame, does the rest: draining the camera and mode subscriptions, one plot sample every
 :data:`SAMPLE_S` from what the dashboard already sampled (no forward kinematics of its own) and the
-control loop's periods since the last sample. The plots are built in a separate process
+control loop's periods since the last sample, and making at most one piece of drawing ready (the
+next camera frame shrunk and cut into rows, or the plots' rows). The plots are built in a separate process
 (:mod:`tui.plots`); the cameras render in the simulation's render process (:mod:`sim.mujoco_camera`)
 or their own drivers.
 
@@ -100,7 +102,7 @@ class ViewColumn(Vertical):
         started: whether the column has shown, and its camera feed and draw process started.
         feed: the camera feed the column runs itself (no recorder), once started.
         viewer_wanted: open MuJoCo's viewer too (``copilot tui --viewer``); viewer: it, once open.
-        slots: timer slots run; busy: those that drew something.
+        slots: work slots run; busy: commit slots that showed something.
     """
 
     DEFAULT_CSS = f"""
@@ -210,19 +212,33 @@ class ViewColumn(Vertical):
         self._subs += [frames, modes, faults]
         if self.viewer_wanted:
             self._viewer_task = asyncio.create_task(self._run_viewer(app))
-        # The dashboard's refresh grid exactly (tui.app.CopilotApp._figures): each slot lands in
-        # the same gap after a control tick as a refresh, and Textual draws both in one frame,
-        # so the column adds no wake-up of its own, only length to the refresh's.
+        # Two slots per refresh period. The commit slot is on the dashboard's refresh grid exactly
+        # (tui.app.CopilotApp._figures): it lands in the same gap after a control tick as a
+        # refresh, and Textual draws what it shows in the refresh's own frame, so the column adds
+        # no frame of its own; it only swaps in what is ready, so the refresh's slot gets no
+        # longer. The work slot, half a period later (a gap with no refresh and no frame), does
+        # the bookkeeping and makes the next camera frame or plot ready.
         control_ns = round(1e9 / c.cfg.loops.control_hz)
         period_ns = max(2, round(1e9 / c.cfg.tui.refresh_hz / control_ns)) * control_ns
-        phase = (control_ns // 4) / period_ns
-        try:
-            with PeriodicTimer(period_ns * 1e-9, phase=phase) as timer:
+        commit_phase = (control_ns // 4) / period_ns
+        work_phase = ((period_ns // 2 // control_ns) * control_ns + control_ns // 4) / period_ns
+
+        async def commit_slots() -> None:
+            with PeriodicTimer(period_ns * 1e-9, phase=commit_phase) as timer:
                 while not c.stopping.is_set():
                     await timer.tick()
                     if self.display and not self.started:
                         self._start(app)
+                    self._commit()
+
+        async def work_slots() -> None:
+            with PeriodicTimer(period_ns * 1e-9, phase=work_phase) as timer:
+                while not c.stopping.is_set():
+                    await timer.tick()
                     self._slot(c, frames, modes, faults)
+
+        try:
+            await asyncio.gather(commit_slots(), work_slots())
         finally:
             self.close()
 
@@ -302,10 +318,15 @@ class ViewColumn(Vertical):
                 t.cancel()
             await asyncio.gather(run, stopping, return_exceptions=True)
 
+    def _commit(self) -> None:
+        """The commit slot: show what the work slot made ready (reference swaps and repaints)."""
+        if self.camera_panel.commit() | self.plots.commit():
+            self.busy += 1
+
     def _slot(
         self, c: Any, frames: Subscription[CameraFrame], modes: Subscription[ModeChange], faults: Subscription[Fault]
     ) -> None:
-        """One timer slot: the cheap bookkeeping, then at most one piece of drawing."""
+        """One work slot: the cheap bookkeeping, then at most one piece of drawing made ready."""
         self.slots += 1
         panel = self.camera_panel
         for frame in frames.drain():
@@ -320,8 +341,8 @@ class ViewColumn(Vertical):
         if now - self._last_sample_s >= SAMPLE_S:
             self._last_sample_s = now
             self._sample(c)
-        if self._plot_step(now) or panel.step(now):
-            self.busy += 1
+        if not self._plot_step(now):
+            panel.prepare(now)
 
     def _sample(self, c: Any) -> None:
         view = self._app.view
@@ -351,14 +372,14 @@ class ViewColumn(Vertical):
         if self.plots.mode == "numbers":
             if now - self._last_plot_s >= 1.0 / PLOT_HZ and self.sampler.version != self._plot_version:
                 self._last_plot_s, self._plot_version = now, self.sampler.version
-                self.plots.show_numbers(self.sampler.figures())
+                self.plots.prepare_numbers(self.sampler.figures())
                 return True
             return False
         got = self._draw.poll()
         if got is not None:
             seq, rows = got
             if seq == self._draw_seq and self.plots.mode == "plots":
-                self.plots.show_plots(rows)
+                self.plots.prepare_plots(rows)
                 return True
         if self._draw.error:
             self.draw_error, self._draw.error = self._draw.error, ""
