@@ -293,3 +293,44 @@ def test_terminal_graphics_bands_get_the_frame_at_the_cells_pixel_size(kind: str
             assert not panel.step(time.monotonic())  # the same frame is not drawn twice
 
     asyncio.run(main())
+
+
+def test_a_frame_made_ready_in_the_work_slot_shows_only_at_the_commit() -> None:
+    """The costly part of a frame (shrinking, the bands' rows) and of the plots (layout, changed
+    rows) is done by prepare; nothing on screen changes until commit, which only swaps it in."""
+    from textual.app import App
+    from textual.containers import Vertical
+
+    from tui.camera_panel import CameraPanel
+    from tui.plots import PlotPanel
+
+    panel, plots = CameraPanel(("front",), kind="halfcell"), PlotPanel()
+
+    class Two(App[None]):
+        def compose(self) -> Any:
+            with Vertical():
+                yield panel
+                yield plots
+
+    async def main() -> None:
+        app = Two()
+        async with app.run_test(size=(60, 40)) as pilot:
+            await pilot.pause()
+            panel.offer(CameraFrame(now_ns(), "front", pattern(), 3))
+            assert panel.prepare(time.monotonic()) and not panel.prepare(time.monotonic())  # one ready at a time
+            assert "front" not in panel.shown_seq and panel.bands[0].image is None and panel.frames_drawn == 0
+            assert panel.commit() and panel.shown_seq["front"] == 3 and panel.frames_drawn == 1
+            assert panel.bands[0].image is not None and not panel.commit()  # shown once
+            panel.offer(CameraFrame(now_ns(), "front", pattern(), 4))
+            panel._last_draw_s = -1e9  # due at once (the panel draws a few frames a second)
+            assert panel.prepare(time.monotonic())
+            panel.cycle()  # the camera changed meanwhile: the prepared frame is dropped
+            assert not panel.commit() and panel.shown_seq["front"] == 3
+            sampler = PlotSampler(10.0)
+            for k in range(30):
+                sampler.add(PlotSample(0.1 * k, (10.0 * k, 5.0), (10.0 * k, 6.0), 1.2, 1.0))
+            plots.prepare_plots(draw_plots(sampler.figures(), plots.sizes))
+            assert plots.drawn == 0 and plots.text().strip() == ""
+            assert plots.commit() and plots.drawn == 1 and plots.text().strip() != "" and not plots.commit()
+
+    asyncio.run(main())
