@@ -233,6 +233,12 @@ def test_plots_are_drawn_with_takeovers_and_without_data() -> None:
     s.add(PlotSample(20.0, None, None, float("nan"), float("nan")))  # the window moves on
     assert len(s.figures().samples) == 1 and not s.figures().takeovers
     assert isinstance(s.figures(), PlotFigures)
+    # An arm holding still: the axes span a readable 20 mm, not float noise around one value.
+    still = PlotSampler(1.0)
+    for i in range(10):
+        still.add(PlotSample(0.1 * i, (191.3, 0.0), (473.7, -1e-14), 1.0, 1.0))
+    text = "\n".join("".join(t for t, _ in r) for r in draw_plots(still.figures(), {"xy": (44, 12), "period": (44, 8)})["xy"])
+    assert "0.0000000" not in text and ("-10" in text or "10.0" in text), text
 
 
 def test_viewer_says_plainly_when_there_is_no_display() -> None:

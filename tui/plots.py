@@ -163,7 +163,24 @@ def _xy_plot(fig: PlotFigures, width: int, height: int) -> str:
     marks = [xy for _, xy in fig.takeovers if xy is not None]
     if marks:
         p.scatter([x for x, _ in marks], [y for _, y in marks], marker="x", color="red", label="takeover")
+    seen = [xy for s in fig.samples for xy in (s.handle_xy, s.arm_xy) if xy is not None and all(map(math.isfinite, xy))]
+    seen += [xy for xy in marks if all(map(math.isfinite, xy))]
+    if seen:  # an arm holding still spans nothing: plotext would label its axes with float noise
+        p.xlim(*_span([x for x, _ in seen]))
+        p.ylim(*_span([y for _, y in seen]))
     return p.build()
+
+
+MIN_SPAN_MM = 20.0  # the x-y plot shows at least this much of each axis [mm]
+
+
+def _span(values: list[float]) -> tuple[float, float]:
+    """Axis limits covering ``values``, at least :data:`MIN_SPAN_MM` wide, centred on them."""
+    lo, hi = min(values), max(values)
+    if hi - lo >= MIN_SPAN_MM:
+        return lo, hi
+    mid = 0.5 * (lo + hi)
+    return mid - 0.5 * MIN_SPAN_MM, mid + 0.5 * MIN_SPAN_MM
 
 
 def _period_plot(fig: PlotFigures, width: int, height: int) -> str:
