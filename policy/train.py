@@ -222,6 +222,8 @@ class TrainResult:
         train_loss: mean training loss of the last ``log_every`` steps.
         val_loss: validation L1 (z = 0, normalised units) at the end, NaN without validation data.
         val_loss_before: for a fine-tune, the starting policy's validation L1 on the same split.
+        val_parts, val_parts_before: the same by kind of held-out episode ("demo", "clip"; the
+            kinds with held-out episodes), unweighted.
         seconds: wall time of the optimisation [s].
         samples_per_s: training throughput over all processes [1/s].
         world_size: processes that trained.
@@ -241,6 +243,8 @@ class TrainResult:
     demos: int
     clips: int
     losses: tuple[float, ...] = field(repr=False, default=())
+    val_parts: dict[str, float] = field(default_factory=dict)
+    val_parts_before: dict[str, float] = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------------- processes
@@ -329,15 +333,20 @@ def evaluate(
 
 def _validate(model: nn.Module, run: _Run, device: torch.device) -> float:
     """The validation loss: held-out clips and demos weighed as the training batches weigh them."""
+    return _validate_parts(model, run, device)[0]
+
+
+def _validate_parts(model: nn.Module, run: _Run, device: torch.device) -> tuple[float, dict[str, float]]:
+    """(the validation loss, the L1 on each kind of held-out episode: "demo", "clip")."""
     cfg = run.cfg
     parts = {k: evaluate(model, ds, run.norm, device, cfg.val_max_samples) for k, ds in run.val.items()}
     if not parts:
-        return float("nan")
+        return float("nan"), {}
     share = clip_share(cfg, run.train.clip_indices.numel(), run.train.demo_indices.numel())
     if share > 0.0 and len(parts) == 2:
-        return share * parts["clip"] + (1.0 - share) * parts["demo"]
+        return share * parts["clip"] + (1.0 - share) * parts["demo"], parts
     n = {k: len(ds) for k, ds in run.val.items()}
-    return sum(parts[k] * n[k] for k in parts) / sum(n.values())
+    return sum(parts[k] * n[k] for k in parts) / sum(n.values()), parts
 
 
 class _Sampler:
@@ -550,9 +559,9 @@ def _loop(run: _Run, out: Path, d: _Dist, progress: bool, on_progress: Callable[
     net: nn.Module = model
     if d.world > 1:
         net = nn.parallel.DistributedDataParallel(model, device_ids=[d.device.index] if d.device.type == "cuda" else None)
-    val_before = float("nan")
+    val_before, parts_before = float("nan"), dict[str, float]()
     if run.kind == "finetune" and run.resumed is None and d.main:
-        val_before = _validate(model, run, d.device)
+        val_before, parts_before = _validate_parts(model, run, d.device)
     losses: list[float] = []
     val_loss = float("nan")
     best: tuple[float, int, dict[str, Tensor]] | None = None  # (val loss, step, weights)
@@ -587,11 +596,13 @@ def _loop(run: _Run, out: Path, d: _Dist, progress: bool, on_progress: Callable[
                 _save(run, out, step, opt, sampler, d, {"val_loss": val_loss})
     seconds = time.perf_counter() - t0
     best_step = cfg.steps
+    parts: dict[str, float] = {}
     if d.main and run.val:
-        val_loss = _validate(model, run, d.device)
+        val_loss, parts = _validate_parts(model, run, d.device)
         if best is not None and best[0] < val_loss:
             val_loss, best_step = best[0], best[1]
             model.load_state_dict(best[2])  # an earlier step generalised better: deploy that one
+            parts = _validate_parts(model, run, d.device)[1]
     k = min(cfg.log_every, len(losses))
     sps = len(losses) * cfg.batch_size * d.world / max(seconds, 1e-9)
     figures = {
@@ -620,6 +631,8 @@ def _loop(run: _Run, out: Path, d: _Dist, progress: bool, on_progress: Callable[
         demos=demos,
         clips=len(run.train.episodes) - demos,
         losses=tuple(losses),
+        val_parts=parts,
+        val_parts_before=parts_before,
     )
 
 

@@ -128,6 +128,18 @@ def test_holdout_keeps_the_base_policy_when_the_fine_tune_is_worse() -> None:
     assert _holdout_verdict(better, "base.pt")[0] == "ft.pt"
     assert _holdout_verdict(none, "base.pt")[0] == "ft.pt"
     assert "kept" in _holdout_verdict(worse, "base.pt")[1]
+    # Better pooled, but only by fitting the clips while the held-out demos got worse: "each" keeps
+    # the base policy, "pooled" (the frozen recipe's) does not.
+    forgets = better | {"val_parts": {"demo": 0.12, "clip": 0.28}, "val_parts_before": {"demo": 0.10, "clip": 0.40}}
+    assert _holdout_verdict(forgets, "base.pt")[0] == "ft.pt"
+    keep, why = _holdout_verdict(forgets, "base.pt", "each")
+    assert keep == "base.pt" and why.startswith("held-out demo L1 0.1200 > 0.1000")
+    both = better | {"val_parts": {"demo": 0.09, "clip": 0.30}, "val_parts_before": {"demo": 0.10, "clip": 0.40}}
+    assert _holdout_verdict(both, "base.pt", "each")[0] == "ft.pt"
+    assert TrainSettings(holdout_check=True, holdout_rule="each").recipe == "fixed+holdout-each"
+    assert RECIPES["fixed+holdout-each"]["holdout_rule"] == "each"
+    with pytest.raises(ConfigError, match="holdout_rule"):
+        TrainSettings(holdout_rule="median")
 
 
 # ------------------------------------------------------------------------------- progress
@@ -195,7 +207,7 @@ def test_tiny_recipe_study_logs_progress_to_a_file(tmp_path: Path) -> None:
         "2",
         "2",
         "--recipes",
-        "fixed,proportional+holdout",
+        "fixed,fixed+holdout-each",
         "--d-model",
         "16",
         "--ff-dim",
@@ -230,9 +242,11 @@ def test_tiny_recipe_study_logs_progress_to_a_file(tmp_path: Path) -> None:
     ):
         assert phase in text, text
     res = json.loads((out / "recipes.json").read_text())
-    assert set(res["recipes"]) == {"fixed", "proportional+holdout"}
+    assert set(res["recipes"]) == {"fixed", "fixed+holdout-each"}
     for r in res["recipes"].values():
         assert 0.0 <= r["total"] <= 100.0 and r["verdict"]
+    each = res["recipes"]["fixed+holdout-each"]
+    assert each["verdict"].startswith("held-out") and set(each["val_parts"]) == set(each["val_parts_before"]) != set()
     assert res["corrected"] <= 1 and "fixed" in proc.stdout
 
 

@@ -135,6 +135,8 @@ class TrainSettings:
             fine-tune and keep the policy it started from when the fine-tuned one is not better
             on them (validation L1, weighed as the batches weigh the kinds).
         holdout_fraction: that share of the episodes, per kind [-].
+        holdout_rule: "pooled" (the kinds weighed as the batches weigh them) or "each" (also
+            worse on the held-out demos alone, or on the clips alone, keeps the base policy).
     """
 
     steps: int = 2000
@@ -147,12 +149,15 @@ class TrainSettings:
     clip_share_mode: str = "fixed"
     holdout_check: bool = False
     holdout_fraction: float = 0.2
+    holdout_rule: str = "pooled"
 
     def __post_init__(self) -> None:
         from policy.train import CLIP_SHARE_MODES
 
         if self.clip_share_mode not in CLIP_SHARE_MODES:
             raise ConfigError(f"clip_share_mode: must be one of {', '.join(CLIP_SHARE_MODES)}, got {self.clip_share_mode!r}")
+        if self.holdout_rule not in ("pooled", "each"):
+            raise ConfigError(f"holdout_rule: must be pooled or each, got {self.holdout_rule!r}")
         if not 0.0 < self.holdout_fraction < 1.0:
             raise ConfigError(f"holdout_fraction: must be in (0, 1), got {self.holdout_fraction!r}")
 
@@ -178,7 +183,9 @@ class TrainSettings:
     @property
     def recipe(self) -> str:
         """The fine-tune recipe's name ("fixed", "proportional+holdout", ...)."""
-        return self.clip_share_mode + ("+holdout" if self.holdout_check else "")
+        if not self.holdout_check:
+            return self.clip_share_mode
+        return self.clip_share_mode + ("+holdout-each" if self.holdout_rule == "each" else "+holdout")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -43,6 +43,8 @@ def _train_job(
         "train_loss": r.train_loss,
         "val_loss": _finite(r.val_loss),
         "val_loss_before": _finite(r.val_loss_before),
+        "val_parts": {k: _finite(v) for k, v in r.val_parts.items()},
+        "val_parts_before": {k: _finite(v) for k, v in r.val_parts_before.items()},
         "seconds": time.perf_counter() - t0,
         "demos": r.demos,
         "clips": r.clips,
@@ -55,14 +57,24 @@ def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
-def _holdout_verdict(ft: dict[str, Any], start: str) -> tuple[str, str]:
+def _holdout_verdict(ft: dict[str, Any], start: str, rule: str = "pooled") -> tuple[str, str]:
     """(the checkpoint to deploy, why) after a fine-tune checked on held-out clips and demos:
-    the fine-tuned one unless it is worse than the policy it started from."""
+    the fine-tuned one unless it is worse than the policy it started from.
+
+    ``rule``: "pooled" compares the validation L1 with the kinds weighed as the batches weigh
+    them; "each" also keeps the base policy when the fine-tuned one is worse on either kind alone
+    (a fine-tune that fits the clips and forgets the demos fails it)."""
     before, after = ft.get("val_loss_before"), ft.get("val_loss")
     if before is None or after is None:
         return ft["path"], "no held-out samples: the fine-tuned policy is kept"
     if after > before:
         return start, f"held-out L1 {after:.4f} > {before:.4f} before: the base policy is kept"
+    if rule == "each":
+        parts, parts_before = ft.get("val_parts") or {}, ft.get("val_parts_before") or {}
+        for kind in ("demo", "clip"):
+            a, b = parts.get(kind), parts_before.get(kind)
+            if a is not None and b is not None and a > b:
+                return start, f"held-out {kind} L1 {a:.4f} > {b:.4f} before: the base policy is kept"
     return ft["path"], f"held-out L1 {after:.4f} <= {before:.4f} before: the fine-tuned policy is deployed"
 
 
@@ -162,7 +174,7 @@ def finetune_job(
         start,
     ).result()
     if cfg.train.holdout_check:
-        deployed, verdict = _holdout_verdict(last, start)
+        deployed, verdict = _holdout_verdict(last, start, cfg.train.holdout_rule)
     else:
         deployed, verdict = last["path"], "no held-out check"
     return last | {"deployed": deployed, "verdict": verdict, "recipe": cfg.train.recipe}

@@ -24,6 +24,9 @@ RECIPES: dict[str, dict[str, Any]] = {
     "loss_weight": {"clip_share_mode": "loss_weight"},
     "fixed+holdout": {"clip_share_mode": "fixed", "holdout_check": True},
     "proportional+holdout": {"clip_share_mode": "proportional", "holdout_check": True},
+    # Added after the evaluation runs had begun, for the development seeds only: the evaluation
+    # runs' fine-tunes that came out below their base policy passed the pooled check.
+    "fixed+holdout-each": {"clip_share_mode": "fixed", "holdout_check": True, "holdout_rule": "each"},
 }
 
 # The recipe the evaluation runs use, chosen on the development seeds 100-102 by the rule written
@@ -101,7 +104,7 @@ def run_recipe_study(cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIP
         "base_warmup": _scores(evals["base_warmup"]),
         "recipes": {
             n: _scores(evals[n])
-            | {"verdict": fts[n]["verdict"], "val_loss": fts[n]["val_loss"], "val_loss_before": fts[n]["val_loss_before"]}
+            | {k: fts[n].get(k) for k in ("verdict", "val_loss", "val_loss_before", "val_parts", "val_parts_before")}
             for n in recipes
         },
         "seconds": round(time.perf_counter() - t_start, 1),
