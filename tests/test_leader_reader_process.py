@@ -160,10 +160,14 @@ def test_a_dead_reader_process_leaves_a_stale_state_and_says_so() -> None:
     async def main() -> None:
         with emulator() as emu:
             cal = await calibrate(emu)
-            leader = SerialLeaderProcess(robot("leader"), serial_config(), cal, port=emu.port)
+            leader = SerialLeaderProcess(robot("leader"), serial_config(), cal, port=emu.port, realtime="auto", priority=30)
             await leader.connect()
             proc = leader._process
             assert proc is not None and proc.pid is not None
+            # The reader thread runs one priority below the control loop's, where permitted.
+            policies = {os.sched_getscheduler(int(t)): int(t) for t in os.listdir(f"/proc/{proc.pid}/task")}
+            if os.geteuid() == 0:
+                assert os.SCHED_FIFO in policies and os.sched_getparam(policies[os.SCHED_FIFO]).sched_priority == 29
             os.kill(proc.pid, signal.SIGKILL)
             last = await leader.read()
             deadline = time.monotonic() + 5.0

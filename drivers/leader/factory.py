@@ -28,10 +28,16 @@ def serial_driver(
     *,
     port: str | None = None,
     probe: Callable[[int, int, int, int], None] | None = None,
+    realtime: str = "off",
+    priority: int = 50,
 ) -> SerialLeader | SerialLeaderProcess:
-    """The serial driver with its reader in a process of its own or in a thread (``config.reader``)."""
-    kind = SerialLeaderProcess if config.reader == "process" else SerialLeader
-    return kind(model, config, calibration, port=port, probe=probe)
+    """The serial driver with its reader in a process of its own or in a thread (``config.reader``).
+
+    ``realtime`` and ``priority`` are the control loop's (``[loops]``): a reader process's thread
+    runs one priority below it (a reader thread follows the loop by itself)."""
+    if config.reader == "process":
+        return SerialLeaderProcess(model, config, calibration, port=port, probe=probe, realtime=realtime, priority=priority)
+    return SerialLeader(model, config, calibration, port=port, probe=probe)
 
 
 def serial_leader(
@@ -45,4 +51,4 @@ def serial_leader(
     """
     sc = cfg.leader.serial
     cal = load_calibration(sc.calibration, joints=model.dof)
-    return serial_driver(model, sc, cal, port=port)
+    return serial_driver(model, sc, cal, port=port, realtime=cfg.loops.realtime, priority=cfg.loops.priority)

@@ -100,6 +100,8 @@ class _ChildSpec:
     port: str
     state_block: str
     status_block: str
+    realtime: str
+    priority: int
 
 
 class _PublishingLeader(SerialLeader):
@@ -217,10 +219,24 @@ def _open(made: list[Any], commands: Connection, spec: _ChildSpec) -> Opened:
     made.append(status)
     leader = _PublishingLeader(model, spec, state)
     asyncio.run(leader.connect())  # raises what thread mode raises; serve_child sends it to the owner
+    _reader_priority(leader, spec)
     forwarder = _Forwarder(leader, commands, status)
     made.append(forwarder)
     forwarder.write_status(ended=False)  # the owner reads the link's status as soon as it is told
     return Opened(value=leader.info, stop=forwarder.stop, run=forwarder.run)
+
+
+def _reader_priority(leader: SerialLeader, spec: _ChildSpec) -> None:
+    """The reader thread at SCHED_FIFO one priority below the control loop where permitted, as
+    the reader thread in the controller's process and the emulated firmware run (the loop's own
+    warning covers a refusal): a loaded machine must not starve the leader's states."""
+    thread = leader._thread
+    if spec.realtime == "off" or thread is None or thread.native_id is None:
+        return
+    try:
+        os.sched_setscheduler(thread.native_id, os.SCHED_FIFO, os.sched_param(max(1, spec.priority - 1)))
+    except (AttributeError, OSError):
+        pass
 
 
 # ---------------------------------------------------------------------------- the owner
@@ -252,6 +268,8 @@ class SerialLeaderProcess(Leader):
         port: overrides ``config.port``.
         probe: called on the caller's thread for each new state it reads, with ``(seq, device
             t_us, the state's t_ns, read ns)`` (benchmarks measure latency with it).
+        realtime, priority: the control loop's ``[loops] realtime`` and ``priority``: unless
+            "off", the child's reader thread asks for SCHED_FIFO at ``priority - 1``.
 
     Raises:
         ConfigError: no port, or per-joint settings that do not match the model.
@@ -268,8 +286,11 @@ class SerialLeaderProcess(Leader):
         *,
         port: str | None = None,
         probe: Callable[[int, int, int, int], None] | None = None,
+        realtime: str = "off",
+        priority: int = 50,
     ) -> None:
         super().__init__()
+        self.realtime, self.priority = realtime, priority
         if config.joints != model.dof:
             raise ConfigError(
                 f"[leader.serial] per-joint settings describe {config.joints} joints, the leader URDF has {model.dof}"
@@ -443,6 +464,8 @@ class SerialLeaderProcess(Leader):
                 port=self.url,
                 state_block=self._sblock.name,
                 status_block=self._tblock.name,
+                realtime=self.realtime,
+                priority=self.priority,
             )
             proc = ctx.Process(target=serve, args=(child_conn, cmd_r, spec), name=f"{self.name}-reader", daemon=True)
             proc.start()

@@ -40,6 +40,7 @@ class EmulatedLeader(Leader):
         emulator: the emulated device (not started): in this process, or in a process of its own.
         calibration: the device's calibration; None records one against the emulator at connect,
             while it sits in its cradle, exactly as ``copilot calibrate leader`` does.
+        realtime, priority: the control loop's ``[loops]`` settings, for the driver's reader process.
 
     Attributes:
         driver: the serial driver once connected (its reader where ``[leader.serial] reader`` says).
@@ -53,8 +54,12 @@ class EmulatedLeader(Leader):
         config: SerialLeaderConfig,
         emulator: LeaderEmulator | EmulatorProcess,
         calibration: Calibration | None = None,
+        *,
+        realtime: str = "off",
+        priority: int = 50,
     ) -> None:
         super().__init__()
+        self.realtime, self.priority = realtime, priority
         self.model = model
         self.dof = model.dof
         self.cfg = config
@@ -72,7 +77,9 @@ class EmulatedLeader(Leader):
         try:
             if self.calibration is None:
                 self.calibration = await asyncio.to_thread(record_calibration, self.cfg, port=port, duration_s=0.5)
-            self.driver = serial_driver(self.model, self.cfg, self.calibration, port=port)
+            self.driver = serial_driver(
+                self.model, self.cfg, self.calibration, port=port, realtime=self.realtime, priority=self.priority
+            )
             await self.driver.connect()
         except BaseException:
             await self._stop_emulator()
@@ -147,4 +154,4 @@ def emulated_leader(
         )
     else:
         emulator = LeaderEmulator(model, hand, emu_cfg, link=link)
-    return EmulatedLeader(model, lc, emulator, calibration)
+    return EmulatedLeader(model, lc, emulator, calibration, realtime=cfg.loops.realtime, priority=cfg.loops.priority)
