@@ -48,15 +48,15 @@ from typing import Any
 
 from copilot.child import Opened, await_reply, await_start, end_process, serve_child, start_off_loop
 from copilot.devices import Leader
-from copilot.errors import ConfigError, DeviceError
+from copilot.errors import DeviceError
 from copilot.kinematics import RobotModel
 from copilot.messages import LeaderCommand, LeaderState
 from copilot.seqlock import BlockLayout, SharedBlock, Snapshot, read_text, write_text
-from drivers.leader.calibration import Calibration, EncoderMap, check_calibration
+from drivers.leader.calibration import Calibration, EncoderMap
 from drivers.leader.command import CommandEncoder
 from drivers.leader.config import SerialLeaderConfig
 from drivers.leader.protocol import CommandFrame, DecoderStats, Feature, Info, StateFrame, StreamDecoder
-from drivers.leader.serial_leader import LINK_COUNTERS, SerialLeader
+from drivers.leader.serial_leader import LINK_COUNTERS, SerialLeader, check_setup
 
 __all__ = ["SerialLeaderProcess", "COUNTERS", "state_layout", "status_layout", "serve"]
 
@@ -291,14 +291,7 @@ class SerialLeaderProcess(Leader):
     ) -> None:
         super().__init__()
         self.realtime, self.priority = realtime, priority
-        if config.joints != model.dof:
-            raise ConfigError(
-                f"[leader.serial] per-joint settings describe {config.joints} joints, the leader URDF has {model.dof}"
-            )
-        check_calibration(calibration, joints=model.dof, source="leader calibration")
-        self.url = port or config.port
-        if not self.url:
-            raise ConfigError("[leader.serial] port: required for the serial leader (a device path or pyserial URL)")
+        self.url = check_setup(model, config, calibration, port or config.port)
         self.model, self.dof, self.cfg, self.calibration = model, model.dof, config, calibration
         self.encoder = CommandEncoder(config, EncoderMap.of(config, calibration))
         self._probe = probe

@@ -46,7 +46,7 @@ from drivers.leader.protocol import (
     encode_frame,
 )
 
-__all__ = ["SerialLeader", "LINK_COUNTERS"]
+__all__ = ["SerialLeader", "LINK_COUNTERS", "check_setup"]
 
 # The driver's own counters, beside the decoder's (``Leader.counters`` lists both, then commands_invalid).
 LINK_COUNTERS = (
@@ -61,6 +61,23 @@ LINK_COUNTERS = (
 )
 _STALL_S = 0.25  # no state frame for this long on an open port: ask for the stream again
 _IMU_OK, _MAG_OK = int(Status.IMU_OK), int(Status.MAG_OK)  # plain ints: IntFlag arithmetic is slow
+
+
+def check_setup(
+    model: RobotModel, config: SerialLeaderConfig, calibration: Calibration, port: str, *, has_opener: bool = False
+) -> str:
+    """The port to open, once the settings, the calibration and the model agree (both forms of the driver).
+
+    Raises:
+        ConfigError: no port (and no opener), or per-joint settings that do not match the model.
+        CalibrationError: the calibration is for another joint count.
+    """
+    if config.joints != model.dof:
+        raise ConfigError(f"[leader.serial] per-joint settings describe {config.joints} joints, the leader URDF has {model.dof}")
+    check_calibration(calibration, joints=model.dof, source="leader calibration")
+    if not port and not has_opener:
+        raise ConfigError("[leader.serial] port: required for the serial leader (a device path or pyserial URL)")
+    return port
 
 
 class _Velocity:
@@ -122,14 +139,7 @@ class SerialLeader(Leader):
     ) -> None:
         super().__init__()
         self.dof = model.dof
-        if config.joints != model.dof:
-            raise ConfigError(
-                f"[leader.serial] per-joint settings describe {config.joints} joints, the leader URDF has {model.dof}"
-            )
-        check_calibration(calibration, joints=model.dof, source="leader calibration")
-        self.url = port or config.port
-        if not self.url and opener is None:
-            raise ConfigError("[leader.serial] port: required for the serial leader (a device path or pyserial URL)")
+        self.url = check_setup(model, config, calibration, port or config.port, has_opener=opener is not None)
         self.cfg = config
         self.calibration = calibration
         self._opener = opener or partial(serial_port, self.url, config.baudrate)
