@@ -400,3 +400,32 @@ def test_sigterm_during_training_leaves_a_whole_checkpoint_or_none(tmp_path: Pat
     assert "Traceback" not in c.err and "stopped by SIGTERM" in c.err
     assert [p.name for p in out.parent.iterdir()] == ["base.safetensors"], "a temporary was left behind"
     assert load_checkpoint(out).meta["step"] >= 1
+
+
+@pytest.mark.parametrize("hangup", [True, False], ids=["sighup", "no-signal"])
+def test_console_whose_terminal_vanishes_quits_safely_and_exits(tmp_path: Path, hangup: bool) -> None:
+    """A closed terminal window or a dropped ssh session: the terminal is gone, and SIGHUP comes
+    (or does not: a process outside the terminal's foreground group is not sent it). The console
+    still holds the arm, closes the open demo and exits 129, although nothing it writes can reach
+    a screen any more (Textual's writer would wait on the dead terminal forever)."""
+    (tmp_path / "setup.toml").write_text('[follower]\ndriver = "kinematic"\n')
+    rec = tmp_path / "rec"
+    con = Console("--config", "setup.toml", "--record", str(rec), cwd=tmp_path)
+    try:
+        con.wait_for(lambda: "controller running" in con.text, START_S, "the controller")
+        demos = rec / "default" / "demos"
+        con.press("r")
+        con.wait_for(lambda: any(demos.glob("*.hdf5.tmp")), 30.0, "a demo recording")
+        for fd in (con.slave, con.master):  # the terminal emulator goes away
+            os.close(fd)
+        con.slave = con.master = -1
+        con._reader.join(5)
+        if hangup:
+            os.kill(con.proc.pid, signal.SIGHUP)  # what the kernel sends the session on a hangup
+        rc = con.finish()
+        assert rc == 128 + signal.SIGHUP
+        assert not list(rec.rglob("*.tmp"))
+        files = list(rec.rglob("*.hdf5"))
+        assert len(files) == 1 and verify_file(files[0]) == []
+    finally:
+        con.close()

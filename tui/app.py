@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import gc
 import math
+import signal
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -32,6 +33,7 @@ from typing import Any
 import numpy as np
 from textual import on
 from textual.app import App, ComposeResult
+from textual.driver import Driver
 from textual.filter import ANSIToTruecolor, LineFilter
 from textual.message import Message
 from textual.widgets import Footer
@@ -48,6 +50,7 @@ from copilot.shutdown import SHUTDOWN, exit_code, signal_name
 from copilot.timing import PeriodicTimer, Ring
 from tui.dashboard import Dashboard
 from tui.dialogs import ConfirmQuit
+from tui.terminal import hangup_safe
 from tui.view import ConsoleBody, ViewColumn
 from tui.view_model import ConsoleView, DeviceView, LoopView
 
@@ -295,6 +298,8 @@ class CopilotApp(App[int]):
         self._quitting = False
         self._signal_code: int | None = None
         self._unsignal: Callable[[], None] | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.terminal_gone = False
         self.dashboard = Dashboard(keep=self.cfg.tui.log_lines, keys=self._key_names(), id="dashboard")
         self.view_column = ViewColumn(tuple(c.name for c in self.cfg.recording.cameras), id="view")
         self._alpha: float | None = None
@@ -358,7 +363,8 @@ class CopilotApp(App[int]):
 
     def on_mount(self) -> None:
         """Start the controller; draw the starting screen; SIGINT, SIGTERM and SIGHUP quit safely."""
-        self._unsignal = SHUTDOWN.set_stop(self.quit_by_signal, asyncio.get_running_loop())
+        self._loop = asyncio.get_running_loop()
+        self._unsignal = SHUTDOWN.set_stop(self.quit_by_signal, self._loop)
         self._refresh_now()
         self._worker = self.run_worker(self._run_controller(), name="controller", group="controller", exit_on_error=False)
 
@@ -633,6 +639,27 @@ class CopilotApp(App[int]):
             self.run_worker(self.quit_safely(), group="quit", exclusive=True)
         else:
             self.notice("quit cancelled")
+
+    def get_driver_class(self) -> type[Driver]:
+        """Textual's driver for this terminal, with an output that tells when the terminal is gone."""
+        return hangup_safe(super().get_driver_class(), self._terminal_lost_in_thread)
+
+    def _terminal_lost_in_thread(self) -> None:
+        loop = self._loop
+        if loop is None:
+            return
+        try:
+            loop.call_soon_threadsafe(self.terminal_lost)
+        except RuntimeError:  # the loop has closed: the console has finished already
+            pass
+
+    def terminal_lost(self) -> None:
+        """The terminal is gone (its writes fail): nobody sees the console or can press a key, so
+        it quits safely as on SIGHUP, exit status 129, whether or not that signal comes."""
+        if self.terminal_gone:
+            return
+        self.terminal_gone = True
+        self.quit_by_signal(signal.SIGHUP)
 
     def quit_by_signal(self, signum: int) -> None:
         """What ``q`` does, without asking, for SIGINT, SIGTERM or SIGHUP; the exit status is

@@ -59,17 +59,25 @@ def _tui(args: argparse.Namespace) -> int:
     rec = app.recording
     if rec is not None:
         k = rec.recorder.counters
-        print(
+        _say(
             f"recorded {k.demos} demos, {k.clips} clips under {rec.recorder.root}"
-            + (f"; error: {rec.recorder.error}" if rec.recorder.error else ""),
-            file=sys.stderr,
+            + (f"; error: {rec.recorder.error}" if rec.recorder.error else "")
         )
     if SHUTDOWN.signum is not None:
-        print(f"copilot tui: stopped by {signal_name(SHUTDOWN.signum)}", file=sys.stderr)
+        _say(f"copilot tui: stopped by {signal_name(SHUTDOWN.signum)}")
     code = int(app.return_code or 0)
     if code == 0 and rec is not None and rec.recorder.error:
         code = 1
     return code
+
+
+def _say(line: str) -> None:
+    """One line on stderr, if the terminal is still there: after a hangup it is not, and the
+    exit status (129) and the files already say what happened."""
+    try:
+        print(line, file=sys.stderr, flush=True)
+    except OSError:
+        pass
 
 
 def _terminal_restorer() -> Callable[[], None]:
