@@ -6,6 +6,7 @@ body axes expressed in the base frame); quaternions as (w, x, y, z).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,9 +36,16 @@ def is_rotation(r: ArrayLike, tol: float = 1e-6) -> bool:
 
 
 def rotation_angle(r_a: FloatArray, r_b: FloatArray) -> float:
-    """Geodesic angle between two rotations [rad], in [0, pi]."""
-    c = (np.trace(r_a.T @ r_b) - 1.0) * 0.5
-    return float(np.arccos(min(1.0, max(-1.0, c))))
+    """Geodesic angle between two rotations [rad], in [0, pi].
+
+    ``atan2(sin, cos)`` of the relative rotation, not ``arccos`` of its trace: near zero the
+    trace's rounding (1e-16) would become an angle of 1e-8 rad, and equal rotations computed by
+    two paths would differ by that much or not at all, as the rounding falls.
+    """
+    r = r_a.T @ r_b
+    c = (r[0, 0] + r[1, 1] + r[2, 2] - 1.0) * 0.5
+    s = 0.5 * math.sqrt((r[2, 1] - r[1, 2]) ** 2 + (r[0, 2] - r[2, 0]) ** 2 + (r[1, 0] - r[0, 1]) ** 2)
+    return float(math.atan2(s, c))
 
 
 def quat_from_matrix(r: ArrayLike) -> FloatArray:

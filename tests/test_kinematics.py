@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -335,3 +336,15 @@ def test_copy_is_independent(rng: np.random.Generator) -> None:
     p1 = panda.fk(q1)
     twin.fk(q2)
     np.testing.assert_array_equal(panda.fk(q1).position, p1.position)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-12, 1e-9, 1e-6, 1e-3, 0.5, 2.0, math.pi - 1e-6, math.pi])
+def test_rotation_angle_is_accurate_from_zero_to_pi(angle: float, rng: np.random.Generator) -> None:
+    """Near zero too, where arccos of the trace would round an angle of 1e-12 rad to 0 or to 1e-8."""
+    for _ in range(5):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        a = pin.exp3(rng.normal(size=3))
+        b = a @ pin.exp3(axis * angle)
+        assert rotation_angle(a, b) == pytest.approx(angle, rel=1e-6, abs=1e-14)
+        assert rotation_angle(b, a) == pytest.approx(angle, rel=1e-6, abs=1e-14)
