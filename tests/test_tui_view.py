@@ -89,14 +89,17 @@ async def resume(app: CopilotApp) -> None:
     await wait_for(lambda: app.controller.bus.mode.latest().mode is Mode.TELEOP, 10.0, "TELEOP")
 
 
-RECT = re.compile(r'<rect fill="(#[0-9a-f]{6})" x="([\d.]+)" y="([\d.]+)"')
+RECT = re.compile(r'<rect fill="(#[0-9a-f]{6})" x="([\d.]+)" y="([\d.]+)" width="([\d.]+)"')
+CELL_W = 12.2  # Rich draws a cell 12.2 px wide
 
 
 def fills(svg: str) -> dict[str, list[tuple[float, float]]]:
-    """Background colour -> the (x, y) of every cell drawn in it, from a Textual SVG screenshot."""
+    """Background colour -> the (x, y) of every cell drawn in it, from a Textual SVG screenshot
+    (a rectangle spans a run of cells of one colour)."""
     out: dict[str, list[tuple[float, float]]] = {}
-    for color, x, y in RECT.findall(svg):
-        out.setdefault(color, []).append((float(x), float(y)))
+    for color, x, y, w in RECT.findall(svg):
+        cells = out.setdefault(color, [])
+        cells += [(float(x) + k * CELL_W, float(y)) for k in range(max(1, round(float(w) / CELL_W)))]
     return out
 
 
@@ -121,7 +124,7 @@ def test_camera_panel_draws_a_bus_frame_plots_update_and_the_keys_work(tmp_path:
         mean = {q: np.mean(v, axis=0) for q, v in at.items()}
         tl, tr, bl, br = (mean[q] for q in QUADRANTS)
         assert tl[0] < tr[0] and bl[0] < br[0] and tl[1] < bl[1] and tr[1] < br[1]
-        column_x = (WIDE[0] - COLUMN_WIDTH) * 12.2 - 0.5  # Rich draws a cell 12.2 px wide
+        column_x = (WIDE[0] - COLUMN_WIDTH) * CELL_W - 0.5
         assert all(x >= column_x for v in at.values() for x, _ in v)  # in the view column, right of the dashboard
 
         # The plots update: new rows from the draw process while the arm moves.
@@ -340,3 +343,21 @@ def test_a_frame_made_ready_in_the_work_slot_shows_only_at_the_commit() -> None:
             assert plots.commit() and plots.drawn == 1 and plots.text().strip() != "" and not plots.commit()
 
     asyncio.run(main())
+
+
+def test_half_cell_rows_merge_equal_neighbours_and_draw_every_cell_as_before(rng: np.random.Generator) -> None:
+    """One segment per run of equal (upper, lower) colours; cell by cell the same blocks and colours."""
+    from tui.camera_panel import _HalfcellBand
+
+    flat = np.zeros((2, 12, 3), np.uint8)
+    flat[:, :5] = (200, 40, 40)  # a red run of 5, then a black run of 7
+    (strip,) = _HalfcellBand.strips_of(flat)
+    assert [(seg.text, seg.style.bgcolor.triplet.hex) for seg in strip] == [("▀" * 5, "#ce2929"), ("▀" * 7, "#000000")]
+    noisy = rng.integers(0, 256, (4, 9, 3), dtype=np.uint8)
+    noisy[:, 3:7] = noisy[:, 3:4]  # a run of four inside noise
+    for strip, upper, lower in zip(_HalfcellBand.strips_of(noisy), noisy[0::2], noisy[1::2]):
+        cells = [(ch, seg.style) for seg in strip for ch in seg.text]
+        assert strip.cell_length == 9 and len(cells) == 9 and all(ch == "▀" for ch, _ in cells)
+        q = lambda px: tuple(int(round((int(v) >> 3) * 255 / 31)) for v in px)  # noqa: E731 - 5 bits a channel
+        assert [(s.color.triplet, s.bgcolor.triplet) for _, s in cells] == [(q(u), q(lo)) for u, lo in zip(upper, lower)]
+        assert len(list(strip)) <= 6  # cells 3..6 share one segment

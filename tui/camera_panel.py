@@ -164,7 +164,12 @@ class _HalfcellBand(Widget):
     @staticmethod
     def strips_of(pixels: np.ndarray) -> list[Strip]:
         """The rows of half-cell blocks of ``pixels`` (2 rows, cols, 3) uint8: the costly part of
-        drawing a band, which :class:`CameraPanel` does in a slot of its own (:meth:`CameraPanel.prepare`)."""
+        drawing a band, which :class:`CameraPanel` does in a slot of its own (:meth:`CameraPanel.prepare`).
+
+        Neighbouring cells of the same (upper, lower) colours share one segment: Textual's frame
+        (cropping, the line filters, the ANSI text) costs by the segment, and a rendered scene's
+        table, walls and background are runs of equal quantised colours (about a third of the
+        cells of the simulated agent-view camera are segment starts)."""
         q = (pixels >> (8 - _LEVEL_BITS)).astype(np.int64)
         key = (q[..., 0] << (2 * _LEVEL_BITS)) | (q[..., 1] << _LEVEL_BITS) | q[..., 2]
         pairs = (key[0::2] << (3 * _LEVEL_BITS)) | key[1::2]  # (rows, cols): upper pixel, lower pixel
@@ -173,14 +178,18 @@ class _HalfcellBand(Widget):
             cache.clear()
         strips = []
         cols = pairs.shape[1]
-        for row in pairs.tolist():
+        starts = np.ones(pairs.shape, dtype=bool)
+        starts[:, 1:] = pairs[:, 1:] != pairs[:, :-1]
+        for row, start in zip(pairs, starts):
+            at = np.flatnonzero(start)
+            lengths = np.diff(at, append=cols).tolist()
             segs = []
-            for pair in row:
+            for pair, n in zip(row[at].tolist(), lengths):
                 seg = cache.get(pair)
                 if seg is None:
                     upper, lower = pair >> (3 * _LEVEL_BITS), pair & ((1 << (3 * _LEVEL_BITS)) - 1)
                     seg = cache[pair] = Segment("▀", Style(color=_color(upper), bgcolor=_color(lower)))
-                segs.append(seg)
+                segs.append(seg if n == 1 else Segment("▀" * n, seg.style))
             strips.append(Strip(segs, cols))
         return strips
 
