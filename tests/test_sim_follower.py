@@ -280,7 +280,9 @@ def test_realtime_contract() -> None:
                 stamps.append((await follower.read()).t_ns)
             sim_dt, wall_dt = follower.sim_time - t0, loop.time() - w0
             assert sim_dt == pytest.approx(wall_dt, rel=0.3), (sim_dt, wall_dt, follower.counters)
-            assert all(b > a for a, b in zip(stamps, stamps[1:]))
+            # Never backwards, and advancing: two reads 20 ms apart may see the same state when
+            # the physics process is starved on a loaded machine (seen with two suites at once).
+            assert all(b >= a for a, b in zip(stamps, stamps[1:])) and stamps[-1] > stamps[0], stamps
             with pytest.raises(DeviceError, match=f"expected {bot.dof}"):
                 await follower.command(_cmd(np.zeros(bot.dof - 1), 0.0))
             with pytest.raises(DeviceError):
