@@ -449,9 +449,16 @@ def test_disconnect_holds_the_follower_reconnects_and_waits_for_the_operator() -
         assert len(stale) == 1
         t_hold = stale[0].t_ns
         last_frame = max(ls.t_ns for ls in states.drain() if ls.t_ns < t_hold)
-        tick_before = max(cmd.t_ns for cmd in ticks.drain() if cmd.t_ns < t_hold)
-        # HOLD at the first control tick after the 50 ms watchdog expired ...
-        assert tick_before - last_frame <= 50_000_000 < t_hold - last_frame
+        before = sorted(cmd.t_ns for cmd in ticks.drain() if cmd.t_ns < t_hold)
+        tick_before = before[-1]
+        # The control loop's own gaps between the last frame and the HOLD: a machine starved by
+        # other work (another suite's SCHED_FIFO processes) can stop the loop itself for longer
+        # than the watchdog, and then the HOLD comes at its first tick after that.
+        gaps = np.diff([last_frame] + [t for t in before if t > last_frame] + [t_hold])
+        loop_ran = gaps.max() <= 10_000_000
+        # HOLD at the first control tick after the 50 ms watchdog expired, never before it ...
+        assert 50_000_000 < t_hold - last_frame
+        assert tick_before - last_frame <= 50_000_000 or not loop_ran, (tick_before - last_frame) * 1e-6
         # ... so within 60 ms of the last frame whenever the control loop itself kept its period
         # (a machine starved by other work can delay a 1 kHz tick by more than the 10 ms margin).
         late_loop = t_hold - tick_before > 9_000_000
