@@ -18,9 +18,8 @@ from torch import Tensor, nn
 
 from copilot.errors import CheckpointError
 
-__all__ = ["FrozenBatchNorm2d", "BasicBlock", "ResNet18", "load_torchvision_weights", "FEATURE_CHANNELS", "TORCHVISION_WIDTH"]
+__all__ = ["FrozenBatchNorm2d", "BasicBlock", "ResNet18", "load_torchvision_weights", "TORCHVISION_WIDTH"]
 
-FEATURE_CHANNELS = 512  # channels of the last stage's feature map at ResNet-18's own width (64)
 TORCHVISION_WIDTH = 64  # channels of ResNet-18's first stage: what torchvision's weights have
 _STRIDE = 32  # input pixels per feature-map cell
 
