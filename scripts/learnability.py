@@ -39,6 +39,7 @@ def main() -> None:
     ap.add_argument("--steps", default="2000,6000", help="training budgets, comma-separated [optimiser steps]")
     ap.add_argument("--rollouts", type=int, default=20)
     ap.add_argument("--operator", default="human")
+    ap.add_argument("--relative-state", action="store_true", help="objects also relative to the fingertips")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     if args.seed in EVAL_SEEDS:
@@ -50,7 +51,7 @@ def main() -> None:
         rollouts=args.rollouts,
         seed=args.seed,
         out=args.out,
-        rig=RigConfig().with_operator(args.operator),
+        rig=RigConfig(relative_state=args.relative_state).with_operator(args.operator),
     )
     out = Path(args.out)
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)

@@ -76,6 +76,7 @@ def _experiment(args: argparse.Namespace) -> int:
         record_hz=args.record_hz,
         policy_hz=max(args.record_hz, min(50.0, args.control_hz)),
         stage_limits_s=tuple(args.stage_limits) if args.stage_limits else None,
+        relative_state=args.relative_state,
     ).with_operator(args.operator)
     echo = lambda s: print(s)  # noqa: E731 - the tables go to stdout, the progress to stderr
     if args.study == "alpha":
@@ -233,6 +234,11 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
         default=None,
         metavar=("S1", "S2"),
         help="time a policy gets for stage 1 and for stage 2 in an evaluation [s] (default: the task's)",
+    )
+    ex.add_argument(
+        "--relative-state",
+        action="store_true",
+        help="state runs: the policy also sees each object's position relative to the fingertips (robomimic's object-to-eef)",
     )
     ex.add_argument("--trials", type=positive_int, default=5, help="alpha study: trials per alpha")
     ex.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -100,6 +100,23 @@ def test_demo_is_reproducible_from_its_seed(rigs: dict[str, Rig]) -> None:
     assert (a.done, a.sim_s) == (b.done, b.sim_s)
 
 
+def test_relative_state_records_the_way_from_the_fingertips_to_each_object(tmp_path: Path) -> None:
+    rig = Rig("can", dataclasses.replace(FAST, relative_state=True))
+    r = collect_demo(rig, episode_seed(0, "demo", 0), tmp_path)
+    assert r.done
+    task = make_task("can")
+    k = len(task.extra_names)
+    with h5py.File(r.files[0]) as h:
+        extra = h["obs/extra"][:]
+    assert extra.shape[1] == len(task.observed_names(True)) == k + 6
+    # At the start the fingertips are where the rig puts them: can and bin relative to that.
+    start = np.array([rig.start_tcp[0], rig.start_tcp[1], rig.start_tcp[2] + task.table_z])
+    assert np.allclose(extra[0, k : k + 3], extra[0, 0:3] - start, atol=0.01)
+    assert np.allclose(extra[0, k + 3 : k + 5], extra[0, 6:8] - start[:2], atol=0.01)
+    # On the way to the grasp the fingertips close in on the can.
+    assert np.linalg.norm(extra[:, k : k + 3], axis=1).min() < 0.02
+
+
 def test_seeds_differ_by_stream_and_index() -> None:
     seeds = {episode_seed(s, k, i) for s in (0, 1) for k in ("demo", "copilot", "eval") for i in range(5)}
     assert len(seeds) == 30

@@ -79,6 +79,28 @@ def test_scene_compiles_and_steps_without_warning(name: str) -> None:
     assert extra.shape == (len(task.extra_names),) and np.all(np.isfinite(extra))
 
 
+@pytest.mark.parametrize("name", NAMES)
+def test_relative_state_is_the_way_from_the_fingertips_to_each_tracked_body(name: str) -> None:
+    task, f = scene(name)
+    arm_at(task, f, (0.45, 0.05, task.table_z + 0.15), 0.0)
+    plain, rel = task.observed(f.data, False), task.observed(f.data, True)
+    assert np.array_equal(plain, task.extra(f.data)) and task.observed_names(False) == task.extra_names
+    assert task.tracked
+    names = task.observed_names(True)
+    assert rel.shape == (len(names),) == (len(task.extra_names) + 3 * len(task.tracked),)
+    tcp = task.tcp(f.data)
+    assert np.linalg.norm(tcp - (0.45, 0.05, task.table_z + 0.15)) < 0.002  # where the arm was put
+    for i, body in enumerate(task.tracked):
+        k = len(task.extra_names) + 3 * i
+        assert names[k] == f"{body}_to_tcp_x"
+        assert np.allclose(rel[k : k + 3], task.pos(f.data, body) - tcp)
+    # The world part is still the task's extra(), and moving the arm changes only the relative part.
+    arm_at(task, f, (0.55, -0.05, task.table_z + 0.10), 1.0)
+    moved = task.observed(f.data, True)
+    assert np.allclose(moved[: len(task.extra_names)], plain)
+    assert not np.allclose(moved[len(task.extra_names) :], rel[len(task.extra_names) :])
+
+
 def test_gripper_is_found_from_the_scene_layout() -> None:
     task, f = scene("can")
     g = task.gripper

@@ -57,6 +57,8 @@ class RigConfig:
         object_state: whether the recordings carry the task's object state (``obs/extra``) and the
             policy sees it: the simulation's privileged state, which a real robot does not have;
             an image run (``obs = "image"``) leaves it out, so its policy sees joints and cameras only.
+        relative_state: the object state also carries each tracked body's position relative to
+            the fingertips (:meth:`sim.tasks.base.Task.observed`; off in the frozen protocol).
         settle_s: a goal counts once it has held this long [s].
         stage_limits_s: (stage 1, stage 2) time a policy gets in an evaluation [s]; None: the
             task's own, times ``time_scale``.
@@ -79,6 +81,7 @@ class RigConfig:
     cameras: tuple[str, ...] = ()
     image_size: tuple[int, int] = (128, 96)
     object_state: bool = True
+    relative_state: bool = False
     settle_s: float = 0.3
     stage_limits_s: tuple[float, float] | None = None
     operator: str = "fast"

@@ -171,7 +171,7 @@ class _Episode:
         self._controller = controller
         self.gate = Gate(self.operator, self.operator.send, rig.cfg.gate)
         # The object state only where the run lets the policy see it (never in an image run).
-        extra = (lambda: self.task.extra(data)) if rig.cfg.object_state else None
+        extra = (lambda: self.task.observed(data, rig.cfg.relative_state)) if rig.cfg.object_state else None
         policy.attach(controller.bus if rig.cfg.cameras else None, extra=extra)
         if rig.cfg.cameras:
             from sim.mujoco_camera import MujocoCamera
@@ -214,7 +214,7 @@ class _Episode:
             self.controller.bus.camera.publish(await cam.read())
         if self.recorder is not None:
             if self.rig.cfg.object_state:
-                self.extras[t_ns] = self.task.extra(self.follower.data)
+                self.extras[t_ns] = self.task.observed(self.follower.data, self.rig.cfg.relative_state)
             self.recorder.step(t_ns)
 
     async def run(self, horizon_s: float) -> None:
@@ -231,7 +231,7 @@ class _Episode:
         files = tuple(str(p) for p in self.recorder.counters.files)
         if self.rig.cfg.object_state:
             for f in files:
-                _add_extra(Path(f), self.extras, len(self.task.extra_names))
+                _add_extra(Path(f), self.extras, len(self.task.observed_names(self.rig.cfg.relative_state)))
         return files
 
     def stop(self) -> None:
@@ -439,7 +439,7 @@ async def _demo_realtime(rig: Rig, seed: int, root: Path | None) -> EpisodeResul
                     out["resumed"] = t_s
                 if recorder is not None:
                     if rig.cfg.object_state:
-                        extras[t_ns] = task.extra(data)
+                        extras[t_ns] = task.observed(data, rig.cfg.relative_state)
                     recorder.step(t_ns)
                 out["t_s"] = t_s
                 if goal.update(t_s):
@@ -464,7 +464,7 @@ async def _demo_realtime(rig: Rig, seed: int, root: Path | None) -> EpisodeResul
         files = tuple(str(p) for p in recorder.counters.files)
         if rig.cfg.object_state:
             for f in files:
-                _add_extra(Path(f), extras, len(task.extra_names))
+                _add_extra(Path(f), extras, len(task.observed_names(rig.cfg.relative_state)))
     if not out["done"]:
         _remove(files)
         files = ()

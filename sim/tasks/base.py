@@ -241,6 +241,8 @@ class Task(abc.ABC):
         name: registry name.
         stage_names: what stage 1 and stage 2 are.
         extra_names: one label per entry of :meth:`extra`.
+        tracked: the bodies whose positions :meth:`extra` carries, in its order; with
+            ``relative`` :meth:`observed` adds each one's position relative to the fingertips.
         stage_limits_s: (stage 1, stage 2) time a policy gets for each stage in an evaluation [s].
         demo_limit_s: longest a scripted demonstration may take before it counts as failed [s].
         workspace: the part of the table the task uses (property).
@@ -249,6 +251,7 @@ class Task(abc.ABC):
     name: ClassVar[str] = "task"
     stage_names: ClassVar[tuple[str, str]] = ("grasp", "place")
     extra_names: ClassVar[tuple[str, ...]] = ()
+    tracked: ClassVar[tuple[str, ...]] = ()
     stage_limits_s: ClassVar[tuple[float, float]] = (10.0, 10.0)
     demo_limit_s: ClassVar[float] = 30.0
     # Objects the expert can only pick up standing upright: one lying tipped over is beyond a
@@ -476,6 +479,25 @@ class Task(abc.ABC):
     @abc.abstractmethod
     def extra(self, data: mujoco.MjData) -> FloatArray:
         """The object state vector, ``len(extra_names)`` values (positions [m], angles as sin/cos)."""
+
+    def observed_names(self, relative: bool) -> tuple[str, ...]:
+        """One label per entry of :meth:`observed`."""
+        rel = tuple(f"{b}_to_tcp_{k}" for b in self.tracked for k in "xyz") if relative else ()
+        return self.extra_names + rel
+
+    def observed(self, data: mujoco.MjData, relative: bool) -> FloatArray:
+        """The object state a state policy sees: :meth:`extra`, then with ``relative`` each
+        tracked body's position minus the fingertips' (world axes) [m].
+
+        The relative part is what robomimic's low-dimensional observations add beside an
+        object's pose (``<object>_to_robot0_eef_pos``): the way to the object, which a policy fed
+        world positions alone must work out through the arm's kinematics from a few demos.
+        """
+        e = self.extra(data)
+        if not relative or not self.tracked:
+            return e
+        tcp = self.tcp(data)
+        return np.concatenate([e, *(self.pos(data, b) - tcp for b in self.tracked)])
 
     @abc.abstractmethod
     def plan(self, data: mujoco.MjData) -> Plan:

@@ -62,6 +62,7 @@ class CanTask(Task):
     name = "can"
     stage_names = ("grasp", "place")
     extra_names = ("can_x", "can_y", "can_z", "can_axis_x", "can_axis_y", "can_axis_z", "bin_x", "bin_y")
+    tracked = ("can", "bin")
     stage_limits_s = (10.0, 10.0)
     demo_limit_s = 30.0
     upright = ()  # a can lying on its side is still pinched across its middle

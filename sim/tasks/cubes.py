@@ -73,6 +73,7 @@ class CubesTask(Task):
         [f"{c}_cube_{k}" for c in COLOURS for k in ("x", "y", "z", "c4", "s4")]
         + [f"{c}_box_{k}" for c in COLOURS for k in ("x", "y")]
     )
+    tracked = tuple(f"{c}_cube" for c in COLOURS) + tuple(f"{c}_box" for c in COLOURS)
     stage_limits_s = (10.0, 40.0)
     demo_limit_s = 75.0
 

@@ -82,6 +82,7 @@ class HanoiTask(Task):
     name = "hanoi"
     stage_names = ("grasp", "insert")
     extra_names = ("disk_x", "disk_y", "disk_z", "disk_tilt", "tower_x", "tower_y")
+    tracked = ("disk", "tower")
     stage_limits_s = (10.0, 12.0)
     demo_limit_s = 40.0
     upright = ("disk",)

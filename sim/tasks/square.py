@@ -79,6 +79,7 @@ class SquareTask(Task):
     name = "square"
     stage_names = ("grasp", "insert")
     extra_names = ("nut_x", "nut_y", "nut_z", "nut_cos", "nut_sin", "nut_tilt", "peg_x", "peg_y")
+    tracked = ("nut", "peg")
     stage_limits_s = (12.0, 12.0)
     demo_limit_s = 35.0
     upright = ("nut",)
