@@ -3,6 +3,7 @@ and the experiment's progress lines in a log file."""
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import os
@@ -142,6 +143,24 @@ def test_holdout_keeps_the_base_policy_when_the_fine_tune_is_worse() -> None:
         TrainSettings(holdout_rule="median")
 
 
+@pytest.mark.parametrize(
+    "base", [TrainSettings(), TrainSettings(holdout_check=True, holdout_rule="each", clip_share_mode="loss_weight")]
+)
+def test_a_recipe_decides_its_whole_fine_tune_whatever_the_command_line_said(base: TrainSettings) -> None:
+    """The study's recipes on top of the experiment's settings, which since the freeze carry the
+    held-out check: "fixed" must still be trained without it (it once ran as "fixed+holdout")."""
+    from sim.experiment.recipes import recipe_settings
+
+    base = dataclasses.replace(base, steps=123, finetune_steps=45)
+    for name in RECIPES:
+        got = recipe_settings(base, name)
+        assert got.recipe == name, (name, got)
+        assert (got.steps, got.finetune_steps) == (123, 45)  # the budget is the run's, not the recipe's
+    assert not recipe_settings(TrainSettings(holdout_check=True), "fixed").holdout_check
+    with pytest.raises(ConfigError, match="unknown recipe 'median'.*fixed\\+holdout-each"):
+        recipe_settings(base, "median")
+
+
 # ------------------------------------------------------------------------------- progress
 def test_plain_progress_prints_phases_and_a_heartbeat() -> None:
     out = io.StringIO()
@@ -258,7 +277,8 @@ def test_copilot_experiment_fine_tunes_with_the_frozen_recipe_unless_told_otherw
     def recipe(*flags: str) -> tuple[str, bool]:
         return _recipe(build_parser().parse_args(["experiment", "--task", "can", *flags]))
 
-    assert FROZEN_RECIPE == "fixed+holdout" and RECIPES[FROZEN_RECIPE] == {"clip_share_mode": "fixed", "holdout_check": True}
+    assert FROZEN_RECIPE == "fixed+holdout"
+    assert RECIPES[FROZEN_RECIPE] == {"clip_share_mode": "fixed", "holdout_check": True, "holdout_rule": "pooled"}
     assert recipe() == ("fixed", True)
     assert recipe("--no-holdout-check") == ("fixed", False)
     assert recipe("--clip-share-mode", "proportional") == ("proportional", True)

@@ -10,20 +10,23 @@ from typing import Any
 
 from copilot.errors import ConfigError
 from copilot.jsonio import write_json
-from sim.experiment.config import ExperimentConfig
+from sim.experiment.config import ExperimentConfig, TrainSettings
 from sim.experiment.jobs import _Jobs, finetune_job, train_from_scratch
 from sim.experiment.protocol import _collect_demos, _copilot, _evaluate, _plain, _scores, provenance
 from sim.experiment.rig import Rig
 from sim.progress import Progress
 
-__all__ = ["run_recipe_study", "RECIPES", "FROZEN_RECIPE"]
+__all__ = ["run_recipe_study", "recipe_settings", "RECIPES", "FROZEN_RECIPE"]
 
+# Each recipe names every setting it is made of (``recipe_settings`` applies them all): a recipe
+# that named only its clip share once inherited the command line's held-out check, which is on
+# since the recipe was frozen, so "fixed" ran as "fixed+holdout" (development seed 100, session 11).
 RECIPES: dict[str, dict[str, Any]] = {
-    "fixed": {"clip_share_mode": "fixed"},
-    "proportional": {"clip_share_mode": "proportional"},
-    "loss_weight": {"clip_share_mode": "loss_weight"},
-    "fixed+holdout": {"clip_share_mode": "fixed", "holdout_check": True},
-    "proportional+holdout": {"clip_share_mode": "proportional", "holdout_check": True},
+    "fixed": {"clip_share_mode": "fixed", "holdout_check": False, "holdout_rule": "pooled"},
+    "proportional": {"clip_share_mode": "proportional", "holdout_check": False, "holdout_rule": "pooled"},
+    "loss_weight": {"clip_share_mode": "loss_weight", "holdout_check": False, "holdout_rule": "pooled"},
+    "fixed+holdout": {"clip_share_mode": "fixed", "holdout_check": True, "holdout_rule": "pooled"},
+    "proportional+holdout": {"clip_share_mode": "proportional", "holdout_check": True, "holdout_rule": "pooled"},
     # Added after the evaluation runs had begun, for the development seeds only: the evaluation
     # runs' fine-tunes that came out below their base policy passed the pooled check.
     "fixed+holdout-each": {"clip_share_mode": "fixed", "holdout_check": True, "holdout_rule": "each"},
@@ -34,6 +37,14 @@ RECIPES: dict[str, dict[str, Any]] = {
 # success over the three seeds (96.0 %, tied with proportional+holdout). ``copilot experiment``
 # fine-tunes with it unless --clip-share-mode or --[no-]holdout-check say otherwise.
 FROZEN_RECIPE = "fixed+holdout"
+
+
+def recipe_settings(train: TrainSettings, name: str) -> TrainSettings:
+    """``train`` with every setting of recipe ``name``: whatever ``train`` said of the clip share
+    and the held-out check, the recipe decides all of it (the rest, steps and sizes, stays)."""
+    if name not in RECIPES:
+        raise ConfigError(f"unknown recipe {name!r}; known: {', '.join(RECIPES)}")
+    return replace(train, **RECIPES[name])
 
 
 def run_recipe_study(cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIPES), *, progress: bool = True) -> dict[str, Any]:
@@ -76,7 +87,7 @@ def run_recipe_study(cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIP
             bar.start("finetune")
             futures = {}
             for name in recipes:
-                c = replace(cfg, train=replace(cfg.train, **RECIPES[name]))
+                c = replace(cfg, train=recipe_settings(cfg.train, name))
                 futures[name] = jobs.submit(_recipe_job, c, str(data), str(ckpt / f"copilot-{name}.pt"), base["path"])
             for name, f in futures.items():
                 fts[name] = f.result()
