@@ -118,7 +118,7 @@ def _experiment(args: argparse.Namespace) -> int:
         from sim.experiment import run_recipe_study
 
         recipes = tuple(args.recipes.split(",")) if args.recipes else _recipes()
-        res = run_recipe_study(cfg, recipes, progress=not args.quiet)
+        res = run_recipe_study(cfg, recipes, progress=not args.quiet, reuse=args.reuse)
         for name, r in res["recipes"].items():
             print(f"{name:>22}: total {r['total']:5.1f} %  (S1 {r['stage1']:.0f}, S2 {r['stage2']:.0f}); {r['verdict']}")
         print(f"{'base (warm-up)':>22}: total {res['base_warmup']['total']:5.1f} %; {res['clips']} clips")
@@ -216,6 +216,11 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
         "(default: the frozen recipe's, sim.experiment.FROZEN_RECIPE)",
     )
     ex.add_argument("--recipes", default=None, help="recipes: comma-separated recipe names (default: all)")
+    ex.add_argument(
+        "--reuse",
+        action="store_true",
+        help="recipes: add the named recipes to the finished study in --out (its demos, clips and base policy kept)",
+    )
     for name in ("chunk", "d_model", "ff_dim", "enc_layers", "dec_layers", "cvae_layers", "latent_dim", "heads"):
         ex.add_argument(f"--{name.replace('_', '-')}", dest=name, type=positive_int, default=None, help="ACT size")
     ex.add_argument(

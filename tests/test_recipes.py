@@ -267,6 +267,26 @@ def test_tiny_recipe_study_logs_progress_to_a_file(tmp_path: Path) -> None:
     each = res["recipes"]["fixed+holdout-each"]
     assert each["verdict"].startswith("held-out") and set(each["val_parts"]) == set(each["val_parts_before"]) != set()
     assert res["corrected"] <= 1 and "fixed" in proc.stdout
+    # "fixed" is trained without the held-out check, though the command line's default has it on.
+    assert not res["recipes"]["fixed"]["verdict"].startswith("held-out") and res["recipes"]["fixed"]["val_loss"] is None
+
+    # --reuse adds a recipe to the finished study: same base policy and clips, nothing else redone.
+    more = [*argv[: argv.index("--recipes")], "--recipes", "fixed+holdout", "--reuse", *argv[argv.index("--recipes") + 2 :]]
+    with log.open("w") as err:
+        proc = subprocess.run(more, cwd=REPO, stdout=subprocess.PIPE, stderr=err, text=True, timeout=600, env=env)
+    text = log.read_text()
+    assert proc.returncode == 0, text[-3000:]
+    assert "warm-up demos" not in text and "copilot rollouts" not in text and "evaluate 1 recipes: done" in text
+    again = json.loads((out / "recipes.json").read_text())
+    assert set(again["recipes"]) == {"fixed", "fixed+holdout", "fixed+holdout-each"}
+    assert again["recipes"]["fixed"] == res["recipes"]["fixed"] and again["base_warmup"] == res["base_warmup"]
+    assert again["recipes"]["fixed+holdout"]["verdict"].startswith("held-out")
+    assert [a["recipes"] for a in again["recipes_added"]] == [["fixed+holdout"]] and again["commit"] == res["commit"]
+    # A study of another seed is not this one: said, nothing written.
+    other = [*more[: more.index("--seed")], "--seed", "101", *more[more.index("--seed") + 2 :]]
+    proc = subprocess.run(other, cwd=REPO, capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 2 and "seed 100 there, 101 here" in proc.stderr, proc.stderr[-2000:]
+    assert json.loads((out / "recipes.json").read_text()) == again
 
 
 def test_copilot_experiment_fine_tunes_with_the_frozen_recipe_unless_told_otherwise() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Sequence
 from dataclasses import replace
@@ -47,7 +48,9 @@ def recipe_settings(train: TrainSettings, name: str) -> TrainSettings:
     return replace(train, **RECIPES[name])
 
 
-def run_recipe_study(cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIPES), *, progress: bool = True) -> dict[str, Any]:
+def run_recipe_study(
+    cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIPES), *, progress: bool = True, reuse: bool = False
+) -> dict[str, Any]:
     """Compare fine-tune recipes on the same clips (meant for development seeds only).
 
     The warm-up demos, the base policy and the copilot rollouts (Algorithm 1 with one fine-tune
@@ -55,6 +58,11 @@ def run_recipe_study(cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIP
     recipe) are made once; each recipe then fine-tunes the base policy on them, and the base
     policy and every recipe's deployed policy are evaluated on the same ``rollouts`` seeds.
     Writes ``<out>/recipes.json`` and returns what it holds.
+
+    ``reuse``: ``out`` holds a finished study of the same task, seed and protocol; its demos,
+    clips, base policy and base evaluation are kept, only ``recipes`` are fine-tuned and
+    evaluated (each a fine-tune of the same base policy on the same clips, as the study's own),
+    and merged into its ``recipes.json``, with what was added when in ``"recipes_added"``.
     """
     if cfg.finetune_every:
         raise ConfigError("the recipe study compares final fine-tunes: it needs finetune_every = 0")
@@ -63,6 +71,9 @@ def run_recipe_study(cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIP
         raise ConfigError(f"unknown recipe(s) {', '.join(unknown)}; known: {', '.join(RECIPES)}")
     out = Path(cfg.out)
     data, ckpt = out / "data", out / "checkpoints"
+    prior = _prior_study(cfg) if reuse else None
+    if prior is not None:
+        return _add_recipes(cfg, prior, recipes, progress)
     ckpt.mkdir(parents=True, exist_ok=True)
     rig = Rig(cfg.task, cfg.rig)
     sizes = dict(cfg.train.sizes) | ({"cameras": tuple(cfg.rig.cameras)} if cfg.rig.cameras else {})
@@ -113,15 +124,73 @@ def run_recipe_study(cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIP
         "corrected": sum(1 for r in copilot_res if r.files),
         "copilot_rollouts": len(copilot_res),
         "base_warmup": _scores(evals["base_warmup"]),
-        "recipes": {
-            n: _scores(evals[n])
-            | {k: fts[n].get(k) for k in ("verdict", "val_loss", "val_loss_before", "val_parts", "val_parts_before")}
-            for n in recipes
-        },
+        "recipes": {n: _recipe_scores(evals[n], fts[n]) for n in recipes},
         "seconds": round(time.perf_counter() - t_start, 1),
     }
     write_json(out / "recipes.json", _plain(result))
     return result
+
+
+def _prior_study(cfg: ExperimentConfig) -> dict[str, Any]:
+    """The finished study in ``cfg.out`` that ``cfg`` describes (a ConfigError says what differs)."""
+    out = Path(cfg.out)
+    path = out / "recipes.json"
+    if not path.is_file() or not (out / "checkpoints" / "base.pt").is_file() or not (out / "data").is_dir():
+        raise ConfigError(f"--reuse: {out} holds no finished recipe study (recipes.json, checkpoints/base.pt and data/)")
+    prior: dict[str, Any] = json.loads(path.read_text())
+    want = {"task": cfg.task, "seed": cfg.seed, "rollouts": cfg.rollouts, "warmup": cfg.warmup, "added": cfg.added}
+    want["operator"] = cfg.rig.operator
+    differ = [f"{k} {prior.get(k)!r} there, {v!r} here" for k, v in want.items() if prior.get(k) != v]
+    if differ:
+        raise ConfigError(f"--reuse: the study in {out} differs: {'; '.join(differ)}")
+    return prior
+
+
+def _add_recipes(cfg: ExperimentConfig, prior: dict[str, Any], recipes: Sequence[str], progress: bool) -> dict[str, Any]:
+    """Fine-tune and evaluate ``recipes`` on a finished study's clips; merge them into it."""
+    out = Path(cfg.out)
+    data, base = out / "data", str(out / "checkpoints" / "base.pt")
+    t_start = time.perf_counter()
+    jobs = _Jobs(cfg.workers)
+    fts: dict[str, dict[str, Any]] = {}
+    try:
+        with Progress(progress) as bar:
+            bar.add("finetune", "fine-tune recipes", len(recipes))
+            bar.add("eval", f"evaluate {len(recipes)} recipes", len(recipes) * cfg.rollouts)
+            bar.start("finetune")
+            futures = {
+                n: jobs.submit(
+                    _recipe_job,
+                    replace(cfg, train=recipe_settings(cfg.train, n)),
+                    str(data),
+                    str(out / "checkpoints" / f"copilot-{n}.pt"),
+                    base,
+                )
+                for n in recipes
+            }
+            for name, f in futures.items():
+                fts[name] = f.result()
+                bar.advance("finetune", info=f"{name}: {fts[name]['verdict']}")
+            bar.done("finetune")
+            bar.start("eval")
+            evals = _evaluate(cfg, {n: fts[n]["deployed"] for n in recipes}, jobs, bar)
+            bar.done("eval")
+    except BaseException:
+        jobs.abort()
+        raise
+    finally:
+        jobs.close()
+    seconds = round(time.perf_counter() - t_start, 1)
+    result = prior | {
+        "recipes": prior["recipes"] | {n: _recipe_scores(evals[n], fts[n]) for n in recipes},
+        "recipes_added": [*prior.get("recipes_added", []), {"recipes": list(recipes), **provenance(), "seconds": seconds}],
+    }
+    write_json(out / "recipes.json", _plain(result))
+    return result
+
+
+def _recipe_scores(evals: list[Any], ft: dict[str, Any]) -> dict[str, Any]:
+    return _scores(evals) | {k: ft.get(k) for k in ("verdict", "val_loss", "val_loss_before", "val_parts", "val_parts_before")}
 
 
 def _recipe_job(cfg: ExperimentConfig, data: str, out: str, start: str) -> dict[str, Any]:
