@@ -216,6 +216,18 @@ def test_mujoco_cameras_feed_the_panel_without_record_and_the_screenshot(tmp_pat
         if os.environ.get("COPILOT_WRITE_DOCS") == "1":
             DOCS.mkdir(exist_ok=True)
             shutil.copyfile(path, DOCS / "console.svg")
+        # Only the camera shown renders; the camera key moves the feed, hiding the panel stops it.
+        assert [cam.name for cam in col.feed.cameras] == ["agentview"]
+        await key(app, "c")
+        assert panel.camera == "wrist"
+        await wait_for(lambda: "wrist" in panel.shown_seq, 30.0, "the wrist camera's frame")
+        assert [cam.name for cam in col.feed.cameras] == ["wrist"]
+        await key(app, "c")
+        assert panel.camera is None and col.feed is None
+        await key(app, "c")
+        seen = panel.shown_seq["agentview"]
+        await wait_for(lambda: panel.shown_seq["agentview"] > seen, 30.0, "agentview again, reopened")
+        assert [cam.name for cam in col.feed.cameras] == ["agentview"]
 
     run_app(body, CopilotConfig())
 

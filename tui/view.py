@@ -14,7 +14,11 @@ or their own drivers.
 
 Without ``--record`` no recorder publishes frames, so the column runs a :class:`CameraFeed` of its
 own for the configured cameras (``[[recording.cameras]]``), or the scene's agent and wrist cameras
-on the MuJoCo follower, and closes it before the controller closes the follower.
+on the MuJoCo follower, and closes it before the controller closes the follower. That feed runs
+only the camera the panel shows, at the rate the panel draws it: rendering the others (a
+simulated camera costs 15-20 ms of a core a frame on this CPU) would be work nobody sees, on the
+cores the control loop and the physics share. The camera key moves the feed to the next camera;
+hiding the panel or the column stops it.
 
 The column shows on a terminal at least :data:`AUTO_MIN_WIDTH` columns wide (the dashboard keeps
 its three panels readable); the camera and plot keys show it on a narrower one.
@@ -70,7 +74,7 @@ __all__ = ["SAMPLE_S", "PLOT_HZ", "AUTO_MIN_WIDTH", "COLUMN_WIDTH", "panel_camer
 
 SAMPLE_S = 0.1  # plot sample interval [s]
 PLOT_HZ = 1.0  # plot redraws per second [Hz]
-FEED_FPS = 2 * CAMERA_HZ  # the rate the column's own camera feed asks of its cameras (twice what it draws) [Hz]
+FEED_FPS = CAMERA_HZ  # the rate the column's own camera feed asks of the camera it shows (what it draws) [Hz]
 AUTO_MIN_WIDTH = 150  # the column shows by itself from this terminal width [cells]
 COLUMN_WIDTH = 46  # [cells]
 
@@ -100,7 +104,7 @@ class ViewColumn(Vertical):
         forced: None while the column shows by the terminal's width; True / False once a key
             showed or hid it.
         started: whether the column has shown, and its camera feed and draw process started.
-        feed: the camera feed the column runs itself (no recorder), once started.
+        feed: the camera feed the column runs itself (no recorder) for the camera shown, once started.
         viewer_wanted: open MuJoCo's viewer too (``copilot tui --viewer``); viewer: it, once open.
         slots: work slots run; busy: commit slots that showed something.
     """
@@ -127,6 +131,8 @@ class ViewColumn(Vertical):
         self._ticks_seen = 0
         self._subs: list[Subscription[Any]] = []
         self._feed_task: asyncio.Task[None] | None = None
+        self._feed_cams: dict[str, Any] = {}  # the cameras the column may feed itself, by name
+        self._feeding: str | None = None  # the camera its feed runs now
         self._draw_start: asyncio.Task[None] | None = None
         self.feed: Any = None  # the camera feed the column runs without a recorder
         self.started = False
@@ -173,6 +179,7 @@ class ViewColumn(Vertical):
                 self.camera_panel.cycle()
         else:
             self.camera_panel.cycle()
+        self._follow_camera()
         return self.camera_panel.camera or "hidden"
 
     def toggle_plots(self) -> str:
@@ -190,11 +197,13 @@ class ViewColumn(Vertical):
         """Show or hide the column (a key's choice: the terminal's width no longer decides)."""
         self.forced = on
         self.display = on
+        self._follow_camera()
 
     def fit(self, width: int) -> None:
         """Show the column when the terminal is wide enough, unless a key decided."""
         if self.forced is None:
             self.display = width >= AUTO_MIN_WIDTH
+            self._follow_camera()
 
     # ----------------------------------------------------------------------------- worker
     async def _run(self) -> None:
@@ -284,28 +293,50 @@ class ViewColumn(Vertical):
             self.draw_error = str(err)
 
     def _start_feed(self, app: ConsoleHost) -> None:
-        from copilot.recording.recorder import CameraFeed, make_camera
-
         c = app.controller
         assert c is not None
-        try:
-            # Only for the screen: a frame a little faster than the panel draws them, each read
-            # once (the render process renders less, the loop copies fewer frames).
-            cams = tuple(dataclasses.replace(cam, fps=min(cam.fps, FEED_FPS)) for cam in panel_cameras(app.cfg, c.follower))
-            feed = CameraFeed(c.bus, [make_camera(cam, follower=c.follower) for cam in cams], poll_factor=1.0)
-        except CopilotError as err:
-            app.notice(f"camera panel: {err}", "yellow")
-            return
+        # Only for the screen: frames at the rate the panel draws them, each read once.
+        cams = tuple(dataclasses.replace(cam, fps=min(cam.fps, FEED_FPS)) for cam in panel_cameras(app.cfg, c.follower))
         for cam in cams:
             if cam.name not in self.camera_panel.names:
                 self.camera_panel.names.append(cam.name)
         self.camera_panel.update_title()
-        if cams:
-            self.feed = feed
-            self._feed_task = asyncio.create_task(self._feed(c, feed))
+        self._feed_cams = {cam.name: cam for cam in cams}
+        self._follow_camera()
+
+    def _follow_camera(self) -> None:
+        """Run the column's own feed for the camera the panel shows, and for no other: a new
+        feed when the shown camera changed (it starts once the old one has closed its camera),
+        none while the panel or the column is hidden."""
+        if not self._feed_cams:  # not started, or a recorder's feed publishes the frames
+            return
+        from copilot.recording.recorder import CameraFeed, make_camera
+
+        app = self._app
+        c = app.controller
+        if c is None:
+            return
+        shown = self.camera_panel.camera if self.display and self.camera_panel.display else None
+        wanted = shown if shown in self._feed_cams else None
+        if wanted == self._feeding:
+            return
+        previous, self._feed_task, self.feed, self._feeding = self._feed_task, None, None, None
+        if previous is not None:
+            previous.cancel()
+        if wanted is None:
+            return
+        try:
+            feed = CameraFeed(c.bus, [make_camera(self._feed_cams[wanted], follower=c.follower)], poll_factor=1.0)
+        except CopilotError as err:
+            app.notice(f"camera panel: {err}", "yellow")
+            return
+        self.feed, self._feeding = feed, wanted
+        self._feed_task = asyncio.create_task(self._feed(c, feed, previous))
 
     @staticmethod
-    async def _feed(c: Any, feed: Any) -> None:
+    async def _feed(c: Any, feed: Any, previous: asyncio.Task[None] | None = None) -> None:
+        if previous is not None:  # its camera closed first: the same camera may be opened again
+            await asyncio.gather(previous, return_exceptions=True)
         while not c.follower.connected and not c.stopping.is_set():  # render cameras need the scene
             await asyncio.sleep(0.01)
         run = asyncio.create_task(feed.run())
