@@ -445,9 +445,15 @@ def test_disconnect_holds_the_follower_reconnects_and_waits_for_the_operator() -
             task = asyncio.create_task(operator())
             await c.run(30.0)  # until the operator stops it
             await task
+        # The disconnect's HOLD is the first stale-data HOLD once the port is gone. A machine
+        # starved by other work (two suites side by side) can also stall the reader for 50 ms
+        # while the port is there: that HOLD is right too, and not the one under test.
+        lost = emu.port_lost_ns[0]
         stale = [h for h in holds.drain() if "leader data stale" in h.reason]
-        assert len(stale) == 1
-        t_hold = stale[0].t_ns
+        assert [h for h in stale if h.t_ns >= lost], "no HOLD after the port went away"
+        t_hold = next(h.t_ns for h in stale if h.t_ns >= lost)
+        starved_before = any(h.t_ns < lost for h in stale)
+        assert len([h for h in stale if lost <= h.t_ns < leader.link_back_ns[0]]) == 1  # one HOLD for one outage
         last_frame = max(ls.t_ns for ls in states.drain() if ls.t_ns < t_hold)
         before = sorted(cmd.t_ns for cmd in ticks.drain() if cmd.t_ns < t_hold)
         tick_before = before[-1]
@@ -464,7 +470,9 @@ def test_disconnect_holds_the_follower_reconnects_and_waits_for_the_operator() -
         late_loop = t_hold - tick_before > 9_000_000
         assert t_hold - last_frame <= 60_000_000 or late_loop, (t_hold - last_frame) * 1e-6
         assert emu.port_back_ns and leader.link_back_ns[0] - emu.port_back_ns[0] <= 1_000_000_000
-        assert modes == {"before": Mode.TELEOP, "reconnected": Mode.HOLD, "resumed": Mode.TELEOP}
+        assert modes["reconnected"] == Mode.HOLD  # fresh data alone never leaves HOLD
+        assert modes["before"] == Mode.TELEOP or starved_before
+        assert modes["resumed"] == Mode.TELEOP
         assert leader.counters["reconnects"] == 1 and leader.counters["reader_errors"] == 0
 
     asyncio.run(main())

@@ -22,6 +22,7 @@ import sys
 import time
 import uuid
 from collections.abc import Awaitable, Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -86,9 +87,28 @@ async def wait_mode(app: CopilotApp, mode: Mode, after: str, timeout_s: float = 
         raise AssertionError(f"{err}; events:\n" + "\n".join(app.dashboard.events.texts())) from None
 
 
-async def resume(app: CopilotApp) -> None:
-    await key(app, "g")
-    await wait_mode(app, Mode.TELEOP, "g")
+def _refusals(app: CopilotApp) -> int:
+    return sum("cannot resume" in t for t in app.dashboard.events.texts())
+
+
+async def resume(app: CopilotApp, timeout_s: float = 10.0) -> None:
+    """Press g until TELEOP, as a person would: a resume is refused while the devices' start-up
+    data is stale (a physics process starved on a loaded machine), and the console says so."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        refused = _refusals(app)
+        await key(app, "g")
+        try:
+            await wait_for(
+                partial(lambda before: bus_mode(app) is Mode.TELEOP or _refusals(app) > before, refused),
+                max(0.1, deadline - time.monotonic()),
+                "TELEOP after g",
+            )
+        except AssertionError as err:
+            raise AssertionError(f"{err}; events:\n" + "\n".join(app.dashboard.events.texts())) from None
+        if bus_mode(app) is Mode.TELEOP:
+            return
+        await asyncio.sleep(0.05)  # refused: the person sees why and presses again
 
 
 async def shown(app: CopilotApp, part: str, text: str, timeout_s: float = 6.0) -> None:

@@ -27,6 +27,7 @@ import pytest
 from copilot.config import CameraConfig, CopilotConfig, FollowerConfig, RecordingConfig, TuiConfig, TuiKeys
 from copilot.errors import CopilotError
 from copilot.messages import CameraFrame, Mode, now_ns
+from tests.test_tui import resume
 from tui.app import CopilotApp
 from tui.plots import PlotFigures, PlotSample, PlotSampler, draw_plots
 from tui.view import AUTO_MIN_WIDTH, COLUMN_WIDTH
@@ -82,11 +83,6 @@ async def key(app: CopilotApp, *keys: str) -> None:
     for k in keys:
         app.simulate_key(k)
         await asyncio.sleep(0.02)
-
-
-async def resume(app: CopilotApp) -> None:
-    await key(app, "g")
-    await wait_for(lambda: app.controller.bus.mode.latest().mode is Mode.TELEOP, 10.0, "TELEOP")
 
 
 RECT = re.compile(r'<rect fill="(#[0-9a-f]{6})" x="([\d.]+)" y="([\d.]+)" width="([\d.]+)"')
