@@ -132,7 +132,6 @@ class ViewColumn(Vertical):
         self._subs: list[Subscription[Any]] = []
         self._feed_task: asyncio.Task[None] | None = None
         self._feed_cams: dict[str, Any] = {}  # the cameras the column may feed itself, by name
-        self._feeding: str | None = None  # the camera its feed runs now
         self._draw_start: asyncio.Task[None] | None = None
         self.feed: Any = None  # the camera feed the column runs without a recorder
         self.started = False
@@ -318,9 +317,9 @@ class ViewColumn(Vertical):
             return
         shown = self.camera_panel.camera if self.display and self.camera_panel.display else None
         wanted = shown if shown in self._feed_cams else None
-        if wanted == self._feeding:
+        if wanted == (self.feed.cameras[0].name if self.feed is not None else None):
             return
-        previous, self._feed_task, self.feed, self._feeding = self._feed_task, None, None, None
+        previous, self._feed_task, self.feed = self._feed_task, None, None
         if previous is not None:
             previous.cancel()
         if wanted is None:
@@ -330,7 +329,7 @@ class ViewColumn(Vertical):
         except CopilotError as err:
             app.notice(f"camera panel: {err}", "yellow")
             return
-        self.feed, self._feeding = feed, wanted
+        self.feed = feed
         self._feed_task = asyncio.create_task(self._feed(c, feed, previous))
 
     @staticmethod

@@ -80,7 +80,6 @@ def run_recipe_study(
     log: list[dict[str, Any]] = []
     t_start = time.perf_counter()
     jobs = _Jobs(cfg.workers)
-    fts: dict[str, dict[str, Any]] = {}
     try:
         with Progress(progress) as bar:
             bar.add("warmup", "warm-up demos", cfg.warmup)
@@ -95,15 +94,7 @@ def run_recipe_study(
             base = train_from_scratch(jobs, [data / "demos" / "warmup"], ckpt / "base.pt", cfg, sizes).result()
             bar.done("base", f"loss {base['train_loss']:.3f}")
             copilot_res, _ = _copilot(rig, cfg, base["path"], data, ckpt, jobs, bar, log, final_finetune=False)
-            bar.start("finetune")
-            futures = {}
-            for name in recipes:
-                c = replace(cfg, train=recipe_settings(cfg.train, name))
-                futures[name] = jobs.submit(_recipe_job, c, str(data), str(ckpt / f"copilot-{name}.pt"), base["path"])
-            for name, f in futures.items():
-                fts[name] = f.result()
-                bar.advance("finetune", info=f"{name}: {fts[name]['verdict']}")
-            bar.done("finetune")
+            fts = _finetune_recipes(cfg, recipes, base["path"], jobs, bar)
             bar.start("eval")
             evals = _evaluate(cfg, {"base_warmup": base["path"]} | {n: fts[n]["deployed"] for n in recipes}, jobs, bar)
             bar.done("eval")
@@ -138,8 +129,14 @@ def _prior_study(cfg: ExperimentConfig) -> dict[str, Any]:
     if not path.is_file() or not (out / "checkpoints" / "base.pt").is_file() or not (out / "data").is_dir():
         raise ConfigError(f"--reuse: {out} holds no finished recipe study (recipes.json, checkpoints/base.pt and data/)")
     prior: dict[str, Any] = json.loads(path.read_text())
-    want = {"task": cfg.task, "seed": cfg.seed, "rollouts": cfg.rollouts, "warmup": cfg.warmup, "added": cfg.added}
-    want["operator"] = cfg.rig.operator
+    want = {
+        "task": cfg.task,
+        "seed": cfg.seed,
+        "rollouts": cfg.rollouts,
+        "warmup": cfg.warmup,
+        "added": cfg.added,
+        "operator": cfg.rig.operator,
+    }
     differ = [f"{k} {prior.get(k)!r} there, {v!r} here" for k, v in want.items() if prior.get(k) != v]
     if differ:
         raise ConfigError(f"--reuse: the study in {out} differs: {'; '.join(differ)}")
@@ -149,29 +146,14 @@ def _prior_study(cfg: ExperimentConfig) -> dict[str, Any]:
 def _add_recipes(cfg: ExperimentConfig, prior: dict[str, Any], recipes: Sequence[str], progress: bool) -> dict[str, Any]:
     """Fine-tune and evaluate ``recipes`` on a finished study's clips; merge them into it."""
     out = Path(cfg.out)
-    data, base = out / "data", str(out / "checkpoints" / "base.pt")
+    base = str(out / "checkpoints" / "base.pt")
     t_start = time.perf_counter()
     jobs = _Jobs(cfg.workers)
-    fts: dict[str, dict[str, Any]] = {}
     try:
         with Progress(progress) as bar:
             bar.add("finetune", "fine-tune recipes", len(recipes))
             bar.add("eval", f"evaluate {len(recipes)} recipes", len(recipes) * cfg.rollouts)
-            bar.start("finetune")
-            futures = {
-                n: jobs.submit(
-                    _recipe_job,
-                    replace(cfg, train=recipe_settings(cfg.train, n)),
-                    str(data),
-                    str(out / "checkpoints" / f"copilot-{n}.pt"),
-                    base,
-                )
-                for n in recipes
-            }
-            for name, f in futures.items():
-                fts[name] = f.result()
-                bar.advance("finetune", info=f"{name}: {fts[name]['verdict']}")
-            bar.done("finetune")
+            fts = _finetune_recipes(cfg, recipes, base, jobs, bar)
             bar.start("eval")
             evals = _evaluate(cfg, {n: fts[n]["deployed"] for n in recipes}, jobs, bar)
             bar.done("eval")
@@ -187,6 +169,30 @@ def _add_recipes(cfg: ExperimentConfig, prior: dict[str, Any], recipes: Sequence
     }
     write_json(out / "recipes.json", _plain(result))
     return result
+
+
+def _finetune_recipes(
+    cfg: ExperimentConfig, recipes: Sequence[str], base: str, jobs: _Jobs, bar: Progress
+) -> dict[str, dict[str, Any]]:
+    """Each recipe's fine-tune of ``base`` on the study's clips, in the worker processes."""
+    out = Path(cfg.out)
+    bar.start("finetune")
+    futures = {
+        n: jobs.submit(
+            _recipe_job,
+            replace(cfg, train=recipe_settings(cfg.train, n)),
+            str(out / "data"),
+            str(out / "checkpoints" / f"copilot-{n}.pt"),
+            base,
+        )
+        for n in recipes
+    }
+    fts = {}
+    for name, f in futures.items():
+        fts[name] = f.result()
+        bar.advance("finetune", info=f"{name}: {fts[name]['verdict']}")
+    bar.done("finetune")
+    return fts
 
 
 def _recipe_scores(evals: list[Any], ft: dict[str, Any]) -> dict[str, Any]:

@@ -494,7 +494,7 @@ class Task(abc.ABC):
         world positions alone must work out through the arm's kinematics from a few demos.
         """
         e = self.extra(data)
-        if not relative or not self.tracked:
+        if not relative:
             return e
         tcp = self.tcp(data)
         return np.concatenate([e, *(self.pos(data, b) - tcp for b in self.tracked)])
