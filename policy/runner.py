@@ -38,6 +38,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -363,6 +364,7 @@ class ActPolicy(Policy):
         self.version = self._backend.info.version
         self.swaps = 0
         self.inferences = 0
+        self.inference_s = 0.0  # wall time in the model's runs, transfers included [s]
         self._reset_at: int | None = None
         self._t0_ns: int | None = None
         self._chunks: deque[tuple[int, NDArray[np.float64]]] = deque()
@@ -428,7 +430,9 @@ class ActPolicy(Policy):
             return self._last[1]  # queried faster than the data rate: the same step's action
         if self._needs_inference(step):
             self._swap_if_pending()
+            t0 = time.perf_counter()
             self._chunks.append((step, self._backend.predict(self._state(obs), self._camera_images(obs))))
+            self.inference_s += time.perf_counter() - t0
             self.inferences += 1
         out = self._action(step)
         self._last = (step, out)

@@ -369,6 +369,14 @@ def test_tiny_experiment_runs_the_whole_protocol(tmp_path: Path, capsys: pytest.
     assert cs["base_full"] == pytest.approx(added, abs=0.1)
     text = capsys.readouterr().out
     assert "2 (warmup)" in text and "Data collection time" in text
+    # Where the episodes' wall time went: parts of each kind's wall time, a state run renders nothing.
+    prof = d["profile"]
+    assert (prof["demo"]["episodes"], prof["copilot"]["episodes"], prof["eval"]["episodes"]) == (4, d["copilot_rollouts"], 6)
+    for kind, p in prof.items():
+        parts = [p[k] for k in ("physics_s", "render_s", "record_s", "inference_s", "rest_s")]
+        assert sum(parts) == pytest.approx(p["wall_s"], abs=0.3) and p["physics_s"] > 0, kind
+        assert p["render_s"] == 0.0, kind
+    assert prof["demo"]["inference_s"] == 0.0 and prof["eval"]["inference_s"] > 0 and prof["eval"]["record_s"] == 0.0
 
 
 def test_tiny_image_experiment_sees_both_cameras_and_no_object_state(tmp_path: Path) -> None:
@@ -429,6 +437,35 @@ def test_tiny_image_experiment_sees_both_cameras_and_no_object_state(tmp_path: P
         assert cfg.cameras == ("agentview", "wrist") and cfg.extra_dim == 0 and cfg.backbone_width == 8
     evals = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert sorted(e["policy"] for e in evals if e["kind"] == "eval") == ["base_full", "base_warmup", "copilot"]
+    prof = res["details"]["profile"]  # the cameras render in every kind of episode, record in demos
+    assert all(p["render_s"] > 0 for p in prof.values()) and prof["demo"]["record_s"] > 0
+    assert all(e["profile"]["render"] > 0 for e in evals)
+
+
+def test_wall_profile_sums_each_kind_and_counts_a_shared_evaluation_once() -> None:
+    from sim.experiment.episodes import EpisodeResult
+    from sim.experiment.protocol import _distinct, wall_profile
+
+    def ep(kind: str, wall: float, **parts: float) -> EpisodeResult:
+        return EpisodeResult(
+            kind=kind, seed=0, stage1=True, stage2=True, done=True, sim_s=10.0, operator_s=0.0, wall_s=wall, profile=parts
+        )
+
+    base = [ep("eval", 3.0, physics=1.0, inference=1.5, rest=0.5), ep("eval", 2.0, physics=1.0, inference=0.5, rest=0.5)]
+    full = [ep("eval", 4.0, physics=2.0, inference=1.0, rest=1.0)]
+    evals = _distinct({"base_warmup": base, "base_full": full, "copilot": base})  # copilot kept the base policy
+    assert len(evals) == 3
+    prof = wall_profile({"demo": [ep("demo", 5.0, physics=2.0, render=1.0, record=0.5, rest=1.5)], "eval": evals})
+    assert prof["demo"] == {
+        "episodes": 1,
+        "sim_s": 10.0,
+        "wall_s": 5.0,
+        "physics_s": 2.0,
+        "render_s": 1.0,
+        "record_s": 0.5,
+        "rest_s": 1.5,
+    }
+    assert prof["eval"] == {"episodes": 3, "sim_s": 30.0, "wall_s": 9.0, "physics_s": 4.0, "inference_s": 3.0, "rest_s": 2.0}
 
 
 def test_alpha_study_command(tmp_path: Path) -> None:

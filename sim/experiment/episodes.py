@@ -6,7 +6,7 @@ import asyncio
 import os
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +47,9 @@ class EpisodeResult:
         files: recorded files (demos, clips).
         wall_s: wall time of the episode [s].
         notes: what else happened (a failed reset, a fault).
+        profile: where ``wall_s`` went [s]: "physics" (MuJoCo steps), "render" (the cameras),
+            "record" (the recorder's samples), "inference" (the policy's model runs) and "rest"
+            (the controller, the operator, set-up); empty where the episode is not in lockstep.
     """
 
     kind: str
@@ -60,6 +63,7 @@ class EpisodeResult:
     files: tuple[str, ...] = ()
     wall_s: float = 0.0
     notes: str = ""
+    profile: dict[str, float] = field(default_factory=dict)
 
     @property
     def total(self) -> bool:
@@ -141,6 +145,8 @@ class _Episode:
         self.logic: Callable[[float], None] = lambda t: None
         self.cameras: list[Any] = []
         self.recorder: Any = None
+        self.parts = {"physics": 0.0, "render": 0.0, "record": 0.0}  # wall time [s], see EpisodeResult.profile
+        self._inferred_s = _inference_s(policy)
 
     async def setup(self) -> None:
         rig, cfg = self.rig, self.rig.copilot
@@ -200,7 +206,9 @@ class _Episode:
             self.recorder.start()
 
     async def _advance(self, dt: float) -> None:
+        t0 = time.perf_counter()
         self.follower.step(self.rig.physics_steps)
+        self.parts["physics"] += time.perf_counter() - t0
         self._tick += 1
         self.t_s = self._tick / self.rig.cfg.control_hz
         if self._tick % self._record_every == 0 and (self.cameras or self.recorder is not None):
@@ -210,12 +218,22 @@ class _Episode:
 
     async def _sample(self) -> None:
         t_ns = self.clock.now_ns()
-        for cam in self.cameras:
-            self.controller.bus.camera.publish(await cam.read())
+        if self.cameras:
+            t0 = time.perf_counter()
+            for cam in self.cameras:
+                self.controller.bus.camera.publish(await cam.read())
+            self.parts["render"] += time.perf_counter() - t0
+        t1 = time.perf_counter()
         if self.recorder is not None:
             if self.rig.cfg.object_state:
                 self.extras[t_ns] = self.task.observed(self.follower.data, self.rig.cfg.relative_state)
             self.recorder.step(t_ns)
+            self.parts["record"] += time.perf_counter() - t1
+
+    def profile(self, wall_s: float) -> dict[str, float]:
+        """Where the episode's ``wall_s`` went (``EpisodeResult.profile``)."""
+        parts = dict(self.parts, inference=_inference_s(self.policy) - self._inferred_s)
+        return {k: round(v, 4) for k, v in parts.items()} | {"rest": round(wall_s - sum(parts.values()), 4)}
 
     async def run(self, horizon_s: float) -> None:
         await self.controller.run_lockstep(horizon_s, self._advance)
@@ -236,6 +254,11 @@ class _Episode:
 
     def stop(self) -> None:
         self.controller.stop()
+
+
+def _inference_s(policy: Policy | None) -> float:
+    """The policy's model time so far [s] (a learned policy counts it; others take none)."""
+    return float(getattr(policy, "inference_s", 0.0))
 
 
 def _add_extra(path: Path, extras: dict[int, FloatArray], k: int) -> None:
@@ -319,6 +342,7 @@ async def _demo(rig: Rig, seed: int, root: Path | None) -> EpisodeResult:
     if not out["done"]:
         _remove(files)  # a failed demonstration is thrown away, as a person would
         files = ()
+    wall = time.perf_counter() - t0
     return EpisodeResult(
         kind="demo",
         seed=seed,
@@ -328,7 +352,8 @@ async def _demo(rig: Rig, seed: int, root: Path | None) -> EpisodeResult:
         sim_s=ep.t_s,
         operator_s=ep.t_s,
         files=files,
-        wall_s=time.perf_counter() - t0,
+        wall_s=wall,
+        profile=ep.profile(wall),
     )
 
 
@@ -544,6 +569,7 @@ async def _rollout(rig: Rig, policy: Policy, seed: int, mode: str, root: Path | 
     done = st["done"] or goal.update(ep.t_s)
     if mode == "copilot":
         st["s1"], st["s2"] = goal.stage1, done
+    wall = time.perf_counter() - t0
     return EpisodeResult(
         kind=mode,
         seed=seed,
@@ -554,8 +580,9 @@ async def _rollout(rig: Rig, policy: Policy, seed: int, mode: str, root: Path | 
         operator_s=gate.operator_time_s(ep.t_s),
         takeovers=tuple(gate.takeovers),
         files=files,
-        wall_s=time.perf_counter() - t0,
+        wall_s=wall,
         notes=st["notes"],
+        profile=ep.profile(wall),
     )
 
 

@@ -148,6 +148,7 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
             "train": {"base": base, "base_full": full, "copilot": ft["last"]},
             "eval_seeds": [episode_seed(cfg.seed, "eval", i) for i in range(cfg.rollouts)],
             "timings_s": {k: round(v, 1) for k, v in timings.items()} | {"total": round(time.perf_counter() - t_start, 1)},
+            "profile": wall_profile({"demo": warm + added, "copilot": copilot_res, "eval": _distinct(evals)}),
             "config": _plain(asdict(cfg)),
         },
     }
@@ -181,6 +182,30 @@ def provenance() -> dict[str, Any]:
     except (OSError, subprocess.SubprocessError):
         commit = None
     return {"command": shlex.join(argv), "commit": commit}
+
+
+def wall_profile(groups: dict[str, Sequence[EpisodeResult]]) -> dict[str, dict[str, float]]:
+    """Per kind of episode: how many, their simulated and wall time and where the wall time went
+    (sums of ``EpisodeResult.profile``) [s]; the episodes ran in this process and the workers."""
+    out: dict[str, dict[str, float]] = {}
+    for kind, rs in groups.items():
+        parts: dict[str, float] = {}
+        for r in rs:
+            for k, v in r.profile.items():
+                parts[k] = parts.get(k, 0.0) + v
+        out[kind] = {
+            "episodes": len(rs),
+            "sim_s": round(sum(r.sim_s for r in rs), 3),
+            "wall_s": round(sum(r.wall_s for r in rs), 3),
+        }
+        out[kind] |= {f"{k}_s": round(v, 3) for k, v in parts.items()}
+    return out
+
+
+def _distinct(evals: dict[str, list[EpisodeResult]]) -> list[EpisodeResult]:
+    """The evaluation's episodes, each once (a policy kept by its held-out check shares its list)."""
+    lists = {id(rs): rs for rs in evals.values()}
+    return [r for rs in lists.values() for r in rs]
 
 
 def _reasons(results: Sequence[EpisodeResult]) -> dict[str, int]:
