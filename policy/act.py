@@ -41,7 +41,9 @@ from torch import Tensor, nn
 from copilot.errors import ConfigError
 from policy.resnet import TORCHVISION_WIDTH, ResNet18, load_torchvision_weights
 
-__all__ = ["ActConfig", "ActModel", "ActOutput", "kl_divergence", "count"]
+__all__ = ["ACTION_FRAMES", "ActConfig", "ActModel", "ActOutput", "kl_divergence", "count"]
+
+ACTION_FRAMES = ("absolute", "relative")
 
 
 def _posint(name: str, value: int, minimum: int = 1) -> None:
@@ -72,6 +74,10 @@ class ActConfig:
             carries the trained backbone itself.
         backbone_width: channels of the backbone's first stage: 64 is ResNet-18 (the only width
             pretrained weights fit); the tests' tiny image runs use a narrower one.
+        action_frame: what the joint part of a predicted chunk is: "absolute" (joint targets
+            [rad], ACT's) or "relative" (joint targets minus the joints observed when the chunk
+            was predicted [rad], so that small motions are not lost under the arm's pose); the
+            gripper command is absolute in both.
     """
 
     joints: int
@@ -89,6 +95,7 @@ class ActConfig:
     dropout: float = 0.1
     backbone_weights: str = ""
     backbone_width: int = TORCHVISION_WIDTH
+    action_frame: str = "absolute"
 
     def __post_init__(self) -> None:
         _posint("joints", self.joints)
@@ -108,11 +115,18 @@ class ActConfig:
         _posint("backbone_width", self.backbone_width, 4)
         if self.backbone_weights and self.backbone_width != TORCHVISION_WIDTH:
             raise ConfigError(f"backbone_width: pretrained ResNet-18 weights need {TORCHVISION_WIDTH}, got {self.backbone_width}")
+        if self.action_frame not in ACTION_FRAMES:
+            raise ConfigError(f"action_frame: must be one of {', '.join(ACTION_FRAMES)}, got {self.action_frame!r}")
 
     @property
     def state_dim(self) -> int:
         """S: joints, gripper, extra."""
         return self.joints + 1 + self.extra_dim
+
+    @property
+    def relative_joints(self) -> int:
+        """Leading action dimensions predicted relative to the observed joints (0: none)."""
+        return self.joints if self.action_frame == "relative" else 0
 
     @property
     def action_dim(self) -> int:

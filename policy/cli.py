@@ -97,6 +97,7 @@ def _train(args: argparse.Namespace) -> int:
             "latent_dim",
             "dropout",
             "backbone_width",
+            "action_frame",
         )
         if getattr(args, k) is not None
     }
@@ -218,6 +219,12 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
         type=positive_int,
         default=None,
         help="channels of the image backbone's first stage (default: 64, ResNet-18, the width pretrained weights fit)",
+    )
+    tr.add_argument(
+        "--action-frame",
+        choices=["absolute", "relative"],
+        default=None,
+        help="joint actions as absolute targets (default, ACT's) or relative to the joints the policy sees",
     )
     tr.set_defaults(func=_train)
 

@@ -334,12 +334,15 @@ class ChunkDataset:
         episodes: the episodes (all with the same joints and cameras).
         chunk: actions per sample [steps].
         cameras: the cameras whose images each sample carries, in this order.
+        relative_joints: the first this many action dimensions of a chunk are given relative to
+            the sample's state, whose first dimensions are the joints (``ActConfig.action_frame``).
     """
 
-    def __init__(self, episodes: Sequence[Episode], chunk: int, cameras: Sequence[str] = ()) -> None:
+    def __init__(self, episodes: Sequence[Episode], chunk: int, cameras: Sequence[str] = (), relative_joints: int = 0) -> None:
         if not episodes:
             raise DatasetError("no episodes")
         self.chunk = chunk
+        self.relative_joints = relative_joints
         self.cameras = tuple(cameras)
         self.episodes = list(episodes)
         self.state = torch.from_numpy(np.concatenate([e.state for e in episodes]))
@@ -375,11 +378,23 @@ class ChunkDataset:
         pad = steps >= end
         steps = torch.minimum(steps, end - 1)  # padding repeats the last action (masked in the loss)
         images = torch.stack([im[t0] for im in self.images], dim=1) if self.images else None
-        return Batch(self.state[t0], self.action[steps], pad, self.is_clip[index], images)
+        state, actions = self.state[t0], self.action[steps]
+        if self.relative_joints:
+            n = self.relative_joints
+            actions = torch.cat([actions[..., :n] - state[:, None, :n], actions[..., n:]], dim=-1)
+        return Batch(state, actions, pad, self.is_clip[index], images)
 
-    def sample_arrays(self) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-        """(states, actions) of every sample step, for fitting the normalisation."""
-        return self.state[self.starts].numpy(), self.action[self.starts].numpy()
+    def sample_arrays(self, block: int = 4096) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """(states, actions) of every sample step, for fitting the normalisation. Relative
+        actions are those of every step of every chunk (they grow along it), padding left out."""
+        states = self.state[self.starts].numpy()
+        if not self.relative_joints:
+            return states, self.action[self.starts].numpy()
+        parts = []
+        for i in range(0, len(self), block):
+            b = self.batch(torch.arange(i, min(i + block, len(self))))
+            parts.append(b.actions[~b.pad].numpy())
+        return states, np.concatenate(parts)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -138,7 +138,10 @@ class LoadedPolicy:
             if tuple(im.shape[-2:]) != cfg.image_hw:
                 im = F.interpolate(im, size=cfg.image_hw, mode="bilinear", antialias=True, align_corners=False)
             im = im[None]
-        return norm.unaction(self.model(s, im).actions[0]).double().numpy()
+        chunk = norm.unaction(self.model(s, im).actions[0]).double().numpy()
+        if n := cfg.relative_joints:  # relative to the joints it was predicted from: back to targets
+            chunk[:, :n] += np.asarray(state[:n], dtype=np.float64)
+        return chunk
 
 
 def load_policy(path: str | Path) -> LoadedPolicy:

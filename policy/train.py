@@ -469,11 +469,12 @@ def _prepare(
     if resumed is not None and fingerprint(episodes) != resumed.data_fingerprint:
         raise CheckpointError(f"{resume}: resume needs the data the run started on (the data fingerprint differs)")
     train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
-    train_ds = ChunkDataset(train_eps, model_cfg.chunk, model_cfg.cameras)
+    rel = model_cfg.relative_joints
+    train_ds = ChunkDataset(train_eps, model_cfg.chunk, model_cfg.cameras, rel)
     if len(train_ds) == 0:
         raise DatasetError("no training samples: the training episodes have no human-driven steps")
     val_ds = {
-        kind: ChunkDataset(eps, model_cfg.chunk, model_cfg.cameras)
+        kind: ChunkDataset(eps, model_cfg.chunk, model_cfg.cameras, rel)
         for kind in ("demo", "clip")
         if (eps := [e for e in val_eps if e.kind == kind])
     }

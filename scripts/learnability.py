@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from copilot.jsonio import write_json
-from sim.experiment import ExperimentConfig, RigConfig
+from sim.experiment import ExperimentConfig, RigConfig, TrainSettings
 from sim.experiment.jobs import _Jobs, _train_job
 from sim.experiment.protocol import _collect_demos, _evaluate, _plain, _scores, provenance
 from sim.experiment.rig import Rig
@@ -40,6 +40,7 @@ def main() -> None:
     ap.add_argument("--rollouts", type=int, default=20)
     ap.add_argument("--operator", default="human")
     ap.add_argument("--relative-state", action="store_true", help="objects also relative to the fingertips")
+    ap.add_argument("--action-frame", default="absolute", choices=["absolute", "relative"], help="ActConfig.action_frame")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     if args.seed in EVAL_SEEDS:
@@ -52,6 +53,7 @@ def main() -> None:
         seed=args.seed,
         out=args.out,
         rig=RigConfig(relative_state=args.relative_state).with_operator(args.operator),
+        train=TrainSettings(sizes=(("action_frame", args.action_frame),)),
     )
     out = Path(args.out)
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)

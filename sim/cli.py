@@ -28,6 +28,7 @@ def _sizes(args: argparse.Namespace) -> tuple[tuple[str, object], ...]:
         "latent_dim",
         "heads",
         "backbone_width",
+        "action_frame",
     ):
         v = getattr(args, name)
         if v is not None:
@@ -228,6 +229,12 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
         type=positive_int,
         default=None,
         help="channels of the image backbone's first stage (default: 64, ResNet-18; narrower only for quick tests)",
+    )
+    ex.add_argument(
+        "--action-frame",
+        choices=["absolute", "relative"],
+        default=None,
+        help="the policy's joint actions: absolute targets (default, ACT's) or relative to the joints it sees",
     )
     ex.add_argument("--image-size", nargs=2, type=positive_int, default=None, metavar=("W", "H"), help="recorded image size [px]")
     ex.add_argument("--control-hz", type=positive_float, default=250.0, help="simulated control rate [Hz]")

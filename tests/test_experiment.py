@@ -422,6 +422,8 @@ def test_tiny_image_experiment_sees_both_cameras_and_no_object_state(tmp_path: P
         "24",
         "--backbone-width",
         "8",
+        "--action-frame",
+        "relative",  # the opt-in action frame through the whole protocol, fine-tune included
         *TINY,
     ]
     assert main(argv) == 0
@@ -435,6 +437,7 @@ def test_tiny_image_experiment_sees_both_cameras_and_no_object_state(tmp_path: P
     for name in ("base.pt", "base_full.pt", "copilot.pt"):
         cfg = load_checkpoint(out / "checkpoints" / name).config
         assert cfg.cameras == ("agentview", "wrist") and cfg.extra_dim == 0 and cfg.backbone_width == 8
+        assert cfg.action_frame == "relative"
     evals = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert sorted(e["policy"] for e in evals if e["kind"] == "eval") == ["base_full", "base_warmup", "copilot"]
     prof = res["details"]["profile"]  # the cameras render in every kind of episode, record in demos

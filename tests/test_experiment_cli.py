@@ -54,6 +54,7 @@ def _copilot(*argv: str, **kw) -> subprocess.CompletedProcess[str]:  # type: ign
         (["--stage-limits", "2", "-1"], "--stage-limits"),
         (["--out", "/proc/nope/run"], "--out"),
         (["--operator", "robot"], "--operator"),
+        (["--action-frame", "delta"], "--action-frame"),
     ],
 )
 def test_bad_arguments_are_one_line_and_exit_2_before_any_work(args: list[str], names: str, tmp_path: Path) -> None:

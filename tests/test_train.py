@@ -279,3 +279,48 @@ def test_backbone_lr_is_the_heads_for_a_random_resnet_and_1e5_for_pretrained_wei
     assert lrs(out)[1] == 3e-5
     with pytest.raises(ConfigError, match="lr_backbone"):
         TrainConfig(lr_backbone=0.0)
+
+
+def test_relative_action_frame_trains_on_chunks_minus_the_joints_and_predicts_joint_targets(tmp_path: Path) -> None:
+    """``action_frame = "relative"``: each chunk's joint targets are learnt relative to the joints
+    its sample starts from (the gripper stays absolute), and the policy adds them back."""
+    from policy.runner import load_policy
+
+    write_synthetic_dataset(tmp_path / "d", demos=3, clips=0, steps=30, joints=3, extra_dim=1)
+    eps = load_episodes([tmp_path / "d"])
+    absolute, relative = ChunkDataset(eps, chunk=5), ChunkDataset(eps, chunk=5, relative_joints=3)
+    idx = torch.arange(len(absolute))
+    a, r = absolute.batch(idx), relative.batch(idx)
+    assert torch.equal(r.actions[..., :3], a.actions[..., :3] - a.state[:, None, :3])
+    assert torch.equal(r.actions[..., 3], a.actions[..., 3]) and torch.equal(r.state, a.state)
+    states, acts = relative.sample_arrays()  # every unpadded step of every chunk, for the normaliser
+    assert len(states) == len(relative) and acts.shape == (int((~r.pad).sum()), 4)
+    assert np.allclose(acts, r.actions[~r.pad].numpy())
+
+    out = tmp_path / "rel.safetensors"
+    cli = ["train", "--data", str(tmp_path / "d"), "--out", str(out), "--steps", "5", "--batch-size", "8", "--threads", "1"]
+    assert main([*cli, "--no-progress", "--action-frame", "relative", *TINY_ARGS]) == 0
+    policy = load_policy(out)
+    assert policy.checkpoint.config.action_frame == "relative"
+    state = eps[0].state[7].astype(np.float64)
+    ck = policy.checkpoint
+    with torch.inference_mode():
+        raw = ck.normalizer.unaction(
+            policy.model(ck.normalizer.state(torch.as_tensor(state, dtype=torch.float32)[None])).actions[0]
+        )
+    chunk = policy.predict(state)
+    assert np.allclose(chunk[:, :3], raw[:, :3].double().numpy() + state[:3], atol=1e-6)
+    assert np.allclose(chunk[:, 3], raw[:, 3].double().numpy(), atol=1e-6)
+    # A fine-tune keeps its parent's frame and data in it.
+    r2 = finetune(out, [tmp_path / "d"], tmp_path / "ft.safetensors", cfg=fast(steps=2))
+    assert load_checkpoint(r2.path).config.action_frame == "relative"
+
+
+def test_action_frame_is_checked_and_old_checkpoints_are_absolute() -> None:
+    from policy.act import ActConfig
+
+    with pytest.raises(ConfigError, match="action_frame: must be one of absolute, relative"):
+        ActConfig(joints=3, action_frame="delta")
+    d = ActConfig(joints=3).to_dict()
+    del d["action_frame"]  # written before the field existed
+    assert ActConfig.from_dict(d).action_frame == "absolute" and ActConfig.from_dict(d).relative_joints == 0
