@@ -41,9 +41,10 @@ from torch import Tensor, nn
 from copilot.errors import ConfigError
 from policy.resnet import TORCHVISION_WIDTH, ResNet18, load_torchvision_weights
 
-__all__ = ["ACTION_FRAMES", "ActConfig", "ActModel", "ActOutput", "kl_divergence", "count"]
+__all__ = ["ACTION_FRAMES", "MIN_IMAGE_PX", "ActConfig", "ActModel", "ActOutput", "kl_divergence", "count"]
 
 ACTION_FRAMES = ("absolute", "relative")
+MIN_IMAGE_PX = 32  # the backbone's stride: a smaller side leaves no feature map
 
 
 def _posint(name: str, value: int, minimum: int = 1) -> None:
@@ -110,8 +111,8 @@ class ActConfig:
         object.__setattr__(self, "image_hw", tuple(self.image_hw))
         if len(set(self.cameras)) != len(self.cameras) or not all(isinstance(c, str) and c for c in self.cameras):
             raise ConfigError(f"cameras: must be distinct non-empty names, got {self.cameras!r}")
-        if len(self.image_hw) != 2 or any(not isinstance(v, int) or v < 32 for v in self.image_hw):
-            raise ConfigError(f"image_hw: must be two integers >= 32 [px], got {self.image_hw!r}")
+        if len(self.image_hw) != 2 or any(not isinstance(v, int) or v < MIN_IMAGE_PX for v in self.image_hw):
+            raise ConfigError(f"image_hw: must be two integers >= {MIN_IMAGE_PX} [px], got {self.image_hw!r}")
         _posint("backbone_width", self.backbone_width, 4)
         if self.backbone_weights and self.backbone_width != TORCHVISION_WIDTH:
             raise ConfigError(f"backbone_width: pretrained ResNet-18 weights need {TORCHVISION_WIDTH}, got {self.backbone_width}")

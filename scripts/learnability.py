@@ -80,7 +80,7 @@ def main() -> None:
                     n,
                     cfg.train,
                     cfg.seed,
-                    dict(cfg.train.sizes),
+                    cfg.policy_sizes(),
                     None,
                 )
                 for n in budgets

@@ -418,8 +418,8 @@ def test_tiny_image_experiment_sees_both_cameras_and_no_object_state(tmp_path: P
         "--obs",
         "image",
         "--image-size",
+        "48",
         "32",
-        "24",
         "--backbone-width",
         "8",
         "--action-frame",
@@ -432,12 +432,12 @@ def test_tiny_image_experiment_sees_both_cameras_and_no_object_state(tmp_path: P
     demos = sorted((out / "data" / "demos").rglob("*.hdf5"))
     assert len(demos) == 3
     with h5py.File(demos[0]) as h:
-        assert h["images/agentview"].shape[1:] == (24, 32, 3) and h["images/wrist"].shape[1:] == (24, 32, 3)
+        assert h["images/agentview"].shape[1:] == (32, 48, 3) and h["images/wrist"].shape[1:] == (32, 48, 3)
         assert "obs/extra" not in h  # what a real robot records: no object poses
     for name in ("base.pt", "base_full.pt", "copilot.pt"):
         cfg = load_checkpoint(out / "checkpoints" / name).config
         assert cfg.cameras == ("agentview", "wrist") and cfg.extra_dim == 0 and cfg.backbone_width == 8
-        assert cfg.action_frame == "relative"
+        assert cfg.action_frame == "relative" and cfg.image_hw == (32, 48)  # the images as recorded
     evals = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert sorted(e["policy"] for e in evals if e["kind"] == "eval") == ["base_full", "base_warmup", "copilot"]
     prof = res["details"]["profile"]  # the cameras render in every kind of episode, record in demos
@@ -518,6 +518,7 @@ async def main(root):
     rig = Rig("can", RigConfig(control_hz=125.0, policy_hz=25.0, cameras=("agentview", "wrist"), image_size=(64, 48)))
     ep = _Episode(rig, 1, policy=None, root=root)
     await ep.setup()
+    assert ep.follower.model.vis.quality.shadowsize == 512  # the rig's map, not the console's 1024
     ep.recorder.start_demo()
     await ep.run(1.0)
     return await ep.finish()

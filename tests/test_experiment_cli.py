@@ -55,6 +55,7 @@ def _copilot(*argv: str, **kw) -> subprocess.CompletedProcess[str]:  # type: ign
         (["--out", "/proc/nope/run"], "--out"),
         (["--operator", "robot"], "--operator"),
         (["--action-frame", "delta"], "--action-frame"),
+        (["--obs", "image", "--image-size", "32", "24"], "image_size"),
     ],
 )
 def test_bad_arguments_are_one_line_and_exit_2_before_any_work(args: list[str], names: str, tmp_path: Path) -> None:

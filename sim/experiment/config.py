@@ -54,6 +54,9 @@ class RigConfig:
         gate: the operator's takeover decision.
         cameras: cameras of the scene recorded and seen by an image policy (none: state only).
         image_size: (width, height) of recorded images [px].
+        shadow_size: side of the scene's shadow map in the recorded cameras' renders [px]: at
+            128 x 96 a 512 map draws the shadows the images can resolve, at 7.2 ms a frame on this
+            CPU against 10.1 ms for the console's 1024 (``SceneConfig.shadow_size``).
         object_state: whether the recordings carry the task's object state (``obs/extra``) and the
             policy sees it: the simulation's privileged state, which a real robot does not have;
             an image run (``obs = "image"``) leaves it out, so its policy sees joints and cameras only.
@@ -80,6 +83,7 @@ class RigConfig:
     gate: GateConfig = field(default_factory=GateConfig)
     cameras: tuple[str, ...] = ()
     image_size: tuple[int, int] = (128, 96)
+    shadow_size: int = 512
     object_state: bool = True
     relative_state: bool = False
     settle_s: float = 0.3
@@ -243,3 +247,19 @@ class ExperimentConfig:
         if self.obs == "image":  # the paper's setting: both cameras, and no object state
             cams = self.rig.cameras or ("agentview", "wrist")
             object.__setattr__(self, "rig", replace(self.rig, cameras=cams, object_state=False))
+        if self.rig.cameras:  # the policy sees the images as recorded: fail before any demo is
+            from policy.act import MIN_IMAGE_PX
+
+            if min(self.rig.image_size) < MIN_IMAGE_PX:
+                raise ConfigError(
+                    f"image_size: the policy's backbone needs at least {MIN_IMAGE_PX} px a side, got {self.rig.image_size}"
+                )
+
+    def policy_sizes(self) -> dict[str, Any]:
+        """The ACT sizes of a from-scratch training: the run's own, and with cameras, the cameras
+        and the recorded image size (the backbone sees the images as recorded, not resized)."""
+        sizes = dict(self.train.sizes)
+        if self.rig.cameras:
+            w, h = self.rig.image_size
+            sizes |= {"cameras": tuple(self.rig.cameras), "image_hw": (h, w)}
+        return sizes

@@ -68,9 +68,7 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
     ckpt = out / "checkpoints"
     ckpt.mkdir(parents=True, exist_ok=True)
     rig = Rig(cfg.task, cfg.rig)
-    sizes = dict(cfg.train.sizes)
-    if cfg.rig.cameras:
-        sizes["cameras"] = tuple(cfg.rig.cameras)
+    sizes = cfg.policy_sizes()
     log: list[dict[str, Any]] = []
     t_start = time.perf_counter()
     jobs = _Jobs(cfg.workers)

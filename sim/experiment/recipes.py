@@ -76,7 +76,7 @@ def run_recipe_study(
         return _add_recipes(cfg, prior, recipes, progress)
     ckpt.mkdir(parents=True, exist_ok=True)
     rig = Rig(cfg.task, cfg.rig)
-    sizes = dict(cfg.train.sizes) | ({"cameras": tuple(cfg.rig.cameras)} if cfg.rig.cameras else {})
+    sizes = cfg.policy_sizes()
     log: list[dict[str, Any]] = []
     t_start = time.perf_counter()
     jobs = _Jobs(cfg.workers)

@@ -47,7 +47,7 @@ class Rig:
         base = base or CopilotConfig()
         self.follower_model = RobotModel(base.follower.urdf, base.follower.ee_frame)
         self.leader_model = RobotModel(base.leader.urdf or reference_leader_urdf(), base.leader.ee_frame)
-        self.scene = SceneConfig()
+        self.scene = SceneConfig(shadow_size=self.cfg.shadow_size)
         if abs(1.0 / self.cfg.control_hz - round(1.0 / self.cfg.control_hz / self.scene.timestep) * self.scene.timestep) > 1e-12:
             raise ConfigError(
                 f"control_hz {self.cfg.control_hz}: its period must be whole physics steps of {self.scene.timestep} s"
