@@ -23,7 +23,7 @@ from typing import Any
 from copilot.jsonio import write_json
 from sim.experiment import ExperimentConfig, RigConfig, TrainSettings
 from sim.experiment.jobs import _Jobs, _train_job
-from sim.experiment.protocol import _collect_demos, _evaluate, _plain, _scores, provenance
+from sim.experiment.protocol import _collect_demos, _evaluate, _plain, _scores, provenance, refuse_old_recordings
 from sim.experiment.rig import Rig
 from sim.progress import Progress
 from sim.tasks import make_task
@@ -56,6 +56,7 @@ def main() -> None:
         train=TrainSettings(sizes=(("action_frame", args.action_frame),)),
     )
     out = Path(args.out)
+    refuse_old_recordings(out)  # an earlier check's demos would join this one's
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     rig = Rig(cfg.task, cfg.rig)
     s1_limit, _ = cfg.rig.stage_limits(make_task(cfg.task))

@@ -67,6 +67,19 @@ def test_bad_arguments_are_one_line_and_exit_2_before_any_work(args: list[str], 
     assert not (REPO / "runs" / "experiment-can-0").exists() or names == "--out"
 
 
+@pytest.mark.parametrize("study", [[], ["recipes"]])
+def test_an_out_folder_with_an_earlier_runs_recordings_is_refused_before_any_work(study: list[str], tmp_path: Path) -> None:
+    """Its demos would join the new run's training data: the recorders number on from them."""
+    old = tmp_path / "run" / "data" / "demos" / "warmup" / "can" / "demos" / "demo_000001.hdf5"
+    old.parent.mkdir(parents=True)
+    old.write_bytes(b"an earlier run's demo")
+    r = _copilot("experiment", *study, "--task", "can", "--seed", "100", "--out", str(tmp_path / "run"), "--quiet", *TINY)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "holds an earlier run's recordings" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and old.read_bytes() == b"an earlier run's demo"
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["data"]  # nothing made beside it
+
+
 def test_sigterm_mid_run_stops_the_workers_and_exits_143_without_a_traceback(tmp_path: Path) -> None:
     out = tmp_path / "run"
     err = tmp_path / "stderr.log"

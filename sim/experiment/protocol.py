@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from copilot import jsonio
-from copilot.errors import CopilotError
+from copilot.errors import ConfigError, CopilotError
 from copilot.jsonio import write_json
 from sim.experiment.config import ExperimentConfig, episode_seed
 from sim.experiment.episodes import EpisodeResult, _remove, collect_demo, run_rollout
@@ -60,9 +60,25 @@ def _collect_demos(
     return kept, i
 
 
+def refuse_old_recordings(out: Path) -> None:
+    """Raise ConfigError when ``out/data`` already holds recordings: an earlier run's files would
+    join this run's training data unnoticed (the recorders number on from them)."""
+    data = out / "data"
+    if data.is_dir() and any(p.is_file() for p in data.rglob("*")):
+        raise ConfigError(
+            f"out {str(out)!r}: holds an earlier run's recordings ({data}); give a new --out or remove it "
+            "(the recipe study's --reuse adds recipes to a finished study)"
+        )
+
+
 def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Run the whole protocol; writes ``<out>/results.json`` and returns what it holds."""
+    """Run the whole protocol; writes ``<out>/results.json`` and returns what it holds.
+
+    Raises:
+        ConfigError: ``out`` holds an earlier run's recordings (before any work).
+    """
     out = Path(cfg.out)
+    refuse_old_recordings(out)
     out.mkdir(parents=True, exist_ok=True)
     data = out / "data"
     ckpt = out / "checkpoints"

@@ -13,7 +13,7 @@ from copilot.errors import ConfigError
 from copilot.jsonio import write_json
 from sim.experiment.config import ExperimentConfig, TrainSettings
 from sim.experiment.jobs import _Jobs, finetune_job, train_from_scratch
-from sim.experiment.protocol import _collect_demos, _copilot, _evaluate, _plain, _scores, provenance
+from sim.experiment.protocol import _collect_demos, _copilot, _evaluate, _plain, _scores, provenance, refuse_old_recordings
 from sim.experiment.rig import Rig
 from sim.progress import Progress
 
@@ -74,6 +74,7 @@ def run_recipe_study(
     prior = _prior_study(cfg) if reuse else None
     if prior is not None:
         return _add_recipes(cfg, prior, recipes, progress)
+    refuse_old_recordings(out)
     ckpt.mkdir(parents=True, exist_ok=True)
     rig = Rig(cfg.task, cfg.rig)
     sizes = cfg.policy_sizes()
