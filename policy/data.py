@@ -373,16 +373,21 @@ class ChunkDataset:
     def batch(self, index: torch.Tensor) -> Batch:
         """The samples at ``index`` (B,) (sample indices, not step indices)."""
         t0 = self.starts[index]
+        actions, pad = self._chunks(t0)
+        images = torch.stack([im[t0] for im in self.images], dim=1) if self.images else None
+        return Batch(self.state[t0], actions, pad, self.is_clip[index], images)
+
+    def _chunks(self, t0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The action chunks (B, chunk, A) starting at steps ``t0`` (B,), in the training frame,
+        and their padding mask (B, chunk)."""
         steps = t0[:, None] + self._offsets
         end = self._end[t0][:, None]
         pad = steps >= end
         steps = torch.minimum(steps, end - 1)  # padding repeats the last action (masked in the loss)
-        images = torch.stack([im[t0] for im in self.images], dim=1) if self.images else None
-        state, actions = self.state[t0], self.action[steps]
-        if self.relative_joints:
-            n = self.relative_joints
-            actions = torch.cat([actions[..., :n] - state[:, None, :n], actions[..., n:]], dim=-1)
-        return Batch(state, actions, pad, self.is_clip[index], images)
+        actions = self.action[steps]
+        if n := self.relative_joints:
+            actions = torch.cat([actions[..., :n] - self.state[t0][:, None, :n], actions[..., n:]], dim=-1)
+        return actions, pad
 
     def sample_arrays(self, block: int = 4096) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
         """(states, actions) of every sample step, for fitting the normalisation. Relative
@@ -392,8 +397,8 @@ class ChunkDataset:
             return states, self.action[self.starts].numpy()
         parts = []
         for i in range(0, len(self), block):
-            b = self.batch(torch.arange(i, min(i + block, len(self))))
-            parts.append(b.actions[~b.pad].numpy())
+            actions, pad = self._chunks(self.starts[i : i + block])  # no images: only the actions are fitted
+            parts.append(actions[~pad].numpy())
         return states, np.concatenate(parts)
 
 

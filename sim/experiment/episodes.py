@@ -223,8 +223,8 @@ class _Episode:
             for cam in self.cameras:
                 self.controller.bus.camera.publish(await cam.read())
             self.parts["render"] += time.perf_counter() - t0
-        t1 = time.perf_counter()
         if self.recorder is not None:
+            t1 = time.perf_counter()
             if self.rig.cfg.object_state:
                 self.extras[t_ns] = self.task.observed(self.follower.data, self.rig.cfg.relative_state)
             self.recorder.step(t_ns)

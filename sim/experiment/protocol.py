@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import shutil
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import asdict
@@ -203,10 +203,9 @@ def wall_profile(groups: dict[str, Sequence[EpisodeResult]]) -> dict[str, dict[s
     (sums of ``EpisodeResult.profile``) [s]; the episodes ran in this process and the workers."""
     out: dict[str, dict[str, float]] = {}
     for kind, rs in groups.items():
-        parts: dict[str, float] = {}
+        parts: Counter[str] = Counter()
         for r in rs:
-            for k, v in r.profile.items():
-                parts[k] = parts.get(k, 0.0) + v
+            parts.update(r.profile)  # adds the seconds per part
         out[kind] = {
             "episodes": len(rs),
             "sim_s": round(sum(r.sim_s for r in rs), 3),

@@ -105,12 +105,7 @@ def run_recipe_study(
     finally:
         jobs.close()
     result = {
-        "task": cfg.task,
-        "seed": cfg.seed,
-        "rollouts": cfg.rollouts,
-        "warmup": cfg.warmup,
-        "added": cfg.added,
-        "operator": cfg.rig.operator,
+        **_study_identity(cfg),
         **provenance(),
         "clips": sum(len(r.files) for r in copilot_res),
         "corrected": sum(1 for r in copilot_res if r.files),
@@ -123,14 +118,9 @@ def run_recipe_study(
     return result
 
 
-def _prior_study(cfg: ExperimentConfig) -> dict[str, Any]:
-    """The finished study in ``cfg.out`` that ``cfg`` describes (a ConfigError says what differs)."""
-    out = Path(cfg.out)
-    path = out / "recipes.json"
-    if not path.is_file() or not (out / "checkpoints" / "base.pt").is_file() or not (out / "data").is_dir():
-        raise ConfigError(f"--reuse: {out} holds no finished recipe study (recipes.json, checkpoints/base.pt and data/)")
-    prior: dict[str, Any] = json.loads(path.read_text())
-    want = {
+def _study_identity(cfg: ExperimentConfig) -> dict[str, Any]:
+    """What a study's ``recipes.json`` records of the protocol, and ``--reuse`` must find the same."""
+    return {
         "task": cfg.task,
         "seed": cfg.seed,
         "rollouts": cfg.rollouts,
@@ -138,6 +128,16 @@ def _prior_study(cfg: ExperimentConfig) -> dict[str, Any]:
         "added": cfg.added,
         "operator": cfg.rig.operator,
     }
+
+
+def _prior_study(cfg: ExperimentConfig) -> dict[str, Any]:
+    """The finished study in ``cfg.out`` that ``cfg`` describes (a ConfigError says what differs)."""
+    out = Path(cfg.out)
+    path = out / "recipes.json"
+    if not path.is_file() or not (out / "checkpoints" / "base.pt").is_file() or not (out / "data").is_dir():
+        raise ConfigError(f"--reuse: {out} holds no finished recipe study (recipes.json, checkpoints/base.pt and data/)")
+    prior: dict[str, Any] = json.loads(path.read_text())
+    want = _study_identity(cfg)
     differ = [f"{k} {prior.get(k)!r} there, {v!r} here" for k, v in want.items() if prior.get(k) != v]
     if differ:
         raise ConfigError(f"--reuse: the study in {out} differs: {'; '.join(differ)}")
