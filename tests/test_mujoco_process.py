@@ -196,7 +196,11 @@ def test_read_and_command_never_block_the_event_loop() -> None:
                 assert (await follower.read()).t_ns == before.t_ns  # stale, and the watchdog's to judge
             finally:
                 os.kill(process.pid, signal.SIGCONT)
-            await asyncio.sleep(0.02)
+            # It publishes again once resumed (a deadline, not a fixed wait: a loaded machine may
+            # take a while to schedule the resumed process).
+            deadline = time.monotonic() + 5.0
+            while (await follower.read()).t_ns == before.t_ns and time.monotonic() < deadline:
+                await asyncio.sleep(0.005)
             assert (await follower.read()).t_ns > before.t_ns
 
     asyncio.run(scenario())
