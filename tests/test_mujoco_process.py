@@ -72,9 +72,14 @@ def test_realtime_follower_runs_in_its_own_process_and_closes_cleanly() -> None:
         # The physics process stamps with time.monotonic_ns(): the same clock as ours. (Fresh; the
         # bound is loose because CI machines can be loaded.)
         assert abs(time.monotonic_ns() - first.t_ns) < 1e9
-        stamps = []
+        stamps = [first.t_ns]
         for _ in range(10):
+            # The next state, with a deadline: on a loaded machine the physics process may not
+            # have run within any fixed wait.
+            deadline = time.monotonic() + 5.0
             await asyncio.sleep(0.01)
+            while (await follower.read()).t_ns == stamps[-1] and time.monotonic() < deadline:
+                await asyncio.sleep(0.005)
             stamps.append((await follower.read()).t_ns)
         assert all(b > a for a, b in zip(stamps, stamps[1:]))
 
