@@ -41,10 +41,16 @@ def main() -> None:
     ap.add_argument("--operator", default="human")
     ap.add_argument("--relative-state", action="store_true", help="objects also relative to the fingertips")
     ap.add_argument("--action-frame", default="absolute", choices=["absolute", "relative"], help="ActConfig.action_frame")
+    ap.add_argument(
+        "--layout-seed",
+        type=int,
+        default=None,
+        help="every demo and rollout meets the layout this seed draws (RigConfig.layout_seed): can it learn one layout?",
+    )
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
-    if args.seed in EVAL_SEEDS:
-        raise SystemExit(f"seed {args.seed} is an evaluation seed; use a development seed (100, 101, 102, ...)")
+    if args.seed in EVAL_SEEDS or args.layout_seed in EVAL_SEEDS:
+        raise SystemExit("seeds 0, 1, 2 are evaluation seeds; use development seeds (100, 101, 102, ...)")
     budgets = [int(s) for s in args.steps.split(",")]
     cfg = ExperimentConfig(
         task=args.task,
@@ -52,7 +58,7 @@ def main() -> None:
         rollouts=args.rollouts,
         seed=args.seed,
         out=args.out,
-        rig=RigConfig(relative_state=args.relative_state).with_operator(args.operator),
+        rig=RigConfig(relative_state=args.relative_state, layout_seed=args.layout_seed).with_operator(args.operator),
         train=TrainSettings(sizes=(("action_frame", args.action_frame),)),
     )
     out = Path(args.out)
@@ -96,7 +102,8 @@ def main() -> None:
         jobs.close()
     result = {
         "what": f"development seed {args.seed}, {args.task}: does a base policy on {args.demos} {args.operator} demos learn stage 1 "
-        f"({s1_limit:.0f} s) with training budgets of {', '.join(map(str, budgets))} steps",
+        f"({s1_limit:.0f} s) with training budgets of {', '.join(map(str, budgets))} steps"
+        + (f", every episode on the one layout of seed {args.layout_seed}" if args.layout_seed is not None else ""),
         **provenance(),  # the command line and the commit
         "demo_sim_s": [round(r.sim_s, 1) for r in demos],
         "demo_wall_s": round(demo_wall, 1),

@@ -117,6 +117,25 @@ def test_relative_state_records_the_way_from_the_fingertips_to_each_object(tmp_p
     assert np.linalg.norm(extra[:, k : k + 3], axis=1).min() < 0.02
 
 
+def test_a_layout_seed_gives_every_episode_the_same_layout(tmp_path: Path) -> None:
+    rig = Rig("can", dataclasses.replace(FAST, layout_seed=3))
+    layout = make_task("can").sample(np.random.default_rng(3))
+    starts = []
+    for i, root in enumerate((tmp_path / "a", tmp_path / "b")):
+        r = collect_demo(rig, episode_seed(0, "demo", i), root)
+        assert r.done
+        with h5py.File(r.files[0]) as h:
+            starts.append(h["obs/extra"][0])
+    # Both demos, of different episode seeds, start with the can where seed 3 puts it.
+    for extra in starts:
+        assert np.allclose(extra[:2], [layout["can"].x, layout["can"].y], atol=1e-3)
+    # Without it the episode's own seed places the can.
+    own = make_task("can").sample(np.random.default_rng(episode_seed(0, "demo", 0)))
+    assert abs(own["can"].x - layout["can"].x) + abs(own["can"].y - layout["can"].y) > 0.01
+    with pytest.raises(ConfigError, match="layout_seed"):
+        dataclasses.replace(FAST, layout_seed=-1)
+
+
 def test_seeds_differ_by_stream_and_index() -> None:
     seeds = {episode_seed(s, k, i) for s in (0, 1) for k in ("demo", "copilot", "eval") for i in range(5)}
     assert len(seeds) == 30

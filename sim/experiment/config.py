@@ -69,6 +69,10 @@ class RigConfig:
             :meth:`with_operator` sets all three).
         time_scale: the task's time limits are multiplied by this (a slower operator's policy
             is slower too) [-].
+        layout_seed: every episode's objects are placed by this seed instead of the episode's
+            own, so every demonstration and rollout meets the same layout (a diagnosis: a policy
+            that cannot learn one layout lacks more than coverage of the layouts; None in the
+            protocol). The operator's own randomness still follows the episode's seed.
     """
 
     control_hz: float = 250.0
@@ -90,6 +94,7 @@ class RigConfig:
     stage_limits_s: tuple[float, float] | None = None
     operator: str = "fast"
     time_scale: float = 1.0
+    layout_seed: int | None = None
 
     def with_operator(self, name: str) -> RigConfig:
         """This rig with the named operator profile (``sim.operator.OPERATOR_PROFILES``)."""
@@ -121,6 +126,8 @@ class RigConfig:
             raise ConfigError(f"RigConfig.control_hz: the period ({period_ms:.3f} ms) must be whole physics steps of 1 ms")
         if self.pre_steps < 0:
             raise ConfigError(f"RigConfig.pre_steps must be >= 0, got {self.pre_steps}")
+        if self.layout_seed is not None and self.layout_seed < 0:
+            raise ConfigError(f"RigConfig.layout_seed must be >= 0 or None, got {self.layout_seed}")
 
 
 @dataclass(frozen=True, kw_only=True)
