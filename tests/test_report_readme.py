@@ -59,6 +59,20 @@ def test_the_verdict_follows_the_paired_interval(tmp_path: Path) -> None:
     assert verdict(ahead, "base(40)").startswith("no clear difference: copilot is ahead of base(40) (+3.0 points")
 
 
+def test_a_task_no_policy_learns_gets_no_verdict_on_copilot(tmp_path: Path) -> None:
+    for seed in (0, 1):
+        write_run(tmp_path, "cubes", seed, {"base_warmup": 0.0, "base_full": 0.0, "copilot": 0.0}, collection=(1600.0, 3300.0))
+    rep = build_report(load_results(tmp_path))
+    cubes = rep["tasks"]["cubes"]
+    assert verdict(cubes, "base(40)") == (
+        "no policy completes the task in any rollout (2 seeds), so it says nothing about copilot against base(40)"
+    )
+    md = format_markdown(rep)
+    assert "| cubes | 0, 1 | 0.0 [0.0, 0.0] | 0.0 [0.0, 0.0] | 0.0 [0.0, 0.0] | +0.0 [+0.0, +0.0] |" in md
+    assert "zero-width bootstrap interval" in md  # the table's [0.0, 0.0] is explained
+    assert "zero-width" not in format_markdown(_report(tmp_path / "r"))
+
+
 def test_the_readme_section_is_replaced_and_the_rest_kept(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     _report(tmp_path / "results")
     readme = tmp_path / "README.md"
