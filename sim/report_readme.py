@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from copilot.errors import ConfigError
-from sim.report import policy_labels
+from sim.report import POLICIES, policy_labels
 
 __all__ = ["BEGIN", "END", "format_markdown", "update_readme", "verdict", "write_section"]
 
@@ -33,7 +33,7 @@ def verdict(entry: Mapping[str, Any], base_label: str) -> str:
     n = len(entry["seeds"])
     seeds = f"{n} seed{'s' if n != 1 else ''}"
     span = f"{d['mean']:+.1f} points, 95 % interval [{d['ci_lo']:+.1f}, {d['ci_hi']:+.1f}], {seeds}"
-    if all(entry[k]["mean"] == 0 for k in ("base_warmup", "base_full", "copilot")):
+    if all(entry[k]["mean"] == 0 for k in POLICIES):
         # Level at zero is not "no clear difference": nothing was learnt that could differ.
         return f"no policy completes the task in any rollout ({seeds}), so it says nothing about copilot against {base_label}"
     if d["ci_lo"] > 0:
@@ -66,9 +66,7 @@ def format_markdown(report: Mapping[str, Any], figure: str | None = None) -> str
             f"| {key} | {', '.join(str(s) for s in e['seeds'])} | {_rate(e['base_warmup'])} | {_rate(e['base_full'])} "
             f"| {_rate(e['copilot'])} | {d['mean']:+.1f} [{d['ci_lo']:+.1f}, {d['ci_hi']:+.1f}] |"
         )
-    if report["interval"] == "bootstrap" and any(
-        e[k]["ci_lo"] == e[k]["ci_hi"] for e in tasks.values() for k in ("base_warmup", "base_full", "copilot")
-    ):
+    if report["interval"] == "bootstrap" and any(e[k]["ci_lo"] == e[k]["ci_hi"] for e in tasks.values() for k in POLICIES):
         out += [
             "",
             "A rate of 0 % (or 100 %) in every rollout of every seed has a zero-width bootstrap interval; "

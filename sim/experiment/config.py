@@ -101,6 +101,10 @@ class RigConfig:
         p = operator_profile(name)
         return replace(self, hand=p.hand, gate=p.gate, operator=p.name, time_scale=p.time_scale)
 
+    def layout_seed_for(self, episode_seed: int) -> int:
+        """The seed that places an episode's objects: ``layout_seed`` where set, else the episode's."""
+        return episode_seed if self.layout_seed is None else self.layout_seed
+
     def demo_limit_s(self, task: Task) -> float:
         """The longest a demonstration of ``task`` may take [s]."""
         return task.demo_limit_s * self.time_scale

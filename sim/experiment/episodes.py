@@ -153,8 +153,7 @@ class _Episode:
         await self.follower.connect()
         data = self.follower.data
         self.task.attach(self.follower.model, self.follower.layout)
-        layout_seed = self.seed if rig.cfg.layout_seed is None else rig.cfg.layout_seed
-        self.layout = self.task.reset(data, np.random.default_rng(layout_seed))
+        self.layout = self.task.reset(data, np.random.default_rng(rig.cfg.layout_seed_for(self.seed)))
         # The operator is built before the controller it commands: it reaches it through this slot.
         self._controller: Controller | None = None
         self.operator = _operator_for(rig, self.task, data, lambda: self._controller, self.seed, planner=self.planner)
@@ -406,8 +405,7 @@ async def _demo_realtime(rig: Rig, seed: int, root: Path | None) -> EpisodeResul
     t0 = time.perf_counter()
     cfg = rig.copilot
     task = make_task(rig.task)
-    layout_seed = seed if rig.cfg.layout_seed is None else rig.cfg.layout_seed
-    task.preset(task.sample(np.random.default_rng(layout_seed)))  # the scene is built in the physics process
+    task.preset(task.sample(np.random.default_rng(rig.cfg.layout_seed_for(seed))))  # the scene is built in the physics process
     follower = MujocoFollower(rig.follower_model, scene=replace(rig.scene, extend=task), q0=rig.start_q, realtime=True)
     await follower.connect()
     task.attach(follower.model, follower.layout)
