@@ -64,15 +64,25 @@ def rng() -> np.random.Generator:
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--hardware", action="store_true", help="run tests marked 'hardware'")
+    parser.addoption("--stress", action="store_true", help="run the long stress tests marked 'stress' (before a release)")
+
+
+# Opt-in markers: (marker, option, why it is skipped by default). Long stress runs stay out of CI's
+# 15-minute budget; each has a short version that CI runs (see README, "Development").
+OPT_IN = (
+    ("hardware", "--hardware", "needs real hardware: run with --hardware or -m hardware"),
+    ("stress", "--stress", "long stress run (minutes): run before a release with --stress or -m stress"),
+)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    if config.getoption("--hardware") or "hardware" in (config.getoption("-m") or ""):
-        return
-    skip = pytest.mark.skip(reason="needs real hardware: run with --hardware or -m hardware")
-    for item in items:
-        if "hardware" in item.keywords:
-            item.add_marker(skip)
+    for marker, option, reason in OPT_IN:
+        if config.getoption(option) or marker in (config.getoption("-m") or ""):
+            continue
+        skip = pytest.mark.skip(reason=reason)
+        for item in items:
+            if marker in item.keywords:
+                item.add_marker(skip)
 
 
 # ------------------------------------------------------------------- leaked child processes

@@ -29,7 +29,10 @@ from sim.physics_server import PhysicsClient, ServerSpec  # noqa: E402
 from tests.conftest import robot  # noqa: E402
 
 SCENE = SceneConfig(table_top_z=-0.5)  # servos, not contacts
+# The release stress (``pytest --stress``) runs 100 cycles (7 minutes beside other work); CI runs a short
+# version of the same test (each cycle starts and ends a physics process: about 2-4 s on 2 loaded cores).
 STRESS_CYCLES = 100
+CI_CYCLES = 6
 
 
 def _spec() -> ServerSpec:
@@ -141,11 +144,13 @@ def cpu_hogs() -> Iterator[None]:
             h.wait()
 
 
-@pytest.mark.slow
-def test_start_close_cycles_under_load_never_fail_nor_leak(cpu_hogs: None) -> None:
-    """100 start/close cycles with two CPU hogs: only documented errors, never a leaked process."""
+@pytest.mark.parametrize(
+    "cycles", [pytest.param(CI_CYCLES, id="short"), pytest.param(STRESS_CYCLES, id="stress", marks=pytest.mark.stress)]
+)
+def test_start_close_cycles_under_load_never_fail_nor_leak(cpu_hogs: None, cycles: int) -> None:
+    """Start/close cycles with two CPU hogs: only documented errors, never a leaked process."""
     failures: list[str] = []
-    for i in range(STRESS_CYCLES):
+    for i in range(cycles):
         client = PhysicsClient(_spec())
         try:
             client.start()
