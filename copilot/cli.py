@@ -18,7 +18,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from copilot.cliargs import Parser, non_negative_int, positive_float, positive_int, writable_dir, writable_file
+from copilot.cliargs import Parser, counted, non_negative_int, positive_float, positive_int, writable_dir, writable_file
 from copilot.errors import CopilotError
 from copilot.jsonio import dumps
 
@@ -122,8 +122,13 @@ def _run(args: argparse.Namespace) -> int:
         _run_summary(stats)
     if SHUTDOWN.signum is not None:
         log(f"copilot run: stopped by {signal_name(SHUTDOWN.signum)}")
-    failed = bool(stats.get("recording", {}).get("error"))
+    failed = bool(stats.get("recording", {}).get("error")) or _policy_never_acted(stats)
     return 1 if failed else 0
+
+
+def _policy_never_acted(stats: dict[str, Any]) -> bool:
+    """The policy was asked and never gave an action (every query failed)."""
+    return bool(stats["loops"].get("policy", {}).get("ticks", 0) > 0 and stats["policy"]["queries"] == 0)
 
 
 def _run_config(args: argparse.Namespace) -> Any:
@@ -141,6 +146,10 @@ def _run_config(args: argparse.Namespace) -> Any:
             cfg = dataclasses.replace(cfg, follower=dataclasses.replace(cfg.follower, driver="mujoco"))
     if args.leader:
         cfg = dataclasses.replace(cfg, leader=dataclasses.replace(cfg.leader, driver=args.leader))
+    if args.policy:
+        from copilot.app.session import session_config
+
+        cfg = session_config(cfg, policy=args.policy)
     return cfg
 
 
@@ -148,10 +157,21 @@ def _run_summary(stats: dict[str, Any]) -> None:
     control = stats["loops"]["control"]
     print(
         f"control {control['hz']:.1f} Hz, p99 {control['period_ms_p99']:.3f} ms, {control['overruns']} overruns; "
-        f"tracking p99 {stats['tracking_err_mm_p99']:.2f} mm; {len(stats['switches'])} switches, "
-        f"{len(stats['holds'])} holds",
+        f"tracking p99 {stats['tracking_err_mm_p99']:.2f} mm; {counted(len(stats['switches']), 'switch', 'switches')}, "
+        f"{counted(len(stats['holds']), 'hold')}",
         file=sys.stderr,
     )
+    p = stats["policy"]
+    if p["errors"] or _policy_never_acted(stats):
+        print(
+            f"policy {p['name']}: {counted(p['queries'], 'action')}, {counted(p['errors'], 'failed query', 'failed queries')}"
+            + (f"; last error: {p['last_error']}" if p["last_error"] else "")
+            + ("; it never produced an action (exit status 1)" if _policy_never_acted(stats) else ""),
+            file=sys.stderr,
+        )
+    ft = stats.get("finetune")
+    if ft is not None and ft["state"] in ("done", "failed"):
+        print(f"fine-tune {ft['state']}: {ft['message']}", file=sys.stderr)
     link = stats.get("leader", {})
     if link.get("frames_ok"):
         print(
@@ -162,7 +182,7 @@ def _run_summary(stats: dict[str, Any]) -> None:
     if "recording" in stats:
         r = stats["recording"]
         print(
-            f"recorded {r['demos']} demos, {r['clips']} clips, {r['steps']} steps, {r['dropped']} dropped "
+            f"recorded {counted(r['demos'], 'demo')}, {counted(r['clips'], 'clip')}, {r['steps']} steps, {r['dropped']} dropped "
             f"under {r['dir']}" + (f"; error: {r['error']}" if r["error"] else ""),
             file=sys.stderr,
         )
@@ -229,6 +249,13 @@ def _add_run(sub: argparse._SubParsersAction[Parser]) -> None:
     run.add_argument("--config", default=None, help="TOML configuration (default: the simulated setup)")
     run.add_argument(
         "--record", default=None, metavar="DIR", help="record demos and takeover clips under DIR (created; default: no recording)"
+    )
+    run.add_argument(
+        "--policy",
+        metavar="CHECKPOINT",
+        default=None,
+        help="an ACT policy from this checkpoint (.safetensors, from copilot train or copilot experiment; "
+        "default: the config's [policy], else replay)",
     )
     run.add_argument(
         "--leader",

@@ -5,6 +5,7 @@
   value is refused while parsing, before any work, in one line naming the option and the value.
 - :func:`writable_file` and :func:`writable_dir` check an output path before a run starts (a
   real probe: a file is created there and removed), so a run never ends by losing its figures.
+- :func:`counted`: a count and its noun for the summaries ("1 demo", "2 switches").
 - :class:`Parser`: errors in one line (``copilot run: error: argument --duration: ...``, exit 2,
   no usage block) and every option's help shows its default.
 """
@@ -23,6 +24,7 @@ from typing import Any, NoReturn, TypeVar
 from copilot.errors import ConfigError
 
 __all__ = [
+    "counted",
     "Parser",
     "positive_int",
     "non_negative_int",
@@ -227,3 +229,8 @@ class Parser(argparse.ArgumentParser):
         line = " ".join(message.split())
         sys.stderr.write(f"{self.prog}: error: {line} (see {self.prog} --help)\n")
         sys.exit(2)
+
+
+def counted(n: int, one: str, many: str = "") -> str:
+    """``n`` and the noun, singular or plural ("1 demo", "3 demos", "1 switch", "2 switches")."""
+    return f"{n} {one if n == 1 else many or one + 's'}"

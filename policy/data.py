@@ -457,8 +457,12 @@ def write_synthetic_dataset(
     pre_steps: int = 10,
     home: Sequence[float] | None = None,
     seed: int = 0,
+    joint_names: Sequence[str] | None = None,
 ) -> list[Path]:
     """Write ``demos`` demos and ``clips`` clips of a synthetic reaching task in schema v1.
+
+    The joints are named ``joint_names`` (a real arm's, for a policy that must fit it), else
+    ``joint1`` ... ``jointN``.
 
     Files go to ``root/<task>/demos`` and ``root/<task>/clips``, written under a ``.tmp`` name
     and renamed, as the recorder does. Clips start further from home (the states a policy drifts
@@ -476,7 +480,7 @@ def write_synthetic_dataset(
             noise = 0.05 if kind == "demo" else 0.25
             ep = _expert_episode(rng, steps=n, home=q_home, weights=weights, extra_dim=extra_dim, start_noise=noise)
             path = d / f"{kind}_{i + 1:06d}.hdf5"
-            _write_file(path, kind, task, ep, cameras, image_hw, rate_hz, pre_steps if kind == "clip" else 0, rng)
+            _write_file(path, kind, task, ep, cameras, image_hw, rate_hz, pre_steps if kind == "clip" else 0, rng, joint_names)
             written.append(path)
     return written
 
@@ -491,9 +495,13 @@ def _write_file(
     rate_hz: float,
     pre: int,
     rng: np.random.Generator,
+    joint_names: Sequence[str] | None = None,
 ) -> None:
     q, g, aq, ag, extra, _ = ep
     n, nj = q.shape
+    names = list(joint_names) if joint_names is not None else [f"joint{i + 1}" for i in range(nj)]
+    if len(names) != nj:
+        raise ValueError(f"joint_names: {len(names)} names for {nj} joints")
     intervention = np.ones(n, dtype=bool) if kind == "demo" else np.arange(n) >= pre
     source = np.where(intervention, 0, 1).astype(np.uint8)
     mode = np.where(intervention, 0, 1).astype(np.uint8)
@@ -508,7 +516,7 @@ def _write_file(
             "follower_robot": "synthetic",
             "leader_urdf_sha256": "",
             "follower_urdf_sha256": "",
-            "follower_joint_names": json.dumps([f"joint{i + 1}" for i in range(nj)]),
+            "follower_joint_names": json.dumps(names),
             "alpha": 2.0,
             "session_id": "synthetic",
             "start_time": "1970-01-01T00:00:00Z",

@@ -35,7 +35,7 @@ from copilot.config import CopilotConfig
 from copilot.errors import ConfigError, CopilotError
 from copilot.messages import FinetuneStatus, OperatorAction, OperatorCommand, RecorderStatus
 
-__all__ = ["FinetuneSettings", "Finetuner", "BackgroundFinetune"]
+__all__ = ["FinetuneSettings", "Finetuner", "BackgroundFinetune", "finetune_data"]
 
 POLL_S = 0.2  # how often the supervisor looks at the worker's queue [s]
 TAKEOVER_WAIT_S = 5.0  # how long "done" waits for the policy to start using the new weights [s]
@@ -46,7 +46,11 @@ class FinetuneSettings:
     """What a live fine-tune does.
 
     Attributes:
-        data: directories of the base demos and the clips (searched recursively).
+        data: directories of the base demos and the clips (searched recursively): the session's
+            recording directory (``--record DIR``) and ``[policy] finetune_data``; empty: the
+            session names none, and a trigger says so. Where they hold clips but no demos, the
+            policy's own training data (its checkpoint's ``data``) is added as D0
+            (:func:`finetune_data`).
         out_dir: where fine-tuned checkpoints are written.
         k: clips since the last fine-tune that start the next one (0: only the operator's command).
         steps: optimiser steps.
@@ -77,8 +81,8 @@ class FinetuneSettings:
     cpus: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
-        if not self.data or not all(isinstance(d, str) and d for d in self.data):
-            raise ConfigError(f"data: must list at least one directory, got {self.data!r}")
+        if not (isinstance(self.data, tuple) and all(isinstance(d, str) and d for d in self.data)):
+            raise ConfigError(f"data: must be a tuple of directory paths, got {self.data!r}")
         if not self.out_dir:
             raise ConfigError("out_dir: must not be empty")
         for name, lo in (("k", 0), ("steps", 1), ("batch_size", 1), ("threads", 1), ("nice", 0), ("seed", 0)):
@@ -92,11 +96,13 @@ class FinetuneSettings:
 
     @staticmethod
     def from_config(cfg: CopilotConfig) -> FinetuneSettings:
-        """From ``[policy]`` (and ``[recording]`` for the default data directory)."""
+        """From ``[policy]``: its ``finetune_data``, which a recording session begins with the
+        directory it records into (``copilot.app.session.session_config``); never a directory
+        the session did not name."""
         from copilot.realtime import cpu_plan
 
         p = cfg.policy
-        data = p.finetune_data or (str(Path(cfg.recording.dir) / cfg.recording.task),)
+        data = tuple(dict.fromkeys(p.finetune_data))
         out = p.finetune_dir or str(Path(p.checkpoint).parent if p.checkpoint else Path(cfg.recording.dir) / "policies")
         return FinetuneSettings(
             data=data,
@@ -108,6 +114,72 @@ class FinetuneSettings:
             max_regression=p.finetune_max_regression,
             cpus=cpu_plan(cfg.loops.affinity).background,
         )
+
+
+def _count_episodes(root: Path) -> tuple[int, int]:
+    """(demos, clips) under ``root``, by the recorder's file names (``demo_NNNNNN.hdf5``, ...)."""
+    from copilot.recording.lerobot import is_lerobot_dataset
+
+    if is_lerobot_dataset(root):
+        return 1, 0  # a LeRobot dataset is demonstrations
+    demos = clips = 0
+    for f in root.rglob("*.hdf5"):
+        if f.name.startswith("clip_") or f.parent.name == "clips":
+            clips += 1
+        else:
+            demos += 1
+    return demos, clips
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
+def finetune_data(dirs: tuple[str, ...], checkpoint: str | os.PathLike[str]) -> tuple[str, ...]:
+    """What a fine-tune of ``checkpoint`` trains on: ``dirs`` (the session's recordings and
+    ``finetune_data``), plus the policy's own training data as D0 where ``dirs`` hold clips but
+    no demos (Algorithm 1 fine-tunes on D0 and the clips).
+
+    Raises:
+        PolicyError: one line saying what is missing (no directory named, none holds an
+            episode, a named one does not exist, or clips without any base demos to go with them).
+    """
+    from copilot.errors import PolicyError
+
+    if not dirs:
+        raise PolicyError(
+            "nothing to fine-tune on: this session records nowhere (start it with --record DIR, or set [policy] finetune_data)"
+        )
+    gone = [d for d in dirs if not Path(d).exists()]
+    if gone:
+        raise PolicyError(f"{gone[0]}: no such directory (named by [policy] finetune_data)")
+    demos = clips = 0
+    for d in dirs:
+        n_demo, n_clip = _count_episodes(Path(d))
+        demos, clips = demos + n_demo, clips + n_clip
+    where = ", ".join(dirs)
+    if not demos and not clips:
+        raise PolicyError(f"nothing to fine-tune on yet: no demos or clips under {where} (record a demo, or take over)")
+    if demos:
+        return dirs
+    return dirs + _base_demos(checkpoint, _plural(clips, "clip"), where)
+
+
+def _base_demos(checkpoint: str | os.PathLike[str], clips: str, where: str) -> tuple[str, ...]:
+    """The policy's training data (D0) that still holds demos, or a PolicyError saying what is missing."""
+    from copilot.errors import PolicyError
+    from policy.checkpoint import peek_checkpoint
+
+    base = [str(d) for d in peek_checkpoint(Path(checkpoint)).get("data") or () if isinstance(d, str)]
+    ask = "set [policy] finetune_data to the base demos"
+    if not base:
+        raise PolicyError(f"{clips} under {where} but no demos, and the checkpoint does not say what it was trained on: {ask}")
+    present = tuple(d for d in base if Path(d).exists() and _count_episodes(Path(d))[0] > 0)
+    if not present:
+        raise PolicyError(
+            f"{clips} under {where} but no demos, and the policy's training data ({', '.join(base)}) is gone: {ask}"
+        )
+    return present
 
 
 def _yield(job: dict[str, Any]) -> None:
@@ -156,6 +228,7 @@ class Finetuner:
         self.count = 0  # fine-tunes started
         self.history: deque[FinetuneStatus] = deque(maxlen=1000)  # the statuses published, latest last
         self._task: asyncio.Task[None] | None = None
+        self._refused_at: int | None = None  # clips_since_finetune when the data was found wanting
 
     # ------------------------------------------------------------------ watching the bus
     async def run(self) -> None:
@@ -179,7 +252,13 @@ class Finetuner:
     async def _watch_recorder(self, sub: Any) -> None:
         async for st in sub:
             k = self.settings.k
-            if isinstance(st, RecorderStatus) and k and st.clips_since_finetune >= k and not self.running:
+            if (
+                isinstance(st, RecorderStatus)
+                and k
+                and st.clips_since_finetune >= k
+                and st.clips_since_finetune != self._refused_at
+                and not self.running
+            ):
                 self.trigger(f"{st.clips_since_finetune} clips since the last fine-tune (K = {k})")
 
     # ------------------------------------------------------------------ one fine-tune
@@ -205,6 +284,16 @@ class Finetuner:
     async def _finetune(self, reason: str) -> None:
         s = self.settings
         base = self.policy.info.path
+        try:
+            data = await asyncio.to_thread(finetune_data, s.data, base)  # a walk of the directories: off the loop
+        except CopilotError as err:
+            # Nothing started, so the recorder keeps counting: the automatic trigger waits for
+            # the next clip rather than asking again on every recorder status.
+            st = self.bus.recorder.latest()
+            self._refused_at = st.clips_since_finetune if isinstance(st, RecorderStatus) else None
+            self._publish("failed", message=str(err))
+            self.running = False
+            return
         out = Path(s.out_dir) / f"finetune_{time.strftime('%Y%m%d-%H%M%S')}_{self.count}.safetensors"
         train = {
             "steps": s.steps,
@@ -218,7 +307,7 @@ class Finetuner:
             "log_every": max(1, min(50, s.steps // 20)),
             "device": "cpu",
         }
-        job = {"policy": base, "data": list(s.data), "out": str(out), "train": train, "nice": s.nice, "cpus": list(s.cpus)}
+        job = {"policy": base, "data": list(data), "out": str(out), "train": train, "nice": s.nice, "cpus": list(s.cpus)}
         self._publish("running", total=s.steps, message=f"started: {reason}")
         try:
             result = await self._supervise(job)
@@ -254,7 +343,7 @@ class Finetuner:
                     continue
                 if msg[0] == "failed":
                     step = last.step if last else 0
-                    self._publish("failed", step=step, total=job["train"]["steps"], message=f"fine-tune failed: {msg[1]}")
+                    self._publish("failed", step=step, total=job["train"]["steps"], message=str(msg[1]))
                     return None
                 return msg
         finally:

@@ -441,6 +441,7 @@ class _Run:
     resumed: Checkpoint | None
     kind: str
     backbone_pretrained: bool = False
+    data: tuple[str, ...] = ()  # the data arguments, absolute: a checkpoint says what it was trained on
 
 
 def _prepare(
@@ -492,7 +493,10 @@ def _prepare(
     start = resumed.step if resumed is not None else 0
     if start >= cfg.steps:
         raise ConfigError(f"steps: the checkpoint is at step {start}; ask for more steps than that to resume")
-    return _Run(cfg, model_cfg, norm, model.to(d.device), train_ds, val_ds, episodes, start, parent, resumed, kind, pretrained)
+    data_dirs = tuple(str(Path(p).resolve()) for p in data)
+    return _Run(
+        cfg, model_cfg, norm, model.to(d.device), train_ds, val_ds, episodes, start, parent, resumed, kind, pretrained, data_dirs
+    )
 
 
 # --------------------------------------------------------------------------------- the loop
@@ -650,6 +654,9 @@ def _save(
         "parent": run.parent.version if run.parent is not None and run.resumed is None else None,
         "episodes": {"demos": demos, "clips": len(run.episodes) - demos},
         "backbone_pretrained": run.backbone_pretrained,
+        # Where the episodes came from: a live fine-tune of a policy whose session recorded only
+        # clips finds its base demos (D0) here (policy.finetune).
+        "data": list(run.data),
     }
     if run.resumed is not None:
         meta["parent"] = run.resumed.meta.get("parent")

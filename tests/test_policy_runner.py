@@ -356,14 +356,22 @@ def test_auto_trigger_after_k_clips_and_a_failed_finetune_keeps_the_old_policy(c
         assert not ft.running  # K = 3 not reached
         bus.recorder.publish(RecorderStatus(now_ns(), False, clips=3, clips_since_finetune=3))
         await asyncio.sleep(0.05)
-        assert ft.running and ft.count == 1
+        assert ft.count == 1  # triggered (it fails at once: the folder holds nothing)
+        last = await asyncio.wait_for(ft.wait(), 120)
+        # Refused for want of data: the same count again does not ask again, a new clip does.
+        bus.recorder.publish(RecorderStatus(now_ns(), False, clips=3, clips_since_finetune=3))
+        await asyncio.sleep(0.05)
+        assert ft.count == 1
+        bus.recorder.publish(RecorderStatus(now_ns(), False, clips=4, clips_since_finetune=4))
+        await asyncio.sleep(0.05)
+        assert ft.count == 2
         last = await asyncio.wait_for(ft.wait(), 120)
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
         return last
 
     last = asyncio.run(main())
-    assert last.state == "failed" and "no *.hdf5 episodes" in last.message
+    assert last.state == "failed" and "nothing to fine-tune on yet: no demos or clips under" in last.message
     assert policy.version == old and np.all(np.isfinite(policy.act(obs_at(0, np.array(PANDA_READY))).q))
 
 
@@ -381,4 +389,4 @@ def test_the_validation_check_rejects_a_regression(ckpts: dict[str, Path], tmp_p
     asyncio.run(main())
     assert policy.version == old and policy.pending_version is None
     settings = FinetuneSettings.from_config(replace(CopilotConfig()))
-    assert settings.data == ("runs/recordings/default",) and settings.k == 10
+    assert settings.data == () and settings.k == 10  # a session that records nowhere names no data

@@ -27,6 +27,7 @@ import signal
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +41,7 @@ from textual.widgets import Footer
 from textual.worker import Worker, WorkerState
 
 from copilot.app.recording import SessionRecording
-from copilot.app.session import Session, build_session
+from copilot.app.session import Session, build_session, session_config
 from copilot.bus import Subscription
 from copilot.config import CopilotConfig
 from copilot.controller import Controller
@@ -78,6 +79,7 @@ _QUIT_HOLD_WAIT_S = 0.5  # longest wait for the HOLD to take effect before stopp
 _QUIT_STOP_WAIT_S = (
     35.0  # longest wait for the controller to close the devices and the recorder its files (its writer gets 30 s) [s]
 )
+POLICY_ERRORS_EVERY_S = 5.0  # the policy's failed queries are logged at most this often, unless their reason changes [s]
 _KEY_DISPLAY = {"plus": "+", "minus": "-", "space": "space", "escape": "esc", "equals_sign": "="}
 
 
@@ -281,7 +283,10 @@ class CopilotApp(App[int]):
     ) -> None:
         super().__init__(driver_class=driver_class)
         start_resource_tracker()
-        self.cfg = cfg or CopilotConfig()
+        # With a recorder, the fine-tune trains on what it records (and finetune_data).
+        self.cfg = session_config(cfg or CopilotConfig(), record=record)
+        if session_factory is build_session and record is not None:
+            session_factory = partial(build_session, recording=True)  # a policy may see the recorder's cameras
         self._factory = session_factory
         self._record = record
         self.recording: SessionRecording | None = None
@@ -305,6 +310,7 @@ class CopilotApp(App[int]):
         self._alpha: float | None = None
         self._finetune_state = ""
         self._policy_version = ""
+        self._errors_said, self._error_said, self._error_said_at = 0, "", -math.inf
         self._bind_keys()
 
     # -------------------------------------------------------------------- set-up
@@ -444,17 +450,15 @@ class CopilotApp(App[int]):
         before_state, self._finetune_state = self._finetune_state, st.state
         before_version, self._policy_version = self._policy_version, st.policy_version
         if before_version and st.policy_version != before_version:
-            self.post_message(
-                BusEvent(t, "policy", f"policy swapped: version {before_version} → {st.policy_version}", "bold blue")
-            )
+            self.post_message(BusEvent(t, "swap", f"policy swapped: version {before_version} → {st.policy_version}", "bold blue"))
+        if st.state == "failed":  # every failure says why, even right after another
+            return BusEvent(t, "tune", f"fine-tune failed: {st.message}", "bold red")
         if st.state == before_state:
             return None
         if st.state == "running":
             return BusEvent(t, "tune", f"fine-tune started ({st.total} steps)", "bold cyan")
         if st.state == "done":
             return BusEvent(t, "tune", f"fine-tune finished: {st.message}", "bold green")
-        if st.state == "failed":
-            return BusEvent(t, "tune", f"fine-tune failed: {st.message}", "bold red")
         return None
 
     @on(BusEvent)
@@ -521,7 +525,23 @@ class CopilotApp(App[int]):
                 await timer.tick()
                 t0 = time.perf_counter_ns()
                 self.dashboard.apply(self.dashboard.text_of(self._sample()))
+                self._say_policy_errors()
                 self._count_refresh(time.perf_counter_ns() - t0)
+
+    def _say_policy_errors(self) -> None:
+        """Log the policy's failed queries and the last one's reason: at once for a new reason,
+        else at most every ``POLICY_ERRORS_EVERY_S`` (a policy that fails on every query would
+        otherwise fill the log)."""
+        c = self.controller
+        if c is None or c.runner.errors == self._errors_said:
+            return
+        r, now = c.runner, time.monotonic()
+        if r.last_error == self._error_said and now - self._error_said_at < POLICY_ERRORS_EVERY_S:
+            return
+        n = r.errors - self._errors_said
+        self._errors_said, self._error_said, self._error_said_at = r.errors, r.last_error, now
+        failed = "1 failed query" if n == 1 else f"{n} failed queries"
+        self.notice(f"policy {r.policy.name}: {failed} ({r.queries} answered in all); last error: {r.last_error}", "bold red")
 
     def get_line_filters(self) -> Sequence[LineFilter]:
         """Textual's line filters, less the ANSI-to-truecolor one.
@@ -600,12 +620,26 @@ class CopilotApp(App[int]):
         if self._record is None:
             self.notice("record: no recorder runs; start the console with copilot tui --record DIR", "yellow")
             return
-        recording = self._recording()
-        action = operator_action(*RECORD_TOGGLE) or operator_action(*(RECORD_STOP if recording else RECORD_START))
+        # The key opens and closes a demo; a takeover's clip is the recorder's own (it closes at
+        # the hand-back), so what is open decides the words, not "recording" alone.
+        demo = self._demo_open()
+        action = operator_action(*RECORD_TOGGLE) or operator_action(*(RECORD_STOP if demo else RECORD_START))
         if action is None:
             self.notice("record: not available (no recording actions in this build)", "yellow")
         elif self._send_op(action):
-            self.notice("record: stopping the demo" if recording else "record: starting a demo")
+            clip = " (the takeover's clip records on; it closes at the hand-back)" if self._clip_open() else ""
+            self.notice(("record: stopping the demo" if demo else "record: starting a demo") + clip)
+
+    def _recorder_kinds(self) -> set[str]:
+        c = self.controller
+        st = c.bus.recorder.latest() if c is not None else None
+        return set(st.kind.split("+")) if st is not None and st.recording else set()
+
+    def _demo_open(self) -> bool:
+        return "demo" in self._recorder_kinds()
+
+    def _clip_open(self) -> bool:
+        return "clip" in self._recorder_kinds()
 
     def action_finetune(self) -> None:
         """Trigger a fine-tune (through the fine-tuner's operator action)."""
@@ -628,11 +662,27 @@ class CopilotApp(App[int]):
         """Quit safely; asks first while a recording is open."""
         if self._quitting or isinstance(self.screen, ConfirmQuit):
             return
-        st = self.controller.bus.recorder.latest() if self.controller is not None else None
-        if st is not None and st.recording:
-            self.push_screen(ConfirmQuit(st.kind or "recording"), self._quit_answer)
+        kind = self._open_file()
+        if kind:
+            self.push_screen(ConfirmQuit(kind), self._quit_answer)
             return
         await self.quit_safely()
+
+    def _open_file(self) -> str:
+        """What a quit now would cut short: "demo", "clip", "demo+clip", or "" for nothing.
+
+        The recorder itself is asked, not its last status (published at its own rate, up to a
+        step late); and right after a takeover the clip counts as open before the recorder's next
+        step opens it, so a ``q`` pressed in between still asks."""
+        rec, c = self.recording, self.controller
+        if rec is None or c is None:
+            st = c.bus.recorder.latest() if c is not None else None
+            return (st.kind or "recording") if st is not None and st.recording else ""
+        kinds = [k for k in rec.recorder.status().kind.split("+") if k]
+        mc = c.bus.mode.latest()
+        if "clip" not in kinds and mc is not None and mc.previous is Mode.POLICY and mc.mode is Mode.TELEOP:
+            kinds.append("clip")
+        return "+".join(kinds)
 
     def _quit_answer(self, yes: bool | None) -> None:
         if yes:

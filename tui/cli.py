@@ -23,24 +23,26 @@ from typing import Any
 
 import numpy as np
 
-from copilot.cliargs import non_negative_float, positive_float, positive_int, writable_dir
+from copilot.cliargs import counted, non_negative_float, positive_float, positive_int, writable_dir
 from copilot.jsonio import dumps
 
 __all__ = ["register", "run_tui_bench"]
 
 
 def _tui(args: argparse.Namespace) -> int:
-    from copilot.app.session import build_session
+    from copilot.app.session import build_session, session_config
     from copilot.config import load_config
     from copilot.shutdown import SHUTDOWN, signal_name
 
-    cfg = load_config(args.config)
+    cfg = session_config(load_config(args.config), record=args.record, policy=args.policy)
     if args.record:
         writable_dir(args.record, "--record")
     # Built before the console opens: a configuration the devices or the policy refuse (a missing
-    # URDF, an unknown driver or checkpoint) is an error on stderr with exit status 2, not a
-    # console stuck at "connecting".
-    session = build_session(cfg)
+    # URDF, an unknown driver, a checkpoint that is missing or does not fit) is an error on stderr
+    # with exit status 2, not a console stuck at "connecting".
+    if not _ik_cached():
+        _say("copilot tui: first start: compiling the inverse kinematics (20-60 s; later starts load it)")
+    session = build_session(cfg, recording=bool(args.record))
     from tui.app import CopilotApp
 
     app = CopilotApp(cfg, record=args.record, session_factory=lambda _cfg: session)
@@ -60,7 +62,7 @@ def _tui(args: argparse.Namespace) -> int:
     if rec is not None:
         k = rec.recorder.counters
         _say(
-            f"recorded {k.demos} demos, {k.clips} clips under {rec.recorder.root}"
+            f"recorded {counted(k.demos, 'demo')}, {counted(k.clips, 'clip')} under {rec.recorder.root}"
             + (f"; error: {rec.recorder.error}" if rec.recorder.error else "")
         )
     if SHUTDOWN.signum is not None:
@@ -69,6 +71,21 @@ def _tui(args: argparse.Namespace) -> int:
     if code == 0 and rec is not None and rec.recorder.error:
         code = 1
     return code
+
+
+def _ik_cached() -> bool:
+    """Whether numba's on-disk cache holds the compiled IK (``copilot.ik_compiled``)."""
+    import importlib.util
+    import os
+    from pathlib import Path
+
+    env = os.environ.get("NUMBA_CACHE_DIR")
+    spec = importlib.util.find_spec("copilot.ik_compiled")  # found, not imported (that is the compile)
+    source = spec.origin if spec is not None else None
+    if not env and source is None:
+        return True  # nowhere to look: say nothing
+    root = Path(env) if env else Path(str(source)).parent / "__pycache__"
+    return root.is_dir() and any(root.rglob("ik_compiled*.nbi"))
 
 
 def _say(line: str) -> None:
@@ -128,6 +145,13 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
         metavar="DIR",
         default=None,
         help="record demos (the record key) and takeover clips under DIR (created; default: no recording)",
+    )
+    tui.add_argument(
+        "--policy",
+        metavar="CHECKPOINT",
+        default=None,
+        help="an ACT policy from this checkpoint (.safetensors, from copilot train or copilot experiment; "
+        "default: the config's [policy], else replay)",
     )
     tui.add_argument(
         "--viewer", action="store_true", help="also open MuJoCo's passive viewer window (needs a display; default: off)"

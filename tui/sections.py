@@ -255,7 +255,7 @@ class EventLog:
     def add(self, t_s: float, kind: str, text: str, style: str = "") -> None:
         """Add one event (``kind``: "mode", "hold", "fault", "info", ...) in time order: one that
         arrives late (through another relay) goes before the later ones already shown."""
-        line: Line = ((f"{t_s:9.3f} s  ", "dim"), (f"{kind:<6}", style or "bold"), text)
+        line: Line = ((f"{t_s:9.3f} s  ", "dim"), (f"{kind:<5} ", style or "bold"), text)
         at = bisect.bisect_right(self._times, t_s)
         self._times.insert(at, t_s)
         if len(self.events) < self.keep:

@@ -10,7 +10,25 @@ from typing import Any
 from copilot.app.session import SIMULATED_FOLLOWERS, Session
 from copilot.config import CopilotConfig
 
-__all__ = ["SessionRecording"]
+__all__ = ["SessionRecording", "recording_cameras"]
+
+
+def recording_cameras(cfg: CopilotConfig) -> tuple[Any, ...]:
+    """The cameras a recording session of ``cfg`` runs (``CameraConfig`` objects): ``[recording]
+    cameras``, or on a simulated follower its agent and wrist views (MuJoCo render cameras of a
+    MuJoCo follower, generated patterns otherwise)."""
+    import importlib.util
+
+    from copilot.config import CameraConfig
+
+    cams = cfg.recording.cameras
+    if not cams and cfg.follower.driver in SIMULATED_FOLLOWERS:
+        rendered = cfg.follower.driver == "mujoco" and importlib.util.find_spec("sim.mujoco_camera") is not None
+        source = "mujoco" if rendered else "pattern"
+        cams = tuple(
+            CameraConfig(name=n, source=f"{source}:{n}" if source == "mujoco" else source) for n in ("agentview", "wrist")
+        )
+    return tuple(cams)
 
 
 class SessionRecording:
@@ -24,20 +42,11 @@ class SessionRecording:
     """
 
     def __init__(self, session: Session, cfg: CopilotConfig, root: str | Path, log: Callable[[str], None]) -> None:
-        import importlib.util
-
-        from copilot.config import CameraConfig
         from copilot.recording.recorder import CameraFeed, Recorder, make_camera
 
         c = session.controller
-        cams = cfg.recording.cameras
+        cams = recording_cameras(cfg)
         simulated = cfg.follower.driver in SIMULATED_FOLLOWERS
-        if not cams and simulated:
-            rendered = cfg.follower.driver == "mujoco" and importlib.util.find_spec("sim.mujoco_camera") is not None
-            source = "mujoco" if rendered else "pattern"
-            cams = tuple(
-                CameraConfig(name=n, source=f"{source}:{n}" if source == "mujoco" else source) for n in ("agentview", "wrist")
-            )
         self.cameras = cams
         self._follower = c.follower
         self._stopping = c.stopping
@@ -51,6 +60,8 @@ class SessionRecording:
             root=root,
             sim=simulated,
         )
+        if cams:
+            c.runner.policy.attach(c.bus)  # a policy that sees cameras takes their latest frames
         names = ", ".join(f"{k.name}={k.source}" for k in cams) or "none"
         log(f"recording to {self.recorder.root} (cameras: {names})")
 

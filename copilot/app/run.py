@@ -16,7 +16,7 @@ from typing import IO, Any
 
 from copilot.app.commands import Command, read_commands
 from copilot.app.recording import SessionRecording
-from copilot.app.session import Session, build_session, is_simulated
+from copilot.app.session import Session, build_session, is_simulated, session_config
 from copilot.app.stats import run_stats
 from copilot.config import CopilotConfig
 from copilot.controller import Controller
@@ -62,6 +62,7 @@ async def run_headless(
         ConfigError: the scenario asked of a setup that is not simulated (a scripted hand cannot
             move a real leader), or no way to end the run (no duration, no stop, no commands).
     """
+    cfg = session_config(cfg, record=record)  # the fine-tune trains on what the run records
     simulated = is_simulated(cfg)
     scenario = simulated if scenario is None else scenario
     if scenario and not simulated:
@@ -75,7 +76,11 @@ async def run_headless(
         raise ConfigError("a run without a duration needs a way to end: a stop event or the operator's commands")
     window_s = OPEN_RUN_WINDOW_S if duration_s is None else duration_s + 5.0
     session = build_session(
-        cfg, stats_window=int(cfg.loops.control_hz * window_s), leader_options=leader_options, follower_options=follower_options
+        cfg,
+        stats_window=int(cfg.loops.control_hz * window_s),
+        leader_options=leader_options,
+        follower_options=follower_options,
+        recording=record is not None,
     )
     c = session.controller
     tasks: list[asyncio.Task[Any]] = []

@@ -78,7 +78,10 @@ def run_stats(controller: Controller) -> dict[str, Any]:
             "name": controller.runner.policy.name,
             "queries": controller.runner.queries,
             "errors": controller.runner.errors,
+            "last_error": controller.runner.last_error or None,
         },
+        # The live fine-tune's last word (None: none ran): its state and what it said.
+        "finetune": None if (ft := controller.bus.finetune.latest()) is None else {"state": ft.state, "message": ft.message},
     }
 
 
