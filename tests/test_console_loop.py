@@ -242,3 +242,35 @@ def test_run_summary_counts_in_words() -> None:
         "1 switch",
         "0 switches",
     ]
+
+
+# ------------------------------------------------------------------ r and q during a takeover
+def test_r_during_a_takeover_says_it_starts_a_demo_and_q_right_after_a_takeover_asks(tmp_path: Path) -> None:
+    from tui.dialogs import ConfirmQuit
+
+    async def main_() -> None:
+        app = CopilotApp(KINEMATIC, record=tmp_path)
+        async with app.run_test(size=(120, 36)):
+            await wait_for(lambda: app.status == "running" and app.controller.bus.mode.latest() is not None, 60, "the start", app)
+            c = app.controller
+            app.simulate_key("g")
+            await wait_for(lambda: c.mode is Mode.TELEOP, 20, "TELEOP", app)
+            app.simulate_key("space")
+            await wait_for(lambda: c.mode is Mode.POLICY, 10, "POLICY", app)
+            await asyncio.sleep(0.3)
+            app.simulate_key("space")
+            # q as soon as the bus says TELEOP, before the recorder's next step has opened the clip.
+            await wait_for(lambda: (m := c.bus.mode.latest()) is not None and m.mode is Mode.TELEOP, 10, "the takeover", app)
+            app.simulate_key("q")
+            await wait_for(lambda: isinstance(app.screen, ConfirmQuit), 5, "the question", app)
+            app.simulate_key("n")
+            await wait_for(lambda: not isinstance(app.screen, ConfirmQuit), 5, "the answer", app)
+            await wait_for(lambda: (st := c.bus.recorder.latest()) is not None and st.kind == "clip", 10, "the clip", app)
+            app.simulate_key("r")
+            await wait_for(lambda: _logged(app, "record: "), 5, "the record notice", app)
+            line = next(t for t in app.dashboard.events.texts() if "record: " in t)
+            assert "record: starting a demo" in line and "clip records on" in line, line
+            await wait_for(lambda: (st := c.bus.recorder.latest()) is not None and st.kind == "demo+clip", 10, "the demo", app)
+            await app.quit_safely()
+
+    asyncio.run(main_())
