@@ -78,6 +78,7 @@ def _experiment(args: argparse.Namespace) -> int:
         policy_hz=max(args.record_hz, min(50.0, args.control_hz)),
         stage_limits_s=tuple(args.stage_limits) if args.stage_limits else None,
         relative_state=args.relative_state,
+        end_decided=args.end_decided,
     ).with_operator(args.operator)
     echo = lambda s: print(s)  # noqa: E731 - the tables go to stdout, the progress to stderr
     if args.study == "alpha":
@@ -251,6 +252,11 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
         "--relative-state",
         action="store_true",
         help="state runs: the policy also sees each object's position relative to the fingertips (robomimic's object-to-eef)",
+    )
+    ex.add_argument(
+        "--end-decided",
+        action="store_true",
+        help="end an evaluation stage once its outcome is decided (object off the table or tipped, arm idle: RigConfig.end_decided)",
     )
     ex.add_argument("--trials", type=positive_int, default=5, help="alpha study: trials per alpha")
     ex.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -73,6 +73,11 @@ class RigConfig:
             own, so every demonstration and rollout meets the same layout (a diagnosis: a policy
             that cannot learn one layout lacks more than coverage of the layouts; None in the
             protocol). The operator's own randomness still follows the episode's seed.
+        end_decided: an evaluation stage ends as soon as its outcome is decided by a rule that
+            is the same for every policy (``sim.experiment.episodes.Decided``: an object fell
+            off the table or lies tipped over, or the fingertips idle as long as the gate's
+            stall rule allows) instead of running to its time limit; off in the frozen protocol
+            (the committed runs), so their results stay reproducible.
     """
 
     control_hz: float = 250.0
@@ -95,6 +100,7 @@ class RigConfig:
     operator: str = "fast"
     time_scale: float = 1.0
     layout_seed: int | None = None
+    end_decided: bool = False
 
     def with_operator(self, name: str) -> RigConfig:
         """This rig with the named operator profile (``sim.operator.OPERATOR_PROFILES``)."""
@@ -130,6 +136,8 @@ class RigConfig:
             raise ConfigError(f"RigConfig.control_hz: the period ({period_ms:.3f} ms) must be whole physics steps of 1 ms")
         if self.pre_steps < 0:
             raise ConfigError(f"RigConfig.pre_steps must be >= 0, got {self.pre_steps}")
+        if not isinstance(self.end_decided, bool):
+            raise ConfigError(f"RigConfig.end_decided must be true or false, got {self.end_decided!r}")
         if self.layout_seed is not None and self.layout_seed < 0:
             raise ConfigError(f"RigConfig.layout_seed must be >= 0 or None, got {self.layout_seed}")
 

@@ -23,11 +23,11 @@ from copilot.policy import Policy
 from sim.experiment.config import FloatArray
 from sim.experiment.rig import Rig
 from sim.leader import SimLeader
-from sim.operator import Gate, ScriptedOperator, Takeover
+from sim.operator import Gate, GateConfig, ScriptedOperator, Takeover
 from sim.tasks import make_task
 from sim.tasks.base import Plan, Task
 
-__all__ = ["EpisodeResult", "collect_demo", "run_rollout"]
+__all__ = ["Decided", "EpisodeResult", "collect_demo", "run_rollout"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -309,6 +309,53 @@ class _Goal:
         return t_s - self._since >= self.settle_s
 
 
+class Decided:
+    """Says when an evaluation stage's outcome can no longer change, by a rule that is the same
+    for every policy (``RigConfig.end_decided``; written down in docs/experiment.md):
+
+    - a free object lies off the table (:meth:`Task.fallen`): every goal is on the table and
+      nothing puts it back; the rest of the episode is decided (a failure);
+    - an object the task needs upright lies tipped over (:meth:`Task.tipped`): the gate's own
+      rule, the operator gives it up ("a person resets the scene"); the rest of the episode too;
+    - the fingertips have moved slower than the gate's ``idle_speed`` for its ``idle_s`` (the
+      copilot gate's stall rule): this stage.
+
+    Call :meth:`restart` when the policy is given a stage, :meth:`update` at each decision.
+    """
+
+    def __init__(self, task: Task, data: mujoco.MjData, gate: GateConfig) -> None:
+        self.task, self.data = task, data
+        self.idle_s, self.idle_speed = gate.idle_s, gate.idle_speed
+        self._moving_s = 0.0
+        self._last: tuple[float, FloatArray] | None = None
+
+    def restart(self, t_s: float) -> None:
+        """A stage begins with the policy in control at ``t_s`` [s]."""
+        self._moving_s, self._last = t_s, None
+
+    def scene(self) -> str | None:
+        """Why the rest of the episode is decided (an object off the table or tipped), or None."""
+        name = self.task.fallen(self.data)
+        if name is not None:
+            return f"the {name} fell off the table"
+        name = self.task.tipped(self.data)
+        return f"the {name} tipped over" if name is not None else None
+
+    def update(self, t_s: float) -> tuple[str, bool] | None:
+        """(why, whether the rest of the episode is decided) once this stage's outcome is, else None."""
+        why = self.scene()
+        if why is not None:
+            return why, True
+        tcp = self.task.tcp(self.data)
+        if self._last is not None and t_s > self._last[0]:
+            if float(np.linalg.norm(tcp - self._last[1])) / (t_s - self._last[0]) > self.idle_speed:
+                self._moving_s = t_s
+        self._last = (t_s, tcp.copy())
+        if t_s - self._moving_s > self.idle_s:
+            return f"the fingertips idle for {t_s - self._moving_s:.1f} s", False
+        return None
+
+
 def _remove(files: Iterable[str]) -> None:
     for f in files:
         try:
@@ -517,6 +564,14 @@ async def _rollout(rig: Rig, policy: Policy, seed: int, mode: str, root: Path | 
     t1, t2 = rig.cfg.stage_limits(task)
     st: dict[str, Any] = {"phase": "start", "s1": False, "s2": False, "t2": 0.0, "done": False, "notes": ""}
     reset_limit = rig.cfg.demo_limit_s(task)
+    decided = Decided(task, ep.follower.data, rig.cfg.gate) if rig.cfg.end_decided and mode == "eval" else None
+
+    def note(why: str) -> None:
+        st["notes"] = f"{st['notes']}; {why}" if st["notes"] else why
+
+    def end(why: str) -> None:
+        note(why)
+        ep.stop()
 
     def logic(t: float) -> None:
         if st["phase"] == "start":
@@ -524,6 +579,8 @@ async def _rollout(rig: Rig, policy: Policy, seed: int, mode: str, root: Path | 
             ep.controller.send(OperatorAction.HAND_BACK, origin="experiment")
             gate.start(t)
             st["phase"] = "s1" if mode == "eval" else "copilot"
+            if decided is not None:
+                decided.restart(t)
             return
         reached = goal.update(t)
         if mode == "copilot":
@@ -536,27 +593,42 @@ async def _rollout(rig: Rig, policy: Policy, seed: int, mode: str, root: Path | 
                 ep.stop()
             return
         if st["phase"] == "s1":
+            verdict = decided.update(t) if decided is not None and not (goal.stage1 or reached) else None
             if goal.stage1 or reached:
                 st["s1"], st["phase"], st["t2"] = True, "s2", t
-            elif t >= t1:
+                if decided is not None:
+                    decided.restart(t)
+            elif verdict is not None and verdict[1]:
+                return end(f"decided in stage 1: {verdict[0]}")
+            elif t >= t1 or verdict is not None:
                 # The paper's protocol: a failed stage 1 is put right by the operator, and stage 2
                 # is still scored from there.
                 op.perceive(t)
-                gate.take_over(t, "stage 1 failed: reset to the start of stage 2")
+                why = "stage 1 failed" if verdict is None else f"stage 1 decided ({verdict[0]})"
+                gate.take_over(t, f"{why}: reset to the start of stage 2")
                 st["phase"], st["t_reset"] = "reset", t
+                if verdict is not None:
+                    note(f"decided in stage 1: {verdict[0]}")
         elif st["phase"] == "reset":
             gate.update(t)
             if not op.driving:
                 st["phase"], st["t2"] = "s2", t
+                if decided is not None:
+                    decided.restart(t)
             elif t - st["t_reset"] > reset_limit:
-                st["notes"] = "the operator could not reset stage 1"
-                ep.stop()
+                end("the operator could not reset stage 1")
+            elif decided is not None and gate.gave_up_s is not None:
+                # The operator gave the reset up (the gate's rule): it ends as it would at the limit.
+                return end(f"decided in the reset: the operator gave it up ({gate.gave_up_why})")
         if st["phase"] == "s2":
+            verdict = decided.update(t) if decided is not None and not reached else None
             if reached:
                 st["s2"], st["done"] = True, True
                 ep.stop()
             elif t - st["t2"] >= t2:
                 ep.stop()
+            elif verdict is not None:
+                end(f"decided in stage 2: {verdict[0]}")
 
     ep.logic = logic
     horizon = t1 + t2 + reset_limit + 1.0 if mode == "eval" else t1 + t2 + 2 * reset_limit

@@ -143,6 +143,7 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
         "obs": cfg.obs,
         "operator": cfg.rig.operator,
         "recipe": cfg.train.recipe,
+        "end_decided": cfg.rig.end_decided,
         **provenance(),
         "base_warmup": _scores(evals["base_warmup"]),
         "base_full": _scores(evals["base_full"]),
@@ -162,6 +163,7 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
             "train": {"base": base, "base_full": full, "copilot": ft["last"]},
             "eval_seeds": [episode_seed(cfg.seed, "eval", i) for i in range(cfg.rollouts)],
             "timings_s": {k: round(v, 1) for k, v in timings.items()} | {"total": round(time.perf_counter() - t_start, 1)},
+            "decided": decided_counts(_distinct(evals)),
             "profile": wall_profile({"demo": warm + added, "copilot": copilot_res, "eval": _distinct(evals)}),
             "config": _plain(asdict(cfg)),
         },
@@ -213,6 +215,22 @@ def wall_profile(groups: dict[str, Sequence[EpisodeResult]]) -> dict[str, dict[s
         }
         out[kind] |= {f"{k}_s": round(v, 3) for k, v in parts.items()}
     return out
+
+
+_DECIDED_KINDS = (("tipped", "tipped over"), ("fell off", "fell off"), ("idle", "idle"))
+
+
+def decided_counts(results: Sequence[EpisodeResult]) -> dict[str, int]:
+    """How many evaluation rollouts had a stage ended as decided (``RigConfig.end_decided``), by
+    where and why ("stage 1: idle", "stage 2: fell off", ...)."""
+    out: Counter[str] = Counter()
+    for r in results:
+        for part in r.notes.split("; "):
+            if part.startswith("decided in "):
+                where, why = part[len("decided in ") :].split(": ", 1)
+                kind = next((k for k, words in _DECIDED_KINDS if words in why), "gave up")
+                out[f"{where}: {kind}"] += 1
+    return dict(sorted(out.items()))
 
 
 def _distinct(evals: dict[str, list[EpisodeResult]]) -> list[EpisodeResult]:

@@ -595,6 +595,14 @@ class Task(abc.ABC):
                 return name
         return None
 
+    def fallen(self, data: mujoco.MjData, below_m: float = 0.05) -> str | None:
+        """The first free object whose origin lies more than ``below_m`` [m] under the table's
+        top (off the table: every task's goals are on it, so nothing brings it back), or None."""
+        for name in self._objects:
+            if data.xpos[self.body(name)][2] < self.table_z - below_m:
+                return name
+        return None
+
     def carried(self, data: mujoco.MjData, name: str) -> bool:
         """The object is in the gripper and as high as the expert's fine lift takes it."""
         return self.in_gripper(data, name) and self.height(data, name) >= self.pick_rise
