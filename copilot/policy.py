@@ -87,6 +87,12 @@ class Policy(abc.ABC):
     def act(self, obs: Observation) -> PolicyOutput:
         """The action for this observation."""
 
+    async def act_lockstep(self, obs: Observation) -> PolicyOutput:
+        """:meth:`act` in a lockstep run, where simulated time waits for the answer: a policy
+        whose model is shared by rollouts run side by side awaits the others' queries here, to
+        answer them in one model run. By default, :meth:`act`."""
+        return self.act(obs)
+
     def reset(self, obs: Observation) -> None:
         """Called when the policy takes control (the arbiter switches to POLICY)."""
 
@@ -172,7 +178,10 @@ class PolicyRunner:
         obs = Observation.of(state)
         policy = self.policy
         try:
-            out = await asyncio.to_thread(policy.act, obs) if policy.blocking and not inline else policy.act(obs)
+            if inline:
+                out = await policy.act_lockstep(obs)
+            else:
+                out = await asyncio.to_thread(policy.act, obs) if policy.blocking else policy.act(obs)
         except Exception as err:  # noqa: BLE001 - a failing policy must not take the controller down
             self.errors += 1
             self.last_error = f"{type(err).__name__}: {err}"

@@ -126,22 +126,31 @@ class LoadedPolicy:
     def info(self) -> PolicyInfo:
         return PolicyInfo.of(self.checkpoint)
 
-    @torch.inference_mode()
     def predict(self, state: FloatArray, images: list[NDArray[np.uint8]] | None = None) -> NDArray[np.float64]:
         """A chunk (chunk, A) of joint targets [rad] and gripper [-] for one state (S,) and its images."""
+        return self.predict_batch([state], [images])[0]
+
+    @torch.inference_mode()
+    def predict_batch(
+        self, states: list[FloatArray], images: list[list[NDArray[np.uint8]] | None] | None = None
+    ) -> NDArray[np.float64]:
+        """Chunks (B, chunk, A) for B states (each (S,)) and their images, in one model run: each
+        sample's chunk is what :meth:`predict` gives it alone (the model treats samples apart)."""
         cfg, norm = self.checkpoint.config, self.checkpoint.normalizer
-        s = norm.state(torch.as_tensor(state, dtype=torch.float32)[None])
+        s = norm.state(torch.as_tensor(np.stack(states), dtype=torch.float32))
         im = None
         if cfg.cameras:
-            frames = [torch.from_numpy(np.array(i, dtype=np.uint8)) for i in images or []]  # copies: frames are read-only
-            im = normalize_images(torch.stack(frames))  # (C, 3, H, W)
+            per = images or [None] * len(states)
+            # copies: frames are read-only
+            frames = [torch.stack([torch.from_numpy(np.array(i, dtype=np.uint8)) for i in sample or []]) for sample in per]
+            im = normalize_images(torch.cat(frames))  # (B * C, 3, H, W)
             if tuple(im.shape[-2:]) != cfg.image_hw:
                 im = F.interpolate(im, size=cfg.image_hw, mode="bilinear", antialias=True, align_corners=False)
-            im = im[None]
-        chunk = norm.unaction(self.model(s, im).actions[0]).double().numpy()
+            im = im.reshape(len(states), len(cfg.cameras), *im.shape[1:])
+        chunks = norm.unaction(self.model(s, im).actions).double().numpy()
         if n := cfg.relative_joints:  # relative to the joints it was predicted from: back to targets
-            chunk[:, :n] += np.asarray(state[:n], dtype=np.float64)
-        return chunk
+            chunks[:, :, :n] += np.stack([np.asarray(st[:n], dtype=np.float64) for st in states])[:, None, :]
+        return chunks
 
 
 def load_policy(path: str | Path) -> LoadedPolicy:
@@ -329,6 +338,10 @@ class ActPolicy(Policy):
         images: returns the latest camera images by name, for observations that carry none
             (:meth:`attach` connects it to the bus's camera topic).
         extra: returns the task state (object poses), for observations that carry none.
+        batch: a model shared with other rollouts run side by side in one event loop
+            (:class:`policy.batch.BatchedModel`, lockstep runs only): :meth:`act_lockstep` gets
+            its chunks from their batched forward passes; ``checkpoint`` and ``inference`` are
+            then the batch's. No hot swaps.
 
     Raises:
         CheckpointError: the checkpoint does not load or does not run.
@@ -349,6 +362,7 @@ class ActPolicy(Policy):
         inference: str = "process",
         images: Callable[[], dict[str, NDArray[np.uint8]]] | None = None,
         extra: Callable[[], FloatArray] | None = None,
+        batch: Any = None,
     ) -> None:
         if ensemble not in ("temporal", "queue"):
             raise ConfigError(f"ensemble: must be temporal or queue, got {ensemble!r}")
@@ -361,7 +375,10 @@ class ActPolicy(Policy):
         self.ensemble, self.m, self.execute = ensemble, float(m), int(execute)
         self.inference, self.threads = inference, threads
         self._images_fn, self._extra_fn = images, extra
-        self._backend: _Backend = _backend(checkpoint, inference, threads)
+        self._batch, self._left = batch, False
+        self._backend: _Backend = batch if batch is not None else _backend(checkpoint, inference, threads)
+        if batch is not None:
+            batch.join()  # its forward passes wait for this rollout's queries until close()
         self._pending: _Backend | None = None
         self._swap_lock = threading.Lock()
         self.version = self._backend.info.version
@@ -409,7 +426,12 @@ class ActPolicy(Policy):
             self._extra_fn = extra
 
     def close(self) -> None:
-        """Stop the inference process(es)."""
+        """Stop the inference process(es); a policy sharing a batched model leaves the batch."""
+        if self._batch is not None:
+            if not self._left:
+                self._left = True
+                self._batch.leave()
+            return
         with self._swap_lock:
             pending, self._pending = self._pending, None
         for b in (pending, self._backend):
@@ -422,13 +444,7 @@ class ActPolicy(Policy):
         self._reset_at = obs.t_ns
 
     def act(self, obs: Observation) -> PolicyOutput:
-        if self._reset_at is not None:
-            self._t0_ns, self._reset_at = self._reset_at, None
-            self._chunks.clear()
-            self._last = None
-        if self._t0_ns is None:
-            self._t0_ns = obs.t_ns
-        step = max(0, int((obs.t_ns - self._t0_ns) * 1e-9 * self.info.rate_hz))
+        step = self._step(obs)
         if self._last is not None and self._last[0] == step:
             return self._last[1]  # queried faster than the data rate: the same step's action
         if self._needs_inference(step):
@@ -437,6 +453,34 @@ class ActPolicy(Policy):
             self._chunks.append((step, self._backend.predict(self._state(obs), self._camera_images(obs))))
             self.inference_s += time.perf_counter() - t0
             self.inferences += 1
+        return self._output(step)
+
+    async def act_lockstep(self, obs: Observation) -> PolicyOutput:
+        """:meth:`act`; with a shared ``batch``, the chunk comes from the batched forward pass
+        of every rollout that needs one at this point (the same chunk as alone)."""
+        if self._batch is None:
+            return self.act(obs)
+        step = self._step(obs)
+        if self._last is not None and self._last[0] == step:
+            return self._last[1]
+        if self._needs_inference(step):
+            chunk, share_s = await self._batch.predict_shared(self._state(obs), self._camera_images(obs))
+            self._chunks.append((step, chunk))
+            self.inference_s += share_s  # this rollout's share of the batch's forward pass
+            self.inferences += 1
+        return self._output(step)
+
+    def _step(self, obs: Observation) -> int:
+        """The data step of ``obs`` since the last reset (taking a reset noted meanwhile)."""
+        if self._reset_at is not None:
+            self._t0_ns, self._reset_at = self._reset_at, None
+            self._chunks.clear()
+            self._last = None
+        if self._t0_ns is None:
+            self._t0_ns = obs.t_ns
+        return max(0, int((obs.t_ns - self._t0_ns) * 1e-9 * self.info.rate_hz))
+
+    def _output(self, step: int) -> PolicyOutput:
         out = self._action(step)
         self._last = (step, out)
         return out
@@ -457,6 +501,8 @@ class ActPolicy(Policy):
             CheckpointError: it does not load, does not run, or does not fit the policy in use
                 (other joints, cameras, state size or rate); the policy in use is unchanged.
         """
+        if self._batch is not None:
+            raise CheckpointError("a policy sharing a batched model takes no hot swap")
         self._check_compatible(*_header(checkpoint), checkpoint)  # cheap: before anything loads
         new = _backend(checkpoint, self.inference, self.threads)
         try:

@@ -113,6 +113,7 @@ def _experiment(args: argparse.Namespace) -> int:
         rig=rig,
         train=train,
         out=args.out or f"runs/experiment-{args.task}-{args.seed}",
+        side_by_side=args.side_by_side,
     )
     if args.obs == "image" and args.image_size is not None:
         cfg = replace(cfg, rig=replace(cfg.rig, image_size=tuple(args.image_size)))
@@ -258,6 +259,40 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
         action="store_true",
         help="end an evaluation stage once its outcome is decided (object off the table or tipped, arm idle: RigConfig.end_decided)",
     )
+    ex.add_argument(
+        "--side-by-side",
+        action="store_true",
+        help="evaluation: a job's rollouts of one policy run together, one batched forward pass per tick (ExperimentConfig.side_by_side)",
+    )
     ex.add_argument("--trials", type=positive_int, default=5, help="alpha study: trials per alpha")
     ex.add_argument("--quiet", action="store_true", help="no progress bar")
     ex.set_defaults(func=_experiment)
+    br = bench.add_parser("rollouts", help="evaluation rollouts one by one against side by side, to the limits against decided")
+    br.add_argument("checkpoint", help="a policy checkpoint of the task")
+    br.add_argument("--task", required=True, help="the checkpoint's task")
+    br.add_argument("--seed", type=positive_int, default=100, help="a development seed: its evaluation stream's rollouts")
+    br.add_argument("--rollouts", type=positive_int, default=4, help="rollouts per way")
+    br.add_argument("--repeats", type=positive_int, default=1, help="interleaved rounds (the median is reported)")
+    br.add_argument("--operator", default="human", help="operator profile (the stage limits and the idle rule follow it)")
+    br.add_argument("--ways", default=None, help="comma-separated subset of the ways (default: all four)")
+    br.add_argument("--json", action="store_true", help="print compact JSON on one line")
+    br.set_defaults(func=_bench_rollouts)
+
+
+def _bench_rollouts(args: argparse.Namespace) -> int:
+    from copilot.jsonio import dumps
+    from sim.experiment import RigConfig
+    from sim.experiment.bench import WAYS, run_rollout_bench
+
+    ways = tuple(args.ways.split(",")) if args.ways else WAYS
+    result = run_rollout_bench(
+        args.checkpoint,
+        task=args.task,
+        seed=args.seed,
+        rollouts=args.rollouts,
+        repeats=args.repeats,
+        rig=RigConfig().with_operator(args.operator),
+        ways=ways,
+    )
+    print(dumps(result) if args.json else dumps(result, indent=2))
+    return 0

@@ -234,6 +234,12 @@ class ExperimentConfig:
         rig: the simulated rig.
         train: training settings.
         out: the output directory.
+        side_by_side: each evaluation job runs its rollouts of one policy side by side in one
+            event loop, sharing one batched forward pass per policy tick
+            (:class:`policy.batch.BatchedModel`; temporal ensembling per rollout as before).
+            The chunks agree with one-by-one inference to float32 rounding, not to the bit (a
+            matrix product's summation order depends on the batch size), so a rollout may part
+            from its one-by-one twin after many steps: off in the frozen protocol.
     """
 
     task: str
@@ -249,6 +255,7 @@ class ExperimentConfig:
     rig: RigConfig = field(default_factory=RigConfig)
     train: TrainSettings = field(default_factory=TrainSettings)
     out: str = "runs/experiment"
+    side_by_side: bool = False
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:

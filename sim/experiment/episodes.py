@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import os
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -27,7 +27,7 @@ from sim.operator import Gate, GateConfig, ScriptedOperator, Takeover
 from sim.tasks import make_task
 from sim.tasks.base import Plan, Task
 
-__all__ = ["Decided", "EpisodeResult", "collect_demo", "run_rollout"]
+__all__ = ["Decided", "EpisodeResult", "collect_demo", "run_rollout", "run_rollouts"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -45,7 +45,8 @@ class EpisodeResult:
         operator_s: time the operator was in control [s].
         takeovers: the interventions, in order.
         files: recorded files (demos, clips).
-        wall_s: wall time of the episode [s].
+        wall_s: wall time of the episode [s]; of rollouts run side by side (:func:`run_rollouts`),
+            its share of theirs, by simulated time.
         notes: what else happened (a failed reset, a fault).
         profile: where ``wall_s`` went [s]: "physics" (MuJoCo steps), "render" (the cameras),
             "record" (the recorder's samples), "inference" (the policy's model runs) and "rest"
@@ -664,3 +665,37 @@ def run_rollout(rig: Rig, policy: Policy, seed: int, *, mode: str = "eval", root
     if mode not in ("eval", "copilot"):
         raise ConfigError(f"mode: must be eval or copilot, got {mode!r}")
     return asyncio.run(_rollout(rig, policy, seed, mode, Path(root) if root is not None else None))
+
+
+def run_rollouts(rig: Rig, policies: Sequence[Policy], seeds: Sequence[int], *, mode: str = "eval") -> list[EpisodeResult]:
+    """Rollouts side by side in one event loop, rollout ``i`` of ``policies[i]`` on ``seeds[i]``,
+    each closed as it ends: the same episodes as :func:`run_rollout` one after the other, since a
+    lockstep rollout depends only on its seed and its policy; policies that share a batched model
+    (:class:`policy.batch.BatchedModel`) answer their queries in one forward pass. No recording.
+
+    Each result's ``wall_s`` is its share of the whole's wall time, by simulated time (its
+    physics and model time are its own), so that wall profiles still sum to the wall time.
+    """
+    if mode not in ("eval", "copilot"):
+        raise ConfigError(f"mode: must be eval or copilot, got {mode!r}")
+    if len(policies) != len(seeds):
+        raise ConfigError(f"run_rollouts: {len(policies)} policies for {len(seeds)} seeds")
+    t0 = time.perf_counter()
+    results = asyncio.run(_side_by_side(rig, policies, seeds, mode))
+    wall, sim = time.perf_counter() - t0, sum(r.sim_s for r in results)
+    out = []
+    for r in results:
+        share = wall * r.sim_s / sim if sim > 0 else wall / len(results)
+        parts = {k: v for k, v in r.profile.items() if k != "rest"}
+        out.append(replace(r, wall_s=share, profile=parts | {"rest": round(share - sum(parts.values()), 4)}))
+    return out
+
+
+async def _side_by_side(rig: Rig, policies: Sequence[Policy], seeds: Sequence[int], mode: str) -> list[EpisodeResult]:
+    async def one(policy: Policy, seed: int) -> EpisodeResult:
+        try:
+            return await _rollout(rig, policy, seed, mode, None)
+        finally:
+            policy.close()  # a shared model's batches stop waiting for this rollout
+
+    return list(await asyncio.gather(*(one(p, s) for p, s in zip(policies, seeds, strict=True))))

@@ -11,7 +11,7 @@ from typing import Any
 
 from copilot.policy import Policy
 from sim.experiment.config import ExperimentConfig, RigConfig, TrainSettings
-from sim.experiment.episodes import EpisodeResult, run_rollout
+from sim.experiment.episodes import EpisodeResult, run_rollout, run_rollouts
 from sim.experiment.rig import Rig
 
 
@@ -94,8 +94,18 @@ def _copilot_job(task: str, rig_cfg: RigConfig, checkpoint: str, seed: int, root
     return run_rollout(rig, policy, seed, mode="copilot", root=root), str(policy.version)
 
 
-def _eval_job(task: str, rig_cfg: RigConfig, checkpoint: str, seeds: list[int]) -> list[EpisodeResult]:
+def _eval_job(
+    task: str, rig_cfg: RigConfig, checkpoint: str, seeds: list[int], side_by_side: bool = False
+) -> list[EpisodeResult]:
+    """Evaluation rollouts of one checkpoint on ``seeds``: one after the other, or with
+    ``side_by_side`` all at once in one event loop, sharing batched forward passes."""
     rig = Rig(task, rig_cfg)
+    if side_by_side:
+        from policy.batch import BatchedModel
+        from policy.runner import ActPolicy
+
+        batch = BatchedModel(checkpoint)
+        return run_rollouts(rig, [ActPolicy(checkpoint, batch=batch) for _ in seeds], seeds, mode="eval")
     policy = _act_policy(checkpoint)
     try:
         return [run_rollout(rig, policy, s, mode="eval") for s in seeds]

@@ -144,6 +144,7 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
         "operator": cfg.rig.operator,
         "recipe": cfg.train.recipe,
         "end_decided": cfg.rig.end_decided,
+        "side_by_side": cfg.side_by_side,
         **provenance(),
         "base_warmup": _scores(evals["base_warmup"]),
         "base_full": _scores(evals["base_full"]),
@@ -413,7 +414,7 @@ def _evaluate(cfg: ExperimentConfig, checkpoints: dict[str, str], jobs: _Jobs, b
         evaluated_as[path] = name
         evaluated.add(name)
         for j in range(0, len(seeds), per):
-            futures.append((name, jobs.submit(_eval_job, cfg.task, cfg.rig, path, seeds[j : j + per])))
+            futures.append((name, jobs.submit(_eval_job, cfg.task, cfg.rig, path, seeds[j : j + per], cfg.side_by_side)))
     out: dict[str, list[EpisodeResult]] = {name: [] for name in checkpoints}
     for name, path in checkpoints.items():
         if name not in evaluated:  # the same checkpoint as an earlier name (a held-out check kept the base)
