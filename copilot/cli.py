@@ -186,6 +186,18 @@ def _run_summary(stats: dict[str, Any]) -> None:
             f"under {r['dir']}" + (f"; error: {r['error']}" if r["error"] else ""),
             file=sys.stderr,
         )
+        if r["cameras"]:
+            print(f"camera frames missing: {missing_frames_line(r)}", file=sys.stderr)
+
+
+def missing_frames_line(recording: dict[str, Any]) -> str:
+    """Per camera, the recorded steps that have no frame: "agentview 3 of 600 (0.5 %), wrist 0 of 600 (0.0 %)"."""
+    steps = int(recording["steps"])
+    parts = []
+    for cam in recording["cameras"]:
+        n = int(cam.get("missing_frames", 0))
+        parts.append(f"{cam['name']} {n} of {steps} ({100.0 * n / steps if steps else 0.0:.1f} %)")
+    return ", ".join(parts)
 
 
 def _bench_loop(args: argparse.Namespace) -> int:

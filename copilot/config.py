@@ -549,6 +549,8 @@ class RecordingConfig:
         pre_steps: steps before a takeover kept at the start of its clip (0: none).
         queue_size: steps the writer thread may fall behind before steps are dropped (and counted).
         cameras: the cameras recorded with every step (none: state only).
+        min_free_mb: a demo or clip does not start with less free disk space than this [MB]
+            (the floor; with less than 30 min of recording left a warning says how long).
     """
 
     dir: str = "runs/recordings"
@@ -557,6 +559,7 @@ class RecordingConfig:
     pre_steps: int = 15
     queue_size: int = 256
     cameras: tuple[CameraConfig, ...] = ()
+    min_free_mb: float = 100.0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.dir, str) and self.dir.strip()):
@@ -567,6 +570,12 @@ class RecordingConfig:
             raise ConfigError(f"rate_hz: must be at most 1000 (the control rate), got {self.rate_hz!r}")
         _count("pre_steps", self.pre_steps, 0, 100_000)
         _count("queue_size", self.queue_size, 1, 1_000_000)
+        if (
+            isinstance(self.min_free_mb, bool)
+            or not isinstance(self.min_free_mb, (int, float))
+            or not 0 <= self.min_free_mb < 1e9
+        ):
+            raise ConfigError(f"min_free_mb: must be a number of MB >= 0, got {self.min_free_mb!r}")
         if not isinstance(self.cameras, tuple):
             raise ConfigError(f"cameras: must be a list of [[recording.cameras]] tables, got {self.cameras!r}")
         cams = tuple(

@@ -365,7 +365,8 @@ class MujocoFollower(Follower):
             if self._render is None or not self._render.alive:
                 if self._render is not None:
                     self._render.close()
-                render = RenderProcess(self.name, client.model, *client.state_source())
+                rt = client.realtime
+                render = RenderProcess(self.name, client.model, *client.state_source(), physics_realtime=bool(rt and rt.realtime))
                 render.start()
                 self._render = render
             return self._render

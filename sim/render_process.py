@@ -18,7 +18,7 @@ import mujoco
 from copilot.errors import DeviceError, DeviceTimeout
 from copilot.seqlock import BlockLayout, SharedBlock
 from sim.physics_server import JOIN_TIMEOUT_S, RequestPipe, stop_process
-from sim.render_server import frame_layout, render_main
+from sim.render_server import frame_layout, render_main, render_nice
 
 __all__ = ["RenderProcess", "GL_BACKENDS", "gl_backends", "camera_names", "FIRST_FRAME_TIMEOUT_S"]
 
@@ -47,6 +47,8 @@ class RenderProcess:
         model: the follower's compiled scene.
         state_name, state_layout: the physics process's state block (the renderer reads qpos).
         backends: ``MUJOCO_GL`` values to try; default :func:`gl_backends`.
+        physics_realtime: the physics (and so the control loop) runs ``SCHED_FIFO``: the
+            renderer may then render at the ordinary priority (see :func:`sim.render_server.render_nice`).
 
     All methods block (process start, pipe round trips): call them off the event loop.
     """
@@ -58,8 +60,11 @@ class RenderProcess:
         state_name: str,
         state_layout: BlockLayout,
         backends: tuple[str, ...] | None = None,
+        *,
+        physics_realtime: bool = False,
     ) -> None:
         self.name = name
+        self.nice = render_nice(physics_realtime)
         self._model = pickle.dumps(model)
         self._state = (state_name, state_layout)
         self.backends = backends if backends is not None else gl_backends()
@@ -84,7 +89,7 @@ class RenderProcess:
             parent, child = ctx.Pipe()
             proc = ctx.Process(
                 target=render_main,
-                args=(child, backend, self._model, *self._state),
+                args=(child, backend, self._model, *self._state, self.nice),
                 name=f"{self.name}-render",
                 daemon=True,
             )

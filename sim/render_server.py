@@ -6,7 +6,9 @@ core. A render thread in the physics process measured 400 to 1000 missed physics
 (period p99 4.5 ms): it holds the GIL between MuJoCo calls and takes CPU the stepping loop needs.
 A process of its own, scheduled with ``SCHED_IDLE``, measured 21 missed ticks (p99 1.21 ms, as
 without rendering) while rendering 23 frames/s per camera: the kernel preempts it the moment the
-physics or the control loop wakes. It now renders at nice 19 instead (see :func:`_deprioritise`). Frames are best effort by design: when the CPUs are busy they
+physics or the control loop wakes. It now renders at nice 19 beside ordinary loops, and at nice 0
+beside real-time (``SCHED_FIFO``) ones, which no ordinary task can delay (see :func:`render_nice`:
+at nice 19 beside two CPU hogs nearly every frame was missing). Frames are best effort by design: when the CPUs are busy they
 come late or are skipped (counted), and the physics never waits for them. What the parent waits
 for (the start-up, a camera's renderer and first frame) runs at the ordinary priority first.
 
@@ -63,11 +65,26 @@ def _threads() -> list[int]:
         return [0]
 
 
-_LOW_NICE = 19
+_LOW_NICE = 19  # beside a control loop that is not real-time: frames get what the CPUs leave over
+_RT_NICE = 0  # beside a SCHED_FIFO physics and control loop: a fair share, frames keep up
 
 
-def _deprioritise() -> str:
-    """Render frames at the lowest nice level: they get what the CPUs have left over.
+def render_nice(physics_realtime: bool) -> int:
+    """The nice level frames are rendered at.
+
+    Where the physics and the control loop run ``SCHED_FIFO`` (root, or ``RLIMIT_RTPRIO``), no
+    ``SCHED_OTHER`` task can delay them whatever its nice level, and nice 19 only starves the
+    frames: beside two CPU hogs (``copilot bench loop --load 2``'s) the renderer at nice 19 drew
+    4 frames per camera in 10 s (every frame older than the recorder's 500 ms limit, 96-100 %
+    missing), at nice 10 14 (72-91 % stale), at nice 5 28 (9-29 %), at nice 0 55 (0-0.4 %). So
+    the renderer runs at nice 0 there, and at nice 19 where the loops are ordinary tasks that a
+    busy renderer would delay.
+    """
+    return _RT_NICE if physics_realtime else _LOW_NICE
+
+
+def _deprioritise(nice: int = _LOW_NICE) -> str:
+    """Render frames at ``nice``; nice 19 (the lowest) when the loops are not real-time.
 
     Why nice 19 and not ``SCHED_IDLE``: where the physics and the control loop run
     ``SCHED_FIFO`` (root, or ``RLIMIT_RTPRIO``) no ``SCHED_OTHER`` task delays them either way,
@@ -82,10 +99,12 @@ def _deprioritise() -> str:
     context) is set too; threads started later inherit the nice level of the thread that starts
     them.
     """
+    if nice <= 0:
+        return "normal"
     try:
         for tid in _threads():
-            os.setpriority(os.PRIO_PROCESS, tid, _LOW_NICE)
-        return f"nice {_LOW_NICE}"
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+        return f"nice {nice}"
     except (AttributeError, OSError):
         return "normal"
 
@@ -103,7 +122,7 @@ def _to_ordinary(policy: str) -> bool:
 
 
 @contextlib.contextmanager
-def _ordinary_priority(policy: str) -> Iterator[None]:
+def _ordinary_priority(policy: str, nice: int) -> Iterator[None]:
     """Run the block at the ordinary priority, then go back to ``policy``'s.
 
     Set-up work that someone waits for (a camera's renderer and first frame, while its
@@ -116,7 +135,7 @@ def _ordinary_priority(policy: str) -> Iterator[None]:
     try:
         yield
     finally:
-        _deprioritise()
+        _deprioritise(nice)
 
 
 def _choose_backend(backend: str) -> None:
@@ -152,6 +171,7 @@ class _RenderLoop:
         # The state block's layout (sim.physics_server.state_layout): scalars[0] is the sim time.
         self.qpos, self.scalars = self.snap["qpos"], self.snap["scalars"]
         self.cams: dict[str, _Camera] = {}
+        self.nice = _LOW_NICE
 
     def sync(self) -> None:
         """The latest simulated state, into the private MjData (kinematics and camera poses)."""
@@ -215,7 +235,7 @@ class _RenderLoop:
 
     def handle(self, op: str, args: tuple[Any, ...]) -> Any:
         if op == "add":
-            with _ordinary_priority(self.policy):  # the camera's connect() waits for it
+            with _ordinary_priority(self.policy, self.nice):  # the camera's connect() waits for it
                 return self.add(*args)
         if op == "remove":
             return self.remove(*args)
@@ -253,7 +273,9 @@ class _RenderLoop:
         self.state.close()
 
 
-def render_main(conn: Connection, backend: str, model: bytes, state_name: str, state_layout: BlockLayout) -> None:
+def render_main(
+    conn: Connection, backend: str, model: bytes, state_name: str, state_layout: BlockLayout, nice: int = _LOW_NICE
+) -> None:
     """The render process's main function.
 
     Args:
@@ -261,6 +283,7 @@ def render_main(conn: Connection, backend: str, model: bytes, state_name: str, s
         backend: the ``MUJOCO_GL`` value to render with.
         model: the follower's compiled MjModel, pickled (unpickled only after the backend is set).
         state_name, state_layout: the physics process's state block.
+        nice: the nice level frames are rendered at (:func:`render_nice`).
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when rendering stops
     # The start-up (imports, the GL probe, the scene) runs at the ordinary priority: the parent
@@ -290,7 +313,8 @@ def render_main(conn: Connection, backend: str, model: bytes, state_name: str, s
         conn.send(("error", portable(err)))
         conn.close()
         return
-    policy = loop.policy = _deprioritise()
+    loop.nice = nice
+    policy = loop.policy = _deprioritise(nice)
     conn.send(("ready", {"policy": policy, "backend": backend, "pid": os.getpid()}))
     try:
         loop.run()

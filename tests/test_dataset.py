@@ -48,7 +48,8 @@ def test_info_counts_demos_clips_steps_cameras_alpha_and_shares(dataset: Path, c
     assert (r["demos"], r["clips"], r["files"], r["tasks"]) == (2, 2, 4, ["pick"])
     assert r["steps"] == 7 + 6 + (3 + 4) + (3 + 2)
     assert r["duration_s"] == pytest.approx(r["steps"] / 30.0, rel=0.02)
-    assert r["cameras"] == {"cam": {"height": 24, "width": 32}}
+    assert r["cameras"] == {"cam": {"height": 24, "width": 32, "missing_frames": 0, "steps": r["steps"]}}
+    assert r["truncated"] == []
     assert r["alpha_histogram"] == {"0.5": 3 + 12, "2": 7 + 3}  # 0.5 from step 3 of the second demo on
     assert r["share"]["human"] == pytest.approx((7 + 6 + 4 + 2) / r["steps"], abs=1e-4)
     assert r["share"]["policy"] == pytest.approx(6 / r["steps"], abs=1e-4)

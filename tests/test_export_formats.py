@@ -22,7 +22,8 @@ av = pytest.importorskip("av")
 pd = pytest.importorskip("pandas")
 
 from copilot.cli import main  # noqa: E402
-from copilot.recording.lerobot import IMAGE_PREFIX, QUANTILES, trained_steps  # noqa: E402
+from copilot.recording.dataset import frame_fill  # noqa: E402
+from copilot.recording.lerobot import IMAGE_PREFIX, MISSING_PREFIX, QUANTILES, trained_steps  # noqa: E402
 
 CAMERAS = ("agentview", "wrist")
 STATS = ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99")
@@ -58,6 +59,12 @@ def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _sources(recording: Path) -> list[Path]:
     return sorted(recording.rglob("demos/*.hdf5")) + sorted(recording.rglob("clips/*.hdf5"))
+
+
+def _exported_images(f: Path, cam: str) -> np.ndarray:
+    """A file's frames of ``cam`` as every export writes them: a missing frame repeats the last one."""
+    with h5py.File(f) as h:
+        return h[f"images/{cam}"][:][frame_fill(h[f"frame_seq/{cam}"][:] < 0)]
 
 
 @pytest.fixture(scope="module")
@@ -105,6 +112,8 @@ def test_lerobot_layout_info_and_schemas(recording: Path, lerobot: Path) -> None
         assert (lerobot / f"videos/{IMAGE_PREFIX}{cam}/chunk-000/file-000.mp4").is_file()
     for key in ("timestamp", "frame_index", "episode_index", "index", "task_index", "intervention", "source"):
         assert feats[key]["shape"] == [1]
+    for cam in CAMERAS:
+        assert feats[MISSING_PREFIX + cam] == {"dtype": "bool", "shape": [1], "names": None}
     # every non-video feature is a parquet column of the type LeRobot's features map to
     schema = pq.read_schema(lerobot / "data/chunk-000/file-000.parquet")
     assert set(schema.names) == {k for k, f in feats.items() if f["dtype"] != "video"}
@@ -168,7 +177,7 @@ def _check_videos(recording: Path, root: Path, mean_tol: float) -> None:
     for cam in CAMERAS:
         key = IMAGE_PREFIX + cam
         frames, ts = _decode_all(root / f"videos/{key}/chunk-000/file-000.mp4")
-        recorded = np.concatenate([h5py.File(f)[f"images/{cam}"][:] for f in _sources(recording)])
+        recorded = np.concatenate([_exported_images(f, cam) for f in _sources(recording)])
         rendered = np.concatenate([h5py.File(f)[f"frame_seq/{cam}"][:] for f in _sources(recording)]) >= 0
         assert frames.shape == recorded.shape
         # LeRobot finds frame t of an episode at from_timestamp + t / fps (tolerance 1e-4 s)
@@ -177,7 +186,7 @@ def _check_videos(recording: Path, root: Path, mean_tol: float) -> None:
         err = np.abs(frames.astype(np.int16) - recorded.astype(np.int16))
         assert err.mean() < mean_tol, f"{cam}: mean abs error {err.mean():.2f}"
         assert np.percentile(err, 99) < 40
-        if rendered.any():  # the rendered frames alone (a busy machine's camera misses some: all-zero images)
+        if rendered.any():  # the rendered frames alone (a busy machine's camera misses some: repeated ones)
             assert err[rendered].mean() < mean_tol, f"{cam}: mean abs error {err[rendered].mean():.2f} on rendered frames"
 
 
@@ -216,7 +225,7 @@ def test_lerobot_stats_agree_with_the_data(recording: Path, lerobot: Path) -> No
             np.testing.assert_allclose(ep[f"stats/action/{s}"], want[s], rtol=1e-5, atol=1e-6)
     # images: per channel in [0, 1], shape (3, 1, 1), over every frame of these short episodes (under
     # 100 frames each), strided to about 150 px as LeRobot does (320 px wide: every second pixel)
-    recorded = np.concatenate([h5py.File(f)["images/wrist"][:, ::2, ::2] for f in _sources(recording)])
+    recorded = np.concatenate([_exported_images(f, "wrist")[:, ::2, ::2] for f in _sources(recording)])
     img = stats[IMAGE_PREFIX + "wrist"]
     assert np.asarray(img["mean"]).shape == (3, 1, 1) and img["count"] == [recorded.shape[0]]
     np.testing.assert_allclose(np.asarray(img["mean"]).ravel(), recorded.reshape(-1, 3).mean(0) / 255, atol=1e-9)
@@ -262,14 +271,14 @@ def test_lerobot_trained_only_keeps_the_trained_steps_as_episodes(recording: Pat
     for ep, (src, a, b) in zip(episodes, expected_runs):
         cells = table.slice(ep["dataset_from_index"], ep["length"]).column(IMAGE_PREFIX + "agentview").to_pylist()
         got = np.stack([cv2.imdecode(np.frombuffer(c["bytes"], np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1] for c in cells])
-        np.testing.assert_array_equal(got, h5py.File(src)["images/agentview"][a:b])
+        np.testing.assert_array_equal(got, _exported_images(src, "agentview")[a:b])
     # read back for training: every frame is a sample, the PNGs decode to the recorded frames
     from policy.data import read_lerobot_episodes
 
     back = read_lerobot_episodes(out, cameras=("agentview",), image_hw=(240, 320))
     assert len(back) == len(expected_runs) and all(e.sample.all() for e in back)
     for ep, (src, a, b) in zip(back, expected_runs):
-        np.testing.assert_array_equal(ep.images["agentview"], h5py.File(src)["images/agentview"][a:b])
+        np.testing.assert_array_equal(ep.images["agentview"], _exported_images(src, "agentview")[a:b])
 
 
 def test_lerobot_files_roll_over_at_their_size_limit(recording: Path, tmp_path: Path, monkeypatch) -> None:
@@ -290,7 +299,7 @@ def test_lerobot_files_roll_over_at_their_size_limit(recording: Path, tmp_path: 
     for ep, src in zip(back, _sources(recording)):
         with h5py.File(src) as h:
             np.testing.assert_array_equal(ep.action[:, :7], h["action/q"][:].astype(np.float32))
-            assert np.abs(ep.images["wrist"].astype(int) - h["images/wrist"][:]).mean() < 2.0
+            assert np.abs(ep.images["wrist"].astype(int) - _exported_images(src, "wrist")).mean() < 2.0
 
 
 def test_lerobot_export_refuses_an_existing_output_and_a_broken_dataset(
@@ -333,7 +342,7 @@ def test_lerobot_export_of_an_odd_sized_camera_needs_images(recording: Path, tmp
         export_lerobot(odd, tmp_path / "v")
     export_lerobot(odd, tmp_path / "i", LeRobotExportConfig(video=False))
     back = list(read_lerobot(tmp_path / "i", cameras=["wrist"]))
-    np.testing.assert_array_equal(back[0].images["wrist"], h5py.File(_sources(odd)[0])["images/wrist"][:])
+    np.testing.assert_array_equal(back[0].images["wrist"], _exported_images(_sources(odd)[0], "wrist"))
 
 
 _LEROBOT_CHECK = """
@@ -382,6 +391,78 @@ def test_lerobot_dataset_loads_in_lerobot_when_installed(recording: Path, lerobo
         env={**os.environ, "HF_HUB_OFFLINE": "1"},
     )
     assert done.returncode == 0 and "lerobot ok" in done.stdout, done.stdout + done.stderr[-3000:]
+
+
+# ------------------------------------------------------------------------------ missing frames
+
+
+def _with_missing_frames(recording: Path, dst: Path, steps: slice) -> tuple[Path, int]:
+    """A copy of the recording whose demo lost the agentview frames of ``steps`` as the recorder
+    stores a frame that never came (black image, stamp 0, ``frame_seq`` -1)."""
+    shutil.copytree(recording, dst)
+    (demo,) = dst.rglob("demos/*.hdf5")
+    with h5py.File(demo, "r+") as h:
+        seq = h["frame_seq/agentview"][:]
+        seq[steps] = -1
+        h["frame_seq/agentview"][:] = seq
+        stamps = h["stamps/agentview"][:]
+        stamps[steps] = 0
+        h["stamps/agentview"][:] = stamps
+        images = h["images/agentview"]
+        for i in range(*steps.indices(seq.size)):
+            images[i] = 0
+        missing = int(np.count_nonzero(seq < 0))
+        images.attrs["missing_frames"] = missing
+    return demo, missing
+
+
+def test_every_export_counts_the_missing_frames_and_repeats_the_last_one(
+    recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Issue 32: the LeRobot export wrote black frames into the video without a word."""
+    root = tmp_path / "rec"
+    (orig,) = recording.rglob("demos/*.hdf5")
+    with h5py.File(orig) as h:
+        have = np.flatnonzero(h["frame_seq/agentview"][:] >= 0)
+    assert have.size, "the recording's demo has no agentview frame at all"
+    first = int(have[0])  # the frames after the first one that came go missing
+    cut = slice(first + 1, first + 7)
+    demo, missing = _with_missing_frames(recording, root, cut)
+    assert missing >= 6
+    assert main(["dataset", "info", str(root), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["cameras"]["agentview"]["missing_frames"] >= missing and info["cameras"]["agentview"]["steps"] == info["steps"]
+    assert main(["dataset", "info", str(root)]) == 0
+    assert f"missing camera frames: agentview {info['cameras']['agentview']['missing_frames']} of {info['steps']} steps" in (
+        capsys.readouterr().out
+    )
+    with h5py.File(demo) as h:
+        seq = h["frame_seq/agentview"][:]
+        want = h["images/agentview"][:][frame_fill(seq < 0)]
+    assert want[cut].any() and (want[cut] == want[first]).all()  # repeated, not black
+    exports = {
+        "act": tmp_path / "act",
+        "robomimic": tmp_path / "rm.hdf5",
+        "lerobot": tmp_path / "lr",
+    }
+    for fmt, out in exports.items():
+        assert main(["dataset", "export", str(root), "--format", fmt, str(out), "--json"]) == 0
+        said = capsys.readouterr()
+        result = json.loads(said.out.splitlines()[-1])
+        assert result["missing_frames"]["agentview"] == info["cameras"]["agentview"]["missing_frames"], fmt
+        assert result["missing_frame_policy"] == "repeat-last"
+        assert "steps without a camera frame: agentview" in said.err
+    with h5py.File(exports["act"] / "episode_0.hdf5") as h:
+        np.testing.assert_array_equal(h["observations/images/agentview"][:], want)
+        np.testing.assert_array_equal(h["missing_frames/agentview"][:], seq < 0)
+    with h5py.File(exports["robomimic"]) as h:
+        np.testing.assert_array_equal(h["data/demo_0/obs/agentview_image"][:], want)
+        np.testing.assert_array_equal(h["data/demo_0/missing_frames/agentview"][:], seq < 0)
+    table = _data(exports["lerobot"])
+    flags = _column(table, MISSING_PREFIX + "agentview")[: seq.size]
+    np.testing.assert_array_equal(flags, seq < 0)
+    frames, _ = _decode_all(exports["lerobot"] / f"videos/{IMAGE_PREFIX}agentview/chunk-000/file-000.mp4")
+    assert frames[cut].mean() > 20 and np.abs(frames[cut].astype(int) - frames[first].astype(int)).mean() < 3  # no black
 
 
 # ------------------------------------------------------------------------------------ robomimic
@@ -448,7 +529,10 @@ def test_train_accepts_the_lerobot_export(recording: Path, lerobot: Path, tmp_pa
         np.testing.assert_array_equal(b.action, a.action)
         np.testing.assert_array_equal(b.sample, a.sample)
         for cam in CAMERAS:
-            assert np.abs(b.images[cam].astype(int) - a.images[cam]).mean() < 2.0
+            # The frames that came (the export repeats the last one where none did; see docs/dataset.md)
+            with h5py.File(recording / a.name) as h:
+                came = h[f"frame_seq/{cam}"][:] >= 0
+            assert np.abs(b.images[cam][came].astype(int) - a.images[cam][came]).mean() < 2.0
     ckpt = tmp_path / "p.safetensors"
     assert (
         main(

@@ -451,6 +451,50 @@ def test_the_render_process_starts_and_adds_a_camera_beside_two_cpu_hogs() -> No
         asyncio.run(follower.close())
 
 
+def test_frames_stay_fresh_beside_two_cpu_hogs_when_the_physics_is_real_time() -> None:
+    """Issue 32: at nice 19 beside two hogs the renderer drew a few frames in 10 s and the recorder
+    stored 96 % of them as missing (older than its 500 ms limit). Beside a SCHED_FIFO physics the
+    renderer runs at nice 0 and keeps every frame fresh."""
+    from copilot.app.bench_loop import CpuHogs
+    from copilot.recording.recorder import FRAME_FRESH_NS
+
+    follower = MujocoFollower(robot("panda"), scene=SCENE)
+    asyncio.run(follower.connect())
+    try:
+        rt = follower.realtime_status
+        if not (rt and rt.realtime):
+            pytest.skip(f"the physics is not real-time here ({rt and rt.reason}): frames are best effort at nice 19")
+        try:
+            follower.render_process()
+        except DeviceTimeout:
+            raise
+        except DeviceError as err:
+            pytest.skip(f"no OpenGL backend renders here: {err}")
+        cams = [MujocoCamera(follower, name) for name in ("agentview", "wrist")]  # the recorded size, 320x240 at 30 Hz
+
+        async def ages() -> list[int]:
+            for cam in cams:
+                await cam.connect()
+            out = []
+            try:
+                with CpuHogs(2):
+                    deadline = time.monotonic() + 4.0
+                    while time.monotonic() < deadline:
+                        await asyncio.sleep(1 / 30)
+                        for cam in cams:
+                            out.append(time.monotonic_ns() - (await cam.read()).t_ns)
+            finally:
+                for cam in cams:
+                    await cam.close()
+            return out
+
+        got = np.asarray(asyncio.run(ages()))
+        stale = float(np.mean(got > FRAME_FRESH_NS))
+        assert stale <= 0.01, f"{stale:.1%} of the frames read were older than 500 ms (p50 age {np.median(got) / 1e6:.0f} ms)"
+    finally:
+        asyncio.run(follower.close())
+
+
 def test_camera_errors_name_the_choices(rendering_follower: MujocoFollower) -> None:
     with pytest.raises(DeviceError, match="agentview, wrist"):
         asyncio.run(MujocoCamera(rendering_follower, "overhead").connect())

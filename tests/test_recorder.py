@@ -9,6 +9,7 @@ import json
 import os
 import re
 import select
+import shutil
 import signal
 import subprocess
 import sys
@@ -568,7 +569,7 @@ def test_cameras_on_the_bus_are_recorded_frame_for_frame(tmp_path: Path) -> None
     assert rec.counters.dropped == 0
 
 
-def test_headless_run_records_a_demo_and_a_clip(tmp_path: Path) -> None:
+def test_headless_run_records_a_demo_and_a_clip(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "stats.json"
     assert (
         main(["run", "--sim", "--headless", "--duration", "4", "--record", str(tmp_path / "rec"), "--stats-json", str(out)]) == 0
@@ -581,6 +582,11 @@ def test_headless_run_records_a_demo_and_a_clip(tmp_path: Path) -> None:
     why = f"recording {r}, switches {stats['switches']}, holds {stats['holds']}, faults {stats['faults']}"
     assert (r["demos"], r["clips"] + r["discarded"], r["dropped"], r["error"]) == (1, takeovers, 0, ""), why
     assert {c["name"] for c in r["cameras"]} == {"agentview", "wrist"}
+    # Missing frames per camera, in the stats and in the summary (issue 32: "0 dropped" hid them).
+    assert sum(c["missing_frames"] for c in r["cameras"]) == r["missing_frames"]
+    said = capsys.readouterr().err
+    for c in r["cameras"]:
+        assert f"{c['name']} {c['missing_frames']} of {r['steps']} (" in said, said
     files, problems, incomplete = verify(tmp_path / "rec")
     assert problems == [] and incomplete == [] and len(files) == 1 + r["clips"]
     if not r["clips"]:
@@ -659,3 +665,91 @@ def test_frames_that_do_not_compress_are_stored_raw_and_read_back_exactly(tmp_pa
         np.testing.assert_array_equal(h["images/cam"][:], images)
         masks = [h["images/cam"].id.read_direct_chunk((i, 0, 0, 0))[0] for i in range(40)]
     assert masks.count(1) >= 30  # noise does not deflate: raw chunks, the filter skipped
+
+
+# ------------------------------------------------------------------------------- a real full disk
+@pytest.fixture
+def small_disk(tmp_path: Path):
+    """A 2 MiB tmpfs (a real filesystem that fills up; root may mount one), unmounted afterwards."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)], capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here (needs root): {done.stderr.strip() or done.returncode}")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+def test_a_full_disk_closes_the_demo_as_a_valid_truncated_file_and_refuses_record_until_space_is_back(
+    small_disk: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Issue 35: on ENOSPC the demo was lost, and nothing warned that the disk was nearly full."""
+    bus = Bus()
+    big = (CameraSpec(name="cam", width=320, height=240),)
+    feeder = Feeder(bus, cameras=big)
+    feeder.noise = np.random.default_rng(7)  # incompressible frames: about 230 kB a step
+    rec = Recorder(
+        bus,
+        RecordingConfig(task="pick", pre_steps=0, min_free_mb=0.5),
+        follower_model=robot("panda"),
+        leader_model=robot("leader"),
+        cameras=big,
+        root=small_disk,
+    )
+    faults = bus.faults.subscribe()
+
+    async def until(cond, k: int) -> int:
+        deadline = time.monotonic() + 30.0
+        while not cond() and time.monotonic() < deadline:
+            rec.step(feeder.publish(k, Source.HUMAN))
+            k += 1
+            await asyncio.sleep(0.005)
+        assert cond(), "timed out"
+        return k
+
+    said: dict[str, list[str]] = {}
+
+    async def go() -> None:
+        rec.start()
+        feeder.op(0, OperatorAction.RECORD_START)
+        k = await until(lambda: rec.recording, 0)
+        said["start"] = [f.reason for f in faults.drain()]
+        k = await until(lambda: bool(rec.error), k)
+        said["full"] = [f.reason for f in faults.drain()]
+        assert not rec.recording
+        k = await until(lambda: rec.counters.demos == 1, k)
+        # r while the disk is full: refused, with the reason
+        feeder.op(k, OperatorAction.RECORD_START)
+        k = await until(lambda: rec.counters.refused == 1, k)
+        assert not rec.recording and "record refused: disk nearly full" in rec.error
+        assert bus.recorder.latest().error == rec.error
+        said["refused"] = [f.reason for f in faults.drain()]
+        # space is back: r records again
+        cut = next(small_disk.rglob("demo_*.hdf5"))
+        said["kept"] = [shutil.move(cut, small_disk.parent / cut.name)]  # moved off the small disk
+        feeder.op(k, OperatorAction.RECORD_START)
+        k = await until(lambda: rec.recording, k)
+        assert rec.error == ""
+        feeder.op(k, OperatorAction.RECORD_STOP)
+        await until(lambda: not rec.recording, k + 1)
+        await rec.aclose()
+
+    asyncio.run(go())
+    assert any(r.startswith("low disk space:") and "min of recording" in r for r in said["start"]), said
+    assert len(said["full"]) == 1 and said["full"][0].startswith("recording stopped: ") and "disk full at step" in said["full"][0]
+    assert said["refused"] and said["refused"][0].startswith("record refused: disk nearly full")
+    kept = Path(said["kept"][0])
+    with h5py.File(kept) as h:
+        assert h.attrs["complete"] and h.attrs["truncated"] and h.attrs["end_reason"] == "disk full"
+        n = int(h.attrs["steps"])
+        assert n >= 2 and h["images/cam"].shape[0] == n and h["time_ns"].shape[0] == n
+        assert h["images/cam"][n - 1].any()  # the last whole step, image and all
+    assert verify_file(kept) == []
+    assert main(["dataset", "verify", str(kept)]) == 0
+    out = capsys.readouterr()
+    assert f"ok    {kept} (incomplete: disk full at step {n}; valid up to there)" in out.out
+    assert "1 cut short by a full disk" in out.err
+    assert rec.counters.truncated == 1 and rec.counters.demos == 2
+    assert not list(small_disk.rglob("*.tmp")) and not list(small_disk.rglob(".copilot-reserve"))

@@ -49,6 +49,7 @@ class SessionRecording:
         simulated = cfg.follower.driver in SIMULATED_FOLLOWERS
         self.cameras = cams
         self._follower = c.follower
+        self._bus, self._log = c.bus, log
         self._stopping = c.stopping
         self.feed = CameraFeed(c.bus, [make_camera(cam, follower=c.follower) for cam in cams])
         self.recorder = Recorder(
@@ -66,7 +67,19 @@ class SessionRecording:
         log(f"recording to {self.recorder.root} (cameras: {names})")
 
     def tasks(self) -> list[asyncio.Task[None]]:
-        return [asyncio.create_task(self._feed()), asyncio.create_task(self.recorder.run())]
+        return [asyncio.create_task(self._feed()), asyncio.create_task(self.recorder.run()), asyncio.create_task(self._say())]
+
+    async def _say(self) -> None:
+        """Tell the operator at once what the recorder says (a full disk, a refused start, little
+        space left): the run goes on, and the summary at the end is too late to act on."""
+        sub = self._bus.faults.subscribe(maxsize=64)
+        try:
+            while True:
+                fault = await sub.get()
+                if fault.source == "recorder":
+                    self._log(f"recorder: {fault.reason}")
+        finally:
+            sub.close()
 
     async def _feed(self) -> None:
         follower = self._follower
@@ -95,9 +108,16 @@ class SessionRecording:
             "dropped": k.dropped,
             "missing_frames": k.missing_frames,
             "discarded": k.discarded,
+            "truncated": k.truncated,  # files closed early by a full disk (valid, marked truncated)
+            "refused": k.refused,  # starts refused for lack of disk space
             "queue_peak": r.writer.peak_depth,
             "error": r.error,
-            "cameras": [{"name": cam.name, "source": cam.source} for cam in self.cameras],
+            # Per camera: the recorded steps that have no frame of it (none came, or the last one
+            # was older than the recorder's freshness limit); ``steps`` is the number of samples.
+            "cameras": [
+                {"name": cam.name, "source": cam.source, "missing_frames": k.missing_by_camera.get(cam.name, 0)}
+                for cam in self.cameras
+            ],
             "camera_faults": dict(self.feed.failed),
             "files": [str(f) for f in k.files],
         }

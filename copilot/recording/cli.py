@@ -61,12 +61,21 @@ def _info(args: argparse.Namespace) -> int:
     )
     print(f"  tasks: {', '.join(result['tasks'])}; cameras: {cams}")
     print(f"  alpha histogram (steps): {hist}")
+    if result["cameras"]:
+        missing = ", ".join(
+            f"{k} {v['missing_frames']} of {v['steps']} steps"
+            + (f" ({100.0 * v['missing_frames'] / v['steps']:.1f} %)" if v["steps"] else "")
+            for k, v in result["cameras"].items()
+        )
+        print(f"  missing camera frames: {missing}")
     print(
         f"  source: human {share['human']:.1%}, policy {share['policy']:.1%}, hold {share['hold']:.1%}; "
         f"intervention steps {result['intervention_steps']}, pre-intervention {result['pre_intervention_steps']}"
     )
     for p in result["incomplete"]:
         print(f"  incomplete (never closed, ignored): {p}")
+    for p in result["truncated"]:
+        print(f"  cut short by a full disk (valid up to its last whole step, used for training): {p}")
     for d in result["damaged"]:
         print(f"  damaged (left out): {d['path']}: {d['problem']}")
     return code
@@ -82,15 +91,26 @@ def _verify(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
+    from copilot.recording.dataset import truncation
+
     bad = {p.path for p in problems}
+    cut = 0
     for f in files:
         if f not in bad:
-            print(f"ok    {f}")
+            why = truncation(f)
+            cut += bool(why)
+            # Valid up to its last whole step, and used for training as such (docs/dataset.md).
+            print(f"ok    {f}" + (f" (incomplete: {why}; valid up to there)" if why else ""))
     for p in problems:
         print(f"FAIL  {p}")
     for path in incomplete:
         print(f"skip  {path}: incomplete (never closed: a crash, or still being written)")
-    print(f"{len(files) - len(bad)} ok, {len(bad)} with problems, {len(incomplete)} incomplete", file=sys.stderr)
+    print(
+        f"{len(files) - len(bad)} ok"
+        + (f" ({cut} cut short by a full disk)" if cut else "")
+        + f", {len(bad)} with problems, {len(incomplete)} incomplete",
+        file=sys.stderr,
+    )
     return 1 if problems else 0
 
 
@@ -121,6 +141,14 @@ def _export(args: argparse.Namespace) -> int:
     else:
         result = export_act(args.path, args.out)
     _emit(result, args.json)
+    missing = {c: n for c, n in result.get("missing_frames", {}).items() if n}
+    if missing:
+        print(
+            "steps without a camera frame: "
+            + ", ".join(f"{c} {n}" for c, n in missing.items())
+            + f"; each written as the last frame that came and flagged ({result['missing_frame_policy']}, see docs/dataset.md)",
+            file=sys.stderr,
+        )
     return 0
 
 

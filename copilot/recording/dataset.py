@@ -11,6 +11,14 @@ Exports:
   intervention labels per step in ``data/demo_N/intv_labels``. See ``docs/dataset.md``.
 - **ACT** (a directory): ``episode_N.hdf5`` with ``/observations/qpos``, ``/observations/qvel``,
   ``/observations/images/<cam>``, ``/action`` and the ``sim`` attribute, as ACT's loader reads them.
+
+Missing camera frames (a step whose ``frame_seq/<cam>`` is -1: no frame came in time, the recorder
+stored a black image) are **repeated from the last step that has one** (the first one for steps
+before it) in every export, never written as black images, and flagged per step:
+``missing_frames/<cam>`` (N,) bool in each robomimic demo and ACT episode, ``frame_missing.<cam>``
+in LeRobot. Every export's result counts them per camera (``missing_frames``) and names that choice
+(``missing_frame_policy``: ``"repeat-last"``). A camera with no frame at all in an episode stays
+black there, every step flagged.
 """
 
 from __future__ import annotations
@@ -51,9 +59,13 @@ __all__ = [
     "info",
     "verify",
     "verify_file",
+    "truncation",
     "export_robomimic",
     "export_act",
     "ROBOMIMIC_OBS",
+    "MISSING_FRAME_POLICY",
+    "missing_frame_mask",
+    "frame_fill",
 ]
 
 _HUMAN, _POLICY, _HOLD = SOURCE_CODES[Source.HUMAN], SOURCE_CODES[Source.POLICY], SOURCE_CODES[Source.HOLD]
@@ -68,6 +80,30 @@ ROBOMIMIC_OBS = {
     "map_alpha": "map/alpha",
 }
 INTV_INTERVENTION, INTV_ROBOT, INTV_PRE = 1, 0, -1  # robomimic intv_labels values
+MISSING_FRAME_POLICY = "repeat-last"  # what every export does with a step that has no frame (see above)
+MISSING_GROUP = "missing_frames"  # missing_frames/<cam>: (N,) bool in the robomimic and ACT exports
+
+
+def missing_frame_mask(h: h5py.File, cam: str) -> NDArray[np.bool_]:
+    """(N,) True where the episode has no frame of ``cam`` (its ``frame_seq`` is -1)."""
+    key = f"{FRAME_SEQ_GROUP}/{cam}"
+    if key not in h:
+        return np.zeros(int(h["time_ns"].shape[0]), bool)
+    return np.asarray(h[key]) < 0
+
+
+def frame_fill(missing: NDArray[np.bool_]) -> NDArray[np.int64]:
+    """For each step, the step whose frame an export writes there: itself, or the last one before
+    it that has a frame (before the first frame: the first frame; no frame at all: itself)."""
+    n = missing.size
+    idx = np.where(~missing, np.arange(n), -1)
+    idx = np.maximum.accumulate(idx) if n else idx.astype(np.int64)
+    have = np.flatnonzero(~missing)
+    if have.size:
+        idx[idx < 0] = have[0]
+    else:
+        idx = np.arange(n)
+    return idx.astype(np.int64)
 
 
 @dataclass(frozen=True, slots=True)
@@ -152,6 +188,9 @@ def info(path: str | Path) -> dict[str, Any]:
     steps = intervention = pre = 0
     duration = 0.0
     damaged: list[dict[str, str]] = []
+    missing: dict[str, int] = {}  # camera -> steps without a frame of it
+    with_cam: dict[str, int] = {}  # camera -> steps of the episodes that record it
+    truncated: list[str] = []  # closed early by a full disk: valid up to their last whole step
     for f in episodes:
         try:
             one = _file_info(f)
@@ -167,6 +206,11 @@ def info(path: str | Path) -> dict[str, Any]:
         pre += one["pre"]
         alphas.update(one["alphas"])
         cameras.update(one["cameras"])
+        if one["truncated"]:
+            truncated.append(str(f))
+        for cam, n in one["missing"].items():
+            missing[cam] = missing.get(cam, 0) + n
+            with_cam[cam] = with_cam.get(cam, 0) + one["steps"]
     total = max(1, steps)
     return {
         "path": str(path),
@@ -176,7 +220,10 @@ def info(path: str | Path) -> dict[str, Any]:
         "tasks": sorted(tasks),
         "steps": steps,
         "duration_s": round(duration, 3),
-        "cameras": {k: {"height": v[0], "width": v[1]} for k, v in sorted(cameras.items())},
+        "cameras": {
+            k: {"height": v[0], "width": v[1], "missing_frames": missing.get(k, 0), "steps": with_cam.get(k, 0)}
+            for k, v in sorted(cameras.items())
+        },
         "alpha_histogram": {f"{k:g}": alphas[k] for k in sorted(alphas)},
         "share": {
             "human": round(sources.get(_HUMAN, 0) / total, 4),
@@ -186,6 +233,7 @@ def info(path: str | Path) -> dict[str, Any]:
         "intervention_steps": intervention,
         "pre_intervention_steps": pre,
         "incomplete": [str(p) for p in incomplete],
+        "truncated": truncated,
         "damaged": damaged,
     }
 
@@ -209,10 +257,12 @@ def _file_info(f: Path) -> dict[str, Any]:
             rate = float(h.attrs.get("rate_hz", 0.0)) or 1.0
             a = np.asarray(h["map/alpha"], dtype=np.float64)
             cameras = {}
+            missing = {}
             for cam in _cameras(h):
                 key = f"{IMAGE_GROUP}/{cam}"
                 if key in h:
                     cameras[cam] = list(h[key].shape[1:3])
+                    missing[cam] = int(np.count_nonzero(missing_frame_mask(h, cam)))
             return {
                 "kind": _attr_str(h, "kind"),
                 "task": _attr_str(h, "task"),
@@ -223,6 +273,8 @@ def _file_info(f: Path) -> dict[str, Any]:
                 "pre": int(np.count_nonzero(h["pre_intervention"])) if "pre_intervention" in h else 0,
                 "alphas": [float(f"{v:.3g}") for v in a[np.isfinite(a)]],
                 "cameras": cameras,
+                "missing": missing,
+                "truncated": bool(h.attrs.get("truncated", False)),
             }
         except DatasetError:
             raise
@@ -246,6 +298,17 @@ def verify(path: str | Path) -> tuple[list[Path], list[Problem], list[Path]]:
     for f in episodes:
         problems += [Problem(f, m) for m in verify_file(f)]
     return episodes, problems, incomplete
+
+
+def truncation(path: str | Path) -> str:
+    """Why an episode was cut short ("disk full at step N"), or "" for a whole one (or an unreadable file)."""
+    try:
+        with h5py.File(path, "r") as h:
+            if not bool(h.attrs.get("truncated", False)):
+                return ""
+            return f"{_attr_str(h, 'end_reason') or 'cut short'} at step {int(h.attrs.get('steps', 0))}"
+    except (OSError, ValueError, TypeError):
+        return ""
 
 
 def verify_file(path: str | Path) -> list[str]:
@@ -452,7 +515,8 @@ def export_robomimic(
             the space (images twice) for a reader that passes ``load_next_obs=False``.
 
     Returns:
-        {"demos", "total", "train", "valid", "out"}.
+        {"demos", "total", "train", "valid", "out", "missing_frames" (camera -> steps without a
+        frame), "missing_frame_policy"}.
     """
     files = _episodes_for_export(path)
     out = Path(out)
@@ -461,12 +525,13 @@ def export_robomimic(
     names: list[str] = []
     total = 0
     env_meta: dict[str, Any] = {}
+    missing: dict[str, int] = {}
     with h5py.File(tmp, "w") as dst:
         data = dst.create_group("data")
         for i, f in enumerate(files):
             with _open(f) as src:
                 name = f"demo_{i}"
-                total += _robomimic_demo(src, data.create_group(name), f, next_obs)
+                total += _robomimic_demo(src, data.create_group(name), f, next_obs, missing)
                 names.append(name)
                 env_meta = env_meta or _env_args(src)
         data.attrs["total"] = total
@@ -475,7 +540,15 @@ def export_robomimic(
         dst.create_dataset("mask/train", data=np.array(train, dtype="S"))
         dst.create_dataset("mask/valid", data=np.array(valid, dtype="S"))
     tmp.replace(out)
-    return {"out": str(out), "demos": len(names), "total": total, "train": len(train), "valid": len(valid)}
+    return {
+        "out": str(out),
+        "demos": len(names),
+        "total": total,
+        "train": len(train),
+        "valid": len(valid),
+        "missing_frames": missing,
+        "missing_frame_policy": MISSING_FRAME_POLICY,
+    }
 
 
 def _env_args(src: h5py.File) -> dict[str, Any]:
@@ -495,7 +568,7 @@ def _env_args(src: h5py.File) -> dict[str, Any]:
     }
 
 
-def _robomimic_demo(src: h5py.File, demo: h5py.Group, f: Path, next_obs: bool) -> int:
+def _robomimic_demo(src: h5py.File, demo: h5py.Group, f: Path, next_obs: bool, counts: dict[str, int]) -> int:
     n = int(src["time_ns"].shape[0])
     obs = demo.create_group("obs")
     for key, name in ROBOMIMIC_OBS.items():
@@ -504,7 +577,10 @@ def _robomimic_demo(src: h5py.File, demo: h5py.Group, f: Path, next_obs: bool) -
             a = a[:, [1, 2, 3, 0]]
         obs.create_dataset(key, data=a.reshape(n, -1))
     for cam in _cameras(src):
-        _copy_images(src[f"{IMAGE_GROUP}/{cam}"], obs, f"{cam}_image")
+        missing = missing_frame_mask(src, cam)
+        _copy_images(src[f"{IMAGE_GROUP}/{cam}"], obs, f"{cam}_image", shift=frame_fill(missing))
+        demo.create_dataset(f"{MISSING_GROUP}/{cam}", data=missing)
+        counts[cam] = counts.get(cam, 0) + int(missing.sum())
     if next_obs:
         nxt = demo.create_group("next_obs")
         shift = np.minimum(np.arange(n) + 1, n - 1)
@@ -533,12 +609,14 @@ def export_act(path: str | Path, out_dir: str | Path) -> dict[str, Any]:
     likewise, the gripper's rate by finite differences.
 
     Returns:
-        {"out", "episodes", "cameras"}.
+        {"out", "episodes", "cameras", "missing_frames" (camera -> steps without a frame),
+        "missing_frame_policy"}.
     """
     files = _episodes_for_export(path)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cameras: list[str] = []
+    counts: dict[str, int] = {}
     for i, f in enumerate(files):
         target = out / f"episode_{i}.hdf5"
         tmp = target.with_name(target.name + TMP_SUFFIX)
@@ -556,8 +634,17 @@ def export_act(path: str | Path, out_dir: str | Path) -> dict[str, Any]:
             obs.create_dataset("qvel", data=np.concatenate([_read(src, "obs/dq"), dg[:, None]], axis=1))
             images = obs.create_group("images")
             for cam in cameras:
-                _copy_images(src[f"{IMAGE_GROUP}/{cam}"], images, cam)
+                missing = missing_frame_mask(src, cam)
+                _copy_images(src[f"{IMAGE_GROUP}/{cam}"], images, cam, shift=frame_fill(missing))
+                dst.create_dataset(f"{MISSING_GROUP}/{cam}", data=missing)
+                counts[cam] = counts.get(cam, 0) + int(missing.sum())
             dst.create_dataset("action", data=_actions(src))
             dst.create_dataset("intervention", data=_intv_labels(src))
         tmp.replace(target)
-    return {"out": str(out), "episodes": len(files), "cameras": cameras}
+    return {
+        "out": str(out),
+        "episodes": len(files),
+        "cameras": cameras,
+        "missing_frames": counts,
+        "missing_frame_policy": MISSING_FRAME_POLICY,
+    }

@@ -19,10 +19,12 @@ most the ``.tmp`` of the files that were open, and never a ``.hdf5`` that is not
 
 from __future__ import annotations
 
+import errno
 import io
 import math
 import os
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -43,8 +45,14 @@ from copilot.recording.schema import (
     STEP_DATASETS,
     TMP_SUFFIX,
 )
+from copilot.recording.space import FULL_ERRNOS
 
-__all__ = ["EpisodeFile", "error_reason"]
+__all__ = ["EpisodeFile", "DiskFull", "error_reason"]
+
+
+class DiskFull(RecordingError):
+    """The disk is full: the episode holds every step so far and must be closed now (truncated)."""
+
 
 _ROW_CHUNK = 256  # rows per chunk of the per-step datasets (about 8 s at 30 Hz)
 
@@ -78,10 +86,21 @@ class _GuardedFile(io.RawIOBase):
         OSError: the file cannot be created (the only error that reaches the caller directly).
     """
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, on_full: Callable[[], bool] | None = None) -> None:
         super().__init__()
         self._f = open(path, "w+b", buffering=0)
         self.error: OSError | None = None
+        # A full disk: ``on_full`` frees the reserve (True if it freed some) and the write is
+        # retried once; ``full`` then tells the episode to close after this step.
+        self.on_full = on_full
+        self.full = False
+
+    def _room(self, err: OSError) -> bool:
+        """After ``err``: whether freeing the reserve made room to retry."""
+        if err.errno not in FULL_ERRNOS or self.on_full is None or self.full:
+            return False
+        self.full = True
+        return self.on_full()
 
     def readable(self) -> bool:
         return True
@@ -105,13 +124,22 @@ class _GuardedFile(io.RawIOBase):
         view = memoryview(buffer).cast("B")
         n = view.nbytes
         if self.error is None:
+            done = 0
             try:
-                done = 0
                 while done < n:  # a raw write may be partial
                     done += self._f.write(view[done:])
                 return n
             except OSError as err:
+                if self._room(err):
+                    try:
+                        while done < n:
+                            done += self._f.write(view[done:])
+                        return n
+                    except OSError as again:
+                        err = again
                 self.error = err
+                self._f.seek(n - done, 1)
+                return n
         self._f.seek(n, 1)  # after an error: as if written, so HDF5 stays consistent with itself
         return n
 
@@ -120,6 +148,11 @@ class _GuardedFile(io.RawIOBase):
             try:
                 return self._f.truncate(size)
             except OSError as err:
+                if self._room(err):
+                    try:
+                        return self._f.truncate(size)
+                    except OSError as again:
+                        err = again
                 self.error = err
         return self.tell() if size is None else size
 
@@ -149,8 +182,9 @@ class EpisodeFile:
             written; the message names it and the reason.
     """
 
-    def __init__(self, path: Path, meta: EpisodeMeta, kin: Kinematics) -> None:
+    def __init__(self, path: Path, meta: EpisodeMeta, kin: Kinematics, on_full: Callable[[], bool] | None = None) -> None:
         self.path = path
+        self.on_full = on_full
         self.tmp = path.with_name(path.name + TMP_SUFFIX)
         self.meta = meta
         self.kin = kin
@@ -176,7 +210,7 @@ class EpisodeFile:
         """Create the ``.tmp`` file with its attributes and empty datasets."""
         try:
             self.tmp.parent.mkdir(parents=True, exist_ok=True)
-            self._raw = _GuardedFile(self.tmp)
+            self._raw = _GuardedFile(self.tmp, self.on_full)
             self._h5 = h5py.File(self._raw, "w")
             for key, value in self.meta.attrs().items():
                 self._h5.attrs[key] = value
@@ -187,16 +221,34 @@ class EpisodeFile:
             self.abort()
             raise RecordingError(f"{self.tmp}: cannot create the recording: {error_reason(err)}") from err
 
+    @property
+    def disk_full(self) -> bool:
+        """A write met a full disk and was retried in the reserve's room: close the file now."""
+        return self._raw is not None and self._raw.full and self._raw.error is None
+
     def append(self, step: Step, *, pre: bool = False) -> None:
-        """Add one step; ``pre`` marks a pre-intervention step of a clip."""
+        """Add one step; ``pre`` marks a pre-intervention step of a clip.
+
+        Raises:
+            DiskFull: the step is written but the disk is full: close the file (it holds every
+                step so far) with ``truncated=True``.
+            RecordingError: the step could not be written (the file is lost).
+        """
         try:
             self._append(step, pre)
             self._check_io()
         except (OSError, ValueError, RuntimeError) as err:
             raise RecordingError(f"{self.tmp}: write failed at step {self.steps}: {error_reason(err)}") from err
+        if self.disk_full:
+            raise DiskFull(
+                f"{self.path}: disk full at step {self.steps}: {os.strerror(errno.ENOSPC)}; closed with the steps so far"
+            )
 
-    def close(self, *, reason: str = "", dropped: int = 0) -> Path:
-        """Flush, mark complete, ``fsync`` and rename to the final name; returns the final path."""
+    def close(self, *, reason: str = "", dropped: int = 0, truncated: bool = False) -> Path:
+        """Flush, mark complete, ``fsync`` and rename to the final name; returns the final path.
+
+        ``truncated``: the episode was cut short (a full disk) and says so (``truncated`` attribute).
+        """
         h = self._h5
         if h is None:
             raise RecordingError(f"{self.tmp}: close() of a file that is not open")
@@ -209,7 +261,15 @@ class EpisodeFile:
                 ds.resize(self.steps, axis=0)
                 ds.attrs["missing_frames"] = missing
                 _breathe()
-            h.attrs.update({"steps": self.steps, "dropped_steps": int(dropped), "end_reason": reason, "complete": True})
+            h.attrs.update(
+                {
+                    "steps": self.steps,
+                    "dropped_steps": int(dropped),
+                    "end_reason": reason,
+                    "truncated": truncated,
+                    "complete": True,
+                }
+            )
             _breathe()
             h.close()
             self._h5 = None

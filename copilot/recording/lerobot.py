@@ -28,7 +28,9 @@ Features (per frame):
   (global frame), ``task_index``;
 - copilot's labels, outside the ``observation.`` / ``action`` namespaces so that LeRobot's policies
   do not take them as inputs: ``intervention`` (bool), ``is_pre_intervention`` (bool), ``source``
-  (string: human / policy / hold), ``ee_pose`` (7) float32 (x, y, z [m], qw, qx, qy, qz).
+  (string: human / policy / hold), ``ee_pose`` (7) float32 (x, y, z [m], qw, qx, qy, qz),
+  ``frame_missing.<cam>`` (bool): the step had no frame of that camera and its image repeats the
+  last one that came (``copilot.recording.dataset.MISSING_FRAME_POLICY``).
 
 The episodes table also carries ``copilot/kind`` (demo / clip), ``copilot/source_file`` and
 ``copilot/first_step`` (the episode's first step in that file), which :func:`read_lerobot` uses.
@@ -62,6 +64,7 @@ from numpy.typing import NDArray
 from copilot import jsonio
 from copilot.errors import DatasetError
 from copilot.messages import Source
+from copilot.recording.dataset import MISSING_FRAME_POLICY, frame_fill, missing_frame_mask
 from copilot.recording.schema import IMAGE_GROUP, SOURCE_CODES
 
 __all__ = [
@@ -76,6 +79,7 @@ __all__ = [
 
 CODEBASE_VERSION = "v3.0"
 IMAGE_PREFIX = "observation.images."
+MISSING_PREFIX = "frame_missing."  # frame_missing.<cam>: the step's image repeats the last frame that came
 STATE, ACTION, ENV_STATE = "observation.state", "action", "observation.environment_state"
 INFO_PATH, STATS_PATH, TASKS_PATH = "meta/info.json", "meta/stats.json", "meta/tasks.parquet"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -391,6 +395,8 @@ def _features(layout: dict[str, Any], cfg: LeRobotExportConfig) -> dict[str, dic
                 "has_audio": False,
             }
         feats[IMAGE_PREFIX + cam] = ft
+    for cam in layout["cameras"]:
+        feats[MISSING_PREFIX + cam] = {"dtype": "bool", "shape": [1], "names": None}
     feats |= {
         "intervention": {"dtype": "bool", "shape": [1], "names": None},
         "is_pre_intervention": {"dtype": "bool", "shape": [1], "names": None},
@@ -432,10 +438,12 @@ def _arrow_column(pa: Any, a: NDArray[Any], ft: dict[str, Any]) -> Any:
     return pa.FixedSizeListArray.from_arrays(flat, ft["shape"][0])
 
 
-def _blocks(ds: h5py.Dataset, start: int, stop: int, size: int = 64) -> Iterator[NDArray[np.uint8]]:
-    """Frames [start, stop) of an image dataset, ``size`` at a time (a long episode never all in memory)."""
-    for i in range(start, stop, size):
-        yield np.asarray(ds[i : min(i + size, stop)])
+def _blocks(ds: h5py.Dataset, index: NDArray[np.int64], size: int = 64) -> Iterator[NDArray[np.uint8]]:
+    """The frames ``index`` names (non-decreasing, repeats allowed: a missing frame's step names
+    the last one that came), ``size`` at a time (a long episode never all in memory)."""
+    for i in range(0, index.size, size):
+        picks, where = np.unique(index[i : i + size], return_inverse=True)
+        yield np.asarray(ds[picks])[where]
 
 
 def _png_column(pa: Any, blocks: Iterator[NDArray[np.uint8]]) -> Any:
@@ -485,7 +493,8 @@ def _export_lerobot(path: str | Path, out: str | Path, cfg: LeRobotExportConfig)
     no half-written dataset.
 
     Returns:
-        {"out", "episodes", "frames", "fps", "tasks", "cameras", "video"}.
+        {"out", "episodes", "frames", "fps", "tasks", "cameras", "video", "missing_frames" (camera
+        -> steps without a frame, each written as the last frame that came), "missing_frame_policy"}.
 
     Raises:
         DatasetError: a dataset with problems, episodes of different layouts, a non-integer rate,
@@ -536,6 +545,7 @@ def _export(path: str | Path, out: Path, tmp: Path, cfg: LeRobotExportConfig) ->
     all_cols: dict[str, list[NDArray[Any]]] = {}
     image_hist = {c: np.zeros((3, 256), np.int64) for c in cams}  # exact global image stats in constant memory
     image_count = {c: 0 for c in cams}
+    missing_counts = {c: 0 for c in cams}
     total = 0
     stack = contextlib.ExitStack()  # the open episode file
     try:
@@ -544,6 +554,12 @@ def _export(path: str | Path, out: Path, tmp: Path, cfg: LeRobotExportConfig) ->
             h = stack.enter_context(h5py.File(seg.file, "r"))
             cols = _episode_columns(h, seg, layout)
             images = {c: h[f"{IMAGE_GROUP}/{c}"] for c in cams}  # read a block at a time, never whole
+            # A step without a frame repeats the last one that came (flagged), never a black frame.
+            missing = {c: missing_frame_mask(h, c) for c in cams}
+            fill = {c: frame_fill(missing[c])[seg.start : seg.stop] for c in cams}
+            for c in cams:
+                cols[MISSING_PREFIX + c] = missing[c][seg.start : seg.stop]
+                missing_counts[c] += int(cols[MISSING_PREFIX + c].sum())
             fi = np.arange(n, dtype=np.int64)
             cols |= {
                 "timestamp": (fi / fps).astype(np.float32),
@@ -555,7 +571,7 @@ def _export(path: str | Path, out: Path, tmp: Path, cfg: LeRobotExportConfig) ->
             # per-episode stats
             ep_stats = {k: feature_stats(v.reshape(n, -1)) for k, v in cols.items() if feats[k]["dtype"] != "string"}
             for c in cams:
-                sample = _downsample(images[c][seg.start + np.unique(_sample_frames(n))])
+                sample = _downsample(np.concatenate(list(_blocks(images[c], fill[c][np.unique(_sample_frames(n))]))))
                 hist = pixel_histogram(sample)
                 image_hist[c] += hist
                 image_count[c] += sample.shape[0]
@@ -565,7 +581,7 @@ def _export(path: str | Path, out: Path, tmp: Path, cfg: LeRobotExportConfig) ->
             # data
             arrays = {k: _arrow_column(pa, cols[k], feats[k]) for k in cols}
             if not cfg.video:
-                arrays |= {IMAGE_PREFIX + c: _png_column(pa, _blocks(images[c], seg.start, seg.stop)) for c in cams}
+                arrays |= {IMAGE_PREFIX + c: _png_column(pa, _blocks(images[c], fill[c])) for c in cams}
             order = [k for k in feats if k in arrays]
             table = pa.table({k: arrays[k] for k in order})
             if writer is not None and data_roll.advance_if_full():
@@ -599,7 +615,7 @@ def _export(path: str | Path, out: Path, tmp: Path, cfg: LeRobotExportConfig) ->
                         p = tmp / VIDEO_PATH.format(video_key=key, chunk_index=roll.chunk, file_index=roll.file)
                         videos[c] = _VideoFile(p, fps, layout["cameras"][c], cfg)
                     start = roll.frames
-                    for block in _blocks(images[c], seg.start, seg.stop):
+                    for block in _blocks(images[c], fill[c]):
                         videos[c].write(block)
                     roll.frames += n
                     roll.size = videos[c].bytes  # the encoder may hold frames back: a lower bound
@@ -660,6 +676,8 @@ def _export(path: str | Path, out: Path, tmp: Path, cfg: LeRobotExportConfig) ->
         "tasks": tasks,
         "cameras": cams,
         "video": cfg.codec if cfg.video else "png",
+        "missing_frames": missing_counts,
+        "missing_frame_policy": MISSING_FRAME_POLICY,
     }
 
 

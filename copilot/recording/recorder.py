@@ -49,6 +49,7 @@ from copilot.messages import (
     RecorderStatus,
 )
 from copilot.recording.episode import CameraSpec, EpisodeMeta, Kinematics, Step
+from copilot.recording.space import check_space, estimated_rate
 from copilot.recording.writer import WriterEvent, WriterThread
 from copilot.timing import PeriodicTimer
 
@@ -83,10 +84,13 @@ class RecorderCounters:
         missed: recording ticks skipped while a file was open because the event loop was late
             (the files show the gap in ``time_ns``).
         dropped: steps dropped because the writer's queue was full.
-        missing_frames: camera samples recorded as missing (no frame, or a stale one).
+        missing_frames: camera samples recorded as missing (no frame, or a stale one), all cameras.
+        missing_by_camera: the same per camera name (every recorded camera has an entry).
         demos, clips: files closed this session.
         discarded: files closed without a step of their own (deleted).
         failures: files that failed to write.
+        truncated: files closed early by a full disk (valid, marked ``truncated``).
+        refused: recording starts refused for lack of disk space.
         files: the closed files, in order.
     """
 
@@ -95,10 +99,13 @@ class RecorderCounters:
         self.missed = 0
         self.dropped = 0
         self.missing_frames = 0
+        self.missing_by_camera: dict[str, int] = {}
         self.demos = 0
         self.clips = 0
         self.discarded = 0
         self.failures = 0
+        self.truncated = 0
+        self.refused = 0
         self.files: list[Path] = []
 
 
@@ -136,6 +143,7 @@ class Recorder:
         self.cameras = tuple(cameras)
         self.session_id = session_id or uuid.uuid4().hex
         self.counters = RecorderCounters()
+        self.counters.missing_by_camera = {cam.name: 0 for cam in self.cameras}
         self._base = dict(
             task=cfg.task,
             leader_robot=leader_model.name,
@@ -167,6 +175,9 @@ class Recorder:
         self._error = ""
         self._clips_since_finetune = 0
         self._finetune_state = ""
+        self._written = (0, 0)  # bytes and steps of the files closed so far (the measured rate)
+        self._disk_full = False  # recording stopped by a full disk: starts are checked until space is back
+        self._space_said = ""  # the last space warning or refusal published (said once, not every step)
         self._last_status: RecorderStatus | None = None
         self._last_status_ns = 0
         self._started = False
@@ -218,12 +229,44 @@ class Recorder:
         return step
 
     def start_demo(self) -> bool:
-        """Open a demo (clears a previous error); False if one is open already."""
+        """Open a demo (clears a previous error); False if one is open already, or if the disk
+        has too little space (the reason goes out on ``bus.faults`` and in the status)."""
         if self._closed or self._demo is not None:
             return False
+        if not self._space_ok("record refused"):
+            return False
         self._error = ""
+        self._disk_full = False
         self._demo = self._open("demo")
         return True
+
+    def _rate(self) -> float:
+        """Bytes per second this recording writes: measured from the files closed so far, else estimated [B/s]."""
+        size, steps = self._written
+        if steps > 0:
+            return size / steps * self.cfg.rate_hz
+        return estimated_rate(self.cameras, self.cfg.rate_hz)
+
+    def _space_ok(self, what: str) -> bool:
+        """Check the free space before a file opens: refuse below the floor (said once), warn when
+        little is left (said once per message)."""
+        chk = check_space(self.root, min_free_mb=self.cfg.min_free_mb, rate_bytes_s=self._rate())
+        if chk.ok and not chk.message:
+            self._space_said = ""
+            return True
+        if chk.ok:
+            if chk.message != self._space_said:
+                self._space_said = chk.message
+                self.bus.faults.publish(Fault(self.clock.now_ns(), "recorder", chk.message))
+            return True
+        self.counters.refused += 1
+        reason = f"{what}: {chk.message}"
+        if self._disk_full:
+            reason += f" (recording stopped: {self._error})"
+        self._error = reason
+        self.bus.faults.publish(Fault(self.clock.now_ns(), "recorder", reason))
+        self._publish_status(self.clock.now_ns(), force=True)
+        return False
 
     def stop_demo(self, reason: str = "operator") -> bool:
         """Close the open demo; False if none is open."""
@@ -284,7 +327,8 @@ class Recorder:
             self._close(self._clip, change.reason)
             self._clip = None
         if change.previous is Mode.POLICY and change.mode is Mode.TELEOP and not self._error and not self._closed:
-            self._clip = self._open("clip", pre=tuple(self._ring))
+            if self._space_ok("clip not recorded"):
+                self._clip = self._open("clip", pre=tuple(self._ring))
         if change.mode is Mode.POLICY:
             self._ring.clear()  # pre-intervention steps come from this policy segment only
 
@@ -303,11 +347,23 @@ class Recorder:
         self._drops.pop(ev.episode, None)
         if ev.what == "closed" and ev.path is not None:
             c.files.append(ev.path)
+            try:
+                self._written = (self._written[0] + ev.path.stat().st_size, self._written[1] + ev.steps)
+            except OSError:
+                pass  # moved away already: the estimate stays as it was
             if ev.kind == "demo":
                 c.demos += 1
             else:
                 c.clips += 1
                 self._clips_since_finetune += 1
+            if ev.disk_full:
+                c.truncated += 1
+                if self._demo == ev.episode:
+                    self._demo = None
+                if self._clip == ev.episode:
+                    self._clip = None
+                self._disk_full = True
+                self._fail(t, ev.error)
         elif ev.what == "discarded":
             c.discarded += 1
         elif ev.what == "failed":
@@ -380,7 +436,10 @@ class Recorder:
         if episodes:
             c = self.counters
             c.steps += 1
-            c.missing_frames += sum(f is None for f in step.frames)
+            for cam, frame in zip(self.cameras, step.frames):
+                if frame is None:
+                    c.missing_frames += 1
+                    c.missing_by_camera[cam.name] += 1
             if not self.writer.append(step, episodes):
                 c.dropped += 1
                 for e in episodes:

@@ -70,7 +70,8 @@ OPTIONAL_ATTRS: dict[str, type] = {
     "steps": int,  # N
     "dropped_steps": int,  # steps lost to a full writer queue while this file was open
     "sim": bool,  # recorded in simulation
-    "end_reason": str,  # why it was closed ("hand back", "operator", "hold", "shutdown", ...)
+    "end_reason": str,  # why it was closed ("hand back", "operator", "hold", "shutdown", "disk full", ...)
+    "truncated": bool,  # cut short by a full disk: every step up to the last whole one (docs/dataset.md)
 }
 
 

@@ -18,12 +18,13 @@ from typing import Any
 
 from copilot.errors import RecordingError
 from copilot.recording.episode import EpisodeMeta, Kinematics, Step
-from copilot.recording.h5file import EpisodeFile, error_reason
+from copilot.recording.h5file import DiskFull, EpisodeFile, error_reason
 from copilot.recording.schema import (
     KIND_DIRS,
     episode_name,
     episode_number,
 )
+from copilot.recording.space import RESERVE_BYTES, Reserve, free_bytes
 
 __all__ = ["WriterThread", "WriterEvent"]
 
@@ -39,9 +40,20 @@ def _lower_priority(nice: int) -> None:
     if nice <= 0 or not hasattr(os, "setpriority") or not hasattr(threading, "get_native_id"):
         return
     try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+        tid = threading.get_native_id()
+        # Relative to the process's own nice level (a run started with `nice -n 10` keeps the gap).
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
     except OSError:
         pass  # not permitted here: the writer runs at the process's priority
+
+
+def _full(folder: Path) -> bool:
+    """Whether the disk under ``folder`` has less room than the reserve (else a reserve that could
+    not be made failed for another reason, which opening the episode will name)."""
+    try:
+        return free_bytes(folder) < RESERVE_BYTES
+    except OSError:
+        return False
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,7 +66,8 @@ class WriterEvent:
         what: "closed" (``path`` is final), "discarded" (nothing worth keeping), or "failed".
         path: the final path ("closed"), else the path it would have had (or None if unknown).
         steps: steps written.
-        error: the reason of a failure.
+        error: the reason of a failure, or of a file closed by a full disk.
+        disk_full: "closed" early because the disk is full (the file is valid and ``truncated``).
     """
 
     episode: int
@@ -63,6 +76,7 @@ class WriterEvent:
     path: Path | None = None
     steps: int = 0
     error: str = ""
+    disk_full: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -139,6 +153,7 @@ class WriterThread:
         self._events: deque[WriterEvent] = deque()
         self._files: dict[int, EpisodeFile] = {}
         self._numbers: dict[Path, int] = {}
+        self._reserves: dict[Path, Reserve] = {}
         self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self.dropped = 0
         self.written = 0
@@ -205,6 +220,8 @@ class WriterThread:
                 self._fail_all(f"writer thread error: {type(err).__name__}: {err}")
         for episode in list(self._files):
             self._close(_Close(episode, "shutdown", 0, False))
+        for reserve in self._reserves.values():
+            reserve.release()  # the session is over: nothing is left to close
 
     def _handle(self, item: Any) -> None:
         if isinstance(item, _Append):
@@ -220,17 +237,26 @@ class WriterThread:
 
     def _open(self, item: _Open) -> None:
         kind = item.meta.kind
+        # The room to close a file on a full disk: held beside the episodes, freed when a write
+        # meets ENOSPC (copilot.recording.space).
+        reserve = self._reserves.setdefault(item.root, Reserve(item.root))
+        if not reserve.ensure() and _full(item.root):
+            err = f"{item.root}: disk full: no room for the {reserve.size // 1024} KiB a recording keeps in reserve"
+            self._events.append(WriterEvent(item.episode, kind, "failed", error=err))
+            return
         try:
             folder = item.root / KIND_DIRS[kind]
             path = folder / episode_name(kind, self._next_number(folder))
-            f = EpisodeFile(path, item.meta, self.kin)
+            f = EpisodeFile(path, item.meta, self.kin, on_full=reserve.release)
             f.open()
+            self._files[item.episode] = f
             for step in item.pre:
                 f.append(step, pre=True)
+        except DiskFull as err:
+            self._disk_full(item.episode, str(err))
         except RecordingError as err:
+            self._files.pop(item.episode, None)
             self._events.append(WriterEvent(item.episode, kind, "failed", error=str(err)))
-            return
-        self._files[item.episode] = f
 
     def _next_number(self, folder: Path) -> int:
         """1 + the largest number in ``folder`` (closed or ``.tmp``), scanned once per folder."""
@@ -265,10 +291,28 @@ class WriterThread:
     def _guard(self, episode: int, action: Any) -> None:
         try:
             action()
+        except DiskFull as err:
+            self._disk_full(episode, str(err))
         except RecordingError as err:
             f = self._files.pop(episode)
             f.abort()
             self._events.append(WriterEvent(episode, f.meta.kind, "failed", f.path, f.steps, str(err)))
+
+    def _disk_full(self, episode: int, error: str) -> None:
+        """The disk is full: close ``episode`` with its steps so far, then every other open file
+        (they share the disk), each marked ``truncated``; the recorder stops on the events."""
+        order = [episode] + [e for e in self._files if e != episode]
+        for e in order:
+            f = self._files.pop(e, None)
+            if f is None:
+                continue
+            why = error if e == episode else f"{f.path}: closed early: {error}"
+            try:
+                path = f.close(reason="disk full", truncated=True)
+            except RecordingError as err:
+                self._events.append(WriterEvent(e, f.meta.kind, "failed", f.path, f.steps, f"{why}; then {err}"))
+                continue
+            self._events.append(WriterEvent(e, f.meta.kind, "closed", path, f.steps, why, disk_full=True))
 
     def _fail_all(self, error: str) -> None:
         for episode, f in list(self._files.items()):
