@@ -13,10 +13,8 @@ from pathlib import Path
 from typing import Any
 
 from copilot.cliargs import (
-    float_in,
     non_negative_float,
     non_negative_int,
-    positive_float,
     positive_int,
     writable_file,
 )
@@ -30,24 +28,24 @@ BENCH_CAMERAS_2 = ("agentview", "wrist")  # the two-camera configuration
 BENCH_IMAGE_HW = (96, 128)
 
 
-def _train_settings(args: argparse.Namespace, **defaults: Any) -> Any:
-    from policy.train import TrainConfig
+# The flags a person types often; every other setting is a key of the file's [model] and
+# [train] (or [finetune]) sections, or --set section.key=value (policy.settings).
+_FLAG_FIELDS = ("steps", "batch_size", "seed", "threads", "device")
 
-    fields = {
-        "steps": args.steps,
-        "batch_size": args.batch_size,
-        "lr": args.lr,
-        "lr_backbone": args.backbone_lr,
-        "kl_weight": args.kl_weight,
-        "seed": args.seed,
-        "val_fraction": args.val_fraction,
-        "threads": args.threads,
-        "checkpoint_every": args.checkpoint_every,
-        "device": args.device,
-        "intervention_weighting": not args.no_intervention_weighting,
-        "intervention_share": args.intervention_share,
-    }
-    return TrainConfig(**{**defaults, **{k: v for k, v in fields.items() if v is not None}})
+
+def _train_file(args: argparse.Namespace, section: str, **defaults: Any) -> Any:
+    """The file's [model] and [train] (or [finetune]) with --set, then the flags, resolved."""
+    from policy.settings import load_train_file
+
+    flags = {k: getattr(args, k) for k in _FLAG_FIELDS if getattr(args, k) is not None}
+    if section == "finetune" and args.last:
+        flags["keep_best"] = False
+    sets = [*(args.set or ()), *(f"{section}.{k}={_toml(v)}" for k, v in flags.items())]
+    return load_train_file(args.config, sets, section=section, defaults=defaults)
+
+
+def _toml(v: Any) -> str:
+    return f'"{v}"' if isinstance(v, str) else str(v).lower() if isinstance(v, bool) else str(v)
 
 
 def _report(result: Any, as_json: bool) -> None:
@@ -84,31 +82,17 @@ def _train(args: argparse.Namespace) -> int:
     _check_paths(args)  # before torch is imported: a second or two
     from policy.train import train
 
-    sizes = {
-        k: getattr(args, k)
-        for k in (
-            "chunk",
-            "d_model",
-            "heads",
-            "ff_dim",
-            "enc_layers",
-            "dec_layers",
-            "cvae_layers",
-            "latent_dim",
-            "dropout",
-            "backbone_width",
-            "action_frame",
-        )
-        if getattr(args, k) is not None
-    }
-    if args.cameras:
+    f = _train_file(args, "train")
+    sizes = dict(f.sizes)
+    if args.cameras is not None:
         sizes["cameras"] = tuple(args.cameras)
     if args.image_hw:
         sizes["image_hw"] = tuple(args.image_hw)
     if args.backbone_weights:
         sizes["backbone_weights"] = args.backbone_weights
-    cfg = _train_settings(args)
-    result = train(args.data, args.out, cfg=cfg, sizes=sizes, resume=args.resume, progress=not args.no_progress)
+    result = train(
+        args.data, args.out, cfg=f.train, sizes=sizes, resume=args.resume, progress=not args.no_progress, run_file=f.text
+    )
     _report(result, args.json)
     return 0
 
@@ -117,8 +101,8 @@ def _finetune(args: argparse.Namespace) -> int:
     _check_paths(args)
     from policy.train import finetune
 
-    cfg = _train_settings(args, steps=2000, val_every=250, keep_best=not args.last)
-    result = finetune(args.policy, args.data, args.out, cfg=cfg, progress=not args.no_progress)
+    f = _train_file(args, "finetune", steps=2000, val_every=250, keep_best=True)
+    result = finetune(args.policy, args.data, args.out, cfg=f.train, progress=not args.no_progress, run_file=f.text)
     _report(result, args.json)
     return 0
 
@@ -129,7 +113,7 @@ def _bench_policy(args: argparse.Namespace) -> int:
     return 0
 
 
-def _common(p: argparse.ArgumentParser) -> None:
+def _common(p: argparse.ArgumentParser, section: str) -> None:
     p.add_argument(
         "--data",
         nargs="+",
@@ -140,39 +124,29 @@ def _common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", required=True, metavar="CKPT", help="checkpoint to write (.safetensors)")
     p.add_argument(
-        "--steps", type=positive_int, default=None, help="optimiser steps in all (default: 3000 for train, 2000 for finetune)"
+        "--config",
+        default=None,
+        metavar="FILE",
+        help=f"a TOML file whose [model] and [{section}] sections set ACT's sizes and the training "
+        "(policy.train.TrainConfig's fields; an experiment file's too) (default: none, the defaults)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=None,
+        metavar="SECTION.KEY=VALUE",
+        help=f"change one key (repeatable): --set model.chunk=10 --set {section}.lr=1e-4 --set {section}.kl_weight=5",
+    )
+    p.add_argument(
+        "--steps",
+        type=positive_int,
+        default=None,
+        help=f"optimiser steps in all (default: the file's [{section}] steps, else {3000 if section == 'train' else 2000})",
     )
     p.add_argument("--batch-size", type=positive_int, default=None, help="samples per step and process (default: 64)")
-    p.add_argument("--lr", type=positive_float, default=None, help="learning rate (default: 3e-4)")
-    p.add_argument(
-        "--backbone-lr",
-        type=positive_float,
-        default=None,
-        help="the ResNet's learning rate (default: 1e-5 when it starts from --backbone-weights, else --lr)",
-    )
-    p.add_argument("--kl-weight", type=non_negative_float, default=None, help="weight of the CVAE's KL term (default: 10)")
     p.add_argument("--seed", type=non_negative_int, default=None, help="random seed (default: 0)")
     p.add_argument(
-        "--val-fraction",
-        type=float_in(0.0, 1.0, hi_open=True),
-        default=None,
-        help="share of episodes held out, per kind (default: 0.1)",
-    )
-    p.add_argument(
-        "--intervention-share",
-        type=float_in(0.0, 1.0, lo_open=True, hi_open=True),
-        default=None,
-        help="share of each batch drawn from clips (default: 0.5)",
-    )
-    p.add_argument("--no-intervention-weighting", action="store_true", help="draw samples uniformly")
-    p.add_argument(
         "--threads", type=non_negative_int, default=None, help="torch threads per process (default: cores / processes)"
-    )
-    p.add_argument(
-        "--checkpoint-every",
-        type=non_negative_int,
-        default=None,
-        help="also write the checkpoint every N steps (default: 0, only at the end)",
     )
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None, help="where to train (default: auto)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -182,55 +156,27 @@ def _common(p: argparse.ArgumentParser) -> None:
 def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
     """Add ``train``, ``finetune`` and ``bench policy`` to the ``copilot`` parser."""
     tr = sub.add_parser("train", help="train an ACT policy from scratch on recorded demos")
-    _common(tr)
+    _common(tr, "train")
     tr.add_argument(
         "--resume", default=None, metavar="CKPT", help="continue this checkpoint's run up to --steps (default: start afresh)"
     )
-    tr.add_argument("--cameras", nargs="*", default=None, help="camera names (default: none, the state-only policy)")
+    tr.add_argument("--cameras", nargs="*", default=None, help="camera names (default: [model] cameras, else none: state only)")
     tr.add_argument(
         "--image-hw",
         nargs=2,
         type=positive_int,
         default=None,
         metavar=("H", "W"),
-        help="image size the backbone sees [px] (default: 96 128)",
+        help="image size the backbone sees [px] (default: [model] image_hw, else 96 128)",
     )
     tr.add_argument(
         "--backbone-weights", default=None, help="torchvision-format ResNet-18 state dict to start from (default: random weights)"
-    )
-    for name, default in (
-        ("chunk", 20),
-        ("d_model", 128),
-        ("heads", 4),
-        ("ff_dim", 512),
-        ("enc_layers", 2),
-        ("dec_layers", 2),
-        ("cvae_layers", 2),
-        ("latent_dim", 16),
-    ):
-        tr.add_argument(
-            f"--{name.replace('_', '-')}", dest=name, type=positive_int, default=None, help=f"ACT size (default: {default})"
-        )
-    tr.add_argument(
-        "--dropout", type=float_in(0.0, 1.0, hi_open=True), default=None, help="dropout in the transformer layers (default: 0.1)"
-    )
-    tr.add_argument(
-        "--backbone-width",
-        type=positive_int,
-        default=None,
-        help="channels of the image backbone's first stage (default: 64, ResNet-18, the width pretrained weights fit)",
-    )
-    tr.add_argument(
-        "--action-frame",
-        choices=["absolute", "relative"],
-        default=None,
-        help="joint actions as absolute targets (default, ACT's) or relative to the joints the policy sees",
     )
     tr.set_defaults(func=_train)
 
     ft = sub.add_parser("finetune", help="fine-tune a policy on the base demos plus the clips")
     ft.add_argument("--policy", required=True, metavar="CKPT", help="the policy to start from")
-    _common(ft)
+    _common(ft, "finetune")
     ft.add_argument("--last", action="store_true", help="write the last weights, not those of the best validation")
     ft.set_defaults(func=_finetune)
 

@@ -442,6 +442,7 @@ class _Run:
     kind: str
     backbone_pretrained: bool = False
     data: tuple[str, ...] = ()  # the data arguments, absolute: a checkpoint says what it was trained on
+    run_file: str = ""  # the resolved file of the run that trains it (TOML), kept in the checkpoint
 
 
 def _prepare(
@@ -510,6 +511,7 @@ def train(
     resume: str | Path | None = None,
     progress: bool = False,
     on_progress: Callable[[TrainProgress], None] | None = None,
+    run_file: str = "",
 ) -> TrainResult:
     """Train ACT and write the checkpoint to ``out``.
 
@@ -523,6 +525,8 @@ def train(
         resume: continue this checkpoint's run (same data) up to ``cfg.steps``.
         progress: show a progress bar on stderr (rank 0).
         on_progress: called on rank 0 every ``cfg.log_every`` steps.
+        run_file: the resolved file (TOML) of the run this training is part of: an experiment's,
+            or ``copilot train --config``'s; the checkpoint's metadata keeps it (``run_file``).
 
     Raises:
         DatasetError, CheckpointError, ConfigError: bad data, checkpoints or settings.
@@ -530,6 +534,7 @@ def train(
     d = _setup(cfg)
     try:
         run = _prepare(data, cfg, d, sizes=sizes or {}, init=init, resume=resume)
+        run.run_file = run_file
         return _loop(run, Path(out), d, progress, on_progress)
     finally:
         if dist.is_initialized():
@@ -544,9 +549,10 @@ def finetune(
     cfg: TrainConfig = TrainConfig(steps=2000, val_every=250, keep_best=True),
     progress: bool = False,
     on_progress: Callable[[TrainProgress], None] | None = None,
+    run_file: str = "",
 ) -> TrainResult:
     """Fine-tune ``policy`` on the base demos plus the clips under ``data`` (Algorithm 1's Finetune)."""
-    return train(data, out, cfg=cfg, init=policy, progress=progress, on_progress=on_progress)
+    return train(data, out, cfg=cfg, init=policy, progress=progress, on_progress=on_progress, run_file=run_file)
 
 
 def _loop(run: _Run, out: Path, d: _Dist, progress: bool, on_progress: Callable[[TrainProgress], None] | None) -> TrainResult:
@@ -658,6 +664,8 @@ def _save(
         # clips finds its base demos (D0) here (policy.finetune).
         "data": list(run.data),
     }
+    if run.run_file:
+        meta["run_file"] = run.run_file
     if run.resumed is not None:
         meta["parent"] = run.resumed.meta.get("parent")
     save_checkpoint(

@@ -1,136 +1,73 @@
-"""``copilot experiment``: the paper's human-in-the-loop experiment and its alpha study, in MuJoCo.
+"""copilot experiment: the paper's human-in-the-loop experiment, its studies and its report, in MuJoCo.
 
-    copilot experiment --task can --warmup 20 --added 20 --rollouts 50 --seed 0 --out runs/can
+    copilot experiment run experiments/protocol.toml --task can --seed 0 --out runs/can-0
+    copilot experiment run results/can/seed0/results.json --rerun --out runs/can-0-again
+    copilot experiment recipes experiments/dev/recipes-can-human.toml --seed 100 --out runs/recipes
     copilot experiment alpha --out runs/alpha
     copilot experiment report results/ [--json] [--png FILE] [--readme FILE] [--interval bootstrap|wilson]
 
-Registering is cheap: :mod:`sim.experiment` (MuJoCo, torch) is imported only when a command runs.
+What is run is described by a file (sim.experiment.files; docs/experiment.md); ``--set
+section.key=value`` changes one key of it. Registering is cheap: :mod:`sim.experiment` (MuJoCo,
+torch) is imported only when a command runs.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
-from dataclasses import replace
+from types import MethodType
+from typing import Any, NoReturn
 
 __all__ = ["register"]
 
-
-def _sizes(args: argparse.Namespace) -> tuple[tuple[str, object], ...]:
-    out = []
-    for name in (
-        "chunk",
-        "d_model",
-        "ff_dim",
-        "enc_layers",
-        "dec_layers",
-        "cvae_layers",
-        "latent_dim",
-        "heads",
-        "backbone_width",
-        "action_frame",
-    ):
-        v = getattr(args, name)
-        if v is not None:
-            out.append((name, v))
-    return tuple(out)
+MOVED = (
+    "the options moved to subcommands and an experiment file: copilot experiment run experiments/protocol.toml "
+    "--task can --seed 0 (the other settings are keys of the file, or --set section.key=value; docs/experiment.md)"
+)
 
 
-def _recipes() -> tuple[str, ...]:
-    from sim.experiment import RECIPES
-
-    return tuple(RECIPES)
-
-
-def _recipe(args: argparse.Namespace) -> tuple[str, bool]:
-    """(clip_share_mode, holdout_check): the frozen recipe's, with what the command line overrides."""
-    from sim.experiment import FROZEN_RECIPE, RECIPES
-
-    frozen = RECIPES[FROZEN_RECIPE]
-    mode = args.clip_share_mode if args.clip_share_mode is not None else str(frozen["clip_share_mode"])
-    check = args.holdout_check if args.holdout_check is not None else bool(frozen.get("holdout_check", False))
-    return mode, check
-
-
-def _experiment(args: argparse.Namespace) -> int:
-    import os
-
-    if args.study == "report" or args.dir is not None or args.json or args.png or args.readme or args.interval:
-        from sim.report import command_from_args
-
-        return command_from_args(args)
-    if args.obs == "image":
-        # Offscreen rendering in this process: MuJoCo picks its GL backend when first imported.
-        os.environ.setdefault("MUJOCO_GL", "egl")
+def _file(args: argparse.Namespace) -> Any:
+    """The experiment file the command runs: a TOML file, or with --rerun the one a results file carries."""
     from copilot.errors import ConfigError
-    from sim.experiment import (
-        AlphaConfig,
-        ExperimentConfig,
-        RigConfig,
-        TrainSettings,
-        run_alpha_study,
-        run_experiment,
-    )
+    from sim.experiment.files import file_from_results, load_experiment_file
 
-    rig = RigConfig(
-        control_hz=args.control_hz,
-        record_hz=args.record_hz,
-        policy_hz=max(args.record_hz, min(50.0, args.control_hz)),
-        stage_limits_s=tuple(args.stage_limits) if args.stage_limits else None,
-        relative_state=args.relative_state,
-        end_decided=args.end_decided,
-    ).with_operator(args.operator)
-    echo = lambda s: print(s)  # noqa: E731 - the tables go to stdout, the progress to stderr
-    if args.study == "alpha":
-        alpha_cfg = AlphaConfig(trials=args.trials, seed=args.seed, rig=rig, out=args.out or "runs/alpha")
-        run_alpha_study(alpha_cfg, progress=not args.quiet, echo=echo)
-        print(f"wrote {alpha_cfg.out}/alpha.json and {alpha_cfg.out}/alpha.png", file=sys.stderr)
-        return 0
-    if args.task is None:
-        raise ConfigError("copilot experiment needs --task (one of can, square, cubes, hanoi) or the 'alpha' study")
+    rerun = getattr(args, "rerun", False)
+    if rerun:
+        given = [o for o, v in (("--task", args.task), ("--seed", args.seed), ("--set", args.set)) if v]
+        if given:
+            raise ConfigError(f"--rerun runs what {args.file} records: drop {', '.join(given)}")
+        return file_from_results(args.file)[0]
+    if str(args.file).endswith(".json"):
+        raise ConfigError(f"{args.file}: a results file: add --rerun to run again what it ran")
+    return load_experiment_file(args.file, args.set or ())
+
+
+def _out(args: argparse.Namespace, default: str) -> str:
     from copilot.cliargs import writable_dir
 
-    writable_dir(args.out or f"runs/experiment-{args.task}-{args.seed}", "--out", create=False)
-    mode, check = _recipe(args)
-    train = TrainSettings(
-        steps=args.train_steps,
-        finetune_steps=args.finetune_steps,
-        batch_size=args.batch_size,
-        sizes=_sizes(args),
-        clip_share_mode=mode,
-        holdout_check=check,
-    )
-    cfg = ExperimentConfig(
-        task=args.task,
-        warmup=args.warmup,
-        added=args.added,
-        rollouts=args.rollouts,
-        seed=args.seed,
-        obs=args.obs,
-        finetune_every=args.finetune_every,
-        workers=args.workers,
-        leader=args.leader,
-        rig=rig,
-        train=train,
-        out=args.out or f"runs/experiment-{args.task}-{args.seed}",
-        side_by_side=args.side_by_side,
-    )
-    if args.obs == "image" and args.image_size is not None:
-        cfg = replace(cfg, rig=replace(cfg.rig, image_size=tuple(args.image_size)))
-    if args.study == "recipes":
-        from sim.experiment import run_recipe_study
+    out = args.out or default
+    writable_dir(out, "--out", create=False)
+    return out
 
-        recipes = tuple(args.recipes.split(",")) if args.recipes else _recipes()
-        res = run_recipe_study(cfg, recipes, progress=not args.quiet, reuse=args.reuse)
-        for name, r in res["recipes"].items():
-            print(f"{name:>22}: total {r['total']:5.1f} %  (S1 {r['stage1']:.0f}, S2 {r['stage2']:.0f}); {r['verdict']}")
-        print(f"{'base (warm-up)':>22}: total {res['base_warmup']['total']:5.1f} %; {res['clips']} clips")
-        print(f"wrote {cfg.out}/recipes.json", file=sys.stderr)
+
+def _run(args: argparse.Namespace) -> int:
+    from sim.experiment.files import resolved_text
+
+    f = _file(args)
+    cfg = f.config(task=args.task, seed=args.seed, out=args.out, workers=args.workers)
+    if args.show:
+        print(resolved_text(cfg, source=f.source), end="")
         return 0
+    _out(args, cfg.out)
+    if cfg.obs == "image":
+        # Offscreen rendering in this process: MuJoCo picks its GL backend when first imported.
+        os.environ.setdefault("MUJOCO_GL", "egl")
     from copilot.shutdown import Interrupted, exit_code, signal_name
+    from sim.experiment import run_experiment
 
     try:
-        run_experiment(cfg, progress=not args.quiet, echo=echo)
+        run_experiment(cfg, progress=not args.quiet, echo=print, source=f.source)
     except Interrupted as stop:
         # The workers are ended and every file is closed or under its temporary name by now. The
         # interpreter's own teardown after an episode cut short has crashed (SIGSEGV, in the
@@ -143,130 +80,161 @@ def _experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def _recipes(args: argparse.Namespace) -> int:
+    from copilot.errors import ConfigError
+    from sim.experiment import RECIPES
+    from sim.experiment.files import resolved_text
+
+    f = _file(args)
+    cfg = f.config(task=args.task, seed=args.seed, out=args.out, workers=args.workers)
+    recipes = tuple(args.recipes.split(",")) if args.recipes else (f.recipes() or tuple(RECIPES))
+    unknown = [r for r in recipes if r not in RECIPES]
+    if unknown:
+        raise ConfigError(f"--recipes: unknown recipe {unknown[0]!r}; known: {', '.join(RECIPES)}")
+    if args.show:
+        print(resolved_text(cfg, source=f.source, recipes=recipes), end="")
+        return 0
+    _out(args, cfg.out)
+    if cfg.obs == "image":
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    from sim.experiment import run_recipe_study
+
+    res = run_recipe_study(cfg, recipes, progress=not args.quiet, reuse=args.reuse, source=f.source)
+    for name, r in res["recipes"].items():
+        print(f"{name:>22}: total {r['total']:5.1f} %  (S1 {r['stage1']:.0f}, S2 {r['stage2']:.0f}); {r['verdict']}")
+    print(f"{'base (warm-up)':>22}: total {res['base_warmup']['total']:5.1f} %; {res['clips']} clips")
+    print(f"wrote {cfg.out}/recipes.json", file=sys.stderr)
+    return 0
+
+
+def _alpha(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from sim.experiment import AlphaConfig, run_alpha_study
+    from sim.experiment.files import from_doc, load_experiment_file
+
+    if args.file is not None:
+        f = load_experiment_file(args.file, args.set or ())
+    else:  # the rig's defaults with the human operator, as the study was run
+        f = from_doc({"operator": {"profile": "human"}}, "(no file)", args.set or ())
+    rig = f.config(task=f.tasks[0], seed=f.seeds[0]).rig
+    cfg = AlphaConfig(rig=rig, out=_out(args, "runs/alpha"), **f.alpha_table())
+    given = {k: v for k, v in (("trials", args.trials), ("seed", args.seed)) if v is not None}
+    cfg = replace(cfg, **given)
+    run_alpha_study(cfg, progress=not args.quiet, echo=print, source=f.source)
+    print(f"wrote {cfg.out}/alpha.json and {cfg.out}/alpha.png", file=sys.stderr)
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from sim.report import report_command
+
+    return report_command(args.dir, as_json=args.json, png=args.png, interval=args.interval, readme=args.readme)
+
+
+def _file_options(p: argparse.ArgumentParser, *, optional: bool = False) -> None:
+    from copilot.cliargs import non_negative_int
+
+    p.add_argument(
+        "file",
+        nargs="?" if optional else None,
+        metavar="FILE",
+        help="the experiment file (experiments/protocol.toml, experiments/dev/*.toml)"
+        + (" (default: the rig's defaults, the human operator)" if optional else ""),
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=None,
+        metavar="SECTION.KEY=VALUE",
+        help="change one key of the file (repeatable): --set protocol.rollouts=10 --set rig.control_hz=125",
+    )
+    if not optional:
+        p.add_argument("--task", default=None, help="one of the file's [protocol] tasks (needed where it lists several)")
+    seeds = "the study's seed (default: the file's [alpha] seed, else 0)" if optional else "one of the file's [protocol] seeds"
+    p.add_argument("--seed", type=non_negative_int, default=None, help=seeds)
+
+
+def _run_options(p: argparse.ArgumentParser, what: str) -> None:
+    from copilot.cliargs import positive_int
+
+    p.add_argument(
+        "--out", default=None, help=f"output directory ({what}, data, checkpoints) (default: runs/experiment-TASK-SEED)"
+    )
+    p.add_argument(
+        "--workers", type=positive_int, default=None, help="processes for training and evaluation (default: the file's)"
+    )
+    p.add_argument("--show", action="store_true", help="print the resolved file (every setting) and run nothing")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _one_line_moved(parser: argparse.ArgumentParser) -> None:
+    """``copilot experiment --task ...`` (the old spelling) is refused with the new one."""
+    plain = parser.error
+
+    def error(self: argparse.ArgumentParser, message: str) -> NoReturn:
+        plain(f"{message}; {MOVED}")  # this parser's only errors are a missing or unknown STUDY
+
+    parser.error = MethodType(error, parser)  # type: ignore[method-assign]
+
+
 def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
-    """Add ``experiment`` to the ``copilot`` parser."""
-    from copilot.cliargs import non_negative_int, positive_float, positive_int
+    """Add ``experiment`` and its subcommands to the ``copilot`` parser."""
+    from copilot.cliargs import positive_int
 
     ex = sub.add_parser(
-        "experiment", help="the paper's experiment in simulation (or: experiment alpha)", description=__doc__.splitlines()[0]
+        "experiment",
+        help="the paper's experiment in simulation: run, recipes, alpha, report",
+        description=__doc__.splitlines()[0],
     )
-    ex.add_argument(
-        "study",
-        nargs="?",
-        choices=["alpha", "report", "recipes"],
-        help="run the alpha study instead of the protocol, report the results under DIR, or compare "
-        "fine-tune recipes on one (development) seed",
+    studies = ex.add_subparsers(dest="study", metavar="STUDY", required=True)
+    _one_line_moved(ex)
+
+    run = studies.add_parser("run", help="the protocol: warm-up, baseline, copilot, evaluation (results.json)")
+    _file_options(run)
+    run.add_argument("--rerun", action="store_true", help="FILE is a results.json: run exactly what it ran again")
+    _run_options(run, "results.json")
+    run.set_defaults(func=_run)
+
+    rec = studies.add_parser("recipes", help="compare fine-tune recipes on one development seed (recipes.json)")
+    _file_options(rec)
+    rec.add_argument("--rerun", action="store_true", help="FILE is a recipes.json: run exactly what it ran again")
+    rec.add_argument(
+        "--recipes", default=None, help="comma-separated recipe names (default: the file's [recipes] names, else all)"
     )
-    ex.add_argument("dir", nargs="?", metavar="DIR", help="report: the folder searched for results.json")
-    ex.add_argument("--json", action="store_true", help="report: print one JSON object instead of the tables")
-    ex.add_argument("--png", default=None, metavar="FILE", help="report: draw the figure (needs the [plot] extra)")
-    ex.add_argument(
+    rec.add_argument(
+        "--reuse",
+        action="store_true",
+        help="add the recipes to the finished study in --out (its demos, clips and base policy kept)",
+    )
+    _run_options(rec, "recipes.json")
+    rec.set_defaults(func=_recipes)
+
+    al = studies.add_parser("alpha", help="the alpha study: alignment over the Hanoi pole at alpha 2.0 and 0.5")
+    _file_options(al, optional=True)
+    al.add_argument("--trials", type=positive_int, default=None, help="trials per alpha (default: the file's [alpha], else 5)")
+    al.add_argument("--out", default=None, help="output directory (alpha.json, alpha.png) (default: runs/alpha)")
+    al.add_argument("--quiet", action="store_true", help="no progress bar")
+    al.set_defaults(func=_alpha)
+
+    rp = studies.add_parser("report", help="aggregate every results.json under DIR: tables, figure, README section")
+    rp.add_argument("dir", metavar="DIR", help="the folder searched for results.json")
+    rp.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
+    rp.add_argument("--png", default=None, metavar="FILE", help="draw the figure (needs the [plot] extra)")
+    rp.add_argument(
         "--readme",
         default=None,
         metavar="FILE",
-        help="report: rewrite FILE's section between its experiment-report markers from the results (with --png, the figure too)",
+        help="rewrite FILE's section between its experiment-report markers from the results (with --png, the figure too)",
     )
-    ex.add_argument(
+    rp.add_argument(
         "--interval",
         choices=["bootstrap", "wilson"],
-        default=None,
-        help="report: the 95%% interval shown (default: bootstrap over seeds and rollouts)",
+        default="bootstrap",
+        help="the 95%% interval shown (bootstrap: over seeds and rollouts)",
     )
-    ex.add_argument("--task", choices=["can", "square", "cubes", "hanoi"], default=None)
-    ex.add_argument("--warmup", type=positive_int, default=20, help="demonstrations of the base policy")
-    ex.add_argument("--added", type=positive_int, default=20, help="trajectories each method adds")
-    ex.add_argument("--rollouts", type=positive_int, default=50, help="evaluation rollouts per policy")
-    ex.add_argument("--seed", type=non_negative_int, default=0)
-    ex.add_argument("--obs", choices=["state", "image"], default="state", help="what the policy sees")
-    ex.add_argument("--out", default=None, help="output directory (results.json, data, checkpoints)")
-    ex.add_argument(
-        "--finetune-every",
-        type=non_negative_int,
-        default=0,
-        metavar="K",
-        help="Algorithm 1's K: fine-tune after every K clips (0: once, after all of them)",
-    )
-    ex.add_argument("--workers", type=positive_int, default=2, help="processes for training and evaluation")
-    ex.add_argument(
-        "--leader",
-        choices=["sim", "emulated"],
-        default="sim",
-        help="what the demonstrations go through: the simulated leader in lockstep time, or the "
-        "serial driver on the firmware emulator in real time",
-    )
-    ex.add_argument("--train-steps", type=positive_int, default=2000, help="optimiser steps of a from-scratch training")
-    ex.add_argument("--finetune-steps", type=positive_int, default=1000, help="optimiser steps of a fine-tune")
-    ex.add_argument("--batch-size", type=positive_int, default=64)
-    ex.add_argument(
-        "--operator",
-        choices=["fast", "human"],
-        default="human",
-        help="the scripted operator: human (calibrated to the paper's people: ~25 s a can demo, a "
-        "reaction delay before each takeover; docs/experiment.md) or fast (a deft hand, ~8 s a can "
-        "demo) (default: %(default)s)",
-    )
-    ex.add_argument(
-        "--clip-share-mode",
-        choices=["fixed", "proportional", "loss_weight"],
-        default=None,
-        help="the fine-tune's clip weighting (default: the frozen recipe's, sim.experiment.FROZEN_RECIPE)",
-    )
-    ex.add_argument(
-        "--holdout-check",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="keep the base policy when the fine-tuned one is worse on held-out clips and demos "
-        "(default: the frozen recipe's, sim.experiment.FROZEN_RECIPE)",
-    )
-    ex.add_argument("--recipes", default=None, help="recipes: comma-separated recipe names (default: all)")
-    ex.add_argument(
-        "--reuse",
-        action="store_true",
-        help="recipes: add the named recipes to the finished study in --out (its demos, clips and base policy kept)",
-    )
-    for name in ("chunk", "d_model", "ff_dim", "enc_layers", "dec_layers", "cvae_layers", "latent_dim", "heads"):
-        ex.add_argument(f"--{name.replace('_', '-')}", dest=name, type=positive_int, default=None, help="ACT size")
-    ex.add_argument(
-        "--backbone-width",
-        type=positive_int,
-        default=None,
-        help="channels of the image backbone's first stage (default: 64, ResNet-18; narrower only for quick tests)",
-    )
-    ex.add_argument(
-        "--action-frame",
-        choices=["absolute", "relative"],
-        default=None,
-        help="the policy's joint actions: absolute targets (default, ACT's) or relative to the joints it sees",
-    )
-    ex.add_argument("--image-size", nargs=2, type=positive_int, default=None, metavar=("W", "H"), help="recorded image size [px]")
-    ex.add_argument("--control-hz", type=positive_float, default=250.0, help="simulated control rate [Hz]")
-    ex.add_argument("--record-hz", type=positive_float, default=25.0, help="recording (and chunk) rate [Hz]")
-    ex.add_argument(
-        "--stage-limits",
-        nargs=2,
-        type=positive_float,
-        default=None,
-        metavar=("S1", "S2"),
-        help="time a policy gets for stage 1 and for stage 2 in an evaluation [s] (default: the task's)",
-    )
-    ex.add_argument(
-        "--relative-state",
-        action="store_true",
-        help="state runs: the policy also sees each object's position relative to the fingertips (robomimic's object-to-eef)",
-    )
-    ex.add_argument(
-        "--end-decided",
-        action="store_true",
-        help="end an evaluation stage once its outcome is decided (object off the table or tipped, arm idle: RigConfig.end_decided)",
-    )
-    ex.add_argument(
-        "--side-by-side",
-        action="store_true",
-        help="evaluation: a job's rollouts of one policy run together, one batched forward pass per tick (ExperimentConfig.side_by_side)",
-    )
-    ex.add_argument("--trials", type=positive_int, default=5, help="alpha study: trials per alpha")
-    ex.add_argument("--quiet", action="store_true", help="no progress bar")
-    ex.set_defaults(func=_experiment)
+    rp.set_defaults(func=_report)
+
     br = bench.add_parser("rollouts", help="evaluation rollouts one by one against side by side, to the limits against decided")
     br.add_argument("checkpoint", help="a policy checkpoint of the task")
     br.add_argument("--task", required=True, help="the checkpoint's task")

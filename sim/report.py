@@ -51,7 +51,6 @@ __all__ = [
     "bootstrap_draws",
     "bootstrap_interval",
     "build_report",
-    "command_from_args",
     "find_results",
     "format_report",
     "group_runs",
@@ -600,15 +599,3 @@ def report_command(
     else:
         print(format_report(report), end="")
     return 0
-
-
-def command_from_args(args: Any) -> int:
-    """The ``copilot experiment`` namespace's report (``study == "report"``); :class:`ConfigError` on misuse."""
-    usage = "copilot experiment report DIR [--json] [--png FILE] [--readme FILE] [--interval bootstrap|wilson]"
-    if args.study != "report":
-        raise ConfigError(f"DIR, --json, --png, --readme and --interval belong to the report: {usage}")
-    if args.dir is None:
-        raise ConfigError(f"copilot experiment report needs DIR: {usage}")
-    if args.task is not None:
-        raise ConfigError(f"copilot experiment report takes no --task (it reports every task under DIR): {usage}")
-    return report_command(args.dir, as_json=args.json, png=args.png, interval=args.interval or "bootstrap", readme=args.readme)

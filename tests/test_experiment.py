@@ -36,26 +36,8 @@ from tests.conftest import robot
 
 # A coarser control rate keeps the tests fast; the physics still steps at 1 kHz.
 FAST = RigConfig(control_hz=125.0, policy_hz=25.0, record_hz=25.0, stage_limits_s=(2.0, 2.0))
-TINY = [
-    "--d-model",
-    "16",
-    "--ff-dim",
-    "32",
-    "--enc-layers",
-    "1",
-    "--dec-layers",
-    "1",
-    "--cvae-layers",
-    "1",
-    "--heads",
-    "2",
-    "--latent-dim",
-    "4",
-    "--chunk",
-    "5",
-    "--batch-size",
-    "8",
-]
+REPO = Path(__file__).resolve().parents[1]
+TINY_FILE = str(REPO / "tests" / "tiny_experiment.toml")  # the tiny ACT, budget and rig of these runs
 
 
 @pytest.fixture(scope="module")
@@ -313,39 +295,10 @@ def test_tables_have_the_papers_layout() -> None:
 # ------------------------------------------------------------------------- the commands
 def test_tiny_experiment_runs_the_whole_protocol(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "run"
-    argv = [
-        "experiment",
-        "--task",
-        "can",
-        "--warmup",
-        "2",
-        "--added",
-        "2",
-        "--rollouts",
-        "2",
-        "--seed",
-        "3",
-        "--out",
-        str(out),
-        "--workers",
-        "1",
-        "--train-steps",
-        "4",
-        "--finetune-steps",
-        "2",
-        "--finetune-every",
-        "1",
-        "--control-hz",
-        "125",
-        "--stage-limits",
-        "2",
-        "2",
-        "--quiet",
-        "--operator",
-        "fast",  # the protocol's mechanics; the human operator has its own tests
-        *TINY,
-    ]
-    assert main(argv) == 0
+    # The tiny file: 2 warm-up demos, 2 added, 2 rollouts, one worker; K = 1 here, the fast operator (the
+    # protocol's mechanics; the human operator has its own tests) and the frozen recipe.
+    argv = ["experiment", "run", TINY_FILE, "--task", "can", "--seed", "3", "--out", str(out), "--quiet"]
+    assert main([*argv, "--set", "protocol.finetune_every=1"]) == 0
     res = json.loads((out / "results.json").read_text())
     assert res["task"] == "can" and res["rollouts"] == 2
     for key in ("base_warmup", "base_full", "copilot"):
@@ -386,6 +339,18 @@ def test_tiny_experiment_runs_the_whole_protocol(tmp_path: Path, capsys: pytest.
     assert by_policy["base_warmup"] == by_policy["copilot"] == sorted(d["eval_seeds"])
     added = sum(e["operator_s"] for e in episodes if e["kind"] == "demo" and e.get("index", 0) >= 2 and e["done"])
     assert cs["base_full"] == pytest.approx(added, abs=0.1)
+    # The run carries the file it ran with (every setting): results.json, OUT/experiment.toml and
+    # every checkpoint; the file rebuilt from the results is the run's config.
+    import tomllib
+
+    from policy.checkpoint import peek_checkpoint
+    from sim.experiment.files import file_from_results, load_experiment_file
+
+    ran = load_experiment_file(TINY_FILE, ["protocol.finetune_every=1"]).config(task="can", seed=3, out=str(out))
+    assert file_from_results(out / "results.json")[0].config(out=str(out)) == ran
+    assert (out / "experiment.toml").read_text() == d["experiment_file"]
+    for name in ("base.pt", "base_full.pt", "copilot_1.pt", "copilot.pt"):
+        assert tomllib.loads(peek_checkpoint(out / "checkpoints" / name)["run_file"]) == tomllib.loads(d["experiment_file"])
     text = capsys.readouterr().out
     assert "2 (warmup)" in text and "Data collection time" in text
     # Where the episodes' wall time went: parts of each kind's wall time, a state run renders nothing.
@@ -404,47 +369,20 @@ def test_tiny_image_experiment_sees_both_cameras_and_no_object_state(tmp_path: P
     from policy.checkpoint import load_checkpoint
 
     out = tmp_path / "run"
-    argv = [
-        "experiment",
-        "--task",
-        "can",
-        "--warmup",
-        "2",
-        "--added",
-        "1",
-        "--rollouts",
-        "1",
-        "--seed",
-        "3",
-        "--out",
-        str(out),
-        "--workers",
-        "1",
-        "--train-steps",
-        "2",
-        "--finetune-steps",
-        "1",
-        "--control-hz",
-        "125",
-        "--record-hz",
-        "10",  # each recorded step renders both cameras: fewer of them keep the test short
-        "--stage-limits",
-        "1",
-        "1",
-        "--quiet",
-        "--operator",
-        "fast",
-        "--obs",
-        "image",
-        "--image-size",
-        "48",
-        "32",
-        "--backbone-width",
-        "8",
-        "--action-frame",
-        "relative",  # the opt-in action frame through the whole protocol, fine-tune included
-        *TINY,
-    ]
+    sets = {
+        "protocol.added": "1",
+        "protocol.rollouts": "1",
+        "protocol.obs": "image",
+        "train.steps": "2",
+        "finetune.steps": "1",
+        "rig.record_hz": "10",  # each recorded step renders both cameras: fewer of them keep the test short
+        "rig.stage_limits_s": "[1, 1]",
+        "rig.image_size": "[48, 32]",
+        "model.backbone_width": "8",
+        "model.action_frame": "relative",  # the opt-in action frame through the whole protocol, fine-tune included
+    }
+    argv = ["experiment", "run", TINY_FILE, "--task", "can", "--seed", "3", "--out", str(out), "--quiet"]
+    argv += [a for k, v in sets.items() for a in ("--set", f"{k}={v}")]
     assert main(argv) == 0
     res = json.loads((out / "results.json").read_text())
     assert res["obs"] == "image" and res["details"]["config"]["rig"]["object_state"] is False
@@ -493,7 +431,21 @@ def test_wall_profile_sums_each_kind_and_counts_a_shared_evaluation_once() -> No
 def test_alpha_study_command(tmp_path: Path) -> None:
     out = tmp_path / "alpha"
     assert (
-        main(["experiment", "alpha", "--out", str(out), "--trials", "1", "--control-hz", "125", "--quiet", "--operator", "fast"])
+        main(
+            [
+                "experiment",
+                "alpha",
+                "--out",
+                str(out),
+                "--trials",
+                "1",
+                "--set",
+                "rig.control_hz=125",
+                "--set",
+                "operator.profile=fast",
+                "--quiet",
+            ]
+        )
         == 0
     )
     res = json.loads((out / "alpha.json").read_text())
@@ -507,7 +459,7 @@ def test_alpha_study_command(tmp_path: Path) -> None:
 
 
 def test_experiment_without_a_task_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["experiment", "--quiet"]) == 2
+    assert main(["experiment", "run", TINY_FILE, "--quiet"]) == 2
     assert "--task" in capsys.readouterr().err
 
 

@@ -194,58 +194,10 @@ def test_progress_on_a_terminal_is_a_bar_not_lines() -> None:
 def test_tiny_recipe_study_logs_progress_to_a_file(tmp_path: Path) -> None:
     out = tmp_path / "study"
     log = tmp_path / "stderr.log"
-    argv = [
-        sys.executable,
-        "-m",
-        "copilot.cli",
-        "experiment",
-        "recipes",
-        "--operator",
-        "fast",
-        "--task",
-        "can",
-        "--warmup",
-        "2",
-        "--added",
-        "1",
-        "--rollouts",
-        "2",
-        "--seed",
-        "100",
-        "--out",
-        str(out),
-        "--workers",
-        "1",
-        "--train-steps",
-        "4",
-        "--finetune-steps",
-        "2",
-        "--control-hz",
-        "125",
-        "--stage-limits",
-        "2",
-        "2",
-        "--recipes",
-        "fixed,fixed+holdout-each",
-        "--d-model",
-        "16",
-        "--ff-dim",
-        "32",
-        "--enc-layers",
-        "1",
-        "--dec-layers",
-        "1",
-        "--cvae-layers",
-        "1",
-        "--heads",
-        "2",
-        "--latent-dim",
-        "4",
-        "--chunk",
-        "5",
-        "--batch-size",
-        "8",
-    ]
+    tiny = str(REPO / "tests" / "tiny_experiment.toml")
+    argv = [sys.executable, "-m", "copilot.cli", "experiment", "recipes", tiny, "--task", "can", "--seed", "100"]
+    argv += ["--out", str(out), "--set", "protocol.added=1"]
+    argv += ["--recipes", "fixed,fixed+holdout-each"]
     env = os.environ | {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     with log.open("w") as err:
         proc = subprocess.run(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=err, text=True, timeout=600, env=env)
@@ -290,16 +242,16 @@ def test_tiny_recipe_study_logs_progress_to_a_file(tmp_path: Path) -> None:
 
 
 def test_copilot_experiment_fine_tunes_with_the_frozen_recipe_unless_told_otherwise() -> None:
-    from copilot.cli import build_parser
-    from sim.cli import _recipe
     from sim.experiment import FROZEN_RECIPE
+    from sim.experiment.files import load_experiment_file
 
-    def recipe(*flags: str) -> tuple[str, bool]:
-        return _recipe(build_parser().parse_args(["experiment", "--task", "can", *flags]))
+    def recipe(*sets: str) -> tuple[str, bool]:
+        train = load_experiment_file(REPO / "experiments" / "protocol.toml", sets).config(task="can", seed=0).train
+        return train.clip_share_mode, train.holdout_check
 
     assert FROZEN_RECIPE == "fixed+holdout"
     assert RECIPES[FROZEN_RECIPE] == {"clip_share_mode": "fixed", "holdout_check": True, "holdout_rule": "pooled"}
     assert recipe() == ("fixed", True)
-    assert recipe("--no-holdout-check") == ("fixed", False)
-    assert recipe("--clip-share-mode", "proportional") == ("proportional", True)
-    assert recipe("--clip-share-mode", "loss_weight", "--no-holdout-check") == ("loss_weight", False)
+    assert recipe("finetune.holdout_check=false") == ("fixed", False)
+    assert recipe("finetune.clip_share_mode=proportional") == ("proportional", True)
+    assert recipe("finetune.clip_share_mode=loss_weight", "finetune.holdout_check=false") == ("loss_weight", False)

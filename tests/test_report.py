@@ -304,14 +304,20 @@ def test_png_without_matplotlib_names_the_extra(tmp_path: Path, monkeypatch: pyt
 
 def test_experiment_command_line_keeps_its_forms(tmp_path: Path) -> None:
     p = build_parser()
-    a = p.parse_args(["experiment", "--task", "can", "--seed", "2"])
-    assert (a.study, a.dir, a.task, a.seed, a.json, a.png, a.interval) == (None, None, "can", 2, False, None, None)
+    a = p.parse_args(["experiment", "run", "experiments/protocol.toml", "--task", "can", "--seed", "2"])
+    assert (a.study, a.file, a.task, a.seed) == ("run", "experiments/protocol.toml", "can", 2)
     a = p.parse_args(["experiment", "alpha", "--trials", "3"])
-    assert (a.study, a.dir, a.trials) == ("alpha", None, 3)
+    assert (a.study, a.file, a.trials) == ("alpha", None, 3)
     a = p.parse_args(["experiment", "report", "results/", "--json", "--png", "f.png"])
-    assert (a.study, a.dir, a.json, a.png) == ("report", "results/", True, "f.png")
-    # Misuse is a configuration error (exit 2), not a silent experiment run.
-    assert main(["experiment", "report"]) == 2
-    assert main(["experiment", "alpha", str(tmp_path)]) == 2
-    assert main(["experiment", "--task", "can", "--json"]) == 2
-    assert main(["experiment", "report", str(tmp_path), "--task", "can"]) == 2
+    assert (a.study, a.dir, a.json, a.png, a.interval) == ("report", "results/", True, "f.png", "bootstrap")
+    # Misuse is refused (exit 2), not a silent experiment run: an option of another subcommand
+    # does not exist here.
+    for argv in (
+        ["experiment", "report"],
+        ["experiment", "--task", "can", "--json"],
+        ["experiment", "report", "r", "--task", "can"],
+    ):
+        with pytest.raises(SystemExit) as stop:
+            main(argv)
+        assert stop.value.code == 2, argv
+    assert main(["experiment", "alpha", str(tmp_path)]) == 2  # a folder is not an experiment file

@@ -20,22 +20,22 @@ from policy.train import TrainConfig, _Sampler, finetune, train
 
 TINY = dict(d_model=32, heads=2, ff_dim=64, enc_layers=1, dec_layers=1, cvae_layers=1, latent_dim=4, chunk=5, dropout=0.0)
 TINY_ARGS = [
-    "--d-model",
-    "32",
-    "--heads",
-    "2",
-    "--ff-dim",
-    "64",
-    "--enc-layers",
-    "1",
-    "--dec-layers",
-    "1",
-    "--cvae-layers",
-    "1",
-    "--latent-dim",
-    "4",
-    "--chunk",
-    "5",
+    "--set",
+    "model.d_model=32",
+    "--set",
+    "model.heads=2",
+    "--set",
+    "model.ff_dim=64",
+    "--set",
+    "model.enc_layers=1",
+    "--set",
+    "model.dec_layers=1",
+    "--set",
+    "model.cvae_layers=1",
+    "--set",
+    "model.latent_dim=4",
+    "--set",
+    "model.chunk=5",
 ]
 
 
@@ -143,8 +143,8 @@ def test_cli_train_and_finetune(tmp_path: Path, capsys: pytest.CaptureFixture[st
                 "8",
                 "--threads",
                 "1",
-                "--intervention-share",
-                "0.3",
+                "--set",
+                "finetune.intervention_share=0.3",
                 "--no-progress",
                 "--json",
             ]
@@ -155,6 +155,37 @@ def test_cli_train_and_finetune(tmp_path: Path, capsys: pytest.CaptureFixture[st
     capsys.readouterr()
     assert main(["train", "--data", str(tmp_path / "none"), "--out", str(out), "--no-progress"]) == 2
     assert "no such file or directory" in capsys.readouterr().err
+
+
+def test_cli_train_and_finetune_read_the_model_and_training_sections_of_a_file(tmp_path: Path) -> None:
+    """``--config FILE``: its [model] and [train] (or [finetune]) sections, --set and the flags over
+    them; the checkpoint keeps the resolved file. An experiment file serves as well."""
+    import tomllib
+
+    write_synthetic_dataset(tmp_path / "d", demos=2, clips=1, steps=20, joints=2, extra_dim=0)
+    run = tmp_path / "run.toml"
+    run.write_text(
+        "[model]\nd_model = 32\nheads = 2\nff_dim = 64\nenc_layers = 1\ndec_layers = 1\ncvae_layers = 1\n"
+        "latent_dim = 4\nchunk = 5\n[train]\nsteps = 3\nbatch_size = 8\nthreads = 1\nkl_weight = 2.5\n"
+        "[protocol]\nwarmup = 3  # not the training's: not read\n"
+    )
+    out = tmp_path / "p.safetensors"
+    argv = ["train", "--data", str(tmp_path / "d"), "--out", str(out), "--config", str(run), "--no-progress"]
+    assert main([*argv, "--set", "train.lr=2e-4"]) == 0
+    ck = load_checkpoint(out)
+    assert (ck.config.d_model, ck.config.chunk, ck.step) == (32, 5, 3)
+    assert ck.meta["train"]["kl_weight"] == 2.5 and ck.meta["train"]["lr"] == 2e-4
+    resolved = tomllib.loads(ck.meta["run_file"])
+    assert resolved["model"]["d_model"] == 32 and resolved["model"]["dropout"] == 0.1  # every size
+    assert resolved["train"]["steps"] == 3 and resolved["train"]["lr"] == 2e-4 and resolved["train"]["kl_weight"] == 2.5
+    assert main([*argv, "--steps", "2"]) == 0 and load_checkpoint(out).step == 2  # the flag over the file
+    protocol = Path(__file__).resolve().parents[1] / "experiments" / "protocol.toml"
+    ft = tmp_path / "ft.safetensors"
+    argv = ["finetune", "--policy", str(out), "--data", str(tmp_path / "d"), "--out", str(ft), "--config", str(protocol)]
+    assert main([*argv, "--steps", "2", "--batch-size", "8", "--threads", "1", "--no-progress"]) == 0
+    meta = load_checkpoint(ft).meta
+    assert meta["train"]["lr"] == 1e-4 and meta["train"]["steps"] == 2 and meta["train"]["keep_best"] is True
+    assert "holdout_check" not in meta["run_file"] and "[model]" not in meta["run_file"]  # the experiment's own keys
 
 
 def test_progress_bar_and_callback_report_loss_and_throughput(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -264,12 +295,12 @@ def test_backbone_lr_is_the_heads_for_a_random_resnet_and_1e5_for_pretrained_wei
                 "1",
                 "--batch-size",
                 "4",
-                "--val-fraction",
-                "0",
+                "--set",
+                "train.val_fraction=0",
                 "--threads",
                 "1",
-                "--backbone-lr",
-                "3e-5",
+                "--set",
+                "train.lr_backbone=3e-5",
                 "--no-progress",
                 "--json",
             ]
@@ -299,7 +330,7 @@ def test_relative_action_frame_trains_on_chunks_minus_the_joints_and_predicts_jo
 
     out = tmp_path / "rel.safetensors"
     cli = ["train", "--data", str(tmp_path / "d"), "--out", str(out), "--steps", "5", "--batch-size", "8", "--threads", "1"]
-    assert main([*cli, "--no-progress", "--action-frame", "relative", *TINY_ARGS]) == 0
+    assert main([*cli, "--no-progress", "--set", "model.action_frame=relative", *TINY_ARGS]) == 0
     policy = load_policy(out)
     assert policy.checkpoint.config.action_frame == "relative"
     state = eps[0].state[7].astype(np.float64)

@@ -113,8 +113,13 @@ async def _align_trial(rig: Rig, cfg: AlphaConfig, alpha: float, seed: int) -> d
     return {"t": a[:, 0], "x": a[:, 1], "y": a[:, 2], "z": a[:, 3], "target": target["p"]}
 
 
-def run_alpha_study(cfg: AlphaConfig, *, progress: bool = True, echo: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Alignment to the Hanoi pole under each alpha; writes ``alpha.json`` and ``alpha.png``."""
+def run_alpha_study(
+    cfg: AlphaConfig, *, progress: bool = True, echo: Callable[[str], None] | None = None, source: str = ""
+) -> dict[str, Any]:
+    """Alignment to the Hanoi pole under each alpha; writes ``alpha.json`` (with the resolved
+    file of the study, ``experiment_file``; ``source``: the file it came from) and ``alpha.png``."""
+    from sim.experiment.files import alpha_resolved_text
+
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     runs: dict[float, list[dict[str, Any]]] = {a: [] for a in cfg.alphas}
@@ -137,6 +142,7 @@ def run_alpha_study(cfg: AlphaConfig, *, progress: bool = True, echo: Callable[[
         "seed": cfg.seed,
         "window_s": cfg.window_s,
         "per_alpha": {},
+        "experiment_file": alpha_resolved_text(cfg, source=source),
     }
     for alpha, trs in runs.items():
         lat, fwd, arrive = [], [], []

@@ -29,13 +29,22 @@ def _init_worker() -> None:
 
 
 def _train_job(
-    data: list[str], out: str, steps: int, settings: TrainSettings, seed: int, sizes: dict[str, Any], init: str | None
+    data: list[str],
+    out: str,
+    steps: int,
+    settings: TrainSettings,
+    seed: int,
+    sizes: dict[str, Any],
+    init: str | None,
+    run_file: str = "",
 ) -> dict[str, Any]:
+    """One training (``init``: a fine-tune of that checkpoint); ``run_file``: the experiment's
+    resolved file, which the checkpoint keeps."""
     from policy.train import train
 
     t0 = time.perf_counter()
     cfg = settings.config(steps=steps, seed=seed, finetune=init is not None)
-    r = train(data, out, cfg=cfg, sizes=None if init else sizes, init=init)
+    r = train(data, out, cfg=cfg, sizes=None if init else sizes, init=init, run_file=run_file)
     return {
         "path": str(r.path),
         "steps": r.steps,
@@ -162,10 +171,18 @@ class _Jobs:
             self.pool = None
 
 
+def run_file(cfg: ExperimentConfig) -> str:
+    """The experiment's resolved file, for the checkpoints its trainings write."""
+    from sim.experiment.files import resolved_text
+
+    return resolved_text(cfg)
+
+
 def train_from_scratch(jobs: _Jobs, folders: list[Path], out: Path, cfg: ExperimentConfig, sizes: dict[str, Any]) -> Future:
     """Train a base policy on ``folders`` with the run's budget and seed, in a worker: the
     future of :func:`_train_job`'s figures."""
-    return jobs.submit(_train_job, [str(f) for f in folders], str(out), cfg.train.steps, cfg.train, cfg.seed, sizes, None)
+    folders_ = [str(f) for f in folders]
+    return jobs.submit(_train_job, folders_, str(out), cfg.train.steps, cfg.train, cfg.seed, sizes, None, run_file(cfg))
 
 
 def finetune_job(
@@ -182,6 +199,7 @@ def finetune_job(
         cfg.seed + count,
         {},
         start,
+        run_file(cfg),
     ).result()
     if cfg.train.holdout_check:
         deployed, verdict = _holdout_verdict(last, start, cfg.train.holdout_rule)

@@ -19,7 +19,16 @@ from copilot.errors import ConfigError, CopilotError
 from copilot.jsonio import write_json
 from sim.experiment.config import ExperimentConfig, episode_seed
 from sim.experiment.episodes import EpisodeResult, _remove, collect_demo, run_rollout
-from sim.experiment.jobs import _act_policy, _copilot_job, _eval_job, _Jobs, _train_job, finetune_job, train_from_scratch
+from sim.experiment.jobs import (
+    _act_policy,
+    _copilot_job,
+    _eval_job,
+    _Jobs,
+    _train_job,
+    finetune_job,
+    run_file,
+    train_from_scratch,
+)
 from sim.experiment.rig import Rig
 from sim.experiment.tables import format_tables
 from sim.progress import Progress
@@ -71,15 +80,25 @@ def refuse_old_recordings(out: Path) -> None:
         )
 
 
-def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callable[[str], None] | None = None) -> dict[str, Any]:
+def run_experiment(
+    cfg: ExperimentConfig, *, progress: bool = True, echo: Callable[[str], None] | None = None, source: str = ""
+) -> dict[str, Any]:
     """Run the whole protocol; writes ``<out>/results.json`` and returns what it holds.
+
+    The results carry the run's resolved file (``details.experiment_file``, also written to
+    ``<out>/experiment.toml``; ``source``: the file it was resolved from, for its header), which
+    ``copilot experiment run results.json --rerun`` runs again.
 
     Raises:
         ConfigError: ``out`` holds an earlier run's recordings (before any work).
     """
+    from sim.experiment.files import resolved_text
+
     out = Path(cfg.out)
     refuse_old_recordings(out)
     out.mkdir(parents=True, exist_ok=True)
+    resolved = resolved_text(cfg, source=source)
+    (out / "experiment.toml").write_text(resolved)
     data = out / "data"
     ckpt = out / "checkpoints"
     ckpt.mkdir(parents=True, exist_ok=True)
@@ -167,6 +186,7 @@ def run_experiment(cfg: ExperimentConfig, *, progress: bool = True, echo: Callab
             "decided": decided_counts(_distinct(evals)),
             "profile": wall_profile({"demo": warm + added, "copilot": copilot_res, "eval": _distinct(evals)}),
             "config": _plain(asdict(cfg)),
+            "experiment_file": resolved,
         },
     }
     write_json(out / "results.json", _plain(results))
@@ -392,6 +412,7 @@ def _copilot_rollouts_redeploying(
                     cfg.seed + count,
                     {},
                     current,
+                    run_file(cfg),
                 ).result()
                 current = last["path"]
                 policy.close()

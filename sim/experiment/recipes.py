@@ -49,7 +49,12 @@ def recipe_settings(train: TrainSettings, name: str) -> TrainSettings:
 
 
 def run_recipe_study(
-    cfg: ExperimentConfig, recipes: Sequence[str] = tuple(RECIPES), *, progress: bool = True, reuse: bool = False
+    cfg: ExperimentConfig,
+    recipes: Sequence[str] = tuple(RECIPES),
+    *,
+    progress: bool = True,
+    reuse: bool = False,
+    source: str = "",
 ) -> dict[str, Any]:
     """Compare fine-tune recipes on the same clips (meant for development seeds only).
 
@@ -63,7 +68,12 @@ def run_recipe_study(
     clips, base policy and base evaluation are kept, only ``recipes`` are fine-tuned and
     evaluated (each a fine-tune of the same base policy on the same clips, as the study's own),
     and merged into its ``recipes.json``, with what was added when in ``"recipes_added"``.
+
+    ``recipes.json`` carries the study's resolved file (``experiment_file``; ``source``: the file
+    it was resolved from), which ``copilot experiment recipes recipes.json --rerun`` runs again.
     """
+    from sim.experiment.files import resolved_text
+
     if cfg.finetune_every:
         raise ConfigError("the recipe study compares final fine-tunes: it needs finetune_every = 0")
     unknown = [r for r in recipes if r not in RECIPES]
@@ -73,7 +83,7 @@ def run_recipe_study(
     data, ckpt = out / "data", out / "checkpoints"
     prior = _prior_study(cfg) if reuse else None
     if prior is not None:
-        return _add_recipes(cfg, prior, recipes, progress)
+        return _add_recipes(cfg, prior, recipes, progress, resolved_text(cfg, source=source, recipes=recipes))
     refuse_old_recordings(out)
     ckpt.mkdir(parents=True, exist_ok=True)
     rig = Rig(cfg.task, cfg.rig)
@@ -113,6 +123,7 @@ def run_recipe_study(
         "base_warmup": _scores(evals["base_warmup"]),
         "recipes": {n: _recipe_scores(evals[n], fts[n]) for n in recipes},
         "seconds": round(time.perf_counter() - t_start, 1),
+        "experiment_file": resolved_text(cfg, source=source, recipes=recipes),
     }
     write_json(out / "recipes.json", _plain(result))
     return result
@@ -144,7 +155,9 @@ def _prior_study(cfg: ExperimentConfig) -> dict[str, Any]:
     return prior
 
 
-def _add_recipes(cfg: ExperimentConfig, prior: dict[str, Any], recipes: Sequence[str], progress: bool) -> dict[str, Any]:
+def _add_recipes(
+    cfg: ExperimentConfig, prior: dict[str, Any], recipes: Sequence[str], progress: bool, resolved: str
+) -> dict[str, Any]:
     """Fine-tune and evaluate ``recipes`` on a finished study's clips; merge them into it."""
     out = Path(cfg.out)
     base = str(out / "checkpoints" / "base.pt")
@@ -166,7 +179,10 @@ def _add_recipes(cfg: ExperimentConfig, prior: dict[str, Any], recipes: Sequence
     seconds = round(time.perf_counter() - t_start, 1)
     result = prior | {
         "recipes": prior["recipes"] | {n: _recipe_scores(evals[n], fts[n]) for n in recipes},
-        "recipes_added": [*prior.get("recipes_added", []), {"recipes": list(recipes), **provenance(), "seconds": seconds}],
+        "recipes_added": [
+            *prior.get("recipes_added", []),
+            {"recipes": list(recipes), **provenance(), "seconds": seconds, "experiment_file": resolved},
+        ],
     }
     write_json(out / "recipes.json", _plain(result))
     return result
