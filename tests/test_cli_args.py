@@ -171,8 +171,6 @@ def test_every_option_says_its_default() -> None:
 
     missing = []
     for name, action, parser in walk(build_parser(), "copilot"):
-        if name.startswith("copilot experiment"):
-            continue  # the experiment's options are its own engineer's
         text = parser.formatter_class(parser.prog)._get_help_string(action) % {"default": action.default}
         if "default" not in text:
             missing.append(f"{name} {action.option_strings[0]}")
