@@ -495,6 +495,22 @@ def test_robomimic_export_loads_with_sequence_datasets_defaults(recording: Path,
     assert small.stat().st_size < 0.7 * out.stat().st_size
 
 
+def _strict(name: str) -> None:
+    raise AssertionError(f"{name} is not JSON")
+
+
+def test_the_exports_json_is_strict(recording: Path, lerobot: Path, tmp_path: Path) -> None:
+    """Issue 35: robomimic's env_args and LeRobot's meta files parse with any JSON parser (no NaN,
+    no Infinity), whatever the recording holds (the policy's proposals are NaN where it had none)."""
+    out = tmp_path / "rm.hdf5"
+    assert main(["dataset", "export", str(recording), "--format", "robomimic", str(out), "--no-next-obs"]) == 0
+    with h5py.File(out) as f:
+        env = json.loads(f["data"].attrs["env_args"], parse_constant=_strict)
+    assert env["type"] == 0 and env["env_kwargs"]["cameras"] == list(CAMERAS)
+    for name in ("info.json", "stats.json"):
+        json.loads((lerobot / "meta" / name).read_text(), parse_constant=_strict)
+
+
 def test_robomimic_export_loads_in_robomimic_when_installed(recording: Path, tmp_path: Path) -> None:
     rm_dataset = pytest.importorskip("robomimic.utils.dataset")  # not a dependency: skipped unless installed
     obs_utils = pytest.importorskip("robomimic.utils.obs_utils")

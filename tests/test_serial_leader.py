@@ -103,6 +103,21 @@ def test_calibration_file_round_trip_and_clear_errors(tmp_path: Path) -> None:
         load_calibration(tmp_path / "bad.json")
 
 
+def test_calibration_files_are_strict_json_both_ways(tmp_path: Path) -> None:
+    """Issue 35: what copilot writes parses with any JSON parser, and a file with NaN is refused."""
+
+    def strict(name: str) -> None:
+        raise AssertionError(f"{name} in the calibration file")
+
+    cal = dataclasses.replace(calibration(), mag_reference=(20.0, 1.0, -40.0))
+    path = save_calibration(cal, tmp_path / "leader.json")
+    doc = json.loads(path.read_text(), parse_constant=strict)
+    doc["gravity"] = [float("nan"), 0.0, 9.81]
+    (tmp_path / "nan.json").write_text(json.dumps(doc))  # Python's json writes NaN unless told not to
+    with pytest.raises(CalibrationError, match="not a readable calibration file: NaN is not JSON"):
+        load_calibration(tmp_path / "nan.json")
+
+
 def test_calibration_waits_for_the_button_and_times_out_without_it() -> None:
     hand = StillHand()
     with emulator(hand) as emu:

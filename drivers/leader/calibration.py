@@ -238,6 +238,10 @@ def save_calibration(cal: Calibration, path: str | os.PathLike[str]) -> Path:
     return p
 
 
+def _not_json(name: str) -> Any:
+    raise ValueError(f"{name} is not JSON (strict JSON has no NaN or Infinity)")
+
+
 def _tuples(v: Any) -> Any:
     return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
 
@@ -254,10 +258,12 @@ def load_calibration(path: str | os.PathLike[str], *, joints: int | None = None,
         )
     p = Path(path)
     try:
-        doc = json.loads(p.read_text())
+        # Strict JSON, as copilot writes it: NaN or Infinity (which Python's json would take) is
+        # not a calibration any other tool could read, nor one to trust.
+        doc = json.loads(p.read_text(), parse_constant=_not_json)
     except FileNotFoundError as err:
         raise CalibrationError(f"{p}: no such calibration file; record one with `copilot calibrate leader`") from err
-    except (OSError, json.JSONDecodeError) as err:
+    except (OSError, ValueError) as err:  # json.JSONDecodeError is a ValueError
         raise CalibrationError(f"{p}: not a readable calibration file: {err}") from err
     if not isinstance(doc, dict) or doc.get("format") != CALIBRATION_FORMAT:
         raise CalibrationError(f"{p}: not a leader calibration (format {CALIBRATION_FORMAT!r} expected)")
