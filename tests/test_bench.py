@@ -84,3 +84,19 @@ def test_bench_leader_json_accounts_for_the_driver_where_its_reader_runs(capsys:
 def test_console_script_runs() -> None:
     proc = subprocess.run([sys.executable, "-m", "copilot.cli", "--help"], capture_output=True, text=True, check=True)
     assert "bench" in proc.stdout
+
+
+def test_bench_soak_reports_memory_descriptors_and_p99_per_minute() -> None:
+    """Issue 35: a soak in one process, the recorded scenario once per (here short) minute."""
+    from copilot.app.bench_record import SOAK_TARGETS, run_soak
+
+    said: list[str] = []
+    out = run_soak(2, minute_s=2.5, progress=said.append)
+    assert [r["minute"] for r in out["per_minute"]] == [1, 2] and len(said) == 2
+    for row in out["per_minute"]:
+        assert row["rss_mb"] > 50 and row["fds"] > 3 and row["steps_recorded"] > 0 and row["recording_error"] == ""
+        assert 0.0 <= row["missing_frames_pct"] <= 100.0 and row["period_ms_p99"] > 0
+    s = out["summary"]
+    assert s["fd_growth_after_first"] == out["per_minute"][1]["fds"] - out["per_minute"][0]["fds"]
+    assert set(out["meets"]) == {"rss_growth", "fd_growth", "dropped", "p99_change"} and out["targets"] == SOAK_TARGETS
+    json.dumps(out, allow_nan=False)

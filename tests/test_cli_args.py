@@ -37,6 +37,8 @@ BAD: list[tuple[str, int, str]] = [
     ("bench record --duration -1", 2, "--duration"),
     ("bench record --noise 300", 2, "--noise"),
     ("bench record --cameras -1", 2, "--cameras"),
+    ("bench record --load -1", 2, "--load"),
+    ("bench soak --minutes 0", 2, "--minutes"),
     ("bench policy --train-steps 0", 2, "--train-steps"),
     ("bench policy --loop-duration inf", 2, "'inf'"),
     ("bench tui --rounds 0", 2, "--rounds"),

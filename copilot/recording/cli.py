@@ -1,4 +1,4 @@
-"""``copilot dataset info|verify|export|view|plot`` and ``copilot bench record``.
+"""``copilot dataset info|verify|export|view|plot``, ``copilot bench record`` and ``copilot bench soak``.
 
 ``register`` only declares parsers (it runs on every ``copilot`` invocation); each command imports
 what it needs when it runs.
@@ -402,6 +402,11 @@ def _read_back(root: Path) -> dict[str, Any]:
 
 
 def _bench_record(args: argparse.Namespace) -> int:
+    if args.load is not None:
+        from copilot.app.bench_record import run_record_load_bench
+
+        _emit(run_record_load_bench(args.duration, load=args.load), args.json)
+        return 0
     result = run_record_bench(
         args.duration,
         cycles=args.cycles,
@@ -433,11 +438,34 @@ def _add_bench(bench: argparse._SubParsersAction[Parser]) -> None:
     p.add_argument("--rate", type=positive_float, default=30.0, help="recording rate [Hz]")
     p.add_argument("--noise", type=int_range(0, 255), default=8, help="pixel noise of the generated images [0..255]")
     p.add_argument("--dir", default=None, help="keep the demo files here (default: a temporary directory)")
+    p.add_argument(
+        "--load",
+        type=non_negative_int,
+        default=None,
+        metavar="N",
+        help="instead: the recorded scripted scenario (both MuJoCo cameras) for --duration, quiet and then beside N "
+        "CPU hogs, with the targets (>= 995 Hz, p99 <= 1.3 ms, tracking p99 <= 3 mm, missing frames <= 1 %%) "
+        "(default: the alternating segments)",
+    )
     p.add_argument("--json", action="store_true", help="print compact JSON on one line")
     p.set_defaults(func=_bench_record)
 
+    s = bench.add_parser(
+        "soak", help="the recorded scenario for N minutes: memory, descriptors, drops, missing frames, p99 per minute"
+    )
+    s.add_argument("--minutes", type=positive_int, default=30, help="minutes of soak, one recorded scenario each (default: 30)")
+    s.add_argument("--json", action="store_true", help="print compact JSON on one line")
+    s.set_defaults(func=_bench_soak)
+
+
+def _bench_soak(args: argparse.Namespace) -> int:
+    from copilot.app.bench_record import run_soak
+
+    _emit(run_soak(args.minutes, progress=lambda line: print(line, file=sys.stderr)), args.json)
+    return 0
+
 
 def register(sub: argparse._SubParsersAction[Parser], bench: argparse._SubParsersAction[Parser]) -> None:
-    """Add ``dataset`` to the top-level commands and ``record`` to ``bench``."""
+    """Add ``dataset`` to the top-level commands and ``record`` and ``soak`` to ``bench``."""
     _add_dataset(sub)
     _add_bench(bench)
