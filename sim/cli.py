@@ -117,7 +117,7 @@ def _alpha(args: argparse.Namespace) -> int:
         f = load_experiment_file(args.file, args.set or ())
     else:  # the rig's defaults with the human operator, as the study was run
         f = from_doc({"operator": {"profile": "human"}}, "(no file)", args.set or ())
-    rig = f.config(task=f.tasks[0], seed=f.seeds[0]).rig
+    rig = f.config(task=f.tasks[0], seed=f.any_seed).rig
     cfg = AlphaConfig(rig=rig, out=_out(args, "runs/alpha"), **f.alpha_table())
     given = {k: v for k, v in (("trials", args.trials), ("seed", args.seed)) if v is not None}
     cfg = replace(cfg, **given)

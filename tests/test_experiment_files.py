@@ -82,6 +82,16 @@ def test_a_seed_or_task_the_file_is_not_for_is_refused_naming_its_list() -> None
     assert load_experiment_file(PROTOCOL, ["protocol.seeds=[100]"]).config(task="can").seed == 100
 
 
+def test_a_file_that_names_no_seeds_takes_any_but_needs_one(tmp_path: Path) -> None:
+    """No default seed: a file without [protocol] seeds never runs an evaluation seed unasked."""
+    (tmp_path / "e.toml").write_text('[protocol]\ntasks = ["can"]\nwarmup = 3\n')
+    f = load_experiment_file(tmp_path / "e.toml")
+    with pytest.raises(ConfigError, match="--seed: .*e.toml lists no \\[protocol\\] seeds: name one with --seed"):
+        f.config()
+    cfg = f.config(seed=150)
+    assert (cfg.task, cfg.seed, cfg.warmup, cfg.out) == ("can", 150, 3, "runs/experiment-can-150")
+
+
 # ----------------------------------------------------------------------- the resolved file
 @pytest.mark.parametrize(
     "sets",

@@ -96,7 +96,7 @@ class ExperimentFile:
         source: where it was read from (for messages and the resolved file's header).
         doc: the parsed sections.
         tasks: the tasks it is for.
-        seeds: the seeds it is for.
+        seeds: the seeds it is for (empty: it names none, and ``--seed`` must).
     """
 
     source: str
@@ -115,6 +115,10 @@ class ExperimentFile:
 
     def _pick(self, option: str, key: str, value: Any, allowed: tuple[Any, ...]) -> Any:
         listed = ", ".join(map(str, allowed))
+        if not allowed:  # the file names none: the command line must
+            if value is None:
+                raise ConfigError(f"{option}: {self.source} lists no [protocol] {key}: name one with {option}")
+            return value
         if value is None:
             if len(allowed) != 1:
                 raise ConfigError(f"{option}: {self.source} is for {key} {listed}: name one with {option}")
@@ -125,6 +129,11 @@ class ExperimentFile:
                 f"another file, or --set protocol.{key}=[{value}]"
             )
         return value
+
+    @property
+    def any_seed(self) -> int:
+        """A seed the file is for (its first; 0 where it names none): for what does not depend on it."""
+        return self.seeds[0] if self.seeds else 0
 
     def recipes(self) -> tuple[str, ...] | None:
         """The [recipes] section's names (None: the section names none)."""
@@ -160,17 +169,19 @@ def from_doc(doc: Mapping[str, Any], source: str, sets: Sequence[str] = ()) -> E
     for t in tasks:
         if t not in TASKS:
             raise ConfigError(f"{source}: [protocol] tasks: unknown task {t!r}; known: {', '.join(TASKS)}")
-    seeds = _list(proto, "seeds", int, source, default=[0])
+    seeds = _list(proto, "seeds", int, source, default=None)
     if any(s < 0 for s in seeds):
         raise ConfigError(f"{source}: [protocol] seeds: must be integers >= 0, got {seeds!r}")
     f = ExperimentFile(source=source, doc=dict(doc), tasks=tuple(tasks), seeds=tuple(seeds))
-    _build(f.doc, source, task=f.tasks[0], seed=f.seeds[0], out="runs/experiment")  # every section checked now
+    _build(f.doc, source, task=f.tasks[0], seed=f.any_seed, out="runs/experiment")  # every section checked now
     _check_recipes(doc.get("recipes", {}), source)
     _alpha_kwargs(doc.get("alpha", {}), source)
     return f
 
 
-def _list(table: Mapping[str, Any], key: str, kind: type, source: str, default: list[Any]) -> list[Any]:
+def _list(table: Mapping[str, Any], key: str, kind: type, source: str, default: list[Any] | None) -> list[Any]:
+    if key not in table and default is None:
+        return []
     v = table.get(key, default)
     ok = isinstance(v, list) and v and all(isinstance(x, kind) and not isinstance(x, bool) for x in v)
     if not ok:
