@@ -34,7 +34,7 @@ def _file(args: argparse.Namespace) -> Any:
 
     rerun = getattr(args, "rerun", False)
     if rerun:
-        given = [o for o, v in (("--task", args.task), ("--seed", args.seed), ("--set", args.set)) if v]
+        given = [o for o, v in (("--task", args.task), ("--seed", args.seed), ("--set", args.set)) if v is not None]
         if given:
             raise ConfigError(f"--rerun runs what {args.file} records: drop {', '.join(given)}")
         return file_from_results(args.file)[0]

@@ -155,6 +155,8 @@ def test_rerun_refuses_what_would_change_the_run_and_a_results_file_needs_rerun(
     results = str(REPO / "results" / "can" / "seed0" / "results.json")
     assert _call(["experiment", "run", results, "--rerun", "--task", "square", "--show"]) == 2
     assert "--rerun runs what" in capsys.readouterr().err
+    assert _call(["experiment", "run", results, "--rerun", "--seed", "0", "--show"]) == 2  # even the seed it ran
+    assert "drop --seed" in capsys.readouterr().err
     assert _call(["experiment", "run", results, "--show"]) == 2
     assert "add --rerun" in capsys.readouterr().err
 
