@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib
+import os
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -106,6 +107,8 @@ def _run(args: argparse.Namespace) -> int:
                 scenario=scenario,
                 log=log,
                 record=args.record,
+                task=args.task,
+                demos=args.demos,
                 leader_options=leader_options,
                 follower_options=follower_options,
                 commands=sys.stdin if commands == "stdin" else None,
@@ -146,10 +149,10 @@ def _run_config(args: argparse.Namespace) -> Any:
             cfg = dataclasses.replace(cfg, follower=dataclasses.replace(cfg.follower, driver="mujoco"))
     if args.leader:
         cfg = dataclasses.replace(cfg, leader=dataclasses.replace(cfg.leader, driver=args.leader))
-    if args.policy:
+    if args.policy or args.task:
         from copilot.app.session import session_config
 
-        cfg = session_config(cfg, policy=args.policy)
+        cfg = session_config(cfg, policy=args.policy, task=args.task)
     return cfg
 
 
@@ -161,6 +164,9 @@ def _run_summary(stats: dict[str, Any]) -> None:
         f"{counted(len(stats['holds']), 'hold')}",
         file=sys.stderr,
     )
+    holds = [h for h in stats["holds"] if h["reason"] != "shutdown"]
+    if holds:  # each HOLD but the final one, with its reason (a fault's, the operator's)
+        print("holds: " + "; ".join(f"{h['t_s']:.2f} s {h['reason']}" for h in holds), file=sys.stderr)
     p = stats["policy"]
     if p["errors"] or _policy_never_acted(stats):
         print(
@@ -269,6 +275,23 @@ def _add_run(sub: argparse._SubParsersAction[Parser]) -> None:
         help="an ACT policy from this checkpoint (.safetensors, from copilot train or copilot experiment; "
         "default: the config's [policy], else replay)",
     )
+    from sim.tasks import TASKS  # the names only; a task's module is imported when it is made
+
+    run.add_argument(
+        "--task",
+        choices=tuple(TASKS),
+        default=None,
+        help="put a task's objects on the table (the experiment's scene; its scripted operator plays the person; "
+        "default: the empty table)",
+    )
+    run.add_argument(
+        "--demos",
+        type=non_negative_int,
+        default=0,
+        metavar="N",
+        help="with --task and --record: the scripted operator records N demonstrations, a new layout each, "
+        "then the run ends (default: 0, the scenario)",
+    )
     run.add_argument(
         "--leader",
         default=None,
@@ -280,7 +303,9 @@ def _add_run(sub: argparse._SubParsersAction[Parser]) -> None:
         "--leader-faults",
         default=None,
         metavar="PROFILE",
-        help="faults of the emulated leader: noisy (bit flips, garbage) or disconnect (port away at 5 s for 2 s; default: none)",
+        help="faults of the emulated leader: noisy (bit flips, garbage) or disconnect (the port goes away for 2 s, 5 s after "
+        "the emulator starts: earlier on the run's clock, which starts once the devices connect; the controller "
+        "holds; default: none)",
     )
     run.set_defaults(func=_run)
 
@@ -379,6 +404,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             except CopilotError as err:
                 print(f"copilot: error: {err}", file=sys.stderr)
                 code = 2
+            except BrokenPipeError:
+                # The reader of stdout went away (``copilot dataset info ... | head -1``): that
+                # is the reader's choice, not an error. Point stdout at /dev/null so that the
+                # interpreter's final flush does not fail again.
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+                code = 0
             return SHUTDOWN.exit_code(code)
         except Interrupted as stop:
             # A command that cannot stop gracefully (training, an export) was interrupted: its

@@ -429,6 +429,8 @@ class TuiKeys:
         quit: quit safely (asks first while a recording is open).
         camera: the camera panel: the next camera, then hidden (``tui.view``).
         plots: the plot panel: plots or the same figures as numbers.
+        reset: with a task on the table (``copilot tui --task``): HOLD, and the objects at the
+            next layout.
     """
 
     toggle: str = "space"
@@ -442,6 +444,7 @@ class TuiKeys:
     quit: str = "q"
     camera: str = "c"
     plots: str = "p"
+    reset: str = "n"
 
     def __post_init__(self) -> None:
         seen: dict[str, str] = {}

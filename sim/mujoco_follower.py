@@ -309,6 +309,20 @@ class MujocoFollower(Follower):
         assert state is not None
         return state
 
+    def set_objects(self, qpos: ArrayLike) -> None:
+        """Put the scene's objects (a task's) where the whole-model ``qpos`` (nq,) says, at rest;
+        the arm and gripper stay. Realtime mode: a blocking round trip to the physics process."""
+        if not self._connected:
+            raise DeviceError(f"{self.name}: set_objects() before connect()")
+        if self._client is not None:
+            self._client.set_objects(np.asarray(qpos, dtype=np.float64))
+            return
+        physics = self._physics
+        assert physics is not None
+        with physics.lock:
+            physics.set_objects(qpos)
+            self._publish()
+
     async def set_state_async(self, q: ArrayLike, gripper: float | None = None) -> FollowerState:
         """:meth:`set_state`, off the event loop where it would block."""
         if self.realtime:

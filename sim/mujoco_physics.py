@@ -27,6 +27,7 @@ import mujoco
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from copilot.errors import DeviceError
 from copilot.geometry import Pose
 from copilot.kinematics import RobotModel
 from sim.mujoco_scene import SceneConfig, SceneLayout, build_follower_scene, scene_layout
@@ -246,6 +247,21 @@ class FollowerPhysics:
             prev = self.target
             g = prev.gripper if gripper is None else float(gripper)
             self.target = self.make_target(qa, g, t_ns, None)
+        self.check_finite()
+
+    def set_objects(self, qpos: ArrayLike) -> None:
+        """Put the scene's other bodies (a task's objects) where ``qpos`` (nq,) says, at rest;
+        the arm and the gripper stay where they are (lock held)."""
+        model, data, layout = self.model, self.data, self.layout
+        qa = np.asarray(qpos, dtype=np.float64)
+        if qa.shape != (model.nq,):
+            raise DeviceError(f"{self.name}: set_objects() got {qa.size} qpos values, the model has {model.nq}")
+        keep = np.zeros(model.nq, dtype=bool)
+        keep[layout.qpos_adr] = True
+        keep[layout.gripper_qpos_adr] = True
+        data.qpos[~keep] = qa[~keep]
+        data.qvel[:] = 0.0
+        mujoco.mj_forward(model, data)
         self.check_finite()
 
     def check_finite(self) -> None:

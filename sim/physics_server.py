@@ -285,6 +285,11 @@ class _Server:
                 p.set_state(np.asarray(q, dtype=np.float64), gripper, time.monotonic_ns())
                 self.publish()
             return None
+        if op == "set_objects":
+            with p.lock:
+                p.set_objects(np.asarray(args[0], dtype=np.float64))
+                self.publish()
+            return None
         if op == "ee_pose":
             with p.lock:
                 pose = p.ee_pose()
@@ -306,7 +311,7 @@ class _Server:
             }
         if op == "shutdown":
             return None
-        raise DeviceError(f"{self.spec.name}: unknown request {op!r}; known: set_state, ee_pose, stats, shutdown")
+        raise DeviceError(f"{self.spec.name}: unknown request {op!r}; known: set_state, set_objects, ee_pose, stats, shutdown")
 
     def close(self) -> None:
         self.state.close()
@@ -684,6 +689,10 @@ class PhysicsClient:
         """Teleport the arm (see :meth:`sim.mujoco_physics.FollowerPhysics.set_state`)."""
         self.request("set_state", np.asarray(q, dtype=np.float64), gripper)
         return self.read()
+
+    def set_objects(self, qpos: np.ndarray) -> None:
+        """Move the scene's objects (see :meth:`sim.mujoco_physics.FollowerPhysics.set_objects`)."""
+        self.request("set_objects", np.asarray(qpos, dtype=np.float64))
 
     def ee_pose(self) -> Pose:
         """The end-effector pose computed by the server at its current state."""

@@ -274,3 +274,64 @@ def test_r_during_a_takeover_says_it_starts_a_demo_and_q_right_after_a_takeover_
             await app.quit_safely()
 
     asyncio.run(main_())
+
+
+# ------------------------------------------------------------------ the smaller things
+def test_a_reader_that_goes_away_ends_the_command_quietly(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``copilot dataset info DIR | head -1``: the pipe closes under the writer; no traceback, exit 0."""
+    import io
+    import os
+    import sys
+
+    write_synthetic_dataset(tmp_path, demos=3, clips=1, steps=10, extra_dim=0)
+    r, w = os.pipe()
+    os.close(r)  # the reader is gone before the first line
+    out = io.TextIOWrapper(os.fdopen(w, "wb"), line_buffering=True)
+    monkeypatch.setattr(sys, "stdout", out)
+    assert main(["dataset", "info", str(tmp_path)]) == 0
+    monkeypatch.undo()
+    out.close()  # the final flush goes to /dev/null now: no second BrokenPipeError
+
+
+def test_dataset_view_without_a_viewer_says_so_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("rerun")
+    import os
+
+    write_synthetic_dataset(tmp_path, demos=1, clips=0, steps=5, extra_dim=0)
+    env = dict(os.environ)
+    os.environ["PATH"] = str(tmp_path)  # no rerun viewer binary to spawn
+    try:
+        code = main(["dataset", "view", str(tmp_path)])
+    finally:
+        os.environ.clear()
+        os.environ.update(env)
+    err = capsys.readouterr().err
+    assert code == 2 and "could not open the rerun viewer" in err and "--save" in err and "Traceback" not in err
+
+
+def test_the_footer_names_every_key_at_80x24_and_the_camera_key_hides_the_view_column_again() -> None:
+    from tests.test_tui import svg_text
+
+    async def main_() -> None:
+        app = CopilotApp(KINEMATIC)
+        async with app.run_test(size=(80, 24)) as pilot:
+            await wait_for(lambda: app.status == "running", 60, "the start", app)
+            await pilot.pause()
+            footer = svg_text(app.export_screenshot())[-1]
+            for shown in ("q quit", "h HOLD", "g resume", "space switch", "+ α×", "- α÷", "r record", "f fine-tune"):
+                assert shown in footer, footer
+            col = app.view_column
+            assert not col.display  # 80 columns: the column starts hidden
+            for _ in range(len(col.camera_panel.names) + 2):  # each camera, then the camera panel hidden
+                app.simulate_key("c")
+                await pilot.pause()
+                assert col.display  # the column stays (the plots)
+                if col.camera_panel.selected < 0:
+                    break
+            assert col.camera_panel.selected < 0
+            app.simulate_key("c")  # once more: the whole column goes
+            await pilot.pause()
+            assert not col.display
+            await app.quit_safely()
+
+    asyncio.run(main_())

@@ -292,7 +292,7 @@ def test_keys_come_from_the_config() -> None:
         await wait_mode(app, Mode.POLICY, "t")
         await pilot.pause()
         screen = svg_text(app.export_screenshot())
-        assert "t take over / hand back" in screen[-1] and "u resume" in screen[-1] and "+ α up" in screen[-1]
+        assert "t switch" in screen[-1] and "u resume" in screen[-1] and "+ α×" in screen[-1]
         # The texts name the configured keys, not the defaults.
         assert "t takes over" in "\n".join(screen)
         assert "press u to resume into TELEOP" in "\n".join(app.dashboard.events.texts())
@@ -463,7 +463,7 @@ SNAPSHOT = """\
 │                                                                                                                      │
 │                                                                                                                      │
 ╰──────────────────────────────────────────────────────────────────────────────────────────────────────────────────────╯
- q quit  h HOLD  g resume  space take over / hand back  + α up  - α down  r record  f fine-tune  1 α 2  2 α 0.5"""
+ q quit  h HOLD  g resume  space switch  + α×  - α÷  r record  f fine-tune"""
 
 
 def test_snapshot_of_the_main_screen(tmp_path: Path) -> None:

@@ -280,13 +280,16 @@ class CopilotApp(App[int]):
         session_factory: Callable[[CopilotConfig], Session] = build_session,
         driver_class: Any = None,
         record: str | Path | None = None,
+        task: str | None = None,
     ) -> None:
         super().__init__(driver_class=driver_class)
+        self._task_name = task
         start_resource_tracker()
         # With a recorder, the fine-tune trains on what it records (and finetune_data).
-        self.cfg = session_config(cfg or CopilotConfig(), record=record)
-        if session_factory is build_session and record is not None:
-            session_factory = partial(build_session, recording=True)  # a policy may see the recorder's cameras
+        self.cfg = session_config(cfg or CopilotConfig(), record=record, task=task)
+        if session_factory is build_session and (record is not None or task is not None):
+            # A policy may see the recorder's cameras; a task's scene is on the table.
+            session_factory = partial(build_session, recording=record is not None, task=task)
         self._factory = session_factory
         self._record = record
         self.recording: SessionRecording | None = None
@@ -333,9 +336,10 @@ class CopilotApp(App[int]):
         """Bindings from ``cfg.tui.keys`` (only the first key of an action shows in the footer)."""
         presets = self.cfg.map.presets
         labels = {
-            "toggle": ("switch", "take over / hand back"),
-            "alpha_up": ("alpha(1)", "α up"),
-            "alpha_down": ("alpha(-1)", "α down"),
+            # Short: the whole footer fits 80 columns (the banner and the map panel say more).
+            "toggle": ("switch", "switch"),
+            "alpha_up": ("alpha(1)", "α×"),
+            "alpha_down": ("alpha(-1)", "α÷"),
             "record": ("record", "record"),
             "finetune": ("finetune", "fine-tune"),
             "hold": ("hold", "HOLD"),
@@ -344,6 +348,8 @@ class CopilotApp(App[int]):
         }
         for i, a in enumerate(presets):
             labels[f"preset_{i + 1}"] = (f"preset({i})", f"α {a:g}")
+        if self._task_name is not None:
+            labels["reset"] = ("reset_task", "reset")
         # The stop, the quit and the resume first: on an 80-column terminal the footer cuts off
         # the end of the line, and those must always be on screen.
         first = ("quit", "hold", "resume")
@@ -352,10 +358,13 @@ class CopilotApp(App[int]):
             if name not in labels:
                 continue  # a preset key beyond the configured presets
             action, description = labels[name]
+            # The presets are named in the map panel ("presets 1:2 2:0.5"): left out of the
+            # footer, it fits an 80-column terminal.
+            shown = not name.startswith("preset_")
             for j, key in enumerate(k.strip() for k in spec.split(",")):
                 # Per-instance bindings: Textual's BINDINGS are per class, and its keymap can only
                 # re-key bindings that exist, while these (and their labels) come from the config.
-                self._bindings.bind(key, action, description, show=j == 0, key_display=_KEY_DISPLAY.get(key))
+                self._bindings.bind(key, action, description, show=shown and j == 0, key_display=_KEY_DISPLAY.get(key))
         # The view column's keys are named in its own titles, not in the (full) footer.
         keys = self.cfg.tui.keys
         for spec, action, description in ((keys.camera, "view_camera", "camera"), (keys.plots, "view_plots", "plots")):
@@ -640,6 +649,20 @@ class CopilotApp(App[int]):
 
     def _clip_open(self) -> bool:
         return "clip" in self._recorder_kinds()
+
+    def action_reset_task(self) -> None:
+        """HOLD, and the task's objects at the next layout (off the loop: a round trip to the
+        physics process)."""
+        scene = self.session.task if self.session is not None else None
+        if scene is None or self._live_controller() is None:
+            return
+        self.run_worker(self._reset_task(scene), group="reset", exclusive=True, exit_on_error=False)
+
+    async def _reset_task(self, scene: Any) -> None:
+        try:
+            self.notice(await asyncio.to_thread(scene.reset))
+        except CopilotError as err:
+            self.notice(f"reset: {err}", "yellow")
 
     def action_finetune(self) -> None:
         """Trigger a fine-tune (through the fine-tuner's operator action)."""

@@ -34,7 +34,7 @@ def _tui(args: argparse.Namespace) -> int:
     from copilot.config import load_config
     from copilot.shutdown import SHUTDOWN, signal_name
 
-    cfg = session_config(load_config(args.config), record=args.record, policy=args.policy)
+    cfg = session_config(load_config(args.config), record=args.record, policy=args.policy, task=args.task)
     if args.record:
         writable_dir(args.record, "--record")
     # Built before the console opens: a configuration the devices or the policy refuse (a missing
@@ -42,10 +42,10 @@ def _tui(args: argparse.Namespace) -> int:
     # with exit status 2, not a console stuck at "connecting".
     if not _ik_cached():
         _say("copilot tui: first start: compiling the inverse kinematics (20-60 s; later starts load it)")
-    session = build_session(cfg, recording=bool(args.record))
+    session = build_session(cfg, recording=bool(args.record), task=args.task)
     from tui.app import CopilotApp
 
-    app = CopilotApp(cfg, record=args.record, session_factory=lambda _cfg: session)
+    app = CopilotApp(cfg, record=args.record, task=args.task, session_factory=lambda _cfg: session)
     if args.viewer:
         from tui.viewer import display_missing
 
@@ -86,6 +86,12 @@ def _ik_cached() -> bool:
         return True  # nowhere to look: say nothing
     root = Path(env) if env else Path(str(source)).parent / "__pycache__"
     return root.is_dir() and any(root.rglob("ik_compiled*.nbi"))
+
+
+def _task_names() -> tuple[str, ...]:
+    from sim.tasks import TASKS  # names only: a task's module is imported when it is made
+
+    return tuple(TASKS)
 
 
 def _say(line: str) -> None:
@@ -152,6 +158,13 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
         default=None,
         help="an ACT policy from this checkpoint (.safetensors, from copilot train or copilot experiment; "
         "default: the config's [policy], else replay)",
+    )
+    tui.add_argument(
+        "--task",
+        choices=_task_names(),
+        default=None,
+        help="put a task's objects on the table (the experiment's scene and scripted operator as the person in TELEOP; "
+        "n: a new layout; default: the empty table)",
     )
     tui.add_argument(
         "--viewer", action="store_true", help="also open MuJoCo's passive viewer window (needs a display; default: off)"

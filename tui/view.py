@@ -171,11 +171,16 @@ class ViewColumn(Vertical):
 
     # ----------------------------------------------------------------------------- keys
     def cycle_camera(self) -> str:
-        """The camera key: show the column, then the next camera, then hide the camera panel."""
+        """The camera key: show the column, then the next camera, then hide the camera panel (the
+        plots stay); then the first camera again, except on a terminal too narrow for the column
+        to show by itself, where the key hides the whole column (and gives the panels their room back)."""
         if not self.display:
             self.show(True)
             if self.camera_panel.selected < 0:
                 self.camera_panel.cycle()
+        elif self.camera_panel.selected < 0 and self.app.size.width < AUTO_MIN_WIDTH:
+            self.show(False)
+            return "column hidden"
         else:
             self.camera_panel.cycle()
         self._follow_camera()

@@ -51,6 +51,7 @@ class SessionRecording:
         self._follower = c.follower
         self._bus, self._log = c.bus, log
         self._stopping = c.stopping
+        self._task = session.task
         self.feed = CameraFeed(c.bus, [make_camera(cam, follower=c.follower) for cam in cams])
         self.recorder = Recorder(
             c.bus,
@@ -67,7 +68,10 @@ class SessionRecording:
         log(f"recording to {self.recorder.root} (cameras: {names})")
 
     def tasks(self) -> list[asyncio.Task[None]]:
-        return [asyncio.create_task(self._feed()), asyncio.create_task(self.recorder.run()), asyncio.create_task(self._say())]
+        # A task on the table records its object state beside each step (sim.console_task).
+        task = self._task
+        rec = task.record(self.recorder) if task is not None else self.recorder.run()
+        return [asyncio.create_task(self._feed()), asyncio.create_task(rec), asyncio.create_task(self._say())]
 
     async def _say(self) -> None:
         """Tell the operator at once what the recorder says (a full disk, a refused start, little

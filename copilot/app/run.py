@@ -21,7 +21,7 @@ from copilot.app.stats import run_stats
 from copilot.config import CopilotConfig
 from copilot.controller import Controller
 from copilot.errors import ConfigError
-from copilot.messages import OperatorAction
+from copilot.messages import Mode, OperatorAction
 
 __all__ = ["run_headless", "SCENARIO_DURATION_S", "OPEN_RUN_WINDOW_S"]
 
@@ -38,6 +38,8 @@ async def run_headless(
     log: Callable[[str], None] = print,
     extra: Callable[[Session], Coroutine[Any, Any, None]] | None = None,
     record: str | Path | None = None,
+    task: str | None = None,
+    demos: int = 0,
     leader_options: dict[str, Any] | None = None,
     follower_options: dict[str, Any] | None = None,
     commands: IO[str] | None = None,
@@ -50,6 +52,9 @@ async def run_headless(
         resume: without a scenario, resume into TELEOP at the start; None: on the simulated setup
             only (a real arm waits in HOLD for the operator's ``resume``).
         extra: a coroutine run beside the controller (benchmarks feed cameras with it).
+        task: a task's objects on the table (``sim.console_task``), its scripted operator at the leader.
+        demos: with ``task`` and ``record``, the scripted operator records this many
+            demonstrations, one layout each, and the run ends (no scenario).
         record: a directory: demos and takeover clips are recorded there (``cfg.recording`` gives
             the rest) and the statistics gain ``"recording"``.
         leader_options, follower_options: to the drivers' factories (``{"faults": "noisy"}`` for
@@ -62,7 +67,7 @@ async def run_headless(
         ConfigError: the scenario asked of a setup that is not simulated (a scripted hand cannot
             move a real leader), or no way to end the run (no duration, no stop, no commands).
     """
-    cfg = session_config(cfg, record=record)  # the fine-tune trains on what the run records
+    cfg = session_config(cfg, record=record, task=task)  # the fine-tune trains on what the run records
     simulated = is_simulated(cfg)
     scenario = simulated if scenario is None else scenario
     if scenario and not simulated:
@@ -70,9 +75,13 @@ async def run_headless(
             f"the scripted scenario needs the simulated setup (leader sim or emulated, follower mujoco or kinematic); "
             f"this configuration has leader {cfg.leader.driver!r} and follower {cfg.follower.driver!r}: run it without the scenario"
         )
+    if demos:
+        if task is None or record is None:
+            raise ConfigError("--demos: the scripted operator records demos of a task: give --task NAME and --record DIR")
+        scenario, resume = False, False
     if scenario and duration_s is None:
         duration_s = SCENARIO_DURATION_S
-    if duration_s is None and stop is None and commands is None:
+    if duration_s is None and stop is None and commands is None and not demos:
         raise ConfigError("a run without a duration needs a way to end: a stop event or the operator's commands")
     window_s = OPEN_RUN_WINDOW_S if duration_s is None else duration_s + 5.0
     session = build_session(
@@ -81,6 +90,7 @@ async def run_headless(
         leader_options=leader_options,
         follower_options=follower_options,
         recording=record is not None,
+        task=task,
     )
     c = session.controller
     tasks: list[asyncio.Task[Any]] = []
@@ -98,6 +108,11 @@ async def run_headless(
         tasks.append(asyncio.create_task(scripted.play(c, session.hand, steps, log)))
     elif simulated if resume is None else resume:
         c.send(OperatorAction.RESUME, origin="headless")
+    if session.task is not None and not scenario and session.hand is not None:
+        tasks.append(asyncio.create_task(_hand_follows_mode(c, session.hand)))
+    if demos:
+        assert recording is not None
+        tasks.append(asyncio.create_task(session.task.play_demos(c, demos, log, recording.recorder)))
     if commands is not None:
         tasks.append(asyncio.create_task(_operator_commands(c, commands, log)))
     if extra is not None:
@@ -143,6 +158,16 @@ async def _operator_commands(c: Controller, stream: IO[str], log: Callable[[str]
         refused = await c.apply(cmd.action, cmd.value, origin="stdin", timeout_s=COMMAND_WAIT_S)
         what = cmd.action.value + ("" if cmd.value is None else f" {cmd.value:g}")
         log(f"copilot run: {what}" + (f": refused: {'; '.join(refused)}" if refused else ""))
+
+
+async def _hand_follows_mode(c: Controller, hand: Any) -> None:
+    """The task's stand-in grabs the handle in TELEOP and lets go otherwise, as in the console."""
+    sub = c.bus.mode.subscribe(maxsize=64)
+    try:
+        async for mc in sub:
+            hand.engage(mc.mode is Mode.TELEOP)
+    finally:
+        sub.close()
 
 
 async def _stop_on(event: asyncio.Event, controller: Controller) -> None:

@@ -180,7 +180,12 @@ def view(path: str | Path, *, episode: int = 0, save: str | Path | None = None) 
         Path(save).parent.mkdir(parents=True, exist_ok=True)
         rec.save(str(save))
     else:
-        rec.spawn()
+        try:
+            rec.spawn()
+        except Exception as err:  # noqa: BLE001 - no viewer binary, no display: say so, not a traceback
+            raise DatasetError(
+                f"could not open the rerun viewer ({type(err).__name__}: {err}); write the episode with --save FILE.rrd instead"
+            ) from err
     n = ep.t.size
     steps = np.arange(n)
 
