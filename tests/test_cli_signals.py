@@ -192,20 +192,26 @@ def _open_clip(tmp_path: Path, running, setup: str) -> tuple[Copilot, Path, Path
     return c, rec, stats
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "Ctrl-C"])
-def test_signal_while_a_clip_is_open_closes_it_and_writes_the_figures(tmp_path: Path, running, sig: int) -> None:
-    c, rec, stats = _open_clip(tmp_path, running, MUJOCO if sig == signal.SIGINT else LIGHT)
-    if sig == signal.SIGINT:
-        # Ctrl-C: the terminal signals the whole process group, the MuJoCo and camera processes
-        # too; they must not die of it (their owner's shutdown still needs them, and stops them).
+@pytest.mark.parametrize(
+    ("sig", "group"),
+    [(signal.SIGTERM, False), (signal.SIGINT, True), (signal.SIGTERM, True)],
+    ids=["SIGTERM", "Ctrl-C", "SIGTERM-to-the-group"],
+)
+def test_signal_while_a_clip_is_open_closes_it_and_writes_the_figures(tmp_path: Path, running, sig: int, group: bool) -> None:
+    c, rec, stats = _open_clip(tmp_path, running, MUJOCO if group else LIGHT)
+    if group:
+        # Ctrl-C: the terminal signals the whole process group; SIGTERM to the group is what
+        # systemd's default stop (KillMode=control-group) and `docker stop` of a shell send. The
+        # MuJoCo and camera processes get it too; they must not die of it (their owner's shutdown
+        # still needs them, and stops them).
         os.killpg(c.proc.pid, sig)
     else:
-        c.send(sig)  # kill PID, systemd, docker stop, timeout
+        c.send(sig)  # kill PID, timeout
     rc = c.finish()
     assert rc == 128 + sig, c.err
     assert "Traceback" not in c.err and "died unexpectedly" not in c.err
     assert f"stopped by {signal.Signals(sig).name}" in c.err
-    assert "recorded 1 demos, 1 clips" in c.err  # the summary
+    assert "recorded 1 demo, 1 clip," in c.err  # the summary
     assert not list(rec.rglob("*.tmp")), "an open file was left unclosed"
     files = sorted(rec.rglob("*.hdf5"))
     assert [f.parent.name for f in files] == ["clips", "demos"]
@@ -323,9 +329,9 @@ class Console:
         self._reader.join(5)
 
 
-def test_console_quits_safely_on_sigterm_and_gives_the_terminal_back(tmp_path: Path) -> None:
-    sig = signal.SIGTERM
-    (tmp_path / "setup.toml").write_text('[follower]\ndriver = "kinematic"\n')
+def _console_recording(tmp_path: Path, setup: str = '[follower]\ndriver = "kinematic"\n') -> tuple[Console, Path]:
+    """The console on its terminal, recording a demo."""
+    (tmp_path / "setup.toml").write_text(setup)
     rec = tmp_path / "rec"
     con = Console("--config", "setup.toml", "--record", str(rec), cwd=tmp_path)
     try:
@@ -335,7 +341,26 @@ def test_console_quits_safely_on_sigterm_and_gives_the_terminal_back(tmp_path: P
         demos = rec / "default" / "demos"
         con.press("r")
         con.wait_for(lambda: any(demos.glob("*.hdf5.tmp")), 30.0, "a demo recording")
-        os.kill(con.proc.pid, sig)
+        # Steps in it (a demo without a step is discarded by design): the file grows past its
+        # empty layout once the devices run and steps are written.
+        (tmp,) = demos.glob("*.hdf5.tmp")
+        empty = tmp.stat().st_size
+        con.wait_for(lambda: tmp.stat().st_size > empty + 16_384, 60.0, "steps in the demo")
+    except BaseException:
+        con.close()
+        raise
+    return con, rec
+
+
+@pytest.mark.parametrize("group", [False, True], ids=["SIGTERM", "SIGTERM-to-the-group"])
+def test_console_quits_safely_on_sigterm_and_gives_the_terminal_back(tmp_path: Path, group: bool) -> None:
+    sig = signal.SIGTERM
+    # To the group: systemd's stop (KillMode=control-group), `docker stop` of a shell. (With the
+    # MuJoCo follower a group TERM that lands while the camera panel is still starting the render
+    # process hangs the console's exit: see the note of issue 35, left open.)
+    con, rec = _console_recording(tmp_path)
+    try:
+        (os.killpg if group else os.kill)(con.proc.pid, sig)
         rc = con.finish()
         assert rc == 128 + sig, con.text[-3000:]
         screen_off = con.raw.rfind(b"\x1b[?1049l")
@@ -343,12 +368,35 @@ def test_console_quits_safely_on_sigterm_and_gives_the_terminal_back(tmp_path: P
         after = ANSI.sub(b"", con.raw[screen_off:]).decode(errors="replace")
         assert "Traceback" not in con.text
         assert f"stopped by {signal.Signals(sig).name}" in after
-        assert "recorded 1 demos" in after
+        assert "recorded 1 demo," in after
         lflag = termios.tcgetattr(con.slave)[3]
         assert lflag & termios.ECHO and lflag & termios.ICANON, "the terminal was left raw"
         assert not list(rec.rglob("*.tmp"))
         files = list(rec.rglob("*.hdf5"))
         assert len(files) == 1 and verify_file(files[0]) == []
+    finally:
+        con.close()
+
+
+def test_a_second_signal_forces_the_console_out_and_gives_the_terminal_back(tmp_path: Path) -> None:
+    """The console's forced exit: the terminal restored (the alternate screen left, cooked mode),
+    every .hdf5 whole, no traceback, and no process of its session left."""
+    con, rec = _console_recording(tmp_path)
+    try:
+        # Two different signals (two of one kind at once would merge): the hang-up to the whole
+        # group, as a closing terminal sends it, then SIGTERM: the second forces the exit.
+        os.killpg(con.proc.pid, signal.SIGHUP)
+        os.kill(con.proc.pid, signal.SIGTERM)
+        rc = con.finish()
+        assert rc in (128 + signal.SIGHUP, 128 + signal.SIGTERM), con.text[-3000:]
+        assert "Traceback" not in con.text
+        assert "forced exit" in con.text, con.text[-3000:]
+        screen_off = con.raw.rfind(b"\x1b[?1049l")
+        assert screen_off > con.raw.rfind(b"\x1b[?1049h"), "the alternate screen was not left"
+        lflag = termios.tcgetattr(con.slave)[3]
+        assert lflag & termios.ECHO and lflag & termios.ICANON, "the terminal was left raw"
+        for f in rec.rglob("*.hdf5"):
+            assert verify_file(f) == [], f
     finally:
         con.close()
 
