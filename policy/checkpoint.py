@@ -203,6 +203,8 @@ def peek_checkpoint(path: str | Path) -> dict[str, Any]:
             header = json.loads(f.read(n))
         end = max((int(v["data_offsets"][1]) for k, v in header.items() if k != "__metadata__"), default=0)
         meta = json.loads(header.get("__metadata__", {}).get("copilot", "null"))
+    except CheckpointError:
+        raise  # already says what is wrong (a CheckpointError is a ValueError: not wrapped twice)
     except OSError as err:
         raise CheckpointError(f"{p}: cannot read checkpoint: {err.strerror or err}") from err
     except (ValueError, KeyError, TypeError, AttributeError) as err:  # JSON or layout errors

@@ -335,3 +335,11 @@ def test_the_footer_names_every_key_at_80x24_and_the_camera_key_hides_the_view_c
             await app.quit_safely()
 
     asyncio.run(main_())
+
+
+def test_a_corrupt_checkpoint_is_named_once(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"garbage" * 3)
+    assert main(["run", "--policy", str(bad), "--duration", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count(str(bad)) == 1 and err.count("not a valid checkpoint") == 1 and "bad header length" in err, err

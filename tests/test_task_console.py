@@ -127,3 +127,27 @@ def test_the_loop_headless_on_the_can(can_policy: Path, tmp_path: Path) -> None:
     with h5py.File(clips[0]) as h:
         extra = np.asarray(h["obs/extra"])
         assert extra.shape == (h["time_ns"].shape[0], TaskScene.state_sizes("can")[0]) and np.isfinite(extra).all()
+
+
+def test_the_console_on_the_can_task_the_stand_in_mends_n_resets_and_the_camera_shows_it() -> None:
+    from tui.app import CopilotApp
+
+    async def main() -> None:
+        app = CopilotApp(CopilotConfig(), task="can")
+        async with app.run_test(size=(160, 40)):
+            await until(lambda: app.status == "running" and app.controller.bus.mode.latest() is not None, 90, "the start")
+            c, scene = app.controller, app.session.task
+            assert scene is not None and scene.name == "can" and app.cfg.recording.task == "can"
+            app.simulate_key("g")
+            await until(lambda: c.mode is Mode.TELEOP, 20, "TELEOP")
+            await until(
+                lambda: app.session.hand._op is not None and app.session.hand._op.key.startswith("grasp"), 20, "the stand-in"
+            )
+            col = app.view_column
+            await until(lambda: col.display and col.camera_panel.frames_drawn >= 1, 60, "a camera frame of the task's scene")
+            app.simulate_key("n")
+            await until(lambda: any("objects at layout 2" in t for t in app.dashboard.events.texts()), 20, "the reset")
+            await until(lambda: c.mode is Mode.HOLD, 5, "HOLD after the reset")
+            await app.quit_safely()
+
+    asyncio.run(main())
