@@ -39,9 +39,10 @@ RESERVE_NAME = ".copilot-reserve"
 WARN_MINUTES = 30.0  # warn when less than this much recording is left at the current rate [min]
 FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
 _MB = 1024 * 1024
-# Bytes a recorded step of a camera takes, as a share of the raw image (deflated frames of the
-# simulated scene measured 0.15 to 0.3; a noisy real camera compresses less).
-_IMAGE_SHARE = 0.5
+# Bytes a recorded step of a camera takes, as a share of the raw image: the simulated scene's
+# 320x240 frames deflate to about 24 kB (0.1 of 230 kB, measured); a noisy real camera compresses
+# less. Only the first estimate: once a file has closed, its measured rate is used.
+_IMAGE_SHARE = 0.2
 _STATE_BYTES_PER_STEP = 1024  # the per-step datasets and their checksums [B]
 
 
