@@ -60,8 +60,16 @@ SECTIONS = ("protocol", "operator", "rig", "model", "train", "finetune", "recipe
 _NOT_PROTOCOL = ("task", "seed", "out", "rig", "train")
 # RigConfig fields the [operator] section sets (the profile's hand, gate and time scale).
 _OPERATOR_FIELDS = ("operator", "time_scale", "hand", "gate")
-# TrainSettings fields of the [finetune] section besides its finetune_* fields.
-_FINETUNE_FIELDS = ("intervention_share", "clip_share_mode", "holdout_check", "holdout_fraction", "holdout_rule")
+# TrainSettings fields of the [finetune] section besides its finetune_* fields: what only a
+# fine-tune uses (the clips' share, the recipe, what a fine-tune trains on past an episode's end).
+_FINETUNE_FIELDS = (
+    "intervention_share",
+    "clip_share_mode",
+    "holdout_check",
+    "holdout_fraction",
+    "holdout_rule",
+    "hold_goal_end",
+)
 _ALPHA_NOT_KEYS = ("rig", "out")
 
 
@@ -84,8 +92,9 @@ def _train_map() -> dict[str, str]:
 
 def _finetune_map() -> dict[str, str]:
     """[finetune] key -> TrainSettings field."""
-    out = {f.name.removeprefix("finetune_"): f.name for f in dataclasses.fields(TrainSettings) if f.name.startswith("finetune_")}
-    return out | {k: k for k in _FINETUNE_FIELDS}
+    names = [f.name for f in dataclasses.fields(TrainSettings)]
+    out = {n.removeprefix("finetune_"): n for n in names if n.startswith("finetune_")}
+    return out | {k: k for k in _FINETUNE_FIELDS if k in names}
 
 
 @dataclass(frozen=True)
