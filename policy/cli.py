@@ -113,6 +113,14 @@ def _bench_policy(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_train(args: argparse.Namespace) -> int:
+    from policy.bench_train import run_train_bench
+
+    result = run_train_bench(args.data, steps=args.steps, batch_size=args.batch_size, threads=args.threads)
+    print(dumps(result) if args.json else dumps(result, indent=2))
+    return 0
+
+
 def _common(p: argparse.ArgumentParser, section: str) -> None:
     p.add_argument(
         "--data",
@@ -191,6 +199,13 @@ def register(sub: argparse._SubParsersAction, bench: argparse._SubParsersAction)
     )
     bp.add_argument("--json", action="store_true", help="print compact JSON on one line")
     bp.set_defaults(func=_bench_policy)
+    bt = bench.add_parser("train", help="a training step's FLOPs and time against one core's matrix-product rate")
+    bt.add_argument("--data", nargs="+", required=True, help="episode folders or files (the protocol's demos)")
+    bt.add_argument("--steps", type=positive_int, default=20, help="steps timed (after the warm-up)")
+    bt.add_argument("--batch-size", type=positive_int, default=64, help="samples per step")
+    bt.add_argument("--threads", type=positive_int, default=1, help="torch threads (the protocol's workers use 1)")
+    bt.add_argument("--json", action="store_true", help="print compact JSON on one line")
+    bt.set_defaults(func=_bench_train)
 
 
 # ------------------------------------------------------------------------------------ bench
