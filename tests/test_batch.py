@@ -145,3 +145,11 @@ def test_rollout_bench_refuses_an_evaluation_seed(ckpts: dict[str, Path], capsys
 
     assert main(["bench", "rollouts", str(ckpts["can"]), "--task", "can", "--seed", "1"]) == 2
     assert "evaluation seeds" in capsys.readouterr().err
+
+
+def test_copilot_rollouts_are_not_run_side_by_side(ckpts: dict[str, Path]) -> None:
+    from copilot.errors import ConfigError
+
+    rig = Rig("can", RigConfig(control_hz=125.0, policy_hz=25.0, record_hz=25.0))
+    with pytest.raises(ConfigError, match="evaluation rollouts only"):
+        run_rollouts(rig, [], [], mode="copilot")

@@ -669,15 +669,16 @@ def run_rollout(rig: Rig, policy: Policy, seed: int, *, mode: str = "eval", root
 
 def run_rollouts(rig: Rig, policies: Sequence[Policy], seeds: Sequence[int], *, mode: str = "eval") -> list[EpisodeResult]:
     """Rollouts side by side in one event loop, rollout ``i`` of ``policies[i]`` on ``seeds[i]``,
-    each closed as it ends: the same episodes as :func:`run_rollout` one after the other, since a
-    lockstep rollout depends only on its seed and its policy; policies that share a batched model
-    (:class:`policy.batch.BatchedModel`) answer their queries in one forward pass. No recording.
+    each closed as it ends (evaluation rollouts: ``mode`` "eval", no recording): the episodes of
+    :func:`run_rollout` one after the other, since a lockstep rollout depends only on its seed
+    and its policy; policies that share a batched model (:class:`policy.batch.BatchedModel`)
+    answer their queries in one forward pass.
 
     Each result's ``wall_s`` is its share of the whole's wall time, by simulated time (its
     physics and model time are its own), so that wall profiles still sum to the wall time.
     """
-    if mode not in ("eval", "copilot"):
-        raise ConfigError(f"mode: must be eval or copilot, got {mode!r}")
+    if mode != "eval":  # a copilot rollout records its clips: one after the other (run_rollout)
+        raise ConfigError(f"run_rollouts: evaluation rollouts only, got mode {mode!r}")
     if len(policies) != len(seeds):
         raise ConfigError(f"run_rollouts: {len(policies)} policies for {len(seeds)} seeds")
     t0 = time.perf_counter()
