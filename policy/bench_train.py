@@ -88,11 +88,13 @@ def run_train_bench(
     }
     for _ in range(max(0, warmup - 1)):
         step(False)
+    before = _matmul_gflops(threads)  # the core's rate before and after the steps: a shared machine's load moves
     for _ in range(steps):
         step(True)
     totals = [sum(p) for p in zip(*parts.values(), strict=True)]
     med = statistics.median(totals)
-    peak = _matmul_gflops(threads)
+    after = _matmul_gflops(threads)
+    peak = max(before, after)
     return {
         "batch_size": batch_size,
         "threads": threads,
@@ -108,5 +110,6 @@ def run_train_bench(
         "samples_per_s": round(batch_size / med, 1),
         "step_gflops_per_s": round(flops / med / 1e9, 2),
         "matmul_gflops_per_s": round(peak, 2),
+        "matmul_gflops_per_s_before_after": [round(before, 2), round(after, 2)],
         "share_of_matmul_rate": round(flops / med / 1e9 / peak, 3),
     }
