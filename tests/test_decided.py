@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import json
 import math
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -117,3 +119,21 @@ def test_the_option_is_off_by_default_and_typed() -> None:
     assert RigConfig().end_decided is False
     with pytest.raises(ConfigError):
         RigConfig(end_decided="yes")  # type: ignore[arg-type]
+
+
+def test_a_tiny_run_with_both_options_records_them(tmp_path: Path) -> None:
+    # The protocol end to end with decided stages ended and the evaluation side by side: what was
+    # used is in results.json, and the decided stages are counted there.
+    from copilot.cli import main
+    from tests.test_experiment import TINY_FILE
+
+    out = tmp_path / "run"
+    sets = ["--set", "rig.end_decided=true", "--set", "protocol.side_by_side=true"]
+    assert main(["experiment", "run", TINY_FILE, "--task", "can", "--seed", "3", "--out", str(out), "--quiet", *sets]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["end_decided"] is True and res["side_by_side"] is True
+    decided = res["details"]["decided"]
+    episodes = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    evals = [e for e in episodes if e["kind"] == "eval"]
+    assert sum(decided.values()) == sum(e["notes"].count("decided in ") for e in evals)
+    assert all(k.split(": ")[1] in ("idle", "tipped", "fell off", "gave up") for k in decided)
