@@ -286,6 +286,7 @@ class TaskScene:
             log(f"demo {k + 1}/{n}: " + (f"done in {took:.1f} s" if done else f"not done in {limit:.0f} s: deleted"))
             if c.stopping.is_set():
                 break
+        log(f"demos: {kept} of {n} kept" + (f" under {recorder.root}" if recorder is not None else ""))
         c.stop()
         return kept
 

@@ -151,3 +151,14 @@ def test_the_console_on_the_can_task_the_stand_in_mends_n_resets_and_the_camera_
             await app.quit_safely()
 
     asyncio.run(main())
+
+
+def test_demos_the_stand_in_records_carry_the_object_state(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from copilot.cli import main
+
+    assert main(["run", "--sim", "--headless", "--task", "can", "--demos", "1", "--record", str(tmp_path)]) == 0
+    err = capsys.readouterr().err
+    assert "demo 1/1: " in err and "demos: " in err
+    for f in (tmp_path / "can" / "demos").glob("demo_*.hdf5"):
+        with h5py.File(f) as h:
+            assert h["obs/extra"].shape == (h["time_ns"].shape[0], TaskScene.state_sizes("can")[0])
