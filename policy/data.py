@@ -98,17 +98,32 @@ class Episode:
 def find_episode_files(paths: Iterable[str | Path]) -> list[tuple[Path, str]]:
     """Every ``*.hdf5`` file under ``paths`` (files or directories, searched recursively).
 
-    Returns (file, name) pairs sorted by name, the name relative to the directory given. Files
+    Returns (file, name) pairs sorted by name, the name relative to the directory given. A file
+    reached twice (a folder and its subfolder both given) counts once. Two different files with
+    the same relative name (two recorders' folders both hold ``demo_000001.hdf5``) are both kept:
+    the later one's name is prefixed with its folder's path, so no episode is dropped and the
+    names of the first folder (and with them its train/validation split) stay as they were. Files
     still being written (``*.hdf5.tmp``) are not episodes and are skipped.
     """
     found: dict[str, Path] = {}
+    seen: set[Path] = set()
+
+    def add(name: str, f: Path, root: Path) -> None:
+        real = f.resolve()
+        if real in seen:
+            return
+        seen.add(real)
+        if name in found:
+            name = f"{root.as_posix().strip('/')}/{name}"
+        found.setdefault(name, f)
+
     for raw in paths:
         p = Path(raw)
         if p.is_file():
-            found.setdefault(p.name, p)
+            add(p.name, p, p.parent)
         elif p.is_dir():
             for f in sorted(p.rglob("*.hdf5")):
-                found.setdefault(f.relative_to(p).as_posix(), f)
+                add(f.relative_to(p).as_posix(), f, p)
         else:
             raise DatasetError(f"{p}: no such file or directory")
     if not found:

@@ -378,3 +378,16 @@ def test_a_pickle_is_never_unpickled(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError):
         load_torchvision_weights(ResNet18(), tmp_path / "evil.pth")
     assert not (tmp_path / "pwned").exists()
+
+
+def test_two_folders_with_the_same_file_names_lose_no_episode(tmp_path: Path) -> None:
+    """Two recorders number from 1: a session's folder and the policy's D0 both hold demo_000001.
+    Both are episodes; the same file reached twice (a folder and its subfolder) still counts once."""
+    a, b = tmp_path / "session", tmp_path / "d0"
+    write_synthetic_dataset(a, demos=2, clips=0, steps=5)
+    write_synthetic_dataset(b, demos=2, clips=0, steps=5, seed=1)
+    names_a = [n for _, n in find_episode_files([a])]
+    found = find_episode_files([a, b])
+    assert len(found) == 4 and len({f.resolve() for f, _ in found}) == 4
+    assert set(names_a) <= {n for _, n in found}  # the first folder's names (and split) unchanged
+    assert len(find_episode_files([a, a, *sorted(a.rglob("*.hdf5"))])) == 2
