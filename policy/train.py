@@ -53,6 +53,7 @@ __all__ = [
     "model_config_for",
     "clip_share",
     "clip_loss_weight",
+    "steps_for_epochs",
     "CLIP_SHARE_MODES",
 ]
 
@@ -84,6 +85,12 @@ def clip_loss_weight(cfg: TrainConfig, n_clip: int, n_demo: int) -> float:
     return max(1.0, share / (1.0 - share) * n_demo / n_clip)
 
 
+def steps_for_epochs(epochs: float, samples: int, batch: int) -> int:
+    """Optimiser steps that make ``epochs`` passes over ``samples`` training samples drawn
+    ``batch`` at a time (all processes together): at least 1."""
+    return max(1, math.ceil(epochs * samples / batch))
+
+
 def _check(cond: bool, msg: str) -> None:
     if not cond:
         raise ConfigError(msg)
@@ -94,7 +101,12 @@ class TrainConfig:
     """How to train.
 
     Attributes:
-        steps: optimiser steps in all (a resumed run continues up to this count).
+        steps: optimiser steps in all (a resumed run continues up to this count); ignored when
+            ``epochs`` is set.
+        epochs: when > 0, the budget in passes over the training samples instead: ``steps``
+            becomes ``ceil(epochs * samples / (batch_size * processes))``, so twice the demos get
+            twice the steps (a fixed step count gives 40 demos half the passes of 20). The steps
+            this gives are what the checkpoint records; a resumed run goes by ``steps`` [-].
         batch_size: samples per step and process.
         lr: AdamW learning rate of the transformer and heads.
         lr_backbone: learning rate of the ResNet-18 backbone; None (the default) picks it: ACT's
@@ -128,6 +140,7 @@ class TrainConfig:
     """
 
     steps: int = 3000
+    epochs: float = 0.0
     batch_size: int = 64
     lr: float = 3e-4
     lr_backbone: float | None = None
@@ -163,7 +176,7 @@ class TrainConfig:
             if v is None and name == "lr_backbone":
                 continue
             _check(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, f"{name}: must be a finite number > 0, got {v!r}")
-        for name in ("weight_decay", "kl_weight", "grad_clip"):
+        for name in ("weight_decay", "kl_weight", "grad_clip", "epochs"):
             v = getattr(self, name)
             _check(math.isfinite(v) and v >= 0, f"{name}: must be a finite number >= 0, got {v!r}")
         _check(0.0 <= self.val_fraction < 1.0, f"val_fraction: must be in [0, 1), got {self.val_fraction!r}")
@@ -475,6 +488,8 @@ def _prepare(
     train_ds = ChunkDataset(train_eps, model_cfg.chunk, model_cfg.cameras, rel)
     if len(train_ds) == 0:
         raise DatasetError("no training samples: the training episodes have no human-driven steps")
+    if cfg.epochs > 0 and resumed is None:
+        cfg = replace(cfg, steps=steps_for_epochs(cfg.epochs, len(train_ds), cfg.batch_size * d.world))
     val_ds = {
         kind: ChunkDataset(eps, model_cfg.chunk, model_cfg.cameras, rel)
         for kind in ("demo", "clip")

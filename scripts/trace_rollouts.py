@@ -1,11 +1,14 @@
 """Where does a policy's gripper go? Rollouts of a checkpoint traced every 0.5 s (#14's cubes diagnosis).
 
-Runs the protocol's evaluation rollout (stage 1 only: the stage-2 time cut to 0.5 s) on layouts of
+Runs the protocol's evaluation rollout (stage 1 only: the stage-2 time cut to 0.5 s, unless
+``--stage2-s`` gives it more, to see what a policy does after a grasp) on layouts of
 the run seed's demonstrations ("seen": the policy was trained on them) and of its evaluation
 stream ("unseen"), and records the fingertips' centre (TCP), the target object's position, the
-gripper's closure and the closing yaw against the object's, from the task's own accessors.
+gripper's closure and the closing yaw against the object's, from the task's own accessors, with the expert's phase then (``--goal BODY`` adds that body's position,
+the peg of square, say).
 
     python scripts/trace_rollouts.py CHECKPOINT OUT.json --task cubes --object red_cube --seed 100
+    python scripts/trace_rollouts.py CHECKPOINT OUT.json --task square --object nut --goal peg --stage2-s 36 --seed 110
 
 Development seeds only (never 0, 1, 2).
 """
@@ -37,11 +40,13 @@ def main() -> None:
     ap.add_argument("--seen", type=int, default=3, help="layouts of the first demos")
     ap.add_argument("--unseen", type=int, default=2, help="layouts of the first evaluation rollouts")
     ap.add_argument("--stage1-s", type=float, default=30.0)
+    ap.add_argument("--stage2-s", type=float, default=0.5, help="time stage 2 gets [s] (the protocol's: the task's limit)")
+    ap.add_argument("--goal", default=None, help="a body traced too (where stage 2 puts the object)")
     ap.add_argument("--operator", default="human")
     args = ap.parse_args()
     if args.seed in EVAL_SEEDS:
         raise SystemExit(f"seed {args.seed} is an evaluation seed; use a development seed")
-    trace: list[tuple[float, list[float], list[float], float, float]] = []
+    trace: list[tuple[Any, ...]] = []
     update = episodes._Goal.update
 
     def traced(goal: Any, t_s: float) -> bool:  # the goal is judged every step: sample it there
@@ -55,12 +60,14 @@ def main() -> None:
                     [round(float(v), 4) for v in task.pos(data, args.object)],
                     round(float(task.closure(data)), 3),
                     round(yaw_err, 3),
+                    task.plan(data).key,
+                    [round(float(v), 4) for v in task.pos(data, args.goal)] if args.goal else None,
                 )
             )
         return update(goal, t_s)
 
     episodes._Goal.update = traced  # type: ignore[method-assign,assignment]
-    rig = Rig(args.task, replace(RigConfig().with_operator(args.operator), stage_limits_s=(args.stage1_s, 0.5)))
+    rig = Rig(args.task, replace(RigConfig().with_operator(args.operator), stage_limits_s=(args.stage1_s, args.stage2_s)))
     policy = _act_policy(args.checkpoint)
     out = []
     try:
@@ -73,10 +80,20 @@ def main() -> None:
             dist = [float(np.linalg.norm(np.subtract(x[1], x[2]))) for x in t]
             k = int(np.argmin(dist))
             out.append(
-                {"kind": kind, "seed": seed, "stage1": r.stage1, "min_dist_m": round(dist[k], 4), "at_s": t[k][0], "trace": t}
+                {
+                    "kind": kind,
+                    "seed": seed,
+                    "stage1": r.stage1,
+                    "stage2": r.stage2,
+                    "sim_s": round(r.sim_s, 2),
+                    "min_dist_m": round(dist[k], 4),
+                    "at_s": t[k][0],
+                    "trace": t,
+                }
             )
             print(
-                f"{kind} {seed}: stage 1 {r.stage1}, closest TCP-{args.object} {dist[k]:.3f} m at {t[k][0]} s: {t[k]}", flush=True
+                f"{kind} {seed}: stage 1 {r.stage1}, stage 2 {r.stage2}, closest TCP-{args.object} {dist[k]:.3f} m at {t[k][0]} s: {t[k]}",
+                flush=True,
             )
     finally:
         policy.close()
@@ -84,7 +101,7 @@ def main() -> None:
         json.dump(
             {
                 "command": vars(args),
-                "trace_fields": ["t_s", "tcp_m", "object_m", "closure", "closing_yaw_minus_object_yaw_rad"],
+                "trace_fields": ["t_s", "tcp_m", "object_m", "closure", "closing_yaw_minus_object_yaw_rad", "phase", "goal_m"],
                 "rollouts": out,
             },
             f,

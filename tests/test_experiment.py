@@ -22,6 +22,7 @@ from sim.experiment import (
     ExperimentConfig,
     Rig,
     RigConfig,
+    TrainSettings,
     alignment_phase,
     collect_demo,
     episode_seed,
@@ -257,6 +258,15 @@ def test_configuration_fails_fast() -> None:
     with pytest.raises(ConfigError, match="obs"):
         ExperimentConfig(task="can", obs="depth")
     assert ExperimentConfig(task="can", obs="image").rig.cameras == ("agentview", "wrist")
+    with pytest.raises(ConfigError, match="epochs"):
+        TrainSettings(epochs=-2.0)
+
+
+def test_train_settings_budget_by_epochs_for_from_scratch_runs_only() -> None:
+    s = TrainSettings(epochs=40.0)
+    assert s.config(steps=2000, seed=3).epochs == 40.0  # base and base(40): by passes
+    assert s.config(steps=1000, seed=3, finetune=True).epochs == 0.0  # the fine-tune keeps its steps
+    assert TrainSettings().config(steps=2000, seed=3).epochs == 0.0  # the frozen protocol: by steps
 
 
 def test_alignment_phase_starts_at_the_first_velocity_zero_crossing() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -355,3 +356,21 @@ def test_action_frame_is_checked_and_old_checkpoints_are_absolute() -> None:
     d = ActConfig(joints=3).to_dict()
     del d["action_frame"]  # written before the field existed
     assert ActConfig.from_dict(d).action_frame == "absolute" and ActConfig.from_dict(d).relative_joints == 0
+
+
+def test_epochs_budget_gives_twice_the_demos_twice_the_steps(tmp_path: Path) -> None:
+    # A fixed step count gives 40 demos half the passes of 20 (issue 33); by epochs both get the same.
+    write_synthetic_dataset(tmp_path / "few", demos=2, clips=0, steps=40, joints=2, extra_dim=1)
+    write_synthetic_dataset(tmp_path / "many", demos=4, clips=0, steps=40, joints=2, extra_dim=1)
+    steps = {}
+    for name in ("few", "many"):
+        cfg = fast(steps=7, epochs=2.0, batch_size=16, val_fraction=0.0)
+        r = train([tmp_path / name], tmp_path / f"{name}.safetensors", cfg=cfg, sizes=TINY)
+        samples = 40 * (2 if name == "few" else 4)
+        assert r.steps == len(r.losses) == math.ceil(2.0 * samples / 16)  # not the 7 of ``steps``
+        meta = load_checkpoint(tmp_path / f"{name}.safetensors").meta
+        assert meta["train"]["steps"] == r.steps and meta["train"]["epochs"] == 2.0
+        steps[name] = r.steps
+    assert steps["many"] == 2 * steps["few"]
+    with pytest.raises(ConfigError, match="epochs"):
+        TrainConfig(epochs=-1.0)

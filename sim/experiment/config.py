@@ -147,7 +147,11 @@ class TrainSettings:
     """Training of the policies.
 
     Attributes:
-        steps: optimiser steps of a from-scratch run (base, baseline).
+        steps: optimiser steps of a from-scratch run (base, baseline), unless ``epochs`` is set.
+        epochs: when > 0, a from-scratch run makes this many passes over its training samples
+            instead of ``steps`` steps (``policy.train.TrainConfig.epochs``): base(40) then gets
+            base(20)'s passes, twice its steps. 0 in the frozen protocol (2000 steps of 64: about
+            10 passes over 20 human demos, 5 over 40) [-].
         finetune_steps: optimiser steps of each fine-tune.
         batch_size: samples per step.
         lr: learning rate of a from-scratch run.
@@ -166,6 +170,7 @@ class TrainSettings:
     """
 
     steps: int = 2000
+    epochs: float = 0.0
     finetune_steps: int = 1000
     batch_size: int = 64
     lr: float = 3e-4
@@ -184,6 +189,8 @@ class TrainSettings:
             raise ConfigError(f"clip_share_mode: must be one of {', '.join(CLIP_SHARE_MODES)}, got {self.clip_share_mode!r}")
         if self.holdout_rule not in ("pooled", "each"):
             raise ConfigError(f"holdout_rule: must be pooled or each, got {self.holdout_rule!r}")
+        if not (math.isfinite(self.epochs) and self.epochs >= 0):
+            raise ConfigError(f"epochs: must be a finite number >= 0, got {self.epochs!r}")
         if not 0.0 < self.holdout_fraction < 1.0:
             raise ConfigError(f"holdout_fraction: must be in (0, 1), got {self.holdout_fraction!r}")
 
@@ -194,6 +201,7 @@ class TrainSettings:
         held = finetune and self.holdout_check
         return TrainConfig(
             steps=steps,
+            epochs=0.0 if finetune else self.epochs,
             batch_size=self.batch_size,
             lr=lr,
             seed=seed,
