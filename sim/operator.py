@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import mujoco
 import numpy as np
@@ -219,7 +219,18 @@ def _profiles() -> dict[str, OperatorProfile]:
         time_scale=3.0,
         source="the paper's per-demonstration times (can 25.1 s, square 35.7 s) and a 0.35 s teleoperation reaction",
     )
-    return {p.name: p for p in (fast, human)}
+    # The same person correcting concisely, as the paper's do: handing back as soon as the arm is
+    # back on the expert's path (one waypoint reached) after the 0.6 s it takes them to decide,
+    # instead of finishing the phase that went wrong (issue 33; calibrated on no evaluation seed:
+    # the decision time is this person's notice time).
+    concise = OperatorProfile(
+        name="human-concise",
+        hand=human.hand,
+        gate=replace(human.gate, hand_back="mended", mend_steps=1, decide_s=human.gate.notice_s),
+        time_scale=human.time_scale,
+        source=human.source + "; hands back once the correction is back on the expert's path",
+    )
+    return {p.name: p for p in (fast, human, concise)}
 
 
 def operator_profile(name: str) -> OperatorProfile:
@@ -234,7 +245,7 @@ def operator_profile(name: str) -> OperatorProfile:
     return profiles[name]
 
 
-OPERATOR_PROFILES = ("fast", "human")
+OPERATOR_PROFILES = ("fast", "human", "human-concise")
 
 
 @dataclass(frozen=True, slots=True)
@@ -413,6 +424,7 @@ class ScriptedOperator(OperatorModel):
         self._wp_since = 0.0
         self.waypoint: Waypoint | None = None
         self.trace: list[tuple[float, str, int]] = []  # (t, key, cursor) on every change, for logs
+        self.steps_done = 0  # waypoints reached since the hand was last engaged
 
     # ------------------------------------------------------------------ engagement
     def engage(self) -> None:
@@ -425,6 +437,7 @@ class ScriptedOperator(OperatorModel):
             self._omega = 0.0
             self._motions.clear()
             self.key, self.cursor, self._reached_at = "", 0, None
+            self.steps_done = 0
 
     def release(self) -> None:
         """Let go of the handle (the policy drives; the leader mirrors the follower)."""
@@ -535,6 +548,7 @@ class ScriptedOperator(OperatorModel):
                 self._reached_at = t_s
             if t_s - self._reached_at >= wp.dwell_s and self.cursor < n - 1:
                 self.cursor += 1
+                self.steps_done += 1
                 self._reached_at, self._wp_since = None, t_s
                 self._careful_until = t_s + c.dwell_s  # checking the step just done, moving on slowly
                 self.trace.append((t_s, plan.key, self.cursor))
@@ -590,6 +604,14 @@ class GateConfig:
             up at once.
         notice_s: from seeing that a takeover is needed to pressing the key [s]: a person
             watching the policy decides, then acts; the policy goes on meanwhile.
+        hand_back: when the operator hands back: "phase" (once the phase that went wrong is
+            complete, ``settle_s`` after; the frozen protocol's) or "mended" (a concise
+            correction, the paper's: also as soon as the hand has reached ``mend_steps`` of the
+            expert's waypoints since taking over, i.e. the arm is back on the expert's path past
+            where it went wrong, and ``decide_s`` has passed since).
+        mend_steps: waypoints reached that count as mended ("mended") [-].
+        decide_s: a person's decision time from seeing the arm on track to pressing the key
+            ("mended") [s].
     """
 
     phase_s: float = 8.0
@@ -604,8 +626,15 @@ class GateConfig:
     policy_alpha: float = 2.0
     give_up_s: float = 15.0
     notice_s: float = 0.0
+    hand_back: str = "phase"
+    mend_steps: int = 1
+    decide_s: float = 0.6
 
     def __post_init__(self) -> None:
+        if self.hand_back not in ("phase", "mended"):
+            raise ConfigError(f"GateConfig.hand_back must be phase or mended, got {self.hand_back!r}")
+        if not (isinstance(self.mend_steps, int) and self.mend_steps >= 1):
+            raise ConfigError(f"GateConfig.mend_steps must be an integer >= 1, got {self.mend_steps!r}")
         for name in (
             "phase_s",
             "idle_s",
@@ -620,7 +649,7 @@ class GateConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"GateConfig.{name} must be a finite number > 0, got {v!r}")
-        for name in ("grace_s", "settle_s", "notice_s"):
+        for name in ("grace_s", "settle_s", "notice_s", "decide_s"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"GateConfig.{name} must be >= 0, got {getattr(self, name)!r}")
 
@@ -683,6 +712,7 @@ class Gate:
     gave_up_why: str = ""
     gave_up_mid_takeover: bool = False  # the operator was in control then (its clip is no mend)
     _pending: tuple[float, str] | None = None  # (when it was seen, why): a takeover decided, not yet made
+    _mended_s: float | None = None  # when a concise correction saw the arm back on track ("mended")
 
     @property
     def in_control(self) -> bool:
@@ -718,8 +748,16 @@ class Gate:
                     self._complete_s = t_s
                 if t_s - self._complete_s >= self.config.settle_s and not p.plan.done:
                     self._hand_back(t_s)
+                    return None
             else:
                 self._complete_s = None
+            if self.config.hand_back == "mended" and not p.plan.done:
+                if op.steps_done < self.config.mend_steps:
+                    self._mended_s = None
+                elif self._mended_s is None:
+                    self._mended_s = t_s  # on the expert's path past the failure: decide, then press the key
+                elif t_s - self._mended_s >= self.config.decide_s:
+                    self._hand_back(t_s)
             return None
         if self.gave_up_s is None:
             tipped = op.task.tipped(op.data)
@@ -800,7 +838,7 @@ class Gate:
         self.send(OperatorAction.TAKE_OVER, None)
         self.operator.engage()
         self._taken_index = p.plan.index
-        self._complete_s = None
+        self._complete_s = self._mended_s = None
         self.takeovers.append(Takeover(t_s, reason, p.plan.key))
 
     def _hand_back(self, t_s: float) -> None:

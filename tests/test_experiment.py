@@ -218,6 +218,22 @@ def test_gate_takes_over_a_stalled_policy_and_hands_back_after_the_phase(rigs: d
         assert h["obs/extra"].shape[0] == len(inter)
 
 
+def test_a_concise_operator_hands_back_once_on_the_experts_path_not_at_the_phases_end(tmp_path: Path) -> None:
+    # Issue 33: the same stalled policy, with hand_back "mended": each takeover ends decide_s after
+    # the hand has reached one of the expert's waypoints, inside the grasp phase, so the grasp takes
+    # several short takeovers rather than one to the end of the phase.
+    gate = dataclasses.replace(FAST.gate, hand_back="mended", mend_steps=1, decide_s=0.4)
+    rig = Rig("can", dataclasses.replace(FAST, gate=gate))
+    r = run_rollout(rig, HoldPolicy(), episode_seed(0, "copilot", 0), mode="copilot", root=tmp_path)
+    first = r.takeovers[0]
+    assert first.phase == "grasp:can" and first.t_back_s is not None
+    assert r.takeovers[1].phase == "grasp:can"  # handed back before the grasp was done
+    assert first.t_back_s - first.t_s >= 0.4
+    assert len(r.files) >= 2
+    with pytest.raises(ConfigError, match="hand_back"):
+        GateConfig(hand_back="never")
+
+
 def test_operator_gives_up_a_takeover_it_cannot_mend_and_drops_its_clip(tmp_path: Path) -> None:
     # With 1 s to mend the grasp (it takes several), the operator gives up: the rollout ends there
     # and the clip of the failed mend is not kept, but the time spent on it is counted.
