@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -74,6 +74,8 @@ class Episode:
         sample: (N,) bool: steps that are training samples (human-driven; see the module doc).
         images: camera -> (N, H, W, 3) uint8, at the size asked for.
         digest: sha256 of the episode's arrays (for the data fingerprint).
+        end_reason: why its recording was closed (the file's ``end_reason``: "goal reached",
+            "hand back (operator)", "shutdown", ...; "" where not recorded).
     """
 
     name: str
@@ -85,6 +87,7 @@ class Episode:
     sample: NDArray[np.bool_]
     images: dict[str, NDArray[np.uint8]] = field(default_factory=dict)
     digest: str = ""
+    end_reason: str = ""
 
     @property
     def steps(self) -> int:
@@ -188,6 +191,7 @@ def read_episode(
         except json.JSONDecodeError as err:
             raise DatasetError(f"{p}: follower_joint_names is not a JSON list: {err}") from err
         rate = float(h.attrs.get("rate_hz", 0.0))
+        end_reason = str(h.attrs.get("end_reason", ""))
     lengths = {k: a.shape[0] for k, a in arrays.items()} | {"obs/extra": extra.shape[0]}
     lengths |= {f"images/{c}": a.shape[0] for c, a in images.items()}
     if len(set(lengths.values())) != 1:
@@ -216,6 +220,7 @@ def read_episode(
         sample=sample,
         images=images,
         digest=digest,
+        end_reason=end_reason,
     )
 
 
@@ -351,9 +356,22 @@ class ChunkDataset:
         cameras: the cameras whose images each sample carries, in this order.
         relative_joints: the first this many action dimensions of a chunk are given relative to
             the sample's state, whose first dimensions are the joints (``ActConfig.action_frame``).
+        hold_end: end reasons (``Episode.end_reason``) of episodes that ended at their goal: past
+            such an episode's end a chunk holds its last action as a target instead of being
+            padding (the person holds still, the fingers opening, once the goal is reached). The
+            recording stops 0.3 s after the goal, so the descent and the opening are the last
+            second of every demo and of every clip that finished the task; masked, their chunks
+            teach it from a few steps' targets, while the hovering before it fills whole chunks.
     """
 
-    def __init__(self, episodes: Sequence[Episode], chunk: int, cameras: Sequence[str] = (), relative_joints: int = 0) -> None:
+    def __init__(
+        self,
+        episodes: Sequence[Episode],
+        chunk: int,
+        cameras: Sequence[str] = (),
+        relative_joints: int = 0,
+        hold_end: Collection[str] = (),
+    ) -> None:
         if not episodes:
             raise DatasetError("no episodes")
         self.chunk = chunk
@@ -365,6 +383,8 @@ class ChunkDataset:
         lengths = np.array([e.steps for e in episodes])
         ends = np.cumsum(lengths)
         self._end = torch.from_numpy(np.repeat(ends, lengths)).long()  # per step: its episode's end
+        held = np.array([e.end_reason in hold_end for e in episodes])
+        self._hold = torch.from_numpy(np.repeat(held, lengths))  # per step: its episode's end is held
         is_clip = np.concatenate([np.full(e.steps, e.kind == "clip") for e in episodes])
         sample = np.concatenate([e.sample for e in episodes])
         self.starts = torch.from_numpy(np.flatnonzero(sample)).long()
@@ -397,8 +417,8 @@ class ChunkDataset:
         and their padding mask (B, chunk)."""
         steps = t0[:, None] + self._offsets
         end = self._end[t0][:, None]
-        pad = steps >= end
-        steps = torch.minimum(steps, end - 1)  # padding repeats the last action (masked in the loss)
+        pad = (steps >= end) & ~self._hold[t0][:, None]
+        steps = torch.minimum(steps, end - 1)  # past the end: the last action (masked in the loss unless held)
         actions = self.action[steps]
         if n := self.relative_joints:
             actions = torch.cat([actions[..., :n] - self.state[t0][:, None, :n], actions[..., n:]], dim=-1)

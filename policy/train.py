@@ -128,6 +128,9 @@ class TrainConfig:
         clip_share_cap: the largest share in "proportional" mode (0, 1) [-].
         clip_share_scale: the clips' share of all samples is multiplied by this in
             "proportional" mode [-].
+        hold_end_reasons: episodes whose recording ended for one of these reasons (``end_reason``,
+            e.g. "goal reached") hold their last action past their end as a target instead of
+            padding it (``policy.data.ChunkDataset``'s ``hold_end``; empty: ACT's padding) [-].
         keep_best: write the weights of the best validation (checked every ``val_every`` steps
             and at the end) rather than the last; for deployment, not for resuming exactly.
         std_floor: floor of the normalisation's std (a from-scratch run).
@@ -156,6 +159,7 @@ class TrainConfig:
     clip_share_floor: float = 0.1
     clip_share_cap: float = 0.5
     clip_share_scale: float = 2.0
+    hold_end_reasons: tuple[str, ...] = ()
     keep_best: bool = False
     std_floor: float = 1e-2
     seed: int = 0
@@ -485,13 +489,14 @@ def _prepare(
         raise CheckpointError(f"{resume}: resume needs the data the run started on (the data fingerprint differs)")
     train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
     rel = model_cfg.relative_joints
-    train_ds = ChunkDataset(train_eps, model_cfg.chunk, model_cfg.cameras, rel)
+    hold = tuple(cfg.hold_end_reasons)
+    train_ds = ChunkDataset(train_eps, model_cfg.chunk, model_cfg.cameras, rel, hold)
     if len(train_ds) == 0:
         raise DatasetError("no training samples: the training episodes have no human-driven steps")
     if cfg.epochs > 0 and resumed is None:
         cfg = replace(cfg, steps=steps_for_epochs(cfg.epochs, len(train_ds), cfg.batch_size * d.world))
     val_ds = {
-        kind: ChunkDataset(eps, model_cfg.chunk, model_cfg.cameras, rel)
+        kind: ChunkDataset(eps, model_cfg.chunk, model_cfg.cameras, rel, hold)
         for kind in ("demo", "clip")
         if (eps := [e for e in val_eps if e.kind == kind])
     }

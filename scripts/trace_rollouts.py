@@ -76,7 +76,7 @@ def main() -> None:
             seed = episode_seed(args.seed, stream, i)
             trace.clear()
             r = episodes.run_rollout(rig, policy, seed, mode="eval")
-            t = [x for x in trace if x[0] <= args.stage1_s]
+            t = [x for x in trace if x[0] <= args.stage1_s]  # the closest approach is stage 1's
             dist = [float(np.linalg.norm(np.subtract(x[1], x[2]))) for x in t]
             k = int(np.argmin(dist))
             out.append(
@@ -88,7 +88,7 @@ def main() -> None:
                     "sim_s": round(r.sim_s, 2),
                     "min_dist_m": round(dist[k], 4),
                     "at_s": t[k][0],
-                    "trace": t,
+                    "trace": list(trace),
                 }
             )
             print(

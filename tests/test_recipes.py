@@ -139,6 +139,10 @@ def test_holdout_keeps_the_base_policy_when_the_fine_tune_is_worse() -> None:
     assert _holdout_verdict(both, "base.pt", "each")[0] == "ft.pt"
     assert TrainSettings(holdout_check=True, holdout_rule="each").recipe == "fixed+holdout-each"
     assert RECIPES["fixed+holdout-each"]["holdout_rule"] == "each"
+    held = TrainSettings(holdout_check=True, hold_goal_end=True)
+    assert held.recipe == "fixed+holdout+hold-end"
+    assert held.config(steps=5, seed=1, finetune=True).hold_end_reasons == ("goal reached", "shutdown")
+    assert held.config(steps=5, seed=1).hold_end_reasons == ()  # the base policy is trained as before
     with pytest.raises(ConfigError, match="holdout_rule"):
         TrainSettings(holdout_rule="median")
 
@@ -250,7 +254,12 @@ def test_copilot_experiment_fine_tunes_with_the_frozen_recipe_unless_told_otherw
         return train.clip_share_mode, train.holdout_check
 
     assert FROZEN_RECIPE == "fixed+holdout"
-    assert RECIPES[FROZEN_RECIPE] == {"clip_share_mode": "fixed", "holdout_check": True, "holdout_rule": "pooled"}
+    assert RECIPES[FROZEN_RECIPE] == {
+        "clip_share_mode": "fixed",
+        "holdout_check": True,
+        "holdout_rule": "pooled",
+        "hold_goal_end": False,
+    }
     assert recipe() == ("fixed", True)
     assert recipe("finetune.holdout_check=false") == ("fixed", False)
     assert recipe("finetune.clip_share_mode=proportional") == ("proportional", True)

@@ -374,3 +374,30 @@ def test_epochs_budget_gives_twice_the_demos_twice_the_steps(tmp_path: Path) -> 
     assert steps["many"] == 2 * steps["few"]
     with pytest.raises(ConfigError, match="epochs"):
         TrainConfig(epochs=-1.0)
+
+
+def test_a_goal_ended_episode_holds_its_last_action_past_its_end_instead_of_padding(tmp_path: Path) -> None:
+    # Issue 33: the recording stops 0.3 s after the goal, so the last second (the descent, the
+    # fingers opening) fills only the first steps of the last chunks; held, it is their target.
+    import h5py
+
+    files = write_synthetic_dataset(tmp_path, demos=1, clips=1, steps=30, clip_steps=12, joints=2, extra_dim=1)
+    for f, reason in zip(files, ("goal reached", "hand back (operator)")):
+        with h5py.File(f, "r+") as h:
+            h.attrs["end_reason"] = reason
+    eps = load_episodes([tmp_path])
+    assert {e.kind: e.end_reason for e in eps} == {"demo": "goal reached", "clip": "hand back (operator)"}
+    masked = ChunkDataset(eps, chunk=8)
+    held = ChunkDataset(eps, chunk=8, hold_end=("goal reached",))
+    demo_last = int(torch.nonzero(~masked.is_clip).flatten()[-1])  # the demo's last step: 7 steps past its end
+    clip_last = int(masked.clip_indices[-1])
+    for ds in (masked, held):
+        b = ds.batch(torch.tensor([demo_last, clip_last]))
+        assert torch.equal(b.actions[0], b.actions[0, :1].expand(8, -1))  # the last action, repeated
+    assert masked.batch(torch.tensor([demo_last])).pad[0, 1:].all()
+    b = held.batch(torch.tensor([demo_last, clip_last]))
+    assert not b.pad[0].any()  # the goal's last action is a target
+    assert b.pad[1, 1:].all()  # a hand-back is mid-motion: what came next is not known, still padding
+    cfg = fast(steps=3, val_fraction=0.0, hold_end_reasons=("goal reached",))
+    r = train([tmp_path], tmp_path / "p.safetensors", cfg=cfg, sizes=TINY)
+    assert load_checkpoint(r.path).meta["train"]["hold_end_reasons"] == ["goal reached"]

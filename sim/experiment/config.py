@@ -19,6 +19,10 @@ __all__ = ["RigConfig", "TrainSettings", "ExperimentConfig", "episode_seed"]
 FloatArray = NDArray[np.float64]
 
 
+# Why an experiment's recording of a finished task closes: a demo stops at the goal; a copilot
+# rollout's clip still open at the rollout's end closes with it (the rollout ends at the goal).
+GOAL_END_REASONS = ("goal reached", "shutdown")
+
 STREAMS = {"demo": 1, "copilot": 2, "eval": 3, "alpha": 4}
 
 
@@ -167,6 +171,12 @@ class TrainSettings:
         holdout_fraction: that share of the episodes, per kind [-].
         holdout_rule: "pooled" (the kinds weighed as the batches weigh them) or "each" (also
             worse on the held-out demos alone, or on the clips alone, keeps the base policy).
+        hold_goal_end: a fine-tune holds the last action of every demo and clip that ended at
+            the task's goal past its end as a target, instead of padding it
+            (``TrainConfig.hold_end_reasons``: a demo's "goal reached"; a rollout's clip open
+            when the rollout ended, "shutdown", which in a lockstep rollout is the goal: a
+            takeover given up is dropped, and none outlasts the horizon). Off in the frozen
+            protocol (issue 33's stage-2 fall).
     """
 
     steps: int = 2000
@@ -181,6 +191,7 @@ class TrainSettings:
     holdout_check: bool = False
     holdout_fraction: float = 0.2
     holdout_rule: str = "pooled"
+    hold_goal_end: bool = False
 
     def __post_init__(self) -> None:
         from policy.train import CLIP_SHARE_MODES
@@ -211,15 +222,17 @@ class TrainSettings:
             log_every=max(1, min(50, steps)),
             intervention_share=self.intervention_share,
             clip_share_mode=self.clip_share_mode,
+            hold_end_reasons=GOAL_END_REASONS if finetune and self.hold_goal_end else (),
             device="cpu",
         )
 
     @property
     def recipe(self) -> str:
         """The fine-tune recipe's name ("fixed", "proportional+holdout", ...)."""
-        if not self.holdout_check:
-            return self.clip_share_mode
-        return self.clip_share_mode + ("+holdout-each" if self.holdout_rule == "each" else "+holdout")
+        name = self.clip_share_mode
+        if self.holdout_check:
+            name += "+holdout-each" if self.holdout_rule == "each" else "+holdout"
+        return name + ("+hold-end" if self.hold_goal_end else "")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -22,15 +22,24 @@ __all__ = ["run_recipe_study", "recipe_settings", "RECIPES", "FROZEN_RECIPE"]
 # Each recipe names every setting it is made of (``recipe_settings`` applies them all): a recipe
 # that named only its clip share once inherited the command line's held-out check, which is on
 # since the recipe was frozen, so "fixed" ran as "fixed+holdout" (development seed 100, session 11).
+_PLAIN = {"hold_goal_end": False}
 RECIPES: dict[str, dict[str, Any]] = {
-    "fixed": {"clip_share_mode": "fixed", "holdout_check": False, "holdout_rule": "pooled"},
-    "proportional": {"clip_share_mode": "proportional", "holdout_check": False, "holdout_rule": "pooled"},
-    "loss_weight": {"clip_share_mode": "loss_weight", "holdout_check": False, "holdout_rule": "pooled"},
-    "fixed+holdout": {"clip_share_mode": "fixed", "holdout_check": True, "holdout_rule": "pooled"},
-    "proportional+holdout": {"clip_share_mode": "proportional", "holdout_check": True, "holdout_rule": "pooled"},
+    "fixed": {"clip_share_mode": "fixed", "holdout_check": False, "holdout_rule": "pooled", **_PLAIN},
+    "proportional": {"clip_share_mode": "proportional", "holdout_check": False, "holdout_rule": "pooled", **_PLAIN},
+    "loss_weight": {"clip_share_mode": "loss_weight", "holdout_check": False, "holdout_rule": "pooled", **_PLAIN},
+    "fixed+holdout": {"clip_share_mode": "fixed", "holdout_check": True, "holdout_rule": "pooled", **_PLAIN},
+    "proportional+holdout": {"clip_share_mode": "proportional", "holdout_check": True, "holdout_rule": "pooled", **_PLAIN},
     # Added after the evaluation runs had begun, for the development seeds only: the evaluation
     # runs' fine-tunes that came out below their base policy passed the pooled check.
-    "fixed+holdout-each": {"clip_share_mode": "fixed", "holdout_check": True, "holdout_rule": "each"},
+    "fixed+holdout-each": {"clip_share_mode": "fixed", "holdout_check": True, "holdout_rule": "each", **_PLAIN},
+    # Issue 33: the frozen recipe with the goal's last action held past the end of the demos and
+    # clips that finished the task (TrainSettings.hold_goal_end).
+    "fixed+holdout+hold-end": {
+        "clip_share_mode": "fixed",
+        "holdout_check": True,
+        "holdout_rule": "pooled",
+        "hold_goal_end": True,
+    },
 }
 
 # The recipe the evaluation runs use, chosen on the development seeds 100-102 by the rule written
