@@ -11,6 +11,8 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import pickle
+import signal
+from multiprocessing import shared_memory
 from typing import Any
 
 import mujoco
@@ -25,6 +27,7 @@ __all__ = ["RenderProcess", "GL_BACKENDS", "gl_backends", "camera_names", "FIRST
 GL_BACKENDS = ("egl", "osmesa")  # tried in this order after the environment's MUJOCO_GL
 START_TIMEOUT_S = 60.0  # spawn, imports and the GL probe of one backend
 ADD_TIMEOUT_S = 30.0  # a camera's renderer (GL context, meshes uploaded) and its first frame
+_STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP, signal.SIGINT)  # a stop, not a backend's failure
 FIRST_FRAME_TIMEOUT_S = 5.0  # the slot's first consistent read after add_camera returned (torn reads retried)
 
 
@@ -80,8 +83,25 @@ class RenderProcess:
 
         Raises:
             DeviceError: no backend works (the message names each ``MUJOCO_GL`` value tried and
-                why it failed); a :class:`DeviceTimeout` when one of them did not answer in time.
+                why it failed); a :class:`DeviceTimeout` when one of them did not answer in time;
+                a DeviceError when the process was stopped by SIGTERM, SIGHUP or SIGINT (its
+                group's stop) while it started.
         """
+        # The model goes through shared memory, not the spawn arguments: "spawn" writes its whole
+        # payload into a pipe whose read end the parent holds open until the write is done, so a
+        # payload beyond the pipe's buffer (a scene's meshes: MBs) blocks this thread for ever when
+        # the child dies before reading it (a SIGTERM to the process group at that moment). A small
+        # payload fits the buffer and the write returns whatever becomes of the child.
+        model = shared_memory.SharedMemory(create=True, size=max(1, len(self._model)))
+        try:
+            assert model.buf is not None
+            model.buf[: len(self._model)] = self._model
+            return self._start_any((model.name, len(self._model)), timeout)
+        finally:
+            model.close()
+            model.unlink()
+
+    def _start_any(self, model: tuple[str, int], timeout: float) -> None:
         ctx = mp.get_context("spawn")
         tried: list[str] = []
         timed_out = False
@@ -89,7 +109,7 @@ class RenderProcess:
             parent, child = ctx.Pipe()
             proc = ctx.Process(
                 target=render_main,
-                args=(child, backend, self._model, *self._state, self.nice),
+                args=(child, backend, model, *self._state, self.nice),
                 name=f"{self.name}-render",
                 daemon=True,
             )
@@ -104,7 +124,15 @@ class RenderProcess:
                     value, timed_out = f"no answer within {timeout} s", True
             except EOFError:
                 proc.join(JOIN_TIMEOUT_S)
-                value = f"the render process exited (code {proc.exitcode})"
+                code = proc.exitcode
+                if code is not None and -code in _STOP_SIGNALS:
+                    # Stopped with its process group: whoever sent the signal wants the run to
+                    # end, not another backend's process (a crash, SIGSEGV, tries the next one).
+                    parent.close()
+                    raise DeviceError(
+                        f"{self.name}: the render process was killed by {_signal_name(-code)} while it started"
+                    ) from None
+                value = f"the render process exited (code {code})"
             except BaseException:
                 # An interrupt or a reply that does not unpickle: the child must not outlive this call.
                 child.close()
@@ -185,6 +213,13 @@ class RenderProcess:
         if self.closed or self._pipe is None:
             raise DeviceError(f"{self.name}: the render process is closed")
         return self._pipe
+
+
+def _signal_name(signum: int) -> str:
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
 
 
 # ----------------------------------------------------------------------------- in process

@@ -33,6 +33,7 @@ import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from multiprocessing import shared_memory
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -273,15 +274,27 @@ class _RenderLoop:
         self.state.close()
 
 
+def _read_model(name: str, size: int) -> bytes:
+    """The pickled model out of the parent's segment (a copy: the parent frees the segment)."""
+    shm = shared_memory.SharedMemory(name=name)
+    try:
+        assert shm.buf is not None
+        return bytes(shm.buf[:size])
+    finally:
+        shm.close()
+
+
 def render_main(
-    conn: Connection, backend: str, model: bytes, state_name: str, state_layout: BlockLayout, nice: int = _LOW_NICE
+    conn: Connection, backend: str, model: tuple[str, int], state_name: str, state_layout: BlockLayout, nice: int = _LOW_NICE
 ) -> None:
     """The render process's main function.
 
     Args:
         conn: the child's end of the request pipe.
         backend: the ``MUJOCO_GL`` value to render with.
-        model: the follower's compiled MjModel, pickled (unpickled only after the backend is set).
+        model: the shared memory segment (name, size [bytes]) holding the follower's compiled
+            MjModel, pickled (unpickled only after the backend is set; the parent frees it once
+            this process answered).
         state_name, state_layout: the physics process's state block.
         nice: the nice level frames are rendered at (:func:`render_nice`).
     """
@@ -308,7 +321,7 @@ def render_main(
         conn.close()
         return
     try:
-        loop = _RenderLoop(conn, pickle.loads(model), SharedBlock(state_layout, state_name), "normal")
+        loop = _RenderLoop(conn, pickle.loads(_read_model(*model)), SharedBlock(state_layout, state_name), "normal")
     except BaseException as err:  # noqa: BLE001
         conn.send(("error", portable(err)))
         conn.close()

@@ -355,9 +355,7 @@ def _console_recording(tmp_path: Path, setup: str = '[follower]\ndriver = "kinem
 @pytest.mark.parametrize("group", [False, True], ids=["SIGTERM", "SIGTERM-to-the-group"])
 def test_console_quits_safely_on_sigterm_and_gives_the_terminal_back(tmp_path: Path, group: bool) -> None:
     sig = signal.SIGTERM
-    # To the group: systemd's stop (KillMode=control-group), `docker stop` of a shell. (With the
-    # MuJoCo follower a group TERM that lands while the camera panel is still starting the render
-    # process hangs the console's exit: see the note of issue 35, left open.)
+    # To the group: systemd's stop (KillMode=control-group), `docker stop` of a shell.
     con, rec = _console_recording(tmp_path)
     try:
         (os.killpg if group else os.kill)(con.proc.pid, sig)
@@ -374,6 +372,41 @@ def test_console_quits_safely_on_sigterm_and_gives_the_terminal_back(tmp_path: P
         assert not list(rec.rglob("*.tmp"))
         files = list(rec.rglob("*.hdf5"))
         assert len(files) == 1 and verify_file(files[0]) == []
+    finally:
+        con.close()
+
+
+def _spawned_children(sid: int) -> int:
+    """The session's processes started by multiprocessing's "spawn" (the MuJoCo physics, then
+    the render process of its cameras; not the resource tracker)."""
+    n = 0
+    for pid in _session_members(sid):
+        try:
+            n += b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()
+        except OSError:
+            pass
+    return n
+
+
+def test_console_quits_on_a_group_sigterm_while_the_render_process_starts(tmp_path: Path) -> None:
+    """The MuJoCo follower with its cameras: a TERM to the whole group that lands while the
+    render process is starting kills that child before it has read its start-up data. The
+    console must still exit (it hung for ever: the start's thread blocked writing to the dead
+    child, and the event loop's close waited for that thread)."""
+    (tmp_path / "setup.toml").write_text(MUJOCO)
+    con = Console("--config", "setup.toml", "--record", str(tmp_path / "rec"), cwd=tmp_path)
+    try:
+        # The second spawned child is the render process, just started: signal the group now.
+        con.wait_for(lambda: _spawned_children(con.proc.pid) >= 2, START_S, "the render process")
+        os.killpg(con.proc.pid, signal.SIGTERM)
+        rc = con.finish()
+        assert rc == 128 + signal.SIGTERM, con.text[-3000:]
+        assert "Traceback" not in con.text
+        screen_off = con.raw.rfind(b"\x1b[?1049l")
+        assert screen_off > con.raw.rfind(b"\x1b[?1049h"), "the alternate screen was not left"
+        assert "stopped by SIGTERM" in ANSI.sub(b"", con.raw[screen_off:]).decode(errors="replace")
+        lflag = termios.tcgetattr(con.slave)[3]
+        assert lflag & termios.ECHO and lflag & termios.ICANON, "the terminal was left raw"
     finally:
         con.close()
 
