@@ -145,7 +145,7 @@ def running():
 
 
 # Both set-ups raise the watchdog, which a loaded test machine would otherwise trip: the scenario
-# must reach its take-over (at 6 s of 10; its clip stays open until the stop at 7.5 s).
+# must reach its take-over (at 60 % of the run; its clip stays open until the stop at 75 %).
 # The default devices: MuJoCo follower and cameras, each a process of its own.
 MUJOCO = """
 [safety]
@@ -167,8 +167,15 @@ height = 48
 )
 
 
+# The scripted run's length for a signal during its clip [s]: the clip is open from 12 s to 15 s.
+# At 10 s (open 6 s to 7.5 s) the scenario's own stop once closed the clip before the signal came,
+# on a heavily loaded machine (the clip's file, or the signal's handling, came that late).
+CLIP_RUN_S = 20.0
+
+
 def _open_clip(tmp_path: Path, running, setup: str) -> tuple[Copilot, Path, Path]:
-    """A recorded run, at a moment when a takeover clip is open."""
+    """A recorded run, at a moment when a takeover clip is open (its file exists and the scenario
+    has not stopped it yet)."""
     rec, stats = tmp_path / "rec", tmp_path / "stats.json"
     (tmp_path / "setup.toml").write_text(setup)
     c = running(
@@ -176,7 +183,7 @@ def _open_clip(tmp_path: Path, running, setup: str) -> tuple[Copilot, Path, Path
         "--sim",
         "--headless",
         "--duration",
-        "10",
+        str(CLIP_RUN_S),
         "--config",
         "setup.toml",
         "--record",
@@ -189,6 +196,8 @@ def _open_clip(tmp_path: Path, running, setup: str) -> tuple[Copilot, Path, Path
     assert "refused" not in next(line for line in c.lines if "take over to TELEOP" in line), c.err
     clips = rec / "default" / "clips"
     c.wait_for(lambda: any(clips.glob("*.hdf5.tmp")), 10.0, "the clip's .tmp file")
+    # Too late to test anything if the scenario's own stop already closed the clip.
+    assert not any("stop (HOLD)" in line for line in c.lines), f"the clip closed before the signal:\n{c.err}"
     return c, rec, stats
 
 
@@ -218,7 +227,7 @@ def test_signal_while_a_clip_is_open_closes_it_and_writes_the_figures(tmp_path: 
     for f in files:
         assert verify_file(f) == [], f
     with h5py.File(rec / "default" / "clips" / "clip_000001.hdf5", "r") as h:
-        # Closed by the shutdown's HOLD, not by the scenario's own stop at 6 s.
+        # Closed by the shutdown's HOLD, not by the scenario's own stop.
         assert "scenario" not in str(h.attrs["end_reason"]), h.attrs["end_reason"]
     figures = json.loads(stats.read_text(), parse_constant=lambda s: pytest.fail(f"not JSON: {s}"))
     assert figures["stopped_by"] == signal.Signals(sig).name
