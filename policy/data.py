@@ -40,7 +40,8 @@ from numpy.typing import NDArray
 
 from copilot.errors import DatasetError
 from copilot.messages import Source
-from copilot.recording.schema import SCHEMA_VERSION, SOURCE_CODES, check_version
+from copilot.recording.dataset import frame_fill, missing_frame_mask
+from copilot.recording.schema import FRAME_SEQ_GROUP, SCHEMA_VERSION, SOURCE_CODES, check_version
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -140,6 +141,18 @@ def _dataset(h: h5py.File, key: str, path: Path) -> NDArray:
     return np.asarray(h[key])
 
 
+def _filled(h: h5py.File, cam: str, frames: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """``frames`` with each step whose frame never came (black in the file) showing the last frame
+    that came, as every export writes it (``docs/dataset.md``): training sees what a reader of an
+    export sees. A camera with no frame at all in the episode stays black."""
+    if f"{FRAME_SEQ_GROUP}/{cam}" not in h:
+        return frames
+    missing = missing_frame_mask(h, cam)
+    if not missing.any() or missing.size != frames.shape[0]:  # a length mismatch is reported below
+        return frames
+    return frames[frame_fill(missing)]
+
+
 def _resize(frames: NDArray[np.uint8], hw: tuple[int, int]) -> NDArray[np.uint8]:
     """(N, H, W, 3) uint8 frames resized to ``hw`` (antialiased), a block at a time to bound memory."""
     if frames.shape[1:3] == tuple(hw):
@@ -185,7 +198,7 @@ def read_episode(
             if key not in h:
                 have = sorted(h["images"].keys()) if "images" in h else []
                 raise DatasetError(f"{p}: camera {cam!r} not recorded; cameras in the file: {', '.join(have) or 'none'}")
-            images[cam] = _resize(np.asarray(h[key]), image_hw)
+            images[cam] = _filled(h, cam, _resize(np.asarray(h[key]), image_hw))
         try:
             joints = tuple(json.loads(str(h.attrs.get("follower_joint_names", "[]"))))
         except json.JSONDecodeError as err:

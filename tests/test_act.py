@@ -277,6 +277,25 @@ def test_images_are_read_and_resized(tmp_path: Path) -> None:
         load_episodes([tmp_path], cameras=("wrist",))
 
 
+def test_a_step_whose_frame_never_came_shows_the_last_frame_as_the_exports_do(tmp_path: Path) -> None:
+    """The recorder leaves a black image where a camera's frame never came (frame_seq -1); the
+    exports repeat the last frame that came (before the first one: the first), and so must training."""
+    (f,) = write_synthetic_dataset(tmp_path, demos=1, clips=0, steps=6, cameras=("front",), image_hw=(64, 80))
+    seq = np.array([-1, 1, -1, -1, 4, 5])
+    # A frame of its own at each step (the synthetic ones repeat), black where none came, as the
+    # recorder writes it.
+    frames = np.stack([np.full((64, 80, 3), 40 * (i + 1), np.uint8) for i in range(6)])
+    with h5py.File(f, "a") as h:
+        for step in range(6):
+            h["images/front"][step] = frames[step] if seq[step] >= 0 else 0
+        if "frame_seq/front" in h:
+            del h["frame_seq/front"]
+        h.create_dataset("frame_seq/front", data=seq)
+    got = read_episode(f, cameras=("front",), image_hw=(64, 80)).images["front"]
+    for step, shown in enumerate([1, 1, 1, 1, 4, 5]):
+        np.testing.assert_array_equal(got[step], frames[shown], err_msg=f"step {step}")
+
+
 def test_bad_datasets_give_clear_errors(tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match="no such file or directory"):
         find_episode_files([tmp_path / "nothing"])
