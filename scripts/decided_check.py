@@ -38,7 +38,7 @@ EVAL_SEEDS = (0, 1, 2)  # the report's seeds: this check must not see them
 
 def _policy(cfg: ExperimentConfig, out: Path, steps: int) -> tuple[str, dict[str, Any]]:
     """The base policy's checkpoint (made here unless ``out`` holds one) and its figures."""
-    ckpt = out / "checkpoints" / "base.pt"
+    ckpt = out / "checkpoints" / "base.safetensors"
     if ckpt.exists():
         return str(ckpt), {"reused": True}
     rig = Rig(cfg.task, cfg.rig)

@@ -83,7 +83,7 @@ def main() -> None:
                 n: jobs.submit(
                     _train_job,
                     [str(out / "data" / "demos" / "warmup")],
-                    str(out / "checkpoints" / f"base-{n}.pt"),
+                    str(out / "checkpoints" / f"base-{n}.safetensors"),
                     n,
                     cfg.train,
                     cfg.seed,

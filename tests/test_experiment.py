@@ -337,9 +337,9 @@ def test_tiny_experiment_runs_the_whole_protocol(tmp_path: Path, capsys: pytest.
     # Algorithm 1 with K = 1: a fine-tune after the first trajectory's clips, redeployed for the
     # second, and the last fine-tune after it.
     assert d["copilot_trajectories_with_interventions"] == 2 and d["clips"] >= 2 and d["finetunes"] == 2
-    assert (out / "checkpoints" / "copilot_1.pt").is_file()
+    assert (out / "checkpoints" / "copilot_1.safetensors").is_file()
     assert len(d["eval_seeds"]) == 2
-    for name in ("base.pt", "base_full.pt", "copilot.pt"):
+    for name in ("base.safetensors", "base_full.safetensors", "copilot.safetensors"):
         assert (out / "checkpoints" / name).stat().st_size > 0
     # Each policy was trained on what the protocol says: D0, D0 + the added demos, D0 + the clips.
     tr = d["train"]
@@ -375,7 +375,7 @@ def test_tiny_experiment_runs_the_whole_protocol(tmp_path: Path, capsys: pytest.
     ran = load_experiment_file(TINY_FILE, ["protocol.finetune_every=1"]).config(task="can", seed=3, out=str(out))
     assert file_from_results(out / "results.json")[0].config(out=str(out)) == ran
     assert (out / "experiment.toml").read_text() == d["experiment_file"]
-    for name in ("base.pt", "base_full.pt", "copilot_1.pt", "copilot.pt"):
+    for name in ("base.safetensors", "base_full.safetensors", "copilot_1.safetensors", "copilot.safetensors"):
         assert tomllib.loads(peek_checkpoint(out / "checkpoints" / name)["run_file"]) == tomllib.loads(d["experiment_file"])
     text = capsys.readouterr().out
     assert "2 (warmup)" in text and "Data collection time" in text
@@ -417,7 +417,7 @@ def test_tiny_image_experiment_sees_both_cameras_and_no_object_state(tmp_path: P
     with h5py.File(demos[0]) as h:
         assert h["images/agentview"].shape[1:] == (32, 48, 3) and h["images/wrist"].shape[1:] == (32, 48, 3)
         assert "obs/extra" not in h  # what a real robot records: no object poses
-    for name in ("base.pt", "base_full.pt", "copilot.pt"):
+    for name in ("base.safetensors", "base_full.safetensors", "copilot.safetensors"):
         cfg = load_checkpoint(out / "checkpoints" / name).config
         assert cfg.cameras == ("agentview", "wrist") and cfg.extra_dim == 0 and cfg.backbone_width == 8
         assert cfg.action_frame == "relative" and cfg.image_hw == (32, 48)  # the images as recorded
@@ -572,7 +572,7 @@ def test_parallel_copilot_rollouts_are_the_sequential_ones(tmp_path: Path) -> No
     demos = tmp_path / "demos"
     for i in range(2):
         assert collect_demo(rig, episode_seed(5, "demo", i), demos).done
-    base = _train_job([str(demos)], str(tmp_path / "base.pt"), 4, train, 5, dict(sizes), None)["path"]
+    base = _train_job([str(demos)], str(tmp_path / "base.safetensors"), 4, train, 5, dict(sizes), None)["path"]
 
     def rollouts(workers: int) -> tuple[list[tuple], list[str]]:
         root = tmp_path / f"w{workers}"

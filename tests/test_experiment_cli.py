@@ -110,5 +110,5 @@ def test_sigterm_mid_run_stops_the_workers_and_exits_143_without_a_traceback(tmp
     assert "Traceback" not in text
     assert not (out / "results.json").exists()  # no figures from a run that did not finish
     # Nothing half-written under a checkpoint's name: the interrupted training left none at all.
-    assert not (out / "checkpoints" / "base.pt").exists()
+    assert not (out / "checkpoints" / "base.safetensors").exists()
     assert not list((out / "checkpoints").glob("*.tmp"))

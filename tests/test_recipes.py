@@ -264,3 +264,17 @@ def test_copilot_experiment_fine_tunes_with_the_frozen_recipe_unless_told_otherw
     assert recipe("finetune.holdout_check=false") == ("fixed", False)
     assert recipe("finetune.clip_share_mode=proportional") == ("proportional", True)
     assert recipe("finetune.clip_share_mode=loss_weight", "finetune.holdout_check=false") == ("loss_weight", False)
+
+
+def test_reuse_finds_a_studys_base_under_either_name(tmp_path: Path) -> None:
+    """Studies now name their checkpoints *.safetensors, as `copilot train` does; a study made
+    before (base.pt, the same safetensors contents) is still found for --reuse."""
+    from sim.experiment.recipes import _study_base
+
+    ckpt = tmp_path / "checkpoints"
+    ckpt.mkdir()
+    assert _study_base(tmp_path) is None
+    (ckpt / "base.pt").write_bytes(b"old")
+    assert _study_base(tmp_path) == ckpt / "base.pt"
+    (ckpt / "base.safetensors").write_bytes(b"new")
+    assert _study_base(tmp_path) == ckpt / "base.safetensors"

@@ -35,6 +35,10 @@ from sim.progress import Progress
 
 __all__ = ["run_experiment"]
 
+# What an experiment names its checkpoints: they are safetensors files (policy/checkpoint.py), as
+# `copilot train` writes them; studies made before session 13 named them *.pt (same contents).
+CHECKPOINT_SUFFIX = ".safetensors"
+
 
 def _pct(values: Sequence[bool]) -> float:
     return round(100.0 * sum(values) / len(values), 1) if values else 0.0
@@ -125,14 +129,14 @@ def run_experiment(
             timings["warmup_demos_s"] = time.perf_counter() - t
             bar.done("warmup", f"{timings['warmup_demos_s']:.0f} s wall")
             bar.start("base", "in a worker process")
-            base_f = train_from_scratch(jobs, [data / "demos" / "warmup"], ckpt / "base.pt", cfg, sizes)
+            base_f = train_from_scratch(jobs, [data / "demos" / "warmup"], ckpt / f"base{CHECKPOINT_SUFFIX}", cfg, sizes)
             t = time.perf_counter()
             bar.start("added")
             added, _ = _collect_demos(rig, cfg, cfg.added, nxt, data / "demos" / "added", bar, "added", log)
             timings["added_demos_s"] = time.perf_counter() - t
             bar.done("added", f"{timings['added_demos_s']:.0f} s wall")
             bar.start("full", "in a worker process")
-            full_f = train_from_scratch(jobs, [data / "demos"], ckpt / "base_full.pt", cfg, sizes)
+            full_f = train_from_scratch(jobs, [data / "demos"], ckpt / f"base_full{CHECKPOINT_SUFFIX}", cfg, sizes)
             base = base_f.result()
             bar.done("base", f"loss {base['train_loss']:.3f}, {base['seconds']:.0f} s")
             t = time.perf_counter()
@@ -318,7 +322,7 @@ def _copilot(
         return results, {"path": current, "count": count, "last": last}
     count += 1
     bar.start("finetune", cfg.train.recipe)
-    last = finetune_job(cfg, data, clips_root, ckpt / "copilot.pt", current, count, jobs)
+    last = finetune_job(cfg, data, clips_root, ckpt / f"copilot{CHECKPOINT_SUFFIX}", current, count, jobs)
     bar.done("finetune", f"loss {last['train_loss']:.3f}, {last['seconds']:.0f} s; {last['verdict']}")
     return results, {"path": last["deployed"], "count": count, "last": last}
 
@@ -402,7 +406,7 @@ def _copilot_rollouts_redeploying(
             k = cfg.finetune_every
             if k and since >= k and sum(1 for x in results if x.files) < cfg.added:
                 count += 1
-                out = ckpt / f"copilot_{count}.pt"
+                out = ckpt / f"copilot_{count}{CHECKPOINT_SUFFIX}"
                 last = jobs.submit(
                     _train_job,
                     [str(data / "demos" / "warmup"), str(clips_root)],

@@ -13,7 +13,16 @@ from copilot.errors import ConfigError
 from copilot.jsonio import write_json
 from sim.experiment.config import ExperimentConfig, TrainSettings
 from sim.experiment.jobs import _Jobs, finetune_job, train_from_scratch
-from sim.experiment.protocol import _collect_demos, _copilot, _evaluate, _plain, _scores, provenance, refuse_old_recordings
+from sim.experiment.protocol import (
+    CHECKPOINT_SUFFIX,
+    _collect_demos,
+    _copilot,
+    _evaluate,
+    _plain,
+    _scores,
+    provenance,
+    refuse_old_recordings,
+)
 from sim.experiment.rig import Rig
 from sim.progress import Progress
 
@@ -111,7 +120,7 @@ def run_recipe_study(
             _collect_demos(rig, cfg, cfg.warmup, 0, data / "demos" / "warmup", bar, "warmup", log)
             bar.done("warmup")
             bar.start("base")
-            base = train_from_scratch(jobs, [data / "demos" / "warmup"], ckpt / "base.pt", cfg, sizes).result()
+            base = train_from_scratch(jobs, [data / "demos" / "warmup"], ckpt / f"base{CHECKPOINT_SUFFIX}", cfg, sizes).result()
             bar.done("base", f"loss {base['train_loss']:.3f}")
             copilot_res, _ = _copilot(rig, cfg, base["path"], data, ckpt, jobs, bar, log, final_finetune=False)
             fts = _finetune_recipes(cfg, recipes, base["path"], jobs, bar)
@@ -150,12 +159,23 @@ def _study_identity(cfg: ExperimentConfig) -> dict[str, Any]:
     }
 
 
+def _study_base(out: Path) -> Path | None:
+    """A finished study's base checkpoint: ``base.safetensors``, or ``base.pt`` in a study made
+    before the experiment's checkpoints took the suffix `copilot train` gives them."""
+    for name in (f"base{CHECKPOINT_SUFFIX}", "base.pt"):
+        if (out / "checkpoints" / name).is_file():
+            return out / "checkpoints" / name
+    return None
+
+
 def _prior_study(cfg: ExperimentConfig) -> dict[str, Any]:
     """The finished study in ``cfg.out`` that ``cfg`` describes (a ConfigError says what differs)."""
     out = Path(cfg.out)
     path = out / "recipes.json"
-    if not path.is_file() or not (out / "checkpoints" / "base.pt").is_file() or not (out / "data").is_dir():
-        raise ConfigError(f"--reuse: {out} holds no finished recipe study (recipes.json, checkpoints/base.pt and data/)")
+    if not path.is_file() or _study_base(out) is None or not (out / "data").is_dir():
+        raise ConfigError(
+            f"--reuse: {out} holds no finished recipe study (recipes.json, checkpoints/base{CHECKPOINT_SUFFIX} and data/)"
+        )
     prior: dict[str, Any] = json.loads(path.read_text())
     want = _study_identity(cfg)
     differ = [f"{k} {prior.get(k)!r} there, {v!r} here" for k, v in want.items() if prior.get(k) != v]
@@ -169,7 +189,7 @@ def _add_recipes(
 ) -> dict[str, Any]:
     """Fine-tune and evaluate ``recipes`` on a finished study's clips; merge them into it."""
     out = Path(cfg.out)
-    base = str(out / "checkpoints" / "base.pt")
+    base = str(_study_base(out))
     t_start = time.perf_counter()
     jobs = _Jobs(cfg.workers)
     try:
@@ -208,7 +228,7 @@ def _finetune_recipes(
             _recipe_job,
             replace(cfg, train=recipe_settings(cfg.train, n)),
             str(out / "data"),
-            str(out / "checkpoints" / f"copilot-{n}.pt"),
+            str(out / "checkpoints" / f"copilot-{n}{CHECKPOINT_SUFFIX}"),
             base,
         )
         for n in recipes
