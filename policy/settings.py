@@ -27,6 +27,9 @@ DATA_KEYS = ("cameras", "image_hw")
 # check of the final fine-tune (sim.experiment.jobs); copilot finetune validates with val_fraction
 # and keeps the best weights with keep_best.
 EXPERIMENT_ONLY = ("holdout_check", "holdout_fraction", "holdout_rule")
+# The experiment's switch for TrainConfig.hold_end_reasons: left out when off, refused when on (the
+# reasons it stands for are the experiment's episodes').
+EXPERIMENT_HOLD_END = "hold_goal_end"
 
 
 def _act_fields() -> list[str]:
@@ -91,7 +94,15 @@ def load_train_file(path: str | None, sets: list[str], *, section: str, defaults
         if name in doc and not isinstance(doc[name], Mapping):
             raise ConfigError(f"{source}: {name}: must be a table [{name}]")
     sizes = model_sizes(doc.get("model", {}), f"{source}: [model] ")
-    own = {k: v for k, v in doc.get(section, {}).items() if k not in EXPERIMENT_ONLY}
+    table = doc.get(section, {})
+    # The experiment's hold_goal_end names its own episodes' end reasons (a rollout's clip that
+    # closes at shutdown ended at the goal); copilot finetune takes them as hold_end_reasons.
+    if table.get(EXPERIMENT_HOLD_END) is True and "hold_end_reasons" not in table:
+        raise ConfigError(
+            f"{source}: [{section}] {EXPERIMENT_HOLD_END}: the experiment's; for copilot finetune set "
+            f'hold_end_reasons (the end reasons whose last action is held, e.g. ["goal reached"])'
+        )
+    own = {k: v for k, v in table.items() if k not in EXPERIMENT_ONLY and k != EXPERIMENT_HOLD_END}
     train = typed_table(TrainConfig, dict(defaults or {}) | own, f"{source}: [{section}] ")
     # A fine-tune's model is its policy's: the file's [model] is checked, not used, nor written back.
     resolved = ({"model": sizes} if section == "train" else {}) | {section: dataclasses.asdict(train)}

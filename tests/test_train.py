@@ -187,6 +187,29 @@ def test_cli_train_and_finetune_read_the_model_and_training_sections_of_a_file(t
     meta = load_checkpoint(ft).meta
     assert meta["train"]["lr"] == 1e-4 and meta["train"]["steps"] == 2 and meta["train"]["keep_best"] is True
     assert "holdout_check" not in meta["run_file"] and "[model]" not in meta["run_file"]  # the experiment's own keys
+    assert "hold_goal_end" not in meta["run_file"]  # off in the protocol: the experiment's own, left out
+    # On, it stands for the experiment's episodes' end reasons: refused, naming what finetune takes.
+    assert main([*argv, "--set", "finetune.hold_goal_end=true", "--steps", "2", "--no-progress"]) == 2
+    assert (
+        main(
+            [
+                *argv,
+                "--set",
+                "finetune.hold_goal_end=true",
+                "--set",
+                'finetune.hold_end_reasons=["goal reached"]',
+                "--steps",
+                "2",
+                "--batch-size",
+                "8",
+                "--threads",
+                "1",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    assert load_checkpoint(ft).meta["train"]["hold_end_reasons"] == ["goal reached"]
 
 
 def test_progress_bar_and_callback_report_loss_and_throughput(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
